@@ -1,0 +1,1 @@
+"""cstwm_torchrl: CST-WM as a TorchRL extension."""

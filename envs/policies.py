@@ -1,0 +1,214 @@
+"""Policies that run on the tracking task: the privileged logging expert, the PID tracker, random.
+
+All take ``act(obs, info) -> action [3]`` on the raw (batch-1) gymnasium outputs and
+``reset(seed)`` at episode start.
+
+- ``expert`` (privileged; the behaviour policy for logging, paper Sec. 3.2.2). The task
+  computes its noise-free command as ``info["expert_action"]`` (:func:`expert_command`):
+  walk the target's own trail (collision-free, so this goes round corners and through
+  doors) holding a gap of ``FOLLOW_LAG`` = 2 m along it, keep away from other humans
+  and obstacles, and turn toward the target. :class:`ExpertPolicy`
+  adds exploration noise: an Ornstein-Uhlenbeck perturbation (``noise_std``, a fraction
+  of each limit) and random bursts (probability ``burst_prob`` per step) of 3-8 steps of
+  one uniformly drawn action. Because the expert turns toward a target drifting out of
+  view and slows near it, its action and the next target evidence share a cause (the
+  target's position): this is the confounding of the logged data that the paper's
+  masked transition is built against. The bursts make forward speed independent of the
+  target's distance for part of the data. ``noise_std = burst_prob = 0`` gives the
+  upper-bound reference used in evaluation.
+- ``pid`` (reactive, reads only the current frame's evidence box ``box_any`` /
+  ``evidence_any``, no privileged state): EVT-Bench GT-box / OA-VAT style PID. Yaw
+  rate from the box centre error (0.5 - cx), forward speed from the error of the square
+  root of the box area to the set-point sqrt(``target_area``) (the G1's box at about
+  2 m with the default camera), zeroed inside a dead band. When no box is seen it keeps
+  its last command for ``coast_steps`` steps (a constant-velocity predictor), then turns
+  on the spot toward the side where the target was last seen at half the yaw limit.
+- ``random``: uniform in the action box (the platform's rate limit then smooths it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cstwm_envs.robot import RobotConfig
+
+FOLLOW_LAG = 2.0   # gap along the trail the expert holds (m)
+LOOK_AHEAD = 0.6  # pure-pursuit look-ahead along the trail (m)
+
+
+def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float,
+                   robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3) -> np.ndarray:
+    """The privileged follower's command [3] (vx, vy, omega), within the velocity limits.
+
+    The robot walks the target's own trail (collision-free by construction) by pure
+    pursuit of a point ``LOOK_AHEAD`` ahead of its projection on the trail, at the
+    target's speed plus a correction that holds the gap along the trail at
+    ``FOLLOW_LAG``, and turns toward the target.
+
+    Args:
+        robot_pose: [3] world pose of the robot.
+        target_xy: [2] target position; target_speed: its current speed (m/s).
+        trail: [M, 2] densely sampled trail, from the robot's start through the target's
+            start to the target's current position (the last point).
+        target_arc: arc length of the target along ``trail`` (its end).
+        robot: limits.
+        others_xy: [M, 2] the humans (target included): within ``keep_away`` metres the velocity
+            component toward them is removed and a push away is added.
+        obstacles: an :class:`~cstwm_envs.geometry.ObstacleMap`; within 0.3 m of the
+            robot's disc, the velocity component into the nearest obstacle is removed.
+    """
+    from cstwm_envs.geometry import point_along_path
+
+    x, y, yaw = robot_pose
+    here = np.array([x, y])
+    c, s = np.cos(yaw), np.sin(yaw)
+    to_world = np.array([[c, -s], [s, c]])
+    arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trail, axis=0), axis=1))])
+    mine = arcs[int(np.argmin(np.linalg.norm(trail - here, axis=1)))]
+    gap = target_arc - mine
+    along = np.clip(target_speed + 1.0 * (gap - FOLLOW_LAG), 0.0, robot.v_max) if gap > 1.0 else 0.0
+    aim, _ = point_along_path(trail, min(mine + LOOK_AHEAD, target_arc))
+    to_aim = aim - here
+    v_world = along * to_aim / max(np.linalg.norm(to_aim), 1e-6) + 1.0 * (aim - here) * (np.linalg.norm(to_aim) > LOOK_AHEAD)
+    for h in np.asarray(others_xy).reshape(-1, 2):
+        away = here - h
+        dist = float(np.linalg.norm(away))
+        if 1e-6 < dist < keep_away:
+            away /= dist
+            v_world = v_world - min(0.0, float(v_world @ away)) * away + 1.5 * (keep_away - dist) * away
+    if obstacles is not None:
+        eps = 1e-3
+        sd = obstacles.signed_distance(here + np.array([[0, 0], [eps, 0], [0, eps]]))
+        if sd[0] < robot.radius + 0.3:
+            normal = np.array([sd[1] - sd[0], sd[2] - sd[0]]) / eps
+            normal /= max(np.linalg.norm(normal), 1e-9)
+            v_world = v_world - min(0.0, float(v_world @ normal)) * normal
+    v_body = to_world.T @ v_world
+    rel = np.asarray(target_xy) - here
+    bearing = (np.arctan2(rel[1], rel[0]) - yaw + np.pi) % (2 * np.pi) - np.pi
+    high = robot.action_high
+    return np.clip(np.array([v_body[0], v_body[1], 2.0 * bearing]), -high, high)
+
+
+class ExpertPolicy:
+    """The privileged logging policy: ``info["expert_action"]`` plus exploration noise.
+
+    Args:
+        robot: limits (noise is scaled by them).
+        noise_std: OU noise scale as a fraction of each limit (0 = none).
+        burst_prob: per-step probability of starting a random-action burst (0 = none).
+        seed: noise seed (also settable per episode via ``reset(seed)``).
+    """
+
+    name = "expert"
+
+    def __init__(self, robot: RobotConfig, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0):
+        if noise_std < 0 or not 0 <= burst_prob <= 1:
+            raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {noise_std}, {burst_prob}")
+        self.robot, self.noise_std, self.burst_prob = robot, noise_std, burst_prob
+        self.reset(seed)
+
+    def reset(self, seed: int = 0):
+        self.rng = np.random.default_rng([seed, 101])
+        self.ou = np.zeros(3)
+        self.burst_left, self.burst_action = 0, np.zeros(3)
+
+    def act(self, obs, info) -> np.ndarray:
+        high = self.robot.action_high
+        action = np.asarray(info["expert_action"]).reshape(3).astype(np.float64)
+        if self.burst_left == 0 and self.rng.random() < self.burst_prob:
+            self.burst_left = int(self.rng.integers(3, 9))
+            self.burst_action = self.rng.uniform(-high, high)
+        if self.burst_left > 0:
+            self.burst_left -= 1
+            return self.burst_action.astype(np.float32)
+        self.ou += -0.3 * self.ou + self.noise_std * np.sqrt(0.6) * self.rng.normal(size=3)
+        return np.clip(action + self.ou * high, -high, high).astype(np.float32)
+
+
+@dataclass
+class PIDGains:
+    kp: float
+    ki: float
+    kd: float
+
+
+class PIDPolicy:
+    """Reactive tracker on the current evidence box (see module docstring).
+
+    Args:
+        robot: limits.
+        yaw_gains: PID on the box-centre error (0.5 - cx) in image widths -> omega / omega_max.
+        forward_gains: PID on sqrt(target_area) - sqrt(area) -> vx / v_max.
+        target_area: box-area set-point (fraction of the image).
+        dead_band: |sqrt-area error| below which forward speed is zero.
+        coast_steps: steps to keep the last command after losing the box.
+    """
+
+    name = "pid"
+
+    def __init__(self, robot: RobotConfig, yaw_gains=PIDGains(2.4, 0.0, 0.4), forward_gains=PIDGains(8.0, 0.0, 1.0),
+                 target_area: float = 0.04, dead_band: float = 0.015, coast_steps: int = 5):
+        self.robot, self.yaw_gains, self.forward_gains = robot, yaw_gains, forward_gains
+        self.target_area, self.dead_band, self.coast_steps = target_area, dead_band, coast_steps
+        self.reset()
+
+    def reset(self, seed: int = 0):
+        self.integral = np.zeros(2)
+        self.prev_error = None
+        self.last_command = np.zeros(3)
+        self.last_side = 1.0
+        self.unseen = 0
+
+    def act(self, obs, info) -> np.ndarray:
+        box = np.asarray(info["box_any"]).reshape(4)
+        h_vis, h_area = np.asarray(info["evidence_any"]).reshape(2)
+        r = self.robot
+        if h_vis <= 0:
+            self.unseen += 1
+            self.prev_error = None
+            if self.unseen <= self.coast_steps:
+                return self.last_command.astype(np.float32)
+            return np.array([0.0, 0.0, 0.5 * r.omega_max * self.last_side], dtype=np.float32)
+        self.unseen = 0
+        cx = 0.5 * (box[0] + box[2])
+        error = np.array([0.5 - cx, np.sqrt(self.target_area) - np.sqrt(h_area)])
+        self.last_side = 1.0 if error[0] > 0 else -1.0
+        d_error = np.zeros(2) if self.prev_error is None else (error - self.prev_error) / r.dt
+        self.prev_error = error
+        self.integral += error * r.dt
+        g_y, g_f = self.yaw_gains, self.forward_gains
+        yaw = g_y.kp * error[0] + g_y.ki * self.integral[0] + g_y.kd * d_error[0]
+        fwd = g_f.kp * error[1] + g_f.ki * self.integral[1] + g_f.kd * d_error[1]
+        if abs(error[1]) < self.dead_band:
+            fwd = 0.0
+        command = np.array([np.clip(fwd, -1, 1) * r.v_max, 0.0, np.clip(yaw, -1, 1) * r.omega_max])
+        self.last_command = command
+        return command.astype(np.float32)
+
+
+class RandomPolicy:
+    """Uniform actions in the box."""
+
+    name = "random"
+
+    def __init__(self, robot: RobotConfig, seed: int = 0):
+        self.robot = robot
+        self.reset(seed)
+
+    def reset(self, seed: int = 0):
+        self.rng = np.random.default_rng([seed, 202])
+
+    def act(self, obs, info) -> np.ndarray:
+        high = self.robot.action_high
+        return self.rng.uniform(-high, high).astype(np.float32)
+
+
+def make_policy(name: str, robot: RobotConfig, **kwargs):
+    """``"expert"``, ``"pid"`` or ``"random"`` by name."""
+    table = {"expert": ExpertPolicy, "pid": PIDPolicy, "random": RandomPolicy}
+    if name not in table:
+        raise ValueError(f"policy must be one of {sorted(table)}, got {name!r}")
+    return table[name](robot, **kwargs)

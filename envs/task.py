@@ -1,0 +1,402 @@
+"""``CSTWM-Track-v0``: embodied visual tracking as a ManiSkill3 task.
+
+A kinematic planar camera robot must keep a walking Unitree G1 in view at 1-3 m in
+procedural indoor scenes, avoid collisions, and re-find the target after occlusion,
+out-of-view drift or a distractor crossing (paper Sec. 4, App. C).
+
+Observation (to the policy, nothing else):
+    ``rgb``          uint8 [1, S, S, 3], the egocentric view (S = ``image_size``);
+    ``pose``         float32 [1, 3], odometry (x, y, yaw) integrated from the executed
+                     actions since the episode start (episode-start frame);
+    ``prev_action``  float32 [1, 3], the previously executed action (zeros at reset).
+
+Action: float32 [1, 3] (vx, vy, omega) in the robot frame. The platform executes the
+command limited to ``RobotConfig`` (|v|_inf <= v_max, |omega| <= omega_max, per-step
+change <= delta_max) and flags any limiting in ``info["action_limited"]``; a NaN or
+mis-shaped action raises. A move whose robot disc would overlap an obstacle or a human
+is blocked (the translation is not executed, the rotation is) and flagged as
+``info["contact"]``.
+
+Privileged values, in ``info`` only (labels, metrics and the expert): ``distance`` and
+``bearing`` of the target in the robot frame, ``target_pixel_fraction``,
+``distractor_pixel_fraction``, the evidence labels ``evidence_any`` / ``box_any`` (top
+humanoid box, as a "humanoid" prompt gives) and ``evidence_target`` / ``box_target``
+(see :mod:`cstwm_envs.evidence`), ``contact``, ``distance_collision`` (< 0.5 m),
+``lost_steps``, ``target_finished``, the protocol ``event_windows`` [E, 2] and
+``in_event``.
+
+Episodes end (``terminated``) on contact or when the target has been beyond 4 m for more
+than 20 consecutive steps (lost); they are ``truncated`` at ``max_episode_steps``.
+
+Seeding: ``reset(seed=s)`` picks the scene ``SPLITS[split][s % n]`` of the family and
+generates the episode from ``s``; everything after is deterministic. The scene is
+rebuilt (ManiSkill reconfiguration) only when it changes. ``get_state_dict`` /
+``set_state_dict`` cover the simulator and every task variable, so a restored state
+replays bit-identically.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import sapien
+import torch
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.types import SimConfig
+
+from cstwm_envs import metrics as metrics_lib
+from cstwm_envs.evidence import read_evidence
+from cstwm_envs.geometry import Box, path_length, point_along_path, resample_path
+from cstwm_envs.policies import expert_command
+from cstwm_envs.humanoid import Humanoid, decimated_g1_urdf
+from cstwm_envs.protocols import (CORNER_BLOCK, HUMAN_RADIUS, OCCLUDER_HEIGHT, PROTOCOLS, STRIDE, WALL_PANEL,
+                                  EpisodeGenerator, EpisodeSpec, turn_toward)
+from cstwm_envs.robot import RobotConfig, integrate_pose, relative_pose
+from cstwm_envs.scenes import FAMILIES, SPLITS, WALL_HEIGHT, Scene, make_scene, scene_seed_for
+
+ENV_ID = "CSTWM-Track-v0"
+_PARKED = sapien.Pose([0.0, 0.0, -20.0])  # unused occluders wait below the floor, out of every view
+_THRESHOLDS = metrics_lib.MetricThresholds()
+HUMAN_YIELD = 0.9  # a human waits rather than step closer than this to the robot (m)
+
+
+@register_env(ENV_ID, max_episode_steps=None)
+class TrackingEnv(BaseEnv):
+    """The tracking task. Keyword options (all validated):
+
+    Args:
+        scene_family: ``"apartment"`` or ``"hall"``.
+        split: ``"train"``, ``"val"`` or ``"test"`` (scene-disjoint seed ranges).
+        protocol: one of :data:`~cstwm_envs.protocols.PROTOCOLS`.
+        image_size: side of the square RGB view in pixels (default 64; the paper uses 224).
+        num_distractors: other humanoids, 0-3.
+        max_episode_steps: step limit (truncation).
+        robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
+        humanoid_triangles: triangle budget of each decimated G1.
+        mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
+
+    Example:
+        >>> import gymnasium as gym, cstwm_envs
+        >>> env = gym.make("CSTWM-Track-v0", scene_family="hall", protocol="standard")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["rgb"].shape
+        torch.Size([1, 64, 64, 3])
+    """
+
+    SUPPORTED_OBS_MODES = ("rgb+segmentation",)
+    SUPPORTED_REWARD_MODES = ("none",)
+
+    def __init__(self, *args, scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
+                 image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
+                 robot: RobotConfig | dict | None = None, humanoid_triangles: int = 12000,
+                 mesh_cache_dir: str | None = None, **kwargs):
+        if scene_family not in FAMILIES:
+            raise ValueError(f"scene_family must be one of {FAMILIES}, got {scene_family!r}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+        if not (isinstance(image_size, int) and 16 <= image_size <= 1024):
+            raise ValueError(f"image_size must be an int in [16, 1024], got {image_size!r}")
+        if not (isinstance(num_distractors, int) and 0 <= num_distractors <= 3):
+            raise ValueError(f"num_distractors must be an int in [0, 3], got {num_distractors!r}")
+        if protocol == "distractor_crossing" and num_distractors < 1:
+            raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
+        if not (isinstance(max_episode_steps, int) and max_episode_steps >= 10):
+            raise ValueError(f"max_episode_steps must be an int >= 10, got {max_episode_steps!r}")
+        self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
+        self.scene_family, self.split, self.protocol = scene_family, split, protocol
+        self.image_size, self.num_distractors = image_size, num_distractors
+        self.max_episode_steps = max_episode_steps
+        self._urdf = decimated_g1_urdf(humanoid_triangles, mesh_cache_dir)
+        self._scene_seed = scene_seed_for(split, 0)
+        self.layout: Scene = make_scene(scene_family, self._scene_seed)
+        self.spec_episode: EpisodeSpec | None = None
+        kwargs.setdefault("obs_mode", "rgb+segmentation")
+        kwargs.setdefault("reward_mode", "none")
+        kwargs.setdefault("sim_backend", "physx_cpu")
+        kwargs.setdefault("render_backend", "cpu" if not torch.cuda.is_available() else "gpu")
+        super().__init__(*args, robot_uids="none", **kwargs)
+        high = self.robot_config.action_high
+        self.single_action_space = gym.spaces.Box(-high, high, dtype=np.float32)
+        self._orig_single_action_space = self.single_action_space
+        self.action_space = gym.spaces.Box(-high[None], high[None], dtype=np.float32)
+
+    # ------------------------------------------------------------------ simulator set-up
+    @property
+    def _default_sim_config(self):
+        # Nothing is simulated dynamically (every body is kinematic): one physics step per control.
+        hz = max(1, int(round(1.0 / self.robot_config.dt)))
+        return SimConfig(sim_freq=hz, control_freq=hz, spacing=50)
+
+    @property
+    def _default_sensor_configs(self):
+        c = self.robot_config
+        pitch = c.camera_pitch
+        pose = sapien.Pose([0.0, 0.0, c.camera_height], [math.cos(pitch / 2), 0.0, math.sin(pitch / 2), 0.0])
+        return [CameraConfig("ego", pose, self.image_size, self.image_size, fov=c.fov, near=0.05, far=40.0,
+                             mount=self.rig)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        return []
+
+    def _load_scene(self, options: dict):
+        layout = self.layout
+        scene = self.scene
+        x0, y0, x1, y1 = layout.bounds
+        cx, cy, w, h = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0
+        self._add_box("floor", (cx, cy, -0.05), (w / 2 + 1, h / 2 + 1, 0.05), 0.0, layout.floor_rgb)
+        self._add_box("ceiling", (cx, cy, WALL_HEIGHT + 0.05), (w / 2 + 1, h / 2 + 1, 0.05), 0.0, layout.ceiling_rgb)
+        for i, prop in enumerate(layout.props):
+            shape = prop.shape
+            if isinstance(shape, Box):
+                self._add_box(f"{prop.kind}_{i}", (*shape.center, shape.height / 2), (*shape.half_size, shape.height / 2),
+                              shape.yaw, prop.rgb)
+            else:
+                builder = scene.create_actor_builder()
+                builder.add_cylinder_visual(radius=shape.radius, half_length=shape.height / 2,
+                                            material=sapien.render.RenderMaterial(base_color=[*prop.rgb, 1.0]))
+                # ManiSkill cylinders lie along x: stand them up
+                builder.initial_pose = sapien.Pose([*shape.center, shape.height / 2], [math.sqrt(0.5), 0, math.sqrt(0.5), 0])
+                builder.build_static(name=f"{prop.kind}_{i}")
+        # per-episode occluders of the occlusion protocols (kinematic, parked when unused)
+        self.occluder_actors = {}
+        for name, half in (("corner_block", CORNER_BLOCK), ("wall_panel", WALL_PANEL)):
+            builder = scene.create_actor_builder()
+            builder.add_box_visual(half_size=[*half, OCCLUDER_HEIGHT / 2],
+                                   material=sapien.render.RenderMaterial(base_color=[0.55, 0.52, 0.5, 1.0]))
+            builder.initial_pose = _PARKED
+            self.occluder_actors[name] = builder.build_kinematic(name=name)
+        builder = scene.create_actor_builder()
+        builder.initial_pose = sapien.Pose()
+        self.rig = builder.build_kinematic(name="camera_rig")
+        grey = (0.6, 0.6, 0.6)
+        self.humans = [Humanoid(scene, self._urdf, f"human_{i}", grey, grey)
+                       for i in range(1 + self.num_distractors)]
+        self._human_ids = [np.asarray(h.segmentation_ids) for h in self.humans]
+
+    def _add_box(self, name, centre, half, yaw, rgb):
+        builder = self.scene.create_actor_builder()
+        builder.add_box_visual(half_size=list(half), material=sapien.render.RenderMaterial(base_color=[*rgb, 1.0]))
+        builder.initial_pose = sapien.Pose(list(centre), [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+        builder.build_static(name=name)
+
+    def _load_lighting(self, options: dict):
+        s = self.layout.light
+        self.scene.set_ambient_light([0.45 * s] * 3)
+        self.scene.add_directional_light([0.3, 0.5, -1.0], [0.7 * s] * 3, shadow=False)
+        self.scene.add_directional_light([-0.4, -0.2, -1.0], [0.3 * s] * 3, shadow=False)
+
+    # ------------------------------------------------------------------ episodes
+    def reset(self, seed=None, options=None):
+        options = dict(options or {})
+        if seed is None:
+            seed = int(np.random.SeedSequence().entropy % (2**31))
+        seed = int(seed if np.isscalar(seed) else seed[0])
+        scene_seed = int(options.pop("scene_seed", scene_seed_for(self.split, seed)))
+        if scene_seed not in SPLITS[self.split]:
+            raise ValueError(f"scene_seed {scene_seed} is not in the {self.split} split {SPLITS[self.split]}")
+        if scene_seed != self._scene_seed:
+            self._scene_seed = scene_seed
+            self.layout = make_scene(self.scene_family, scene_seed)
+            options["reconfigure"] = True
+        self._task_seed = seed
+        return super().reset(seed=seed, options=options)
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        generator = EpisodeGenerator(self.layout, self.robot_config, self.max_episode_steps, self.num_distractors)
+        self.spec_episode = spec = generator.generate(self.protocol, self._task_seed)
+        self.obstacles = spec.obstacle_map(self.layout)
+        for name, actor in self.occluder_actors.items():
+            box = spec.occluders.get(name)
+            actor.set_pose(_PARKED if box is None else sapien.Pose(
+                [*box.center, OCCLUDER_HEIGHT / 2], [math.cos(box.yaw / 2), 0, 0, math.sin(box.yaw / 2)]))
+        for human, track in zip(self.humans, [spec.target] + spec.distractors):
+            human.set_colors(track.shirt_rgb, track.trouser_rgb)
+        self._events = np.array([[s, e] for _, s, e in spec.events], dtype=np.int64).reshape(-1, 2)
+        tracks = self._human_tracks()
+        self._set_task_state(step=0, robot_pose=spec.robot_start.copy(), prev_action=np.zeros(3), lost_steps=0,
+                             human_progress=np.array([tr.progress[0] for tr in tracks]),
+                             human_yaw=np.array([tr.yaw[0] for tr in tracks]))
+
+    def _set_task_state(self, step: int, robot_pose, prev_action, lost_steps: int, human_progress, human_yaw,
+                        contact: bool = False, action_limited: bool = False):
+        self._step_count = int(step)
+        self._human_progress = np.asarray(human_progress, dtype=np.float64).copy()
+        self._human_yaw = np.asarray(human_yaw, dtype=np.float64).copy()
+        self._robot_pose = np.asarray(robot_pose, dtype=np.float64)
+        self._prev_action = np.asarray(prev_action, dtype=np.float64)
+        self._lost_steps = int(lost_steps)
+        self._contact = bool(contact)
+        self._action_limited = bool(action_limited)
+        self._place_actors()
+
+    def _human_tracks(self):
+        return [self.spec_episode.target] + self.spec_episode.distractors
+
+    def human_positions(self) -> np.ndarray:
+        """Current positions [N, 2] of the humans (target first)."""
+        return np.stack([point_along_path(tr.path, s)[0] for tr, s in zip(self._human_tracks(), self._human_progress)])
+
+    def _walk_humans(self, t: int, robot_xy) -> None:
+        """Advance every human along its path by its speed of step ``t``; a human whose next
+        position would come within ``HUMAN_YIELD`` of the robot waits instead (people do not walk
+        into a robot), so only the robot's own motion can cause a robot-human contact."""
+        dt = self.robot_config.dt
+        for i, track in enumerate(self._human_tracks()):
+            s_next = min(self._human_progress[i] + track.speeds[t - 1] * dt, path_length(track.path))
+            xy_next, heading = point_along_path(track.path, s_next)
+            now = point_along_path(track.path, self._human_progress[i])[0]
+            closing = np.linalg.norm(xy_next - robot_xy) < np.linalg.norm(now - robot_xy)
+            if closing and np.linalg.norm(xy_next - robot_xy) < HUMAN_YIELD:
+                continue
+            if s_next > self._human_progress[i]:
+                self._human_yaw[i] = turn_toward(self._human_yaw[i], heading, dt)
+            self._human_progress[i] = s_next
+
+    def _place_actors(self):
+        for human, xy, yaw, s in zip(self.humans, self.human_positions(), self._human_yaw, self._human_progress):
+            human.place(xy, float(yaw), float(2 * np.pi * s / STRIDE))
+        x, y, yaw = self._robot_pose
+        self.rig.set_pose(sapien.Pose([x, y, 0.0], [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]))
+
+    # ------------------------------------------------------------------ stepping
+    def _step_action(self, action):
+        if action is None:
+            raise ValueError("CSTWM-Track-v0 needs an action of shape [3] or [1, 3]")
+        a = action.detach().cpu().numpy() if isinstance(action, torch.Tensor) else np.asarray(action)
+        a = a.astype(np.float64)
+        if a.shape == (1, 3):
+            a = a[0]
+        if a.shape != (3,):
+            raise ValueError(f"action must have shape [3] or [1, 3] = (vx, vy, omega), got {a.shape}")
+        if self._step_count >= self.max_episode_steps:
+            raise RuntimeError("episode is over (max_episode_steps reached): call reset()")
+        executed, limited = self.robot_config.saturate(a, self._prev_action)
+        t = self._step_count + 1
+        self._walk_humans(t, self._robot_pose[:2])
+        proposed = integrate_pose(self._robot_pose, executed, self.robot_config.dt)
+        humans_xy = self.human_positions()
+        blocked = self._collides(proposed[:2], humans_xy)
+        new_pose = proposed if not blocked else np.array([*self._robot_pose[:2], proposed[2]])
+        contact = blocked or self._collides(new_pose[:2], humans_xy)
+        self._step_count = t
+        self._robot_pose, self._prev_action = new_pose, executed
+        self._contact, self._action_limited = bool(contact), limited
+        distance = float(np.linalg.norm(humans_xy[0] - new_pose[:2]))
+        self._lost_steps = self._lost_steps + 1 if distance > _THRESHOLDS.lost_distance else 0
+        self._place_actors()
+        return torch.as_tensor(executed, dtype=torch.float32)[None]
+
+    def _collides(self, xy, humans_xy) -> bool:
+        r = self.robot_config.radius
+        if self.obstacles.collides(np.asarray(xy)[None], r)[0]:
+            return True
+        return bool(np.any(np.linalg.norm(humans_xy - xy, axis=1) < r + HUMAN_RADIUS))
+
+    def step(self, action):
+        obs, reward, terminated, _, info = super().step(action)
+        truncated = torch.tensor([self._step_count >= self.max_episode_steps and not bool(terminated[0])])
+        return obs, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ measurements
+    def evaluate(self) -> dict:
+        """Render the view and compute every privileged value of the current step (cached for get_obs)."""
+        sensor = self._get_obs_sensor_data()["ego"]
+        self._rgb = sensor["rgb"]  # [1, S, S, 3] uint8
+        seg = sensor["segmentation"][0, ..., 0].cpu().numpy()
+        reading = read_evidence(seg, self._human_ids)
+        track = self.spec_episode.target
+        t = self._step_count
+        target_xy = self.human_positions()[0]
+        rel = target_xy - self._robot_pose[:2]
+        distance = float(np.hypot(*rel))
+        bearing = float(np.angle(np.exp(1j * (math.atan2(rel[1], rel[0]) - self._robot_pose[2]))))
+        lost = self._lost_steps > _THRESHOLDS.lost_steps
+        in_event = bool(np.any((self._events[:, 0] <= t) & (t <= self._events[:, 1]))) if len(self._events) else False
+        self._last_reading = reading
+        f = torch.float32
+        return {
+            "fail": torch.tensor([self._contact or lost]),
+            "lost": torch.tensor([lost]),
+            "contact": torch.tensor([self._contact]),
+            "distance": torch.tensor([distance], dtype=f),
+            "bearing": torch.tensor([bearing], dtype=f),
+            "distance_collision": torch.tensor([distance < _THRESHOLDS.collision_distance]),
+            "target_pixel_fraction": torch.tensor([reading["pixel_fraction"][0]], dtype=f),
+            "distractor_pixel_fraction": torch.tensor(reading["pixel_fraction"][1:][None], dtype=f),
+            "evidence_any": torch.tensor(reading["evidence_any"][None], dtype=f),
+            "box_any": torch.tensor(reading["box_any"][None], dtype=f),
+            "evidence_target": torch.tensor(reading["evidence"][0][None], dtype=f),
+            "box_target": torch.tensor(reading["box"][0][None], dtype=f),
+            "action_limited": torch.tensor([self._action_limited]),
+            "lost_steps": torch.tensor([self._lost_steps]),
+            "target_finished": torch.tensor([bool(self._human_progress[0] >= path_length(track.path) - 1e-6)]),
+            "in_event": torch.tensor([in_event]),
+            "event_windows": torch.tensor(self._events[None]),
+            "expert_action": torch.tensor(self._expert_action()[None], dtype=f),
+            "scene_seed": torch.tensor([self._scene_seed]),
+            "episode_seed": torch.tensor([self._task_seed]),
+        }
+
+    def _expert_action(self) -> np.ndarray:
+        """The privileged follower's command for the current state (see :mod:`cstwm_envs.policies`)."""
+        track, t = self.spec_episode.target, self._step_count
+        s = self._human_progress[0]
+        finished = s >= path_length(track.path) - 1e-6
+        speed = 0.0 if finished else float(track.speeds[min(t, len(track.speeds) - 1)])
+        walked = np.concatenate([track.path[:1], resample_path(track.path, 0.1)])
+        arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(walked, axis=0), axis=1))])
+        target_xy, _ = point_along_path(track.path, s)
+        trail = np.concatenate([self.spec_episode.robot_start[None, :2], walked[arcs < s], target_xy[None]])
+        trail = resample_path(trail, 0.05)
+        arc = float(np.linalg.norm(np.diff(trail, axis=0), axis=1).sum())
+        return expert_command(self._robot_pose, target_xy, speed, trail, arc, self.robot_config,
+                              others_xy=self.human_positions(), obstacles=self.obstacles)
+
+    def get_obs(self, info=None, unflattened: bool = False):
+        if info is None:
+            info = self.get_info()
+        odom = relative_pose(self.spec_episode.robot_start, self._robot_pose)
+        return {
+            "rgb": self._rgb.clone(),
+            "pose": torch.tensor(odom[None], dtype=torch.float32),
+            "prev_action": torch.tensor(self._prev_action[None], dtype=torch.float32),
+        }
+
+    def compute_dense_reward(self, obs, action, info):
+        return torch.zeros(1)
+
+    # ------------------------------------------------------------------ state
+    def get_state_dict(self) -> dict:
+        """Simulator state plus every task variable (numpy copies), enough for a bit-exact replay."""
+        state = dict(sim=self.scene.get_sim_state())
+        state["task"] = {
+            "scene_seed": self._scene_seed,
+            "episode_seed": self._task_seed,
+            "step": self._step_count,
+            "robot_pose": self._robot_pose.copy(),
+            "prev_action": self._prev_action.copy(),
+            "lost_steps": self._lost_steps,
+            "contact": self._contact,
+            "action_limited": self._action_limited,
+            "human_progress": self._human_progress.copy(),
+            "human_yaw": self._human_yaw.copy(),
+        }
+        return state
+
+    def set_state_dict(self, state: dict, env_idx=None):
+        """Restore a state from :meth:`get_state_dict` of the same episode (same ``reset`` seed)."""
+        task = state["task"]
+        if (task["scene_seed"], task["episode_seed"]) != (self._scene_seed, self._task_seed):
+            raise ValueError(f"state belongs to scene {task['scene_seed']} / episode seed {task['episode_seed']}; "
+                             f"call reset(seed={task['episode_seed']}) first")
+        self.scene.set_sim_state(state["sim"])
+        self._set_task_state(task["step"], task["robot_pose"], task["prev_action"], task["lost_steps"],
+                             task["human_progress"], task["human_yaw"], task["contact"], task["action_limited"])
