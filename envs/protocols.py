@@ -17,7 +17,8 @@ Protocols (``protocol=`` option of the task):
   hidden for a short window: the generator keeps an episode only when the ideal
   follower (see below) loses line of sight for 3-12 steps (0.6-2.4 s at dt = 0.2 s).
 - ``long_occlusion``: the target makes a U-turn round the end of a long wall panel and
-  walks back on its far side: hidden for 15-45 steps (3-9 s) from the ideal follower.
+  hurries (1.4-1.7 m/s) back along its far side: hidden for 15-45 steps (3-9 s) from
+  the ideal follower.
 - ``out_of_view``: after a straight lead-in the target side-steps fast (1.7-2.2 m/s for
   1.2-1.8 s) perpendicular to its heading, leaving the camera's field of view of a robot
   that does not turn at once, then walks on. Window: the fast move plus 5 steps.
@@ -26,7 +27,7 @@ Protocols (``protocol=`` option of the task):
   1.0-1.4 m/s. Window: the steps at which it is within 0.6 m of that line of sight.
 
 The *ideal follower* is a point that walks the target's own trail a fixed arc length
-(``follow_lag`` = 2.0 m) behind it and looks at it; the privileged ``expert`` policy
+(``FOLLOW_LAG`` = 2.0 m) behind it, at most at 0.8 v_max, and looks at it; the privileged ``expert`` policy
 does the same with the robot's limits, so the windows are what a good tracker sees.
 Event windows are ``(name, first_step, last_step)``, inclusive, and go to ``info``.
 """
@@ -46,11 +47,17 @@ PROTOCOLS = ("standard", "short_occlusion", "long_occlusion", "out_of_view", "di
 HUMAN_RADIUS = 0.25
 PATH_CLEARANCE = 0.45          # humans keep this far from obstacles
 FOLLOW_LAG = 2.0               # arc length (m) behind the target of the ideal follower / expert
+FOLLOWER_SPEED = 0.8           # the ideal follower moves at most at this fraction of v_max
+HURRY_SPEED = (1.4, 1.7)       # long occlusion: the target's speed behind the panel (m/s)
 OCCLUSION_WINDOWS = {"short_occlusion": (3, 12), "long_occlusion": (15, 45)}
 # Fixed sizes of the per-episode occluders (the task builds one actor of each).
 CORNER_BLOCK = (0.8, 0.8)      # half sizes of the block on the inside of a corner
 WALL_PANEL = (2.0, 0.15)       # half sizes of the panel of a U-turn
 OCCLUDER_HEIGHT = 2.2
+
+class EpisodeGenerationError(RuntimeError):
+    """The protocol's maneuver does not fit in this scene (the task then tries the next scene)."""
+
 
 PALETTE = np.array([
     [0.85, 0.15, 0.12], [0.12, 0.35, 0.8], [0.1, 0.6, 0.25], [0.9, 0.7, 0.1], [0.55, 0.2, 0.65],
@@ -162,18 +169,26 @@ def random_path(obstacles: ObstacleMap, rng, start: np.ndarray, min_length: floa
     return np.asarray(points)
 
 
-def ideal_follower(target_xy: np.ndarray, trail_prefix: np.ndarray, lag: float = FOLLOW_LAG) -> np.ndarray:
+def ideal_follower(target_xy: np.ndarray, trail_prefix: np.ndarray, lag: float = FOLLOW_LAG,
+                   max_step: float = np.inf) -> np.ndarray:
     """Positions [T+1, 2] of a point that walks the target's trail ``lag`` metres behind it.
 
     ``trail_prefix`` [K, 2] is the stretch from the robot start to the target start, so
-    the follower has a trail to walk before the target has walked ``lag`` metres.
+    the follower has a trail to walk before the target has walked ``lag`` metres. It
+    advances at most ``max_step`` metres per step (a robot's speed limit), so a target
+    that hurries away opens a larger gap.
     """
     trail = np.concatenate([trail_prefix, target_xy], axis=0)
     dense = resample_path(trail, 0.02)
     s_trail = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
     s_prefix = path_length(trail_prefix)
     target_s = s_prefix + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(target_xy, axis=0), axis=1))])
-    xy, _ = point_along_path(dense, np.clip(target_s - lag, 0.0, s_trail[-1]))
+    goal = np.clip(target_s - lag, 0.0, s_trail[-1])
+    arc = np.empty_like(goal)
+    arc[0] = goal[0]
+    for t in range(1, len(goal)):
+        arc[t] = min(goal[t], arc[t - 1] + max_step)
+    xy, _ = point_along_path(dense, arc)
     return xy
 
 
@@ -211,15 +226,15 @@ class EpisodeGenerator:
             raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
         rng = np.random.default_rng([int(episode_seed), PROTOCOLS.index(protocol), 11])
         shirt, trouser = self._colours(rng)
-        v = float(rng.uniform(0.4, 0.8))
-        speeds = speed_profile(rng, v, self.max_steps)
         for _ in range(400):
+            v = float(rng.uniform(0.4, 0.8))
+            speeds = speed_profile(rng, v, self.max_steps)
             made = getattr(self, "_" + protocol)(rng, speeds, shirt, trouser)
             if made is not None:
                 spec_target, robot_start, occluders, events, prefix = made
                 break
         else:
-            raise RuntimeError(f"could not generate a {protocol} episode in scene {self.scene.family}/{self.scene.seed}")
+            raise EpisodeGenerationError(f"could not generate a {protocol} episode in scene {self.scene.family}/{self.scene.seed}")
         spec = EpisodeSpec(protocol, self.scene.seed, int(episode_seed), robot_start, spec_target, [], occluders,
                            events, target_speed=v)
         obstacles = spec.obstacle_map(self.scene)
@@ -264,7 +279,7 @@ class EpisodeGenerator:
 
     def _visible_from_follower(self, track: HumanTrack, robot_start, obstacles) -> np.ndarray:
         prefix = np.stack([robot_start[:2], track.xy[0]])
-        follower = ideal_follower(track.xy, prefix)
+        follower = ideal_follower(track.xy, prefix, max_step=FOLLOWER_SPEED * self.robot.v_max * self.robot.dt)
         return obstacles.line_of_sight(follower, track.xy, EYE_LINE), prefix
 
     def _standard(self, rng, speeds, shirt, trouser):
@@ -290,31 +305,32 @@ class EpisodeGenerator:
         ey = side * np.array([-math.sin(u), math.cos(u)])
         return origin, u, ex, ey, side
 
-    def _with_maneuver(self, rng, speeds, shirt, trouser, local_path, occluders, protocol):
-        """Finish a maneuver path (continuing to random waypoints), place the robot and check it all."""
+    def _place_maneuver(self, rng, local_path, occluders):
+        """Check a maneuver's local path and occluders against the scene; place the robot behind it.
+
+        Returns (obstacles with the occluders, robot start) or None when it does not fit.
+        """
         obstacles = self.scene.obstacle_map
-        for box in occluders.values():  # occluders stay clear of the scene
-            probe = ObstacleMap(boxes=[box], bounds=obstacles.bounds)
-            corners = _box_corners(box)
-            if np.any(obstacles.signed_distance(corners) < 0.1) or probe.signed_distance(np.array([box.center]))[0] > 0:
+        for box in occluders.values():  # occluders stand clear of the scene's own obstacles
+            if np.any(obstacles.signed_distance(_box_corners(box)) < 0.1):
                 return None
-        full_obstacles = ObstacleMap(boxes=list(obstacles.boxes) + list(occluders.values()),
-                                     cylinders=obstacles.cylinders, bounds=obstacles.bounds)
-        dense = resample_path(local_path, 0.05)
-        if np.any(full_obstacles.signed_distance(dense) < PATH_CLEARANCE):
+        full = ObstacleMap(boxes=list(obstacles.boxes) + list(occluders.values()),
+                           cylinders=obstacles.cylinders, bounds=obstacles.bounds)
+        if np.any(full.signed_distance(resample_path(local_path, 0.05)) < PATH_CLEARANCE):
             return None
-        rest = random_path(full_obstacles, rng, local_path[-1], max(0.0, speeds.sum() * self.robot.dt - path_length(local_path)))
-        path = np.concatenate([local_path, rest[1:]])
-        d0 = path[1] - path[0]
-        robot_start = self._robot_behind(rng, full_obstacles, path[0], math.atan2(d0[1], d0[0]))
-        if robot_start is None:
-            return None
-        track = make_track(path, speeds, self.robot.dt, shirt, trouser)
-        return track, robot_start, full_obstacles
+        d0 = local_path[1] - local_path[0]
+        robot_start = self._robot_behind(rng, full, local_path[0], math.atan2(d0[1], d0[0]))
+        return None if robot_start is None else (full, robot_start)
+
+    def _finish_path(self, rng, speeds, shirt, trouser, local_path, obstacles):
+        """The maneuver followed by random waypoints for the rest of the episode."""
+        rest = random_path(obstacles, rng, local_path[-1],
+                           max(0.0, speeds.sum() * self.robot.dt - path_length(local_path)))
+        return make_track(np.concatenate([local_path, rest[1:]]), speeds, self.robot.dt, shirt, trouser)
 
     def _occlusion(self, rng, speeds, shirt, trouser, protocol):
         origin, u, ex, ey, side = self._local_frame(rng)
-        lead = rng.uniform(2.5, 3.5)
+        lead = rng.uniform(1.5, 3.0)
         if protocol == "short_occlusion":
             # Corner at origin: walk along ex, turn towards ey; the block fills the inside of the turn.
             margin = rng.uniform(0.45, 0.6)
@@ -329,17 +345,28 @@ class EpisodeGenerator:
             centre = origin - hx * ex + (gap + hy) * ey
             width = 2 * (gap + hy)
             local = np.stack([origin - lead * ex, origin + 0.5 * ex, origin + 0.5 * ex + width * ey,
-                              origin - rng.uniform(1.5, 3.0) * ex + width * ey])
+                              origin - rng.uniform(3.0, 4.5) * ex + width * ey])
             occluders = {"wall_panel": Box(tuple(centre), WALL_PANEL, float(u), OCCLUDER_HEIGHT)}
-        made = self._with_maneuver(rng, speeds, shirt, trouser, local, occluders, protocol)
-        if made is None:
+        placed = self._place_maneuver(rng, local, occluders)
+        if placed is None:
             return None
-        track, robot_start, full = made
-        visible, prefix = self._visible_from_follower(track, robot_start, full)
+        full, robot_start = placed
+        if protocol == "long_occlusion":  # it hurries from the panel's end until the end of the maneuver
+            speeds = speeds.copy()
+            walked = np.cumsum(speeds * self.robot.dt)
+            first = int(np.searchsorted(walked, lead)) + 1
+            last = first + int(path_length(local[1:]) / (HURRY_SPEED[1] * self.robot.dt))
+            speeds[first:last] = rng.uniform(*HURRY_SPEED)
+        # The hidden window depends only on the maneuver: check it before planning the rest.
+        local_track = make_track(local, speeds, self.robot.dt, shirt, trouser)
+        walking = ~local_track.finished
+        visible, prefix = self._visible_from_follower(local_track, robot_start, full)
         lo, hi = OCCLUSION_WINDOWS[protocol]
         runs = [r for r in hidden_runs(visible) if r[0] > 0]
-        if len(runs) != 1 or not lo <= runs[0][1] - runs[0][0] + 1 <= hi:
+        # exactly one hidden window, over before the maneuver ends (the rest is planned later)
+        if len(runs) != 1 or not lo <= runs[0][1] - runs[0][0] + 1 <= hi or not walking[runs[0][1]]:
             return None
+        track = self._finish_path(rng, speeds, shirt, trouser, local, full)
         return track, robot_start, occluders, [(protocol, *runs[0])], prefix
 
     def _short_occlusion(self, rng, speeds, shirt, trouser):
@@ -358,15 +385,15 @@ class EpisodeGenerator:
                           origin + fast_speed * fast_time * ey + 1.5 * ex])
         speeds = speeds.copy()
         # steps to walk the lead-in at the sampled speeds, then the fast side-step
-        s = np.cumsum(speeds * dt)
-        start = int(np.searchsorted(s, lead)) + 1
+        start = int(np.searchsorted(np.cumsum(speeds * dt), lead)) + 1
         if start + fast_steps >= len(speeds) - 10:
             return None
         speeds[start:start + fast_steps] = fast_speed
-        made = self._with_maneuver(rng, speeds, shirt, trouser, local, {}, "out_of_view")
-        if made is None:
+        placed = self._place_maneuver(rng, local, {})
+        if placed is None:
             return None
-        track, robot_start, _ = made
+        obstacles, robot_start = placed
+        track = self._finish_path(rng, speeds, shirt, trouser, local, obstacles)
         return track, robot_start, {}, [("out_of_view", start, start + fast_steps + 5)], np.stack([robot_start[:2], track.xy[0]])
 
     def _distractor_crossing(self, rng, speeds, shirt, trouser):
@@ -383,10 +410,10 @@ class EpisodeGenerator:
             if np.linalg.norm(los) < 0.8:
                 continue
             normal = np.array([-los[1], los[0]]) / np.linalg.norm(los) * (1 if rng.random() < 0.5 else -1)
-            half = rng.uniform(2.0, 3.0)
+            half = rng.uniform(1.3, 2.5)
             a, b = mid - half * normal, mid + half * normal
             line = resample_path(np.stack([a, b]), 0.05)
-            if np.any(obstacles.signed_distance(line) < PATH_CLEARANCE):
+            if np.any(obstacles.signed_distance(line) < HUMAN_RADIUS + 0.1):
                 continue
             speed = rng.uniform(1.0, 1.4)
             delay = t_cross - int(round(half / (speed * dt)))
@@ -401,7 +428,7 @@ class EpisodeGenerator:
             if len(steps) == 0:
                 continue
             return track, (int(steps[0]), int(steps[-1]))
-        raise RuntimeError("could not place the crossing distractor")
+        raise EpisodeGenerationError("could not place the crossing distractor")
 
 
 def _segment_distance(p, a, b):

@@ -29,7 +29,9 @@ Episodes end (``terminated``) on contact or when the target has been beyond 4 m 
 than 20 consecutive steps (lost); they are ``truncated`` at ``max_episode_steps``.
 
 Seeding: ``reset(seed=s)`` picks the scene ``SPLITS[split][s % n]`` of the family and
-generates the episode from ``s``; everything after is deterministic. The scene is
+generates the episode from ``s`` (a protocol maneuver that does not fit that scene moves
+to the next scene of the split, deterministically; ``options={"scene_seed": k}`` pins
+the scene); everything after is deterministic. The scene is
 rebuilt (ManiSkill reconfiguration) only when it changes. ``get_state_dict`` /
 ``set_state_dict`` cover the simulator and every task variable, so a restored state
 replays bit-identically.
@@ -55,7 +57,7 @@ from cstwm_envs.geometry import Box, path_length, point_along_path, resample_pat
 from cstwm_envs.policies import expert_command
 from cstwm_envs.humanoid import Humanoid, decimated_g1_urdf
 from cstwm_envs.protocols import (CORNER_BLOCK, HUMAN_RADIUS, OCCLUDER_HEIGHT, PROTOCOLS, STRIDE, WALL_PANEL,
-                                  EpisodeGenerator, EpisodeSpec, turn_toward)
+                                  EpisodeGenerationError, EpisodeGenerator, EpisodeSpec, turn_toward)
 from cstwm_envs.robot import RobotConfig, integrate_pose, relative_pose
 from cstwm_envs.scenes import FAMILIES, SPLITS, WALL_HEIGHT, Scene, make_scene, scene_seed_for
 
@@ -199,19 +201,33 @@ class TrackingEnv(BaseEnv):
         if seed is None:
             seed = int(np.random.SeedSequence().entropy % (2**31))
         seed = int(seed if np.isscalar(seed) else seed[0])
-        scene_seed = int(options.pop("scene_seed", scene_seed_for(self.split, seed)))
-        if scene_seed not in SPLITS[self.split]:
-            raise ValueError(f"scene_seed {scene_seed} is not in the {self.split} split {SPLITS[self.split]}")
+        if "scene_seed" in options:
+            candidates = [int(options.pop("scene_seed"))]
+            if candidates[0] not in SPLITS[self.split]:
+                raise ValueError(f"scene_seed {candidates[0]} is not in the {self.split} split {SPLITS[self.split]}")
+        else:
+            # A protocol whose maneuver does not fit the seed's scene uses the next scene that fits.
+            seeds = SPLITS[self.split]
+            first = seeds.index(scene_seed_for(self.split, seed))
+            candidates = [seeds[(first + k) % len(seeds)] for k in range(len(seeds))]
+        for scene_seed in candidates:
+            layout = self.layout if scene_seed == self._scene_seed else make_scene(self.scene_family, scene_seed)
+            generator = EpisodeGenerator(layout, self.robot_config, self.max_episode_steps, self.num_distractors)
+            try:
+                spec = generator.generate(self.protocol, seed)
+                break
+            except EpisodeGenerationError:
+                continue
+        else:
+            raise EpisodeGenerationError(f"no {self.split} scene of {self.scene_family} fits protocol {self.protocol}")
         if scene_seed != self._scene_seed:
-            self._scene_seed = scene_seed
-            self.layout = make_scene(self.scene_family, scene_seed)
+            self._scene_seed, self.layout = scene_seed, layout
             options["reconfigure"] = True
-        self._task_seed = seed
+        self._task_seed, self._next_spec = seed, spec
         return super().reset(seed=seed, options=options)
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        generator = EpisodeGenerator(self.layout, self.robot_config, self.max_episode_steps, self.num_distractors)
-        self.spec_episode = spec = generator.generate(self.protocol, self._task_seed)
+        self.spec_episode = spec = self._next_spec
         self.obstacles = spec.obstacle_map(self.layout)
         for name, actor in self.occluder_actors.items():
             box = spec.occluders.get(name)
@@ -398,5 +414,6 @@ class TrackingEnv(BaseEnv):
             raise ValueError(f"state belongs to scene {task['scene_seed']} / episode seed {task['episode_seed']}; "
                              f"call reset(seed={task['episode_seed']}) first")
         self.scene.set_sim_state(state["sim"])
+        self._elapsed_steps[:] = int(task["step"])  # ManiSkill's own step counter (info["elapsed_steps"])
         self._set_task_state(task["step"], task["robot_pose"], task["prev_action"], task["lost_steps"],
                              task["human_progress"], task["human_yaw"], task["contact"], task["action_limited"])

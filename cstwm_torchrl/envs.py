@@ -1,0 +1,149 @@
+"""The tracking task as a TorchRL env.
+
+:func:`make_env` builds ``CSTWM-Track-v0`` (``cstwm_envs``), adapts it with
+:class:`UnbatchedTrackingEnv` (a gymnasium wrapper that drops ManiSkill's leading
+``num_envs = 1`` dimension and returns numpy arrays under named keys), wraps it in
+TorchRL's ``GymWrapper`` and registers an info reader for the privileged values that
+labels, metrics and the expert need.
+
+Batch conventions: one simulator per process (ManiSkill's CPU backend), so the env has
+``batch_size=()``; a ``ParallelEnv`` of N such envs (spawn start method) or a TorchRL
+multi-process collector gives a leading batch dimension N. Keys of a step tensordict:
+
+============================  ===============  ======================================
+key                           shape, dtype     meaning
+============================  ===============  ======================================
+``rgb``                       [S, S, 3] uint8  egocentric view (policy input)
+``pose``                      [3] float32      odometry (x, y, yaw) since episode start
+``prev_action``               [3] float32      previously executed action
+``action``                    [3] float32      (vx, vy, omega), robot frame
+``distance``, ``bearing``     [1] float32      privileged: target in the robot frame
+``target_pixel_fraction``     [1] float32      privileged: visible target pixels / image
+``evidence_any``              [2] float32      label H = (H_vis, H_area), top humanoid box
+``box_any``                   [4] float32      its box (x0, y0, x1, y1) in [0,1], -1 if none
+``evidence_target``           [2] float32      label from the target's pixels only
+``box_target``                [4] float32      its box
+``contact``                   [1] bool         the move was blocked (collision)
+``action_limited``            [1] bool         the platform limited the command
+``expert_action``             [3] float32      privileged follower's command (logging)
+``scene_seed``                [1] int64        scene of the episode
+============================  ===============  ======================================
+
+Example:
+    >>> from cstwm_torchrl import make_env
+    >>> env = make_env(scene_family="hall", split="val")
+    >>> td = env.rollout(5)
+    >>> td["next", "rgb"].shape
+    torch.Size([5, 64, 64, 3])
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import GymWrapper
+from torchrl.envs.gym_like import default_info_dict_reader
+
+import cstwm_envs
+
+INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info``
+    "distance": ((1,), torch.float32),
+    "bearing": ((1,), torch.float32),
+    "target_pixel_fraction": ((1,), torch.float32),
+    "evidence_any": ((2,), torch.float32),
+    "box_any": ((4,), torch.float32),
+    "evidence_target": ((2,), torch.float32),
+    "box_target": ((4,), torch.float32),
+    "contact": ((1,), torch.bool),
+    "action_limited": ((1,), torch.bool),
+    "expert_action": ((3,), torch.float32),
+    "scene_seed": ((1,), torch.int64),
+}
+
+
+class UnbatchedTrackingEnv(gym.Wrapper):
+    """``CSTWM-Track-v0`` without ManiSkill's leading batch dimension, as numpy.
+
+    Observations: dict ``rgb`` [S, S, 3] uint8, ``pose`` [3], ``prev_action`` [3]
+    (float32). ``info`` values become numpy arrays of the shapes in :data:`INFO_KEYS`
+    (plus the rest of the task's info, squeezed). Action: [3] float32.
+
+    ``unwrapped`` is this adapter itself (TorchRL reads ``unwrapped.num_envs`` to
+    batch ManiSkill envs, which this adapter removes); the ManiSkill task is ``task``.
+    """
+
+    @property
+    def unwrapped(self):
+        return self
+
+    @property
+    def task(self) -> "cstwm_envs.TrackingEnv":
+        """The ManiSkill task under the adapter."""
+        return self.env.unwrapped
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        task = env.unwrapped
+        s = task.image_size
+        high = task.robot_config.action_high
+        self.observation_space = gym.spaces.Dict({
+            "rgb": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
+            "pose": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
+            "prev_action": gym.spaces.Box(-high, high, (3,), np.float32),
+        })
+        self.action_space = gym.spaces.Box(-high, high, dtype=np.float32)
+
+    @staticmethod
+    def _obs(obs):
+        return {k: v[0].cpu().numpy() for k, v in obs.items()}
+
+    @staticmethod
+    def _info(info):
+        out = {}
+        for k, v in info.items():
+            if isinstance(v, torch.Tensor):
+                v = v[0].cpu().numpy()
+                out[k] = v.reshape(INFO_KEYS[k][0]) if k in INFO_KEYS else v
+        return out
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._obs(obs), self._info(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        return (self._obs(obs), float(np.asarray(reward).reshape(-1)[0]), bool(terminated[0]), bool(truncated[0]),
+                self._info(info))
+
+
+def make_env(scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
+             image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
+             device: str | torch.device = "cpu", **task_kwargs) -> GymWrapper:
+    """A TorchRL env over ``CSTWM-Track-v0`` (``batch_size=()``).
+
+    Args:
+        scene_family, split, protocol, image_size, num_distractors, max_episode_steps:
+            task options (see :class:`cstwm_envs.TrackingEnv`).
+        device: device of the output tensordicts.
+        **task_kwargs: further task options (``robot=``, ``humanoid_triangles=`` ...).
+
+    Returns:
+        ``GymWrapper`` with the info keys of :data:`INFO_KEYS`. Seed it with
+        ``env.set_seed(s)`` (episode seeds then follow from ``s``) or reset with a
+        tensordict holding no seed to continue the sequence.
+
+    Example:
+        >>> env = make_env("apartment", "val", protocol="long_occlusion")
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> check_env_specs(env)
+    """
+    task = gym.make(cstwm_envs.ENV_ID, scene_family=scene_family, split=split, protocol=protocol,
+                    image_size=image_size, num_distractors=num_distractors,
+                    max_episode_steps=max_episode_steps, **task_kwargs)
+    env = GymWrapper(UnbatchedTrackingEnv(task), device=device)
+    spec = Composite({k: (Unbounded(shape, dtype=dt) if dt != torch.bool else
+                          Bounded(0, 1, shape, dtype=torch.bool)) for k, (shape, dt) in INFO_KEYS.items()})
+    env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=spec))
+    return env

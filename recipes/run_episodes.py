@@ -1,0 +1,84 @@
+"""Run N tracking episodes of a policy and write metrics, a table and videos.
+
+Usage (from the repository root):
+
+    python recipes/run_episodes.py --policy expert --family apartment --split val \
+        --protocol standard --episodes 10 --out results/expert_val
+
+Writes ``OUT/episodes.json`` (per-episode metrics and settings), ``OUT/summary.json``
+(means with 95% bootstrap intervals), ``OUT/summary.md`` (the table) and
+``OUT/videos/seed_XXXX.mp4`` (egocentric view | top-down map | evidence).
+Episode seeds are ``--seed-start .. --seed-start + episodes - 1``; with the default
+start 0 on val/test, episode i uses scene i of the split (see ``cstwm_envs.scenes``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+from tqdm import tqdm
+
+import cstwm_envs
+from cstwm_envs import metrics
+from cstwm_envs.episodes import run_episode
+from cstwm_envs.policies import make_policy
+
+TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random"])
+    p.add_argument("--family", default="apartment", choices=list(cstwm_envs.FAMILIES))
+    p.add_argument("--split", default="val", choices=list(cstwm_envs.SPLITS))
+    p.add_argument("--protocol", default="standard", choices=list(cstwm_envs.PROTOCOLS))
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--num-distractors", type=int, default=2)
+    p.add_argument("--videos", type=int, default=None, help="videos for the first K episodes (default: all)")
+    p.add_argument("--noise-std", type=float, default=0.0, help="expert only: OU exploration noise")
+    p.add_argument("--burst-prob", type=float, default=0.0, help="expert only: random-burst probability")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be >= 1")
+
+    env = gym.make(cstwm_envs.ENV_ID, scene_family=args.family, split=args.split, protocol=args.protocol,
+                   image_size=args.image_size, num_distractors=args.num_distractors,
+                   max_episode_steps=args.max_steps)
+    robot = env.unwrapped.robot_config
+    kwargs = {"noise_std": args.noise_std, "burst_prob": args.burst_prob} if args.policy == "expert" else {}
+    policy = make_policy(args.policy, robot, **kwargs)
+    (args.out / "videos").mkdir(parents=True, exist_ok=True)
+    videos = args.episodes if args.videos is None else args.videos
+    records, start = [], time.time()
+    bar = tqdm(range(args.seed_start, args.seed_start + args.episodes), desc=f"{args.policy}/{args.protocol}", unit="ep")
+    for i, seed in enumerate(bar):
+        video = args.out / "videos" / f"seed_{seed:04d}.mp4" if i < videos else None
+        log, extra = run_episode(env, policy, seed, video)
+        m = metrics.episode_metrics(log)
+        records.append({"seed": seed, "scene_seed": extra["scene_seed"], "events": extra["events"],
+                        "terminated_by": log.terminated_by, "metrics": m, "log": log.to_dict()})
+        bar.set_postfix(TR=f"{m['TR']:.2f}", end=log.terminated_by)
+    env.close()
+    summary = metrics.aggregate([r["metrics"] for r in records])
+    name = f"{args.policy} ({args.family}/{args.split}/{args.protocol})"
+    table = metrics.markdown_table({name: summary}, TABLE_METRICS)
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    (args.out / "episodes.json").write_text(json.dumps({"settings": settings, "episodes": records}, indent=1))
+    (args.out / "summary.json").write_text(json.dumps({"settings": settings, "summary": summary,
+                                                       "wall_time_s": time.time() - start}, indent=1))
+    (args.out / "summary.md").write_text(f"# {name}\n\n{args.episodes} episodes, seeds {args.seed_start}.."
+                                         f"{args.seed_start + args.episodes - 1}; mean [95% bootstrap CI]\n\n{table}\n")
+    print(table)
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+"""Closed-loop checks of the reference policies (slow: `make test-slow`)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cstwm_envs
+from cstwm_envs import metrics
+from cstwm_envs.episodes import run_episode
+from cstwm_envs.policies import make_policy
+
+pytestmark = pytest.mark.slow
+
+
+def mean_metric(policy_name, protocol, family, episodes, key):
+    env = gym.make(cstwm_envs.ENV_ID, scene_family=family, split="val", protocol=protocol, max_episode_steps=200)
+    policy = make_policy(policy_name, env.unwrapped.robot_config)
+    values = []
+    for seed in range(episodes):
+        log, _ = run_episode(env, policy, seed)
+        values.append(metrics.episode_metrics(log)[key])
+    env.close()
+    return float(np.nanmean(values))
+
+
+@pytest.mark.parametrize("family", ["apartment", "hall"])
+def test_expert_tracks_standard_val_episodes(family):
+    tr = mean_metric("expert", "standard", family, 10, "TR")
+    print(f"expert TR on {family}/val/standard: {tr:.3f}")
+    assert tr >= 0.8
+
+
+def test_pid_reacquires_less_often_than_expert_after_a_distractor_crossing():
+    expert = mean_metric("expert", "distractor_crossing", "hall", 10, "Re-acq")
+    pid = mean_metric("pid", "distractor_crossing", "hall", 10, "Re-acq")
+    print(f"Re-acq on hall/val/distractor_crossing: expert {expert:.3f}, pid {pid:.3f}")
+    assert pid < expert
