@@ -22,6 +22,16 @@ def rollout(env, actions):
     return frames, infos
 
 
+def assert_identical(frames_a, infos_a, frames_b, infos_b):
+    """Two rollouts gave bit-identical frames and info values."""
+    assert len(frames_a) == len(frames_b)
+    for fa, fb in zip(frames_a, frames_b):
+        assert np.array_equal(fa, fb)
+    for ia, ib in zip(infos_a, infos_b):
+        for k in ia:
+            assert np.array_equal(ia[k], ib[k]), k
+
+
 def test_observation_contract(make_task):
     env = make_task(scene_family="hall", split="val")
     obs, info = env.reset(seed=3)
@@ -39,11 +49,7 @@ def test_seeded_determinism(make_task):
     env.reset(seed=6)  # another episode in between
     env.reset(seed=5)
     frames_b, infos_b = rollout(env, ACTIONS)
-    for fa, fb in zip(frames_a, frames_b):
-        assert np.array_equal(fa, fb)
-    for ia, ib in zip(infos_a, infos_b):
-        for k in ia:
-            assert np.array_equal(ia[k], ib[k]), k
+    assert_identical(frames_a, infos_a, frames_b, infos_b)
 
 
 def test_restore_and_replay_is_bit_exact(make_task):
@@ -55,11 +61,7 @@ def test_restore_and_replay_is_bit_exact(make_task):
     rollout(env, ACTIONS[::-1])  # wander off
     env.unwrapped.set_state_dict(state)
     frames_b, infos_b = rollout(env, ACTIONS)
-    for fa, fb in zip(frames_a, frames_b):
-        assert np.array_equal(fa, fb)
-    for ia, ib in zip(infos_a, infos_b):
-        for k in ia:
-            assert np.array_equal(ia[k], ib[k]), k
+    assert_identical(frames_a, infos_a, frames_b, infos_b)
 
 
 def test_state_of_another_episode_is_refused(make_task):
