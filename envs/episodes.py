@@ -39,7 +39,7 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
         from cstwm_envs.visualize import VideoWriter, frame_for_env
 
         writer = VideoWriter(video_path, fps=int(round(1.0 / task.robot_config.dt)))
-        trail = [task._robot_pose[:2].copy()]
+        trail = [task.world.robot_pose[:2].copy()]
         writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t=0"))
     steps, actions, evidence = [], [], []
     try:
@@ -50,7 +50,7 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
             actions.append(np.asarray(action, dtype=np.float64).reshape(3))
             evidence.append(np.asarray(info["evidence_any"]).reshape(2))
             if writer is not None:
-                trail.append(task._robot_pose[:2].copy())
+                trail.append(task.world.robot_pose[:2].copy())
                 writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t={len(steps)}"))
             if bool(_scalar(terminated)) or bool(_scalar(truncated)):
                 break

@@ -38,7 +38,7 @@ FOLLOW_LAG = 2.0   # gap along the trail the expert holds (m)
 LOOK_AHEAD = 0.6  # pure-pursuit look-ahead along the trail (m)
 
 
-def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float,
+def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float, robot_arc: float,
                    robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3) -> np.ndarray:
     """The privileged follower's command [3] (vx, vy, omega), within the velocity limits.
 
@@ -53,9 +53,13 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
         trail: [M, 2] densely sampled trail, from the robot's start through the target's
             start to the target's current position (the last point).
         target_arc: arc length of the target along ``trail`` (its end).
+        robot_arc: the robot's progress along ``trail`` (arc length of its projection; the
+            caller tracks it, because a trail that loops back makes the nearest point ambiguous).
         robot: limits.
-        others_xy: [M, 2] the humans (target included): within ``keep_away`` metres the velocity
-            component toward them is removed and a push away is added.
+        others_xy: [M, 2] the other humans (not the target). Within ``keep_away`` metres of
+            the target or of another human the velocity component toward them is removed and
+            a push away is added (the humans' yield distance is 0.9 m, so backing off to 1.3 m
+            lets a waiting person walk on).
         obstacles: an :class:`~cstwm_envs.geometry.ObstacleMap`; within 0.3 m of the
             robot's disc, the velocity component into the nearest obstacle is removed.
     """
@@ -65,14 +69,15 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     here = np.array([x, y])
     c, s = np.cos(yaw), np.sin(yaw)
     to_world = np.array([[c, -s], [s, c]])
-    arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trail, axis=0), axis=1))])
-    mine = arcs[int(np.argmin(np.linalg.norm(trail - here, axis=1)))]
+    mine = float(robot_arc)
     gap = target_arc - mine
     along = np.clip(target_speed + 1.0 * (gap - FOLLOW_LAG), 0.0, robot.v_max) if gap > 1.0 else 0.0
     aim, _ = point_along_path(trail, min(mine + LOOK_AHEAD, target_arc))
     to_aim = aim - here
     v_world = along * to_aim / max(np.linalg.norm(to_aim), 1e-6) + 1.0 * (aim - here) * (np.linalg.norm(to_aim) > LOOK_AHEAD)
-    for h in np.asarray(others_xy).reshape(-1, 2):
+    people = np.concatenate([np.asarray(target_xy, dtype=np.float64).reshape(1, 2),
+                             np.asarray(others_xy, dtype=np.float64).reshape(-1, 2)])
+    for h in people:
         away = here - h
         dist = float(np.linalg.norm(away))
         if 1e-6 < dist < keep_away:

@@ -12,24 +12,41 @@ Protocols (``protocol=`` option of the task):
   through random waypoints at a per-episode speed v in [0.4, 0.8] m/s; the speed of each
   step follows a smooth random process in [v/3, 1.2 v] (EVT-Bench resamples it per step
   in that range; we smooth it so the gait stays plausible).
-- ``short_occlusion``: the target walks round a corner formed by a tall block placed on
-  the inside of a 90 degree turn. Seen from a robot that follows well, the target is
-  hidden for a short window: the generator keeps an episode only when the ideal
-  follower (see below) loses line of sight for 3-12 steps (0.6-2.4 s at dt = 0.2 s).
-- ``long_occlusion``: the target makes a U-turn round the end of a long wall panel and
-  hurries (1.4-1.7 m/s) back along its far side: hidden for 15-45 steps (3-9 s) from
-  the ideal follower.
-- ``out_of_view``: after a straight lead-in the target side-steps fast (1.7-2.2 m/s for
-  1.2-1.8 s) perpendicular to its heading, leaving the camera's field of view of a robot
-  that does not turn at once, then walks on. Window: the fast move plus 5 steps.
+- ``short_occlusion``: a standard walk in which the target jogs (2.0-2.6 m/s, people
+  hurry round obstacles) for 1.5-3 s from a random step, so that it gets past the
+  scene's own walls, doorways, shelves or wardrobes out of the following robot's sight.
+  Kept only when the expert (below) loses line of sight for at least 3 steps within a
+  window of at most 12 steps (0.6-2.4 s at dt = 0.2 s).
+- ``long_occlusion``: either the same with a 3-6 s jog, or a loop round a free-standing
+  block (the task's ``loop_block`` actor, 2.5 x 0.9 x 2.2 m): along its near side, round
+  its near end, back along its far side and round its far end, jogging from the near
+  end on. Kept when the expert loses line of sight for at least 15 steps within a window
+  of at most 45 steps (3-9 s).
+  Both occlusion windows may contain glimpses of up to ``GLIMPSE`` = 3 steps (the robot
+  seeing down the block's far side as it rounds the near end), and must end with the
+  target back in sight and the expert's episode still running.
+- ``out_of_view``: after a straight lead-in the target dashes (2.4-3.0 m/s, 2-3.2 m)
+  sideways and a little back, then walks on. Kept when the target's body leaves the
+  field of view of the expert, which turns toward it as fast as the platform allows,
+  for at least 2 steps. Window: those steps.
 - ``distractor_crossing``: a look-alike of the target (same colours) walks across the
-  line of sight between the ideal follower and the target, through the midpoint, at
-  1.0-1.4 m/s. Window: the steps at which it is within 0.6 m of that line of sight.
+  line of sight between the expert and the target at a sampled step (15-60), through
+  its midpoint, at 1.0-1.4 m/s. Window: the steps at which it is within 0.6 m of the
+  robot-target segment around its closest pass (which must come within 0.3 m).
 
-The *ideal follower* is a point that walks the target's own trail a fixed arc length
-(``FOLLOW_LAG`` = 2.0 m) behind it, at most at 0.8 v_max, and looks at it; the privileged ``expert`` policy
-does the same with the robot's limits, so the windows are what a good tracker sees.
-Event windows are ``(name, first_step, last_step)``, inclusive, and go to ``info``.
+Windows are measured, not assumed: the generator *rehearses* the episode with the
+noise-free privileged expert on the task's own planar dynamics
+(:class:`~cstwm_envs.world.PlanarWorld`, the code the task steps, with float32 actions
+as the task hands them to a policy), first with the target alone and then with every
+human, and keeps the episode only when the event happens there as stated. Running the
+expert with ``noise_std = burst_prob = 0`` in the task therefore reproduces the
+rehearsal exactly (tested), and the tests check on the rendered frames that the target
+has no evidence box while occluded / out of view. Sight is geometric
+(:meth:`~cstwm_envs.world.PlanarWorld.target_line_of_sight`,
+:meth:`~cstwm_envs.world.PlanarWorld.target_in_fov`). A rehearsal in which the expert
+collides or loses the target is rejected. Event windows are ``(name, first_step,
+last_step)``, inclusive, and go to ``info``. A noisy logging expert or another policy
+sees the same scenery but its own event.
 """
 
 from __future__ import annotations
@@ -39,20 +56,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cstwm_envs.metrics import MetricThresholds
 from cstwm_envs.geometry import Box, ObstacleMap, path_length, point_along_path, resample_path
-from cstwm_envs.robot import RobotConfig, wrap_angle
+from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import EYE_LINE, Scene
+from cstwm_envs.world import HUMAN_RADIUS, PlanarWorld, turn_toward
 
 PROTOCOLS = ("standard", "short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")
-HUMAN_RADIUS = 0.25
 PATH_CLEARANCE = 0.45          # humans keep this far from obstacles
-FOLLOW_LAG = 2.0               # arc length (m) behind the target of the ideal follower / expert
-FOLLOWER_SPEED = 0.8           # the ideal follower moves at most at this fraction of v_max
-HURRY_SPEED = (1.4, 1.7)       # long occlusion: the target's speed behind the panel (m/s)
+JOG_SPEED = (2.0, 2.6)         # the occlusion protocols: the target's jogging speed (m/s)
+DASH_SPEED = (2.4, 3.0)        # out_of_view: the target's sideways dash (m/s)
+# Hidden steps of the expert's rehearsal (min hidden, max window length) of each occlusion protocol.
 OCCLUSION_WINDOWS = {"short_occlusion": (3, 12), "long_occlusion": (15, 45)}
-# Fixed sizes of the per-episode occluders (the task builds one actor of each).
-CORNER_BLOCK = (0.8, 0.8)      # half sizes of the block on the inside of a corner
-WALL_PANEL = (2.0, 0.15)       # half sizes of the panel of a U-turn
+GLIMPSE = 3                    # an occlusion window may contain glimpses of up to this many steps
+OUT_OF_VIEW_STEPS = 2          # out_of_view: the target leaves the expert's view for at least this many steps
+CROSSING_STEPS = (15, 60)      # distractor_crossing: the crossing happens in this step range
+ATTEMPTS = {"standard": 400, "short_occlusion": 400, "long_occlusion": 400, "out_of_view": 400,
+            "distractor_crossing": 100}
+# Per-episode occluders, name -> half sizes (m); the task builds one kinematic actor of each.
+LOOP_BLOCK = (1.25, 0.45)      # the free-standing block the long occlusion loops round
+OCCLUDERS = {"loop_block": LOOP_BLOCK}
 OCCLUDER_HEIGHT = 2.2
 
 class EpisodeGenerationError(RuntimeError):
@@ -92,22 +115,60 @@ class EpisodeSpec:
     events: list[tuple[str, int, int]] = field(default_factory=list)
     target_speed: float = 0.0
 
+    @property
+    def tracks(self) -> list[HumanTrack]:
+        return [self.target] + self.distractors
+
     def obstacle_map(self, scene: Scene) -> ObstacleMap:
         """Static obstacles of the scene plus this episode's occluders."""
-        if not self.occluders:
-            return scene.obstacle_map
-        m = scene.obstacle_map
-        return ObstacleMap(boxes=list(m.boxes) + list(self.occluders.values()), cylinders=m.cylinders, bounds=m.bounds)
+        return with_occluders(scene.obstacle_map, self.occluders)
+
+    def world(self, scene: Scene, robot: RobotConfig) -> PlanarWorld:
+        """The episode's planar world at step 0 (what the task steps and renders)."""
+        tracks = self.tracks
+        return PlanarWorld(robot, self.obstacle_map(scene), self.robot_start, [t.path for t in tracks],
+                           [t.speeds for t in tracks], [t.yaw[0] for t in tracks])
 
 
-MAX_TURN_RATE = 3.0  # rad/s, how fast a walking human's body turns toward its path direction
+def with_occluders(obstacles: ObstacleMap, occluders: dict) -> ObstacleMap:
+    if not occluders:
+        return obstacles
+    return ObstacleMap(boxes=list(obstacles.boxes) + list(occluders.values()), cylinders=obstacles.cylinders,
+                       bounds=obstacles.bounds)
+
+
+@dataclass
+class Rehearsal:
+    """The noise-free expert's run of an episode on the planar world, steps 0..L."""
+
+    robot_xy: np.ndarray     # [L+1, 2]
+    humans_xy: np.ndarray    # [L+1, N, 2]
+    clear: np.ndarray        # [L+1] bool, :meth:`PlanarWorld.target_line_of_sight`
+    in_fov: np.ndarray       # [L+1] bool, :meth:`PlanarWorld.target_in_fov`
+    failed: bool             # the expert's episode would have ended (contact or lost)
+
+    @property
+    def visible(self) -> np.ndarray:
+        return self.clear & self.in_fov
+
+
+def rehearse(world: PlanarWorld, steps: int) -> Rehearsal:
+    """Run the noise-free expert for ``steps`` control steps on ``world`` (modified in place)."""
+    robot_xy, humans_xy, clear, in_fov, failed = [], [], [], [], False
+    lost_steps = MetricThresholds().lost_steps
+    for t in range(steps + 1):
+        if t > 0:
+            # float32, as the task hands the expert's command to a policy: the rehearsal is then exact
+            world.step(world.expert_action().astype(np.float32))
+            failed |= world.contact or world.lost_steps > lost_steps
+        robot_xy.append(world.robot_pose[:2].copy())
+        humans_xy.append(world.human_positions())
+        clear.append(world.target_line_of_sight())
+        in_fov.append(world.target_in_fov())
+    return Rehearsal(np.array(robot_xy), np.array(humans_xy), np.array(clear), np.array(in_fov), failed)
+
+
 STRIDE = 1.1         # metres per gait cycle
-
-
-def turn_toward(yaw, heading, dt):
-    """Yaw after turning at most MAX_TURN_RATE * dt from ``yaw`` toward ``heading``."""
-    step = MAX_TURN_RATE * dt
-    return wrap_angle(yaw + np.clip(wrap_angle(heading - yaw), -step, step))
 
 
 def speed_profile(rng, v: float, steps: int) -> np.ndarray:
@@ -169,29 +230,6 @@ def random_path(obstacles: ObstacleMap, rng, start: np.ndarray, min_length: floa
     return np.asarray(points)
 
 
-def ideal_follower(target_xy: np.ndarray, trail_prefix: np.ndarray, lag: float = FOLLOW_LAG,
-                   max_step: float = np.inf) -> np.ndarray:
-    """Positions [T+1, 2] of a point that walks the target's trail ``lag`` metres behind it.
-
-    ``trail_prefix`` [K, 2] is the stretch from the robot start to the target start, so
-    the follower has a trail to walk before the target has walked ``lag`` metres. It
-    advances at most ``max_step`` metres per step (a robot's speed limit), so a target
-    that hurries away opens a larger gap.
-    """
-    trail = np.concatenate([trail_prefix, target_xy], axis=0)
-    dense = resample_path(trail, 0.02)
-    s_trail = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    s_prefix = path_length(trail_prefix)
-    target_s = s_prefix + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(target_xy, axis=0), axis=1))])
-    goal = np.clip(target_s - lag, 0.0, s_trail[-1])
-    arc = np.empty_like(goal)
-    arc[0] = goal[0]
-    for t in range(1, len(goal)):
-        arc[t] = min(goal[t], arc[t - 1] + max_step)
-    xy, _ = point_along_path(dense, arc)
-    return xy
-
-
 def hidden_runs(visible: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs (first, last) inclusive of False in a bool array."""
     runs, start = [], None
@@ -204,6 +242,17 @@ def hidden_runs(visible: np.ndarray) -> list[tuple[int, int]]:
     if start is not None:
         runs.append((start, len(visible) - 1))
     return runs
+
+
+def merged_runs(hidden: np.ndarray, glimpse: int) -> list[tuple[int, int]]:
+    """Runs (first, last) of True in ``hidden`` [L], merging runs separated by at most ``glimpse`` False."""
+    out: list[tuple[int, int]] = []
+    for a, b in hidden_runs(~np.asarray(hidden, dtype=bool)):
+        if out and a - out[-1][1] - 1 <= glimpse:
+            out[-1] = (out[-1][0], b)
+        else:
+            out.append((a, b))
+    return out
 
 
 class EpisodeGenerator:
@@ -220,38 +269,38 @@ class EpisodeGenerator:
         self.scene, self.robot, self.max_steps, self.num_distractors = scene, robot, max_steps, num_distractors
 
     def generate(self, protocol: str, episode_seed: int) -> EpisodeSpec:
+        """The episode of ``episode_seed``: the target's walk (the protocol's maneuver), the robot's start,
+        the distractors, and the event windows measured on a rehearsal with the noise-free expert.
+
+        Raises:
+            EpisodeGenerationError: when no maneuver fits this scene within the attempt budget.
+        """
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
         if protocol == "distractor_crossing" and self.num_distractors < 1:
             raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
         rng = np.random.default_rng([int(episode_seed), PROTOCOLS.index(protocol), 11])
         shirt, trouser = self._colours(rng)
-        for _ in range(400):
+        maneuver = getattr(self, "_" + protocol)
+        for _ in range(ATTEMPTS[protocol]):
             v = float(rng.uniform(0.4, 0.8))
-            speeds = speed_profile(rng, v, self.max_steps)
-            made = getattr(self, "_" + protocol)(rng, speeds, shirt, trouser)
-            if made is not None:
-                spec_target, robot_start, occluders, events, prefix = made
-                break
-        else:
-            raise EpisodeGenerationError(f"could not generate a {protocol} episode in scene {self.scene.family}/{self.scene.seed}")
-        spec = EpisodeSpec(protocol, self.scene.seed, int(episode_seed), robot_start, spec_target, [], occluders,
-                           events, target_speed=v)
-        obstacles = spec.obstacle_map(self.scene)
-        crossing = protocol == "distractor_crossing"
-        for i in range(self.num_distractors):
-            look_alike = (crossing and i == 0) or rng.random() < 0.3
-            colours = (shirt, trouser) if look_alike else self._colours(rng, avoid=shirt)
-            if crossing and i == 0:
-                track, window = self._crossing_track(rng, spec, prefix, colours, obstacles)
-                spec.events.append(("distractor_crossing", *window))
-            else:
-                start = obstacles.sample_free_point(rng, PATH_CLEARANCE + 0.1)
-                dv = float(rng.uniform(0.4, 0.9))
-                path = random_path(obstacles, rng, start, dv * self.robot.dt * self.max_steps)
-                track = make_track(path, speed_profile(rng, dv, self.max_steps), self.robot.dt, *colours)
-            spec.distractors.append(track)
-        return spec
+            made = maneuver(rng, speed_profile(rng, v, self.max_steps), shirt, trouser)
+            if made is None:
+                continue
+            target, robot_start, occluders, horizon = made
+            spec = EpisodeSpec(protocol, self.scene.seed, int(episode_seed), robot_start, target, [], occluders,
+                               target_speed=v)
+            # the target alone first (cheap, and most maneuvers fail here), then with every human
+            alone = self._rehearse(spec, horizon, with_distractors=False)
+            if self._events(spec, alone) is None:
+                continue
+            if not self._add_distractors(rng, spec, shirt, trouser, alone.robot_xy):
+                continue
+            events = self._events(spec, self._rehearse(spec, horizon)) if spec.distractors else self._events(spec, alone)
+            if events is not None:
+                spec.events = events
+                return spec
+        raise EpisodeGenerationError(f"could not generate a {protocol} episode in scene {self.scene.family}/{self.scene.seed}")
 
     # -- helpers ------------------------------------------------------------------------
     def _colours(self, rng, avoid=None):
@@ -277,10 +326,72 @@ class EpisodeGenerator:
             return np.array([p[0], p[1], yaw])
         return None
 
-    def _visible_from_follower(self, track: HumanTrack, robot_start, obstacles) -> np.ndarray:
-        prefix = np.stack([robot_start[:2], track.xy[0]])
-        follower = ideal_follower(track.xy, prefix, max_step=FOLLOWER_SPEED * self.robot.v_max * self.robot.dt)
-        return obstacles.line_of_sight(follower, track.xy, EYE_LINE), prefix
+    def _rehearse(self, spec: EpisodeSpec, steps: int, with_distractors: bool = True) -> Rehearsal:
+        world = spec.world(self.scene, self.robot)
+        if not with_distractors:
+            world = PlanarWorld(self.robot, world.obstacles, spec.robot_start, world.paths[:1], world.speeds[:1],
+                                world.human_yaw[:1])
+        return rehearse(world, min(steps, self.max_steps))
+
+    def _add_distractors(self, rng, spec: EpisodeSpec, shirt, trouser, follower: np.ndarray) -> bool:
+        """Add the distractors to ``spec``; ``follower`` [L+1, 2] is the rehearsed expert's path (for the
+        crossing). False when the crossing cannot be placed."""
+        obstacles = spec.obstacle_map(self.scene)
+        crossing = spec.protocol == "distractor_crossing"
+        for i in range(self.num_distractors):
+            look_alike = (crossing and i == 0) or rng.random() < 0.3
+            colours = (shirt, trouser) if look_alike else self._colours(rng, avoid=shirt)
+            if crossing and i == 0:
+                track = self._crossing_track(rng, spec, follower, colours, obstacles)
+                if track is None:
+                    return False
+            else:
+                start = obstacles.sample_free_point(rng, PATH_CLEARANCE + 0.1)
+                dv = float(rng.uniform(0.4, 0.9))
+                path = random_path(obstacles, rng, start, dv * self.robot.dt * self.max_steps)
+                track = make_track(path, speed_profile(rng, dv, self.max_steps), self.robot.dt, *colours)
+            spec.distractors.append(track)
+        return True
+
+    def _events(self, spec: EpisodeSpec, r: Rehearsal) -> list[tuple[str, int, int]] | None:
+        """The protocol's event window, measured on ``r``, a rehearsal of the episode's start with the
+        noise-free expert; None when the event does not happen as the protocol requires."""
+        protocol = spec.protocol
+        if protocol == "standard":
+            return []
+        if r.failed:
+            return None
+        walking = ~spec.target.finished[: len(r.visible)]
+        if protocol in OCCLUSION_WINDOWS:
+            lo, hi = OCCLUSION_WINDOWS[protocol]
+            runs = [w for w in merged_runs(~r.clear, GLIMPSE) if w[1] - w[0] >= 1]
+            if len(runs) != 1:
+                return None
+            first, last = runs[0]
+            hidden = int((~r.clear[first:last + 1]).sum())
+            # one window, the target walking through it, visible before it and again after it
+            if not (lo <= hidden and last - first + 1 <= hi and first >= 3 and walking[last]
+                    and last < len(r.clear) - 1):
+                return None
+            return [(protocol, first, last)]
+        if protocol == "out_of_view":
+            runs = [w for w in merged_runs(~r.in_fov, 1) if w[0] >= 3]
+            if len(runs) != 1 or runs[0][1] - runs[0][0] + 1 < OUT_OF_VIEW_STEPS or runs[0][1] >= len(r.in_fov) - 1:
+                return None
+            return [(protocol, *runs[0])]
+        if len(spec.distractors) == 0:  # distractor_crossing, before the crosser is placed
+            return []
+        # the crosser's pass within 0.6 m of the robot-target segment that comes closest (within 0.3 m)
+        gap = _segment_distance(r.humans_xy[:, 1], r.robot_xy, r.humans_xy[:, 0])
+        closest = int(np.argmin(gap))
+        if gap[closest] > 0.3:
+            return None
+        first, last = closest, closest
+        while first > 0 and gap[first - 1] < 0.6:
+            first -= 1
+        while last < len(gap) - 1 and gap[last + 1] < 0.6:
+            last += 1
+        return None if first < 3 else [(protocol, first, last)]
 
     def _standard(self, rng, speeds, shirt, trouser):
         obstacles = self.scene.obstacle_map
@@ -293,8 +404,7 @@ class EpisodeGenerator:
         robot_start = self._robot_behind(rng, obstacles, start, math.atan2(d0[1], d0[0]))
         if robot_start is None:
             return None
-        track = make_track(path, speeds, self.robot.dt, shirt, trouser)
-        return track, robot_start, {}, [], np.stack([robot_start[:2], start])
+        return make_track(path, speeds, self.robot.dt, shirt, trouser), robot_start, {}, CROSSING_STEPS[1] + 25
 
     def _local_frame(self, rng):
         """A random origin and an axis-aligned (jittered) direction for a maneuver."""
@@ -303,7 +413,7 @@ class EpisodeGenerator:
         side = 1.0 if rng.random() < 0.5 else -1.0
         ex = np.array([math.cos(u), math.sin(u)])
         ey = side * np.array([-math.sin(u), math.cos(u)])
-        return origin, u, ex, ey, side
+        return origin, u, ex, ey
 
     def _place_maneuver(self, rng, local_path, occluders):
         """Check a maneuver's local path and occluders against the scene; place the robot behind it.
@@ -314,8 +424,7 @@ class EpisodeGenerator:
         for box in occluders.values():  # occluders stand clear of the scene's own obstacles
             if np.any(obstacles.signed_distance(_box_corners(box)) < 0.1):
                 return None
-        full = ObstacleMap(boxes=list(obstacles.boxes) + list(occluders.values()),
-                           cylinders=obstacles.cylinders, bounds=obstacles.bounds)
+        full = with_occluders(obstacles, occluders)
         if np.any(full.signed_distance(resample_path(local_path, 0.05)) < PATH_CLEARANCE):
             return None
         d0 = local_path[1] - local_path[0]
@@ -328,92 +437,89 @@ class EpisodeGenerator:
                            max(0.0, speeds.sum() * self.robot.dt - path_length(local_path)))
         return make_track(np.concatenate([local_path, rest[1:]]), speeds, self.robot.dt, shirt, trouser)
 
-    def _occlusion(self, rng, speeds, shirt, trouser, protocol):
-        origin, u, ex, ey, side = self._local_frame(rng)
+    def _hurry(self, rng, speeds, first_step: int, distance: float, speed_range=JOG_SPEED):
+        """``speeds`` with a jog at a sampled speed over ``distance`` metres from ``first_step``."""
+        speeds = speeds.copy()
+        jog = float(rng.uniform(*speed_range))
+        last = min(len(speeds), first_step + int(math.ceil(distance / (jog * self.robot.dt))))
+        speeds[first_step:last] = jog
+        return speeds, last
+
+    def _jog_behind_scenery(self, rng, speeds, shirt, trouser, jog_seconds):
+        """A standard walk with a jog of ``jog_seconds`` (s) from a random step: past the scene's own walls,
+        shelves and doorways the target then gets out of the following expert's sight (checked later)."""
+        made = self._standard(rng, speeds, shirt, trouser)
+        if made is None:
+            return None
+        track, robot_start, _, _ = made
+        first = int(rng.integers(10, 40))
+        seconds = float(rng.uniform(*jog_seconds))
+        speeds, last = self._hurry(rng, track.speeds, first, seconds * JOG_SPEED[0])
+        return make_track(track.path, speeds, self.robot.dt, shirt, trouser), robot_start, {}, last + 45
+
+    def _short_occlusion(self, rng, speeds, shirt, trouser):
+        return self._jog_behind_scenery(rng, speeds, shirt, trouser, (1.5, 3.0))
+
+    def _long_occlusion(self, rng, speeds, shirt, trouser):
+        if rng.random() < 0.5:
+            return self._jog_behind_scenery(rng, speeds, shirt, trouser, (3.0, 6.0))
+        # A loop round a free-standing block: along its near side, round its near end, back along
+        # its far side and round its far end, jogging from the near end on.
+        origin, u, ex, ey = self._local_frame(rng)
         lead = rng.uniform(1.5, 3.0)
-        if protocol == "short_occlusion":
-            # Corner at origin: walk along ex, turn towards ey; the block fills the inside of the turn.
-            margin = rng.uniform(0.45, 0.6)
-            hx, hy = CORNER_BLOCK
-            centre = origin - (margin + hx) * ex + (margin + hy) * ey
-            local = np.stack([origin - lead * ex, origin, origin + rng.uniform(2.5, 3.5) * ey])
-            occluders = {"corner_block": Box(tuple(centre), CORNER_BLOCK, float(u), OCCLUDER_HEIGHT)}
-        else:
-            # U-turn round the end of a panel lying along ex, on the ey side of the first leg.
-            gap = rng.uniform(0.5, 0.6)
-            hx, hy = WALL_PANEL
-            centre = origin - hx * ex + (gap + hy) * ey
-            width = 2 * (gap + hy)
-            local = np.stack([origin - lead * ex, origin + 0.5 * ex, origin + 0.5 * ex + width * ey,
-                              origin - rng.uniform(3.0, 4.5) * ex + width * ey])
-            occluders = {"wall_panel": Box(tuple(centre), WALL_PANEL, float(u), OCCLUDER_HEIGHT)}
+        hx, hy = LOOP_BLOCK
+        gap = rng.uniform(0.45, 0.55)
+        width = 2 * (gap + hy)
+        far = origin - (2 * hx + gap) * ex
+        local = np.stack([origin - lead * ex, origin + gap * ex, origin + gap * ex + width * ey,
+                          far + width * ey, far, far - ey])
+        occluders = {"loop_block": Box(tuple(origin - hx * ex + (gap + hy) * ey), LOOP_BLOCK, float(u), OCCLUDER_HEIGHT)}
         placed = self._place_maneuver(rng, local, occluders)
         if placed is None:
             return None
         full, robot_start = placed
-        if protocol == "long_occlusion":  # it hurries from the panel's end until the end of the maneuver
-            speeds = speeds.copy()
-            walked = np.cumsum(speeds * self.robot.dt)
-            first = int(np.searchsorted(walked, lead)) + 1
-            last = first + int(path_length(local[1:]) / (HURRY_SPEED[1] * self.robot.dt))
-            speeds[first:last] = rng.uniform(*HURRY_SPEED)
-        # The hidden window depends only on the maneuver: check it before planning the rest.
-        local_track = make_track(local, speeds, self.robot.dt, shirt, trouser)
-        walking = ~local_track.finished
-        visible, prefix = self._visible_from_follower(local_track, robot_start, full)
-        lo, hi = OCCLUSION_WINDOWS[protocol]
-        runs = [r for r in hidden_runs(visible) if r[0] > 0]
-        # exactly one hidden window, over before the maneuver ends (the rest is planned later)
-        if len(runs) != 1 or not lo <= runs[0][1] - runs[0][0] + 1 <= hi or not walking[runs[0][1]]:
-            return None
-        track = self._finish_path(rng, speeds, shirt, trouser, local, full)
-        return track, robot_start, occluders, [(protocol, *runs[0])], prefix
-
-    def _short_occlusion(self, rng, speeds, shirt, trouser):
-        return self._occlusion(rng, speeds, shirt, trouser, "short_occlusion")
-
-    def _long_occlusion(self, rng, speeds, shirt, trouser):
-        return self._occlusion(rng, speeds, shirt, trouser, "long_occlusion")
+        first = int(np.searchsorted(np.cumsum(speeds * self.robot.dt), lead)) + 1
+        speeds, last = self._hurry(rng, speeds, first, path_length(local[1:5]))
+        return self._finish_path(rng, speeds, shirt, trouser, local, full), robot_start, occluders, last + 45
 
     def _out_of_view(self, rng, speeds, shirt, trouser):
-        origin, u, ex, ey, side = self._local_frame(rng)
-        lead = rng.uniform(2.0, 3.0)
-        fast_speed, fast_time = rng.uniform(1.7, 2.2), rng.uniform(1.2, 1.8)
-        dt = self.robot.dt
-        fast_steps = int(round(fast_time / dt))
-        local = np.stack([origin - lead * ex, origin, origin + fast_speed * fast_time * ey,
-                          origin + fast_speed * fast_time * ey + 1.5 * ex])
-        speeds = speeds.copy()
-        # steps to walk the lead-in at the sampled speeds, then the fast side-step
-        start = int(np.searchsorted(np.cumsum(speeds * dt), lead)) + 1
-        if start + fast_steps >= len(speeds) - 10:
+        # After a straight lead-in the target dashes to one side and slightly back, then walks on.
+        origin, u, ex, ey = self._local_frame(rng)
+        lead = rng.uniform(1.5, 3.0)
+        angle = rng.uniform(1.6, 2.2)   # dash direction from the heading (rad), toward ey
+        dash = float(rng.uniform(2.0, 3.2))
+        direction = math.cos(angle) * ex + math.sin(angle) * ey
+        end = origin + dash * direction
+        onward = math.cos(angle - 1.2) * ex + math.sin(angle - 1.2) * ey
+        local = np.stack([origin - lead * ex, origin, end, end + 1.5 * onward])
+        first = int(np.searchsorted(np.cumsum(speeds * self.robot.dt), lead)) + 1
+        speeds, last = self._hurry(rng, speeds, first, dash, DASH_SPEED)
+        if last >= len(speeds) - 10:
             return None
-        speeds[start:start + fast_steps] = fast_speed
         placed = self._place_maneuver(rng, local, {})
         if placed is None:
             return None
         obstacles, robot_start = placed
-        track = self._finish_path(rng, speeds, shirt, trouser, local, obstacles)
-        return track, robot_start, {}, [("out_of_view", start, start + fast_steps + 5)], np.stack([robot_start[:2], track.xy[0]])
+        return self._finish_path(rng, speeds, shirt, trouser, local, obstacles), robot_start, {}, last + 25
 
     def _distractor_crossing(self, rng, speeds, shirt, trouser):
         return self._standard(rng, speeds, shirt, trouser)
 
-    def _crossing_track(self, rng, spec: EpisodeSpec, prefix, colours, obstacles):
-        """A look-alike that crosses the follower-target line of sight at a sampled step."""
-        follower = ideal_follower(spec.target.xy, prefix)
+    def _crossing_track(self, rng, spec: EpisodeSpec, follower: np.ndarray, colours, obstacles) -> HumanTrack | None:
+        """A look-alike that crosses the line of sight from the rehearsed expert ``follower`` [L+1, 2]
+        to the target at a sampled step, through its midpoint, at 1.0-1.4 m/s."""
         dt = self.robot.dt
-        for _ in range(200):
-            t_cross = int(rng.integers(15, max(16, min(60, self.max_steps - 20))))
-            mid = 0.5 * (follower[t_cross] + spec.target.xy[t_cross])
-            los = spec.target.xy[t_cross] - follower[t_cross]
+        target_xy = spec.target.xy
+        for _ in range(20):
+            t_cross = int(rng.integers(CROSSING_STEPS[0], min(CROSSING_STEPS[1], len(follower) - 1)))
+            mid = 0.5 * (follower[t_cross] + target_xy[t_cross])
+            los = target_xy[t_cross] - follower[t_cross]
             if np.linalg.norm(los) < 0.8:
                 continue
             normal = np.array([-los[1], los[0]]) / np.linalg.norm(los) * (1 if rng.random() < 0.5 else -1)
             half = rng.uniform(1.3, 2.5)
             a, b = mid - half * normal, mid + half * normal
-            line = resample_path(np.stack([a, b]), 0.05)
-            if np.any(obstacles.signed_distance(line) < HUMAN_RADIUS + 0.1):
+            if np.any(obstacles.signed_distance(resample_path(np.stack([a, b]), 0.05)) < HUMAN_RADIUS + 0.1):
                 continue
             speed = rng.uniform(1.0, 1.4)
             delay = t_cross - int(round(half / (speed * dt)))
@@ -421,14 +527,8 @@ class EpisodeGenerator:
                 continue
             rest = random_path(obstacles, rng, b, speed * dt * self.max_steps)
             path = np.concatenate([np.stack([a, b]), rest[1:]])
-            track = make_track(path, np.full(self.max_steps, speed), dt, *colours, start_delay=delay)
-            # window: steps at which the crosser is within 0.6 m of the follower-target segment
-            near = _segment_distance(track.xy, follower, spec.target.xy) < 0.6
-            steps = np.flatnonzero(near)
-            if len(steps) == 0:
-                continue
-            return track, (int(steps[0]), int(steps[-1]))
-        raise EpisodeGenerationError("could not place the crossing distractor")
+            return make_track(path, np.full(self.max_steps, speed), dt, *colours, start_delay=delay)
+        return None
 
 
 def _segment_distance(p, a, b):

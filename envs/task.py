@@ -53,18 +53,16 @@ from mani_skill.utils.structs.types import SimConfig
 
 from cstwm_envs import metrics as metrics_lib
 from cstwm_envs.evidence import read_evidence
-from cstwm_envs.geometry import Box, path_length, point_along_path, resample_path
-from cstwm_envs.policies import expert_command
+from cstwm_envs.geometry import Box
 from cstwm_envs.humanoid import Humanoid, decimated_g1_urdf
-from cstwm_envs.protocols import (CORNER_BLOCK, HUMAN_RADIUS, OCCLUDER_HEIGHT, PROTOCOLS, STRIDE, WALL_PANEL,
-                                  EpisodeGenerationError, EpisodeGenerator, EpisodeSpec, turn_toward)
-from cstwm_envs.robot import RobotConfig, integrate_pose, relative_pose
+from cstwm_envs.protocols import (OCCLUDER_HEIGHT, OCCLUDERS, PROTOCOLS, STRIDE, EpisodeGenerationError,
+                                  EpisodeGenerator, EpisodeSpec)
+from cstwm_envs.robot import RobotConfig, relative_pose
 from cstwm_envs.scenes import FAMILIES, SPLITS, WALL_HEIGHT, Scene, make_scene, scene_seed_for
 
 ENV_ID = "CSTWM-Track-v0"
 _PARKED = sapien.Pose([0.0, 0.0, -20.0])  # unused occluders wait below the floor, out of every view
 _THRESHOLDS = metrics_lib.MetricThresholds()
-HUMAN_YIELD = 0.9  # a human waits rather than step closer than this to the robot (m)
 
 
 @register_env(ENV_ID, max_episode_steps=None)
@@ -169,7 +167,7 @@ class TrackingEnv(BaseEnv):
                 builder.build_static(name=f"{prop.kind}_{i}")
         # per-episode occluders of the occlusion protocols (kinematic, parked when unused)
         self.occluder_actors = {}
-        for name, half in (("corner_block", CORNER_BLOCK), ("wall_panel", WALL_PANEL)):
+        for name, half in OCCLUDERS.items():
             builder = scene.create_actor_builder()
             builder.add_box_visual(half_size=[*half, OCCLUDER_HEIGHT / 2],
                                    material=sapien.render.RenderMaterial(base_color=[0.55, 0.52, 0.5, 1.0]))
@@ -236,50 +234,18 @@ class TrackingEnv(BaseEnv):
         for human, track in zip(self.humans, [spec.target] + spec.distractors):
             human.set_colors(track.shirt_rgb, track.trouser_rgb)
         self._events = np.array([[s, e] for _, s, e in spec.events], dtype=np.int64).reshape(-1, 2)
-        tracks = self._human_tracks()
-        self._set_task_state(step=0, robot_pose=spec.robot_start.copy(), prev_action=np.zeros(3), lost_steps=0,
-                             human_progress=np.array([tr.progress[0] for tr in tracks]),
-                             human_yaw=np.array([tr.yaw[0] for tr in tracks]))
-
-    def _set_task_state(self, step: int, robot_pose, prev_action, lost_steps: int, human_progress, human_yaw,
-                        contact: bool = False, action_limited: bool = False):
-        self._step_count = int(step)
-        self._human_progress = np.asarray(human_progress, dtype=np.float64).copy()
-        self._human_yaw = np.asarray(human_yaw, dtype=np.float64).copy()
-        self._robot_pose = np.asarray(robot_pose, dtype=np.float64)
-        self._prev_action = np.asarray(prev_action, dtype=np.float64)
-        self._lost_steps = int(lost_steps)
-        self._contact = bool(contact)
-        self._action_limited = bool(action_limited)
+        self.world = spec.world(self.layout, self.robot_config)
         self._place_actors()
-
-    def _human_tracks(self):
-        return [self.spec_episode.target] + self.spec_episode.distractors
 
     def human_positions(self) -> np.ndarray:
         """Current positions [N, 2] of the humans (target first)."""
-        return np.stack([point_along_path(tr.path, s)[0] for tr, s in zip(self._human_tracks(), self._human_progress)])
-
-    def _walk_humans(self, t: int, robot_xy) -> None:
-        """Advance every human along its path by its speed of step ``t``; a human whose next
-        position would come within ``HUMAN_YIELD`` of the robot waits instead (people do not walk
-        into a robot), so only the robot's own motion can cause a robot-human contact."""
-        dt = self.robot_config.dt
-        for i, track in enumerate(self._human_tracks()):
-            s_next = min(self._human_progress[i] + track.speeds[t - 1] * dt, path_length(track.path))
-            xy_next, heading = point_along_path(track.path, s_next)
-            now = point_along_path(track.path, self._human_progress[i])[0]
-            closing = np.linalg.norm(xy_next - robot_xy) < np.linalg.norm(now - robot_xy)
-            if closing and np.linalg.norm(xy_next - robot_xy) < HUMAN_YIELD:
-                continue
-            if s_next > self._human_progress[i]:
-                self._human_yaw[i] = turn_toward(self._human_yaw[i], heading, dt)
-            self._human_progress[i] = s_next
+        return self.world.human_positions()
 
     def _place_actors(self):
-        for human, xy, yaw, s in zip(self.humans, self.human_positions(), self._human_yaw, self._human_progress):
+        world = self.world
+        for human, xy, yaw, s in zip(self.humans, world.human_positions(), world.human_yaw, world.human_progress):
             human.place(xy, float(yaw), float(2 * np.pi * s / STRIDE))
-        x, y, yaw = self._robot_pose
+        x, y, yaw = world.robot_pose
         self.rig.set_pose(sapien.Pose([x, y, 0.0], [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]))
 
     # ------------------------------------------------------------------ stepping
@@ -292,33 +258,15 @@ class TrackingEnv(BaseEnv):
             a = a[0]
         if a.shape != (3,):
             raise ValueError(f"action must have shape [3] or [1, 3] = (vx, vy, omega), got {a.shape}")
-        if self._step_count >= self.max_episode_steps:
+        if self.world.step_count >= self.max_episode_steps:
             raise RuntimeError("episode is over (max_episode_steps reached): call reset()")
-        executed, limited = self.robot_config.saturate(a, self._prev_action)
-        t = self._step_count + 1
-        self._walk_humans(t, self._robot_pose[:2])
-        proposed = integrate_pose(self._robot_pose, executed, self.robot_config.dt)
-        humans_xy = self.human_positions()
-        blocked = self._collides(proposed[:2], humans_xy)
-        new_pose = proposed if not blocked else np.array([*self._robot_pose[:2], proposed[2]])
-        contact = blocked or self._collides(new_pose[:2], humans_xy)
-        self._step_count = t
-        self._robot_pose, self._prev_action = new_pose, executed
-        self._contact, self._action_limited = bool(contact), limited
-        distance = float(np.linalg.norm(humans_xy[0] - new_pose[:2]))
-        self._lost_steps = self._lost_steps + 1 if distance > _THRESHOLDS.lost_distance else 0
+        executed = self.world.step(a)
         self._place_actors()
         return torch.as_tensor(executed, dtype=torch.float32)[None]
 
-    def _collides(self, xy, humans_xy) -> bool:
-        r = self.robot_config.radius
-        if self.obstacles.collides(np.asarray(xy)[None], r)[0]:
-            return True
-        return bool(np.any(np.linalg.norm(humans_xy - xy, axis=1) < r + HUMAN_RADIUS))
-
     def step(self, action):
         obs, reward, terminated, _, info = super().step(action)
-        truncated = torch.tensor([self._step_count >= self.max_episode_steps and not bool(terminated[0])])
+        truncated = torch.tensor([self.world.step_count >= self.max_episode_steps and not bool(terminated[0])])
         return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ measurements
@@ -328,20 +276,17 @@ class TrackingEnv(BaseEnv):
         self._rgb = sensor["rgb"]  # [1, S, S, 3] uint8
         seg = sensor["segmentation"][0, ..., 0].cpu().numpy()
         reading = read_evidence(seg, self._human_ids)
-        track = self.spec_episode.target
-        t = self._step_count
-        target_xy = self.human_positions()[0]
-        rel = target_xy - self._robot_pose[:2]
-        distance = float(np.hypot(*rel))
-        bearing = float(np.angle(np.exp(1j * (math.atan2(rel[1], rel[0]) - self._robot_pose[2]))))
-        lost = self._lost_steps > _THRESHOLDS.lost_steps
+        world = self.world
+        t = world.step_count
+        distance, bearing = world.target_distance_bearing()
+        lost = world.lost_steps > _THRESHOLDS.lost_steps
         in_event = bool(np.any((self._events[:, 0] <= t) & (t <= self._events[:, 1]))) if len(self._events) else False
         self._last_reading = reading
         f = torch.float32
         return {
-            "fail": torch.tensor([self._contact or lost]),
+            "fail": torch.tensor([world.contact or lost]),
             "lost": torch.tensor([lost]),
-            "contact": torch.tensor([self._contact]),
+            "contact": torch.tensor([world.contact]),
             "distance": torch.tensor([distance], dtype=f),
             "bearing": torch.tensor([bearing], dtype=f),
             "distance_collision": torch.tensor([distance < _THRESHOLDS.collision_distance]),
@@ -351,39 +296,24 @@ class TrackingEnv(BaseEnv):
             "box_any": torch.tensor(reading["box_any"][None], dtype=f),
             "evidence_target": torch.tensor(reading["evidence"][0][None], dtype=f),
             "box_target": torch.tensor(reading["box"][0][None], dtype=f),
-            "action_limited": torch.tensor([self._action_limited]),
-            "lost_steps": torch.tensor([self._lost_steps]),
-            "target_finished": torch.tensor([bool(self._human_progress[0] >= path_length(track.path) - 1e-6)]),
+            "action_limited": torch.tensor([world.action_limited]),
+            "lost_steps": torch.tensor([world.lost_steps]),
+            "target_finished": torch.tensor([world.target_finished()]),
             "in_event": torch.tensor([in_event]),
             "event_windows": torch.tensor(self._events[None]),
-            "expert_action": torch.tensor(self._expert_action()[None], dtype=f),
+            "expert_action": torch.tensor(world.expert_action()[None], dtype=f),
             "scene_seed": torch.tensor([self._scene_seed]),
             "episode_seed": torch.tensor([self._task_seed]),
         }
 
-    def _expert_action(self) -> np.ndarray:
-        """The privileged follower's command for the current state (see :mod:`cstwm_envs.policies`)."""
-        track, t = self.spec_episode.target, self._step_count
-        s = self._human_progress[0]
-        finished = s >= path_length(track.path) - 1e-6
-        speed = 0.0 if finished else float(track.speeds[min(t, len(track.speeds) - 1)])
-        walked = np.concatenate([track.path[:1], resample_path(track.path, 0.1)])
-        arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(walked, axis=0), axis=1))])
-        target_xy, _ = point_along_path(track.path, s)
-        trail = np.concatenate([self.spec_episode.robot_start[None, :2], walked[arcs < s], target_xy[None]])
-        trail = resample_path(trail, 0.05)
-        arc = float(np.linalg.norm(np.diff(trail, axis=0), axis=1).sum())
-        return expert_command(self._robot_pose, target_xy, speed, trail, arc, self.robot_config,
-                              others_xy=self.human_positions(), obstacles=self.obstacles)
-
     def get_obs(self, info=None, unflattened: bool = False):
         if info is None:
             info = self.get_info()
-        odom = relative_pose(self.spec_episode.robot_start, self._robot_pose)
+        odom = relative_pose(self.spec_episode.robot_start, self.world.robot_pose)
         return {
             "rgb": self._rgb.clone(),
             "pose": torch.tensor(odom[None], dtype=torch.float32),
-            "prev_action": torch.tensor(self._prev_action[None], dtype=torch.float32),
+            "prev_action": torch.tensor(self.world.prev_action[None], dtype=torch.float32),
         }
 
     def compute_dense_reward(self, obs, action, info):
@@ -393,18 +323,7 @@ class TrackingEnv(BaseEnv):
     def get_state_dict(self) -> dict:
         """Simulator state plus every task variable (numpy copies), enough for a bit-exact replay."""
         state = dict(sim=self.scene.get_sim_state())
-        state["task"] = {
-            "scene_seed": self._scene_seed,
-            "episode_seed": self._task_seed,
-            "step": self._step_count,
-            "robot_pose": self._robot_pose.copy(),
-            "prev_action": self._prev_action.copy(),
-            "lost_steps": self._lost_steps,
-            "contact": self._contact,
-            "action_limited": self._action_limited,
-            "human_progress": self._human_progress.copy(),
-            "human_yaw": self._human_yaw.copy(),
-        }
+        state["task"] = {"scene_seed": self._scene_seed, "episode_seed": self._task_seed, **self.world.state()}
         return state
 
     def set_state_dict(self, state: dict, env_idx=None):
@@ -415,5 +334,5 @@ class TrackingEnv(BaseEnv):
                              f"call reset(seed={task['episode_seed']}) first")
         self.scene.set_sim_state(state["sim"])
         self._elapsed_steps[:] = int(task["step"])  # ManiSkill's own step counter (info["elapsed_steps"])
-        self._set_task_state(task["step"], task["robot_pose"], task["prev_action"], task["lost_steps"],
-                             task["human_progress"], task["human_yaw"], task["contact"], task["action_limited"])
+        self.world.load(task)
+        self._place_actors()

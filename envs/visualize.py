@@ -36,7 +36,8 @@ import numpy as np
 
 from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.geometry import Box, Cylinder
-from cstwm_envs.protocols import HUMAN_RADIUS, EpisodeSpec, HumanTrack
+from cstwm_envs.protocols import EpisodeSpec, HumanTrack
+from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import Prop, Scene
 
@@ -65,7 +66,7 @@ __all__ = [
 # ---------------------------------------------------------------------------------------- colours
 BACKGROUND_RGB = (235, 235, 235)      # outside the walkable bounds
 WALL_RGB = (70, 70, 76)               # walls are drawn dark grey whatever their scene colour
-OCCLUDER_RGB = (150, 60, 190)         # per-episode occluders (corner block, wall panel): purple
+OCCLUDER_RGB = (150, 60, 190)         # per-episode occluders (the long occlusion's loop block): purple
 ROBOT_RGB = (0, 200, 255)             # robot disc
 TRAIL_RGB = (0, 110, 190)             # past robot positions
 FOV_RGB = (255, 210, 0)               # field-of-view wedge, blended with FOV_ALPHA
@@ -571,7 +572,7 @@ def frame_for_env(env, trail=None, caption: str | None = None, size: int = 256,
 
     Reads from ``env.unwrapped``: ``_rgb`` (the last view, [1, S, S, 3]), ``_last_reading`` (the
     evidence dict of :func:`~cstwm_envs.evidence.read_evidence`; index 0 = target), ``layout``,
-    ``spec_episode``, ``_robot_pose``, ``_step_count`` and ``robot_config``. The egocentric view is
+    ``spec_episode``, ``world`` (its ``robot_pose`` and ``step_count``) and ``robot_config``. The egocentric view is
     upscaled to ``size`` rows and the top "humanoid" box (``box_any``) drawn on it.
 
     Args:
@@ -590,7 +591,7 @@ def frame_for_env(env, trail=None, caption: str | None = None, size: int = 256,
     rgb = np.ascontiguousarray(rgb.astype(np.uint8))
     reading = base._last_reading
     ego = overlay_box(upscale_nearest(rgb, size), reading["box_any"], thickness=2)
-    topdown = draw_topdown(base.layout, base.spec_episode, base._robot_pose, base._step_count, base.robot_config,
+    topdown = draw_topdown(base.layout, base.spec_episode, base.world.robot_pose, base.world.step_count, base.robot_config,
                            size=size, trail=trail)
     panel = draw_evidence_panel(reading["evidence_any"], reading["box_any"], np.asarray(reading["evidence"])[0],
                                 height=size, width=panel_width)

@@ -7,6 +7,7 @@ import pytest
 
 from cstwm_envs.evidence import read_evidence
 from cstwm_envs.policies import make_policy
+from cstwm_envs.protocols import OCCLUSION_WINDOWS, OUT_OF_VIEW_STEPS, rehearse
 from cstwm_envs.robot import RobotConfig, integrate_pose, relative_pose
 
 ACTIONS = np.array([[0.4, 0.1, 0.3], [0.6, -0.2, -0.2], [0.2, 0.0, 0.5], [0.8, 0.3, 0.0], [0.0, 0.0, -0.6]] * 2,
@@ -85,9 +86,9 @@ def test_collision_blocks_translation_and_is_flagged(make_task):
     task.set_state_dict(state)
     obs, _, terminated, _, info = env.step(np.array([1.0, 0.0, 0.3], dtype=np.float32))
     assert bool(info["contact"][0]) and bool(terminated[0])
-    assert np.allclose(task._robot_pose[:2], [x0 + 0.27, (y0 + y1) / 2])
-    assert math.isclose(task._robot_pose[2], -math.pi + 0.3 * task.robot_config.dt, abs_tol=1e-9) or \
-        math.isclose(task._robot_pose[2], math.pi + 0.3 * task.robot_config.dt - 2 * math.pi, abs_tol=1e-9)
+    assert np.allclose(task.world.robot_pose[:2], [x0 + 0.27, (y0 + y1) / 2])
+    assert math.isclose(task.world.robot_pose[2], -math.pi + 0.3 * task.robot_config.dt, abs_tol=1e-9) or \
+        math.isclose(task.world.robot_pose[2], math.pi + 0.3 * task.robot_config.dt - 2 * math.pi, abs_tol=1e-9)
 
 
 def test_bad_actions_raise(make_task):
@@ -104,7 +105,7 @@ def test_limits_and_odometry(make_task):
     env.reset(seed=7)
     task = env.unwrapped
     cfg = task.robot_config
-    start = task._robot_pose.copy()
+    start = task.world.robot_pose.copy()
     _, _, _, _, info = env.step(np.array([5.0, 0.0, 0.0], dtype=np.float32))
     assert bool(info["action_limited"][0])  # beyond v_max and beyond delta_max from rest
     pose = np.zeros(3)
@@ -115,55 +116,49 @@ def test_limits_and_odometry(make_task):
         executed.append(obs["prev_action"][0].numpy().astype(np.float64))
         assert np.all(np.abs(executed[-1]) <= cfg.action_high + 1e-6)
     # odometry = pose in the episode-start frame = integration of the executed actions
-    expected = relative_pose(start, task._robot_pose)
+    expected = relative_pose(start, task.world.robot_pose)
     assert np.allclose(obs["pose"][0].numpy(), expected, atol=1e-5)
 
 
-OCCLUSION_NOT_YET = pytest.mark.xfail(
-    strict=True, reason="known gap: the corner occluder hides the target from the ideal follower of the generator "
-                        "but the expert follows closer and keeps it in view (see the README's status section)")
-
-
-@pytest.mark.parametrize("protocol", [pytest.param("short_occlusion", marks=OCCLUSION_NOT_YET),
-                                      "distractor_crossing",
-                                      pytest.param("out_of_view", marks=pytest.mark.xfail(
-                                          strict=True, reason="known gap: the side-step reaches ~0.6 rad of bearing, "
-                                                              "inside the 90 degree view of the reacting expert"))])
-def test_protocol_event_happens(make_task, protocol):
-    env = make_task(scene_family="hall", split="val", protocol=protocol, max_episode_steps=120)
+@pytest.mark.parametrize("family", ["apartment", "hall"])
+@pytest.mark.parametrize("protocol", ["short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing"])
+def test_protocol_event_happens_to_the_expert(make_task, protocol, family):
+    """Each protocol's event happens, in the rendered frames, to the noise-free expert, in its stated window."""
+    env = make_task(scene_family=family, split="val", protocol=protocol, max_episode_steps=120)
     task = env.unwrapped
     robot = task.robot_config
     expert = make_policy("expert", robot)
-    checked = 0
-    for seed in range(3):
+    lo = OCCLUSION_WINDOWS.get(protocol, (0, 0))[0]
+    for seed in range(2):
         obs, info = env.reset(seed=seed)
         expert.reset(seed)
-        (name, start, end), = [e for e in task.spec_episode.events]
-        assert name == protocol and 0 < start <= end
-        seen, crossing_distance, bearings = [], [], []
+        (name, start, end), = task.spec_episode.events
+        assert name == protocol and 0 < start <= end < 120
+        rehearsal = rehearse(task.spec_episode.world(task.layout, robot), end + 2)
+        seen, crossing_distance, in_fov, robot_xy = [], [], [], []
         for t in range(1, end + 3):
-            action = expert.act(obs, info)
-            obs, _, terminated, truncated, info = env.step(action)
-            seen.append(float(info["target_pixel_fraction"][0]))
-            bearings.append(abs(float(info["bearing"][0])))
+            obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+            assert not terminated[0] and not truncated[0]
+            seen.append(float(info["evidence_target"][0, 0]))  # 0: no target box (see cstwm_envs.evidence)
+            in_fov.append(task.world.target_in_fov())
+            robot_xy.append(task.world.robot_pose[:2].copy())
             humans = task.human_positions()
-            a, b, p = task._robot_pose[:2], humans[0], humans[1]
+            a, b, p = robot_xy[-1], humans[0], humans[1]
             u = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
             crossing_distance.append(np.linalg.norm(a + u * (b - a) - p))
-            if terminated[0] or truncated[0]:
-                break
+        # the generator's rehearsal is exactly what the expert did
+        assert np.array_equal(np.array(robot_xy), rehearsal.robot_xy[1:])
         window = slice(start - 1, end)
-        if protocol == "short_occlusion":
-            # the target is hidden (no visible pixel) at some step of the window
-            assert min(seen[window]) == 0.0, (seed, seen[window])
+        assert max(seen[:start - 1]) > 0, "the target is in view before the event"
+        if protocol in OCCLUSION_WINDOWS:
+            # no target box while an obstacle stands in the line of sight, for at least the stated steps
+            occluded = [t for t in range(start - 1, end) if not rehearsal.clear[t + 1]]
+            assert len(occluded) >= lo and all(seen[t] == 0.0 for t in occluded), (seed, seen[window])
         elif protocol == "distractor_crossing":
-            # the look-alike passes through the robot-target line of sight
             assert min(crossing_distance[window]) < 0.4, (seed, crossing_distance[window])
         else:
-            # the target leaves the field of view even of the (privileged, reacting) expert
-            assert max(bearings[window]) > robot.fov / 2, (seed, bearings[window])
-        checked += 1
-    assert checked == 3
+            out = [t for t in range(start - 1, end) if not in_fov[t]]
+            assert len(out) >= OUT_OF_VIEW_STEPS and all(seen[t] == 0.0 for t in out), (seed, seen[window])
 
 
 def test_evidence_reading_on_hand_built_segmentation():

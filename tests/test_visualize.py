@@ -107,7 +107,7 @@ def test_obstacle_centre_in_generated_scene(hall):
 
 def test_occluder_drawn_in_its_colour():
     scene, spec = _tiny_episode()
-    spec.occluders = {"corner_block": Box((3.0, 6.0), (0.8, 0.8), 0.3, 2.2)}
+    spec.occluders = {"loop_block": Box((3.0, 6.0), (1.25, 0.45), 0.3, 2.2)}
     image = vis.draw_topdown(scene, spec, spec.robot_start, 0, RobotConfig(), size=SIZE)
     row, col = vis.MapTransform.fit(scene.bounds, SIZE).to_index((3.0, 6.0))
     assert tuple(image[row, col]) == vis.OCCLUDER_RGB
@@ -242,7 +242,8 @@ def test_frame_for_env_with_a_stand_in(hall):
         "box_any": np.array([0.2, 0.2, 0.6, 0.9]),
     }
     base = SimpleNamespace(_rgb=rgb, _last_reading=reading, layout=scene, spec_episode=spec,
-                           _robot_pose=spec.robot_start.copy(), _step_count=2, robot_config=RobotConfig())
+                           world=SimpleNamespace(robot_pose=spec.robot_start.copy(), step_count=2),
+                           robot_config=RobotConfig())
     env = SimpleNamespace(unwrapped=base)
     frame = vis.frame_for_env(env, trail=spec.robot_start[None, :2], caption="hall standard 0")
     assert frame.shape == (SIZE + vis.CAPTION_HEIGHT, SIZE + SIZE + 64, 3) and frame.dtype == np.uint8

@@ -1,0 +1,214 @@
+"""The task's planar dynamics without rendering: robot, walking humans, obstacles.
+
+:class:`PlanarWorld` is the one place where a control step is defined: the platform
+limits the command (:meth:`RobotConfig.saturate`), every human advances along its path
+unless that would bring it within ``HUMAN_YIELD`` of the robot, the robot's exact arc is
+executed unless its disc would overlap an obstacle or a human (then only the rotation
+is), and the lost counter is updated. The ManiSkill task holds one and renders its
+state; the episode generators run one without rendering to *rehearse* an episode with
+the noise-free expert, so that a protocol's event window is what that expert sees
+(:mod:`cstwm_envs.protocols`).
+
+State (numpy, world frame): ``step``, ``robot_pose`` [3], ``prev_action`` [3],
+``human_progress`` [N] (arc length walked along each path), ``human_yaw`` [N],
+``lost_steps``, ``contact``, ``action_limited``, ``trail_arc`` (the robot's progress along
+the expert's trail: robot start -> target start -> the target's walked path, found each
+step near the previous value). :meth:`state` / :meth:`load` copy it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cstwm_envs.geometry import ObstacleMap, path_length, point_along_path, resample_path
+from cstwm_envs.policies import expert_command
+from cstwm_envs.metrics import MetricThresholds
+from cstwm_envs.robot import RobotConfig, integrate_pose, wrap_angle
+from cstwm_envs.scenes import EYE_LINE
+
+HUMAN_RADIUS = 0.25
+HUMAN_YIELD = 0.9      # a human waits rather than step closer than this to the robot (m)
+MAX_TURN_RATE = 3.0    # rad/s, how fast a walking human's body turns toward its path direction
+BODY_HALF_WIDTH = 0.2  # lateral offset (m) of the side rays of the visibility test
+# Half width (m) the target's body is given in the field-of-view test: swinging arms, and the feet,
+# which the downward-pitched camera sees beyond the horizontal field of view at eye height.
+FOV_HALF_WIDTH = 0.4
+_LOST_DISTANCE = MetricThresholds().lost_distance
+
+_STATE_KEYS = ("step", "robot_pose", "prev_action", "human_progress", "human_yaw", "lost_steps", "contact",
+               "action_limited", "trail_arc")
+TRAIL_SPACING = 0.05   # the expert's trail is resampled at this spacing (m)
+
+
+def turn_toward(yaw, heading, dt):
+    """Yaw after turning at most ``MAX_TURN_RATE * dt`` from ``yaw`` toward ``heading``."""
+    step = MAX_TURN_RATE * dt
+    return wrap_angle(yaw + np.clip(wrap_angle(heading - yaw), -step, step))
+
+
+class PlanarWorld:
+    """Robot and humans on the floor plan of one episode.
+
+    Args:
+        robot: limits, dt, disc radius, field of view.
+        obstacles: static obstacles (the scene's plus the episode's occluders).
+        robot_start: [3] world pose at step 0.
+        paths: one [K, 2] waypoint array per human (target first).
+        speeds: one [T] array of walking speeds (m/s) per human; step ``t`` (1-based)
+            uses ``speeds[t - 1]``.
+        start_yaw: [N] the humans' headings at step 0.
+
+    Example:
+        >>> import numpy as np
+        >>> from cstwm_envs.geometry import ObstacleMap
+        >>> world = PlanarWorld(RobotConfig(), ObstacleMap(bounds=(0, 0, 10, 10)), np.array([2.0, 5.0, 0.0]),
+        ...                     [np.array([[4.0, 5.0], [9.0, 5.0]])], [np.full(50, 0.5)], np.zeros(1))
+        >>> _ = world.step(world.expert_action())
+        >>> world.step_count, world.human_positions().shape
+        (1, (1, 2))
+    """
+
+    def __init__(self, robot: RobotConfig, obstacles: ObstacleMap, robot_start, paths, speeds, start_yaw):
+        if len(paths) != len(speeds) or len(paths) != len(start_yaw) or len(paths) < 1:
+            raise ValueError(f"need one path, speed array and start yaw per human (target first), got "
+                             f"{len(paths)}, {len(speeds)}, {len(start_yaw)}")
+        self.robot, self.obstacles = robot, obstacles
+        self.robot_start = np.asarray(robot_start, dtype=np.float64).reshape(3)
+        self.paths = [np.asarray(p, dtype=np.float64) for p in paths]
+        self.speeds = [np.asarray(s, dtype=np.float64) for s in speeds]
+        self.path_lengths = np.array([path_length(p) for p in self.paths])
+        # the expert's whole trail sampled once: robot start, target start, the target's path
+        trail = resample_path(np.concatenate([self.robot_start[None, :2], self.paths[0]]), TRAIL_SPACING)
+        self._trail = trail
+        self._trail_arcs = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trail, axis=0), axis=1))])
+        self._target_arc0 = float(np.linalg.norm(self.paths[0][0] - self.robot_start[:2]))
+        self.load(dict(step=0, robot_pose=self.robot_start, prev_action=np.zeros(3),
+                       human_progress=np.zeros(len(paths)), human_yaw=np.asarray(start_yaw, dtype=np.float64),
+                       lost_steps=0, contact=False, action_limited=False, trail_arc=0.0))
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict:
+        """A copy of every state variable."""
+        return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in
+                zip(_STATE_KEYS, (self.step_count, self.robot_pose, self.prev_action, self.human_progress,
+                                  self.human_yaw, self.lost_steps, self.contact, self.action_limited,
+                                  self.trail_arc))}
+
+    def load(self, state: dict) -> None:
+        """Restore :meth:`state` (copies)."""
+        missing = set(_STATE_KEYS) - set(state)
+        if missing:
+            raise KeyError(f"world state lacks {sorted(missing)}")
+        self.step_count = int(state["step"])
+        self.robot_pose = np.array(state["robot_pose"], dtype=np.float64).reshape(3)
+        self.prev_action = np.array(state["prev_action"], dtype=np.float64).reshape(3)
+        self.human_progress = np.array(state["human_progress"], dtype=np.float64).reshape(len(self.paths))
+        self.human_yaw = np.array(state["human_yaw"], dtype=np.float64).reshape(len(self.paths))
+        self.lost_steps = int(state["lost_steps"])
+        self.contact = bool(state["contact"])
+        self.action_limited = bool(state["action_limited"])
+        self.trail_arc = float(state["trail_arc"])
+        self._positions = None
+
+    # ------------------------------------------------------------------ queries
+    def human_positions(self) -> np.ndarray:
+        """Current positions [N, 2] of the humans (target first)."""
+        if self._positions is None:  # cached until the humans move
+            self._positions = np.stack([point_along_path(p, s)[0] for p, s in zip(self.paths, self.human_progress)])
+        return self._positions.copy()
+
+    def target_finished(self) -> bool:
+        return bool(self.human_progress[0] >= self.path_lengths[0] - 1e-6)
+
+    def target_distance_bearing(self) -> tuple[float, float]:
+        """Robot-target distance (m) and bearing (rad, robot frame)."""
+        rel = self.human_positions()[0] - self.robot_pose[:2]
+        return float(np.hypot(*rel)), float(wrap_angle(math.atan2(rel[1], rel[0]) - self.robot_pose[2]))
+
+    def target_in_fov(self) -> bool:
+        """Whether the target's body (half width ``FOV_HALF_WIDTH``) overlaps the horizontal field of view."""
+        d, bearing = self.target_distance_bearing()
+        return bool(abs(bearing) <= self.robot.fov / 2 + math.atan2(FOV_HALF_WIDTH, max(d, 1e-6)))
+
+    def target_line_of_sight(self) -> bool:
+        """Whether some of three rays at the eye line, to the target's centre and ``BODY_HALF_WIDTH``
+        to either side, is clear of obstacles taller than ``EYE_LINE`` (the field of view aside)."""
+        here = self.robot_pose[:2]
+        target = self.human_positions()[0]
+        rel = target - here
+        d = float(np.hypot(*rel))
+        if d < 1e-6:
+            return True
+        side = np.array([-rel[1], rel[0]]) / d * BODY_HALF_WIDTH
+        ends = np.stack([target, target + side, target - side])
+        return bool(np.any(self.obstacles.line_of_sight(np.repeat(here[None], 3, 0), ends, EYE_LINE)))
+
+    def target_in_view(self) -> bool:
+        """Geometric visibility of the target from the robot's camera (no rendering): in the field of
+        view (:meth:`target_in_fov`) and not occluded (:meth:`target_line_of_sight`)."""
+        return self.target_in_fov() and self.target_line_of_sight()
+
+    def expert_action(self) -> np.ndarray:
+        """The noise-free privileged follower's command [3] (:func:`~cstwm_envs.policies.expert_command`)."""
+        speeds = self.speeds[0]
+        speed = 0.0 if self.target_finished() else float(speeds[min(self.step_count, len(speeds) - 1)])
+        target_xy = self.human_positions()[0]
+        target_arc = self._target_arc0 + float(self.human_progress[0])
+        walked = self._trail_arcs < target_arc
+        trail = np.concatenate([self._trail[walked], target_xy[None]])
+        return expert_command(self.robot_pose, target_xy, speed, trail, target_arc, self.trail_arc, self.robot,
+                              others_xy=self.human_positions()[1:], obstacles=self.obstacles)
+
+    def _update_trail_arc(self) -> None:
+        """Project the robot on the trail near its previous progress (it moves < 0.3 m per step)."""
+        near = (self._trail_arcs >= self.trail_arc - 0.5) & (self._trail_arcs <= self.trail_arc + 1.0)
+        near &= self._trail_arcs <= self._target_arc0 + self.human_progress[0]
+        if not near.any():
+            return
+        idx = np.flatnonzero(near)
+        d = np.linalg.norm(self._trail[idx] - self.robot_pose[:2], axis=1)
+        self.trail_arc = float(self._trail_arcs[idx[int(np.argmin(d))]])
+
+    def collides(self, xy, humans_xy) -> bool:
+        """Whether the robot disc at ``xy`` [2] overlaps an obstacle or a human."""
+        r = self.robot.radius
+        if self.obstacles.collides(np.asarray(xy)[None], r)[0]:
+            return True
+        return bool(np.any(np.linalg.norm(humans_xy - xy, axis=1) < r + HUMAN_RADIUS))
+
+    # ------------------------------------------------------------------ dynamics
+    def _walk_humans(self, t: int) -> None:
+        """Advance every human by its speed of step ``t``; one whose next position would come within
+        ``HUMAN_YIELD`` of the robot (and closer than now) waits instead: people do not walk into a
+        robot, so only the robot's own motion can cause a robot-human contact."""
+        dt, robot_xy = self.robot.dt, self.robot_pose[:2]
+        for i, (path, speeds) in enumerate(zip(self.paths, self.speeds)):
+            s_next = min(self.human_progress[i] + speeds[min(t - 1, len(speeds) - 1)] * dt, self.path_lengths[i])
+            xy_next, heading = point_along_path(path, s_next)
+            now = point_along_path(path, self.human_progress[i])[0]
+            gap_next = np.linalg.norm(xy_next - robot_xy)
+            if gap_next < np.linalg.norm(now - robot_xy) and gap_next < HUMAN_YIELD:
+                continue
+            if s_next > self.human_progress[i]:
+                self.human_yaw[i] = turn_toward(self.human_yaw[i], heading, dt)
+            self.human_progress[i] = s_next
+        self._positions = None
+
+    def step(self, action) -> np.ndarray:
+        """One control step with the commanded ``action`` [3]; returns the executed action [3]."""
+        executed, limited = self.robot.saturate(action, self.prev_action)
+        t = self.step_count + 1
+        self._walk_humans(t)
+        proposed = integrate_pose(self.robot_pose, executed, self.robot.dt)
+        humans_xy = self.human_positions()
+        blocked = self.collides(proposed[:2], humans_xy)
+        new_pose = proposed if not blocked else np.array([*self.robot_pose[:2], proposed[2]])
+        self.contact = bool(blocked)  # an unblocked move ends clear, by the test above
+        self.step_count = t
+        self.robot_pose, self.prev_action, self.action_limited = new_pose, executed, limited
+        distance = float(np.linalg.norm(humans_xy[0] - new_pose[:2]))
+        self.lost_steps = self.lost_steps + 1 if distance > _LOST_DISTANCE else 0
+        self._update_trail_arc()
+        return executed
