@@ -57,7 +57,7 @@ def decimated_g1_urdf(triangle_budget: int = 12000, cache_dir: str | os.PathLike
         raise ValueError(f"triangle_budget must be >= 1000, got {triangle_budget}")
     src = _g1_source_dir()
     urdf_src = src / "g1.urdf"
-    key_data = urdf_src.read_bytes() + str(triangle_budget).encode() + b"v1"
+    key_data = urdf_src.read_bytes() + str(triangle_budget).encode() + b"v2-merged"
     for mesh in sorted((src / "meshes").glob("*")):
         key_data += mesh.name.encode() + str(mesh.stat().st_size).encode()
     key = hashlib.sha1(key_data).hexdigest()[:12]
@@ -69,26 +69,16 @@ def decimated_g1_urdf(triangle_budget: int = 12000, cache_dir: str | os.PathLike
 
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     (tmp / "meshes").mkdir(parents=True, exist_ok=True)
-    tree = ET.parse(urdf_src)
-    root = tree.getroot()
-    for link in root.iter("link"):
-        for collision in list(link.findall("collision")):
-            link.remove(collision)
-    meshes = {}
-    for mesh_el in root.iter("mesh"):
-        meshes.setdefault(mesh_el.get("filename"), []).append(mesh_el)
-    loaded = {name: trimesh.load(src / name, force="mesh") for name in meshes}
+    root = ET.parse(urdf_src).getroot()
+    names = {el.get("filename") for el in root.iter("mesh")}
+    loaded = {name: trimesh.load(src / name, force="mesh") for name in names}
     total = sum(len(m.faces) for m in loaded.values())
-    stats = {}
+    stats, simple = {}, {}
     for name, mesh in loaded.items():
         target = max(64, int(len(mesh.faces) * triangle_budget / total))
-        simple = mesh.simplify_quadric_decimation(face_count=target) if len(mesh.faces) > target else mesh
-        new_name = "meshes/" + Path(name).stem + ".obj"
-        simple.export(tmp / new_name)
-        stats[name] = [len(mesh.faces), len(simple.faces)]
-        for el in meshes[name]:
-            el.set("filename", new_name)
-    tree.write(tmp / "g1_visual.urdf")
+        simple[name] = mesh.simplify_quadric_decimation(face_count=target) if len(mesh.faces) > target else mesh
+        stats[name] = [len(mesh.faces), len(simple[name].faces)]
+    _write_merged_urdf(root, simple, tmp)
     (tmp / "provenance.json").write_text(json.dumps(
         {"source": str(urdf_src), "triangle_budget": triangle_budget,
          "triangles_before": total, "triangles_after": sum(v[1] for v in stats.values()),
@@ -102,7 +92,82 @@ def decimated_g1_urdf(triangle_budget: int = 12000, cache_dir: str | os.PathLike
     return urdf_out
 
 
-# Joints animated by the gait (G1 joint names) and the links coloured as "shirt" / "trousers".
+# Joints kept by the merged URDF: the gait's, and the torso's (so that shirt and trousers are
+# separate rigid parts). Every other link is merged into the part it hangs from.
+_KEPT_JOINTS = tuple(f"{side}_{j}_joint" for side in ("left", "right")
+                     for j in ("hip_pitch", "knee", "ankle_pitch", "shoulder_pitch", "elbow_pitch")) + ("torso_joint",)
+
+
+def _origin(el) -> np.ndarray:
+    """4x4 transform of a URDF ``<origin>`` element (rpy: fixed-axis roll, pitch, yaw), identity if absent."""
+    from trimesh.transformations import euler_matrix
+
+    if el is None:
+        return np.eye(4)
+    xyz = [float(v) for v in el.get("xyz", "0 0 0").split()]
+    rpy = [float(v) for v in el.get("rpy", "0 0 0").split()]
+    m = euler_matrix(*rpy, axes="sxyz")
+    m[:3, 3] = xyz
+    return m
+
+
+def _write_merged_urdf(root, meshes: dict, out: Path) -> None:
+    """Write ``out/g1_visual.urdf``: the G1 with each rigid part (a link whose joint is in
+    ``_KEPT_JOINTS``, or the root) carrying one mesh, the union of the (decimated) meshes of every
+    link hanging from it through other joints, placed at zero joint angles.
+
+    The gait moves only the kept joints, so the figure looks the same, while the renderer draws
+    12 bodies instead of 44 per humanoid: on the CPU renderer the cost of a humanoid is mostly
+    per body, not per triangle.
+    """
+    import trimesh
+    from trimesh.transformations import euler_from_matrix
+
+    joints = {j.find("child").get("link"): j for j in root.iter("joint")}
+    links = {link.get("name"): link for link in root.iter("link")}
+
+    def part_of(name):  # (part root link, transform part <- link at zero joint angles)
+        transform = np.eye(4)
+        while name in joints and joints[name].get("name") not in _KEPT_JOINTS:
+            transform = _origin(joints[name].find("origin")) @ transform
+            name = joints[name].find("parent").get("link")
+        return name, transform
+
+    parts: dict[str, list] = {}
+    for name, link in links.items():
+        part, transform = part_of(name)
+        parts.setdefault(part, [])
+        for visual in link.findall("visual"):
+            mesh_el = visual.find("geometry/mesh")
+            if mesh_el is not None:
+                mesh = meshes[mesh_el.get("filename")].copy()
+                mesh.apply_transform(transform @ _origin(visual.find("origin")))
+                parts[part].append(mesh)
+    robot = ET.Element("robot", name="g1_visual")
+    for part, pieces in parts.items():
+        link = ET.SubElement(robot, "link", name=part)
+        if pieces:
+            filename = f"meshes/{part}.obj"
+            trimesh.util.concatenate(pieces).export(out / filename)
+            visual = ET.SubElement(link, "visual")
+            ET.SubElement(visual, "origin", xyz="0 0 0", rpy="0 0 0")
+            ET.SubElement(ET.SubElement(visual, "geometry"), "mesh", filename=filename)
+    for name in _KEPT_JOINTS:
+        joint = next(j for j in root.iter("joint") if j.get("name") == name)
+        parent, to_parent = part_of(joint.find("parent").get("link"))
+        origin = to_parent @ _origin(joint.find("origin"))
+        new = ET.SubElement(robot, "joint", name=name, type=joint.get("type"))
+        ET.SubElement(new, "origin", xyz=" ".join(f"{v:.6g}" for v in origin[:3, 3]),
+                      rpy=" ".join(f"{v:.6g}" for v in euler_from_matrix(origin, axes="sxyz")))
+        ET.SubElement(new, "parent", link=parent)
+        ET.SubElement(new, "child", link=joint.find("child").get("link"))
+        for tag in ("axis", "limit"):
+            if joint.find(tag) is not None:
+                new.append(joint.find(tag))
+    ET.ElementTree(robot).write(out / "g1_visual.urdf")
+
+
+# Links coloured as "shirt" / "trousers" (by name).
 _SHIRT_LINKS = ("torso", "shoulder", "elbow", "palm", "logo", "head")
 _TROUSER_LINKS = ("pelvis", "hip", "knee", "ankle")
 

@@ -36,10 +36,12 @@ from cstwm_envs.robot import RobotConfig
 
 FOLLOW_LAG = 2.0   # gap along the trail the expert holds (m)
 LOOK_AHEAD = 0.6  # pure-pursuit look-ahead along the trail (m)
+PERSON_RADIUS = 0.3  # a person's disc (0.25 m) plus a margin, for braking
 
 
 def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float, robot_arc: float,
-                   robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3) -> np.ndarray:
+                   robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3,
+                   pass_by: float = 0.9, prev_action=None) -> np.ndarray:
     """The privileged follower's command [3] (vx, vy, omega), within the velocity limits.
 
     The robot walks the target's own trail (collision-free by construction) by pure
@@ -57,12 +59,17 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
             caller tracks it, because a trail that loops back makes the nearest point ambiguous).
         robot: limits.
         others_xy: [M, 2] the other humans (not the target). Within ``keep_away`` metres of
-            the target or of another human the velocity component toward them is removed and
-            a push away is added (the humans' yield distance is 0.9 m, so backing off to 1.3 m
-            lets a waiting person walk on).
+            the target, or ``pass_by`` metres of another human, the velocity component toward
+            them is removed and a push away is added (the humans' yield distance is 0.9 m, so
+            backing off to 1.3 m lets a waiting target walk on, while passing others at 0.9 m
+            keeps doorways passable).
         obstacles: an :class:`~cstwm_envs.geometry.ObstacleMap`; within 0.3 m of the
             robot's disc, the velocity component into the nearest obstacle is removed.
+        prev_action: [3] the last executed action, or None. With it, a command whose executed
+            (rate-limited) move would close in on a person to within ``PERSON_RADIUS`` of the
+            disc, or on an obstacle to within 0.03 m, brakes as hard as the platform allows.
     """
+    from cstwm_envs.robot import integrate_pose
     from cstwm_envs.geometry import point_along_path
 
     x, y, yaw = robot_pose
@@ -77,12 +84,20 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     v_world = along * to_aim / max(np.linalg.norm(to_aim), 1e-6) + 1.0 * (aim - here) * (np.linalg.norm(to_aim) > LOOK_AHEAD)
     people = np.concatenate([np.asarray(target_xy, dtype=np.float64).reshape(1, 2),
                              np.asarray(others_xy, dtype=np.float64).reshape(-1, 2)])
-    for h in people:
+    for i, h in enumerate(people):
         away = here - h
         dist = float(np.linalg.norm(away))
-        if 1e-6 < dist < keep_away:
-            away /= dist
-            v_world = v_world - min(0.0, float(v_world @ away)) * away + 1.5 * (keep_away - dist) * away
+        radius = keep_away if i == 0 else pass_by
+        if dist < 1e-6:
+            continue
+        away /= dist
+        if dist < radius:
+            v_world = v_world - min(0.0, float(v_world @ away)) * away + 1.5 * (radius - dist) * away
+        # brake early: the speed toward a person at most halves the gap to touching per step,
+        # so the rate-limited platform stops in time
+        toward, limit = -float(v_world @ away), max(dist - robot.radius - PERSON_RADIUS, 0.0) / (2 * robot.dt)
+        if toward > limit:
+            v_world = v_world + (toward - limit) * away
     if obstacles is not None:
         eps = 1e-3
         sd = obstacles.signed_distance(here + np.array([[0, 0], [eps, 0], [0, eps]]))
@@ -94,7 +109,19 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     rel = np.asarray(target_xy) - here
     bearing = (np.arctan2(rel[1], rel[0]) - yaw + np.pi) % (2 * np.pi) - np.pi
     high = robot.action_high
-    return np.clip(np.array([v_body[0], v_body[1], 2.0 * bearing]), -high, high)
+    command = np.clip(np.array([v_body[0], v_body[1], 2.0 * bearing]), -high, high)
+    if prev_action is None:
+        return command
+    executed, _ = robot.saturate(command, np.asarray(prev_action, dtype=np.float64))
+    proposed = integrate_pose(np.asarray(robot_pose, dtype=np.float64), executed, robot.dt)[:2]
+    gap_now, gap_next = np.linalg.norm(people - here, axis=1), np.linalg.norm(people - proposed, axis=1)
+    too_close = np.any((gap_next < robot.radius + PERSON_RADIUS) & (gap_next < gap_now))
+    if obstacles is not None:
+        sd_next = obstacles.signed_distance(proposed[None])[0]
+        too_close |= bool(sd_next < robot.radius + 0.03 and sd_next < obstacles.signed_distance(here[None])[0])
+    if too_close:  # closing in on a person or an obstacle: brake as hard as the rate limit allows
+        command[:2] = 0.0
+    return command
 
 
 class ExpertPolicy:

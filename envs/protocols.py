@@ -348,7 +348,8 @@ class EpisodeGenerator:
             else:
                 start = obstacles.sample_free_point(rng, PATH_CLEARANCE + 0.1)
                 dv = float(rng.uniform(0.4, 0.9))
-                path = random_path(obstacles, rng, start, dv * self.robot.dt * self.max_steps)
+                # enough waypoints to walk the whole episode: a person standing in a doorway blocks it
+                path = random_path(obstacles, rng, start, dv * self.robot.dt * self.max_steps, max_waypoints=24)
                 track = make_track(path, speed_profile(rng, dv, self.max_steps), self.robot.dt, *colours)
             spec.distractors.append(track)
         return True

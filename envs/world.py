@@ -29,7 +29,7 @@ from cstwm_envs.robot import RobotConfig, integrate_pose, wrap_angle
 from cstwm_envs.scenes import EYE_LINE
 
 HUMAN_RADIUS = 0.25
-HUMAN_YIELD = 0.9      # a human waits rather than step closer than this to the robot (m)
+HUMAN_YIELD = 0.65     # a human waits rather than step closer than this to the robot (m)
 MAX_TURN_RATE = 3.0    # rad/s, how fast a walking human's body turns toward its path direction
 BODY_HALF_WIDTH = 0.2  # lateral offset (m) of the side rays of the visibility test
 # Half width (m) the target's body is given in the field-of-view test: swinging arms, and the feet,
@@ -40,6 +40,7 @@ _LOST_DISTANCE = MetricThresholds().lost_distance
 _STATE_KEYS = ("step", "robot_pose", "prev_action", "human_progress", "human_yaw", "lost_steps", "contact",
                "action_limited", "trail_arc")
 TRAIL_SPACING = 0.05   # the expert's trail is resampled at this spacing (m)
+SHORTCUT = 2.0         # the expert skips a loop of the trail that comes back this close (m)
 
 
 def turn_toward(yaw, heading, dt):
@@ -159,17 +160,27 @@ class PlanarWorld:
         walked = self._trail_arcs < target_arc
         trail = np.concatenate([self._trail[walked], target_xy[None]])
         return expert_command(self.robot_pose, target_xy, speed, trail, target_arc, self.trail_arc, self.robot,
-                              others_xy=self.human_positions()[1:], obstacles=self.obstacles)
+                              others_xy=self.human_positions()[1:], obstacles=self.obstacles,
+                              prev_action=self.prev_action)
 
     def _update_trail_arc(self) -> None:
-        """Project the robot on the trail near its previous progress (it moves < 0.3 m per step)."""
-        near = (self._trail_arcs >= self.trail_arc - 0.5) & (self._trail_arcs <= self.trail_arc + 1.0)
-        near &= self._trail_arcs <= self._target_arc0 + self.human_progress[0]
-        if not near.any():
-            return
-        idx = np.flatnonzero(near)
-        d = np.linalg.norm(self._trail[idx] - self.robot_pose[:2], axis=1)
-        self.trail_arc = float(self._trail_arcs[idx[int(np.argmin(d))]])
+        """The robot's progress along the trail: its projection near the previous value (it moves
+        < 0.35 m per step), or further on where the trail comes back within ``SHORTCUT`` metres of
+        the robot in a clear straight line (the target's path looped back: skip the loop)."""
+        reached = self._trail_arcs <= self._target_arc0 + self.human_progress[0]
+        here = self.robot_pose[:2]
+        near = reached & (self._trail_arcs >= self.trail_arc - 0.5) & (self._trail_arcs <= self.trail_arc + 1.0)
+        if near.any():
+            idx = np.flatnonzero(near)
+            self.trail_arc = float(self._trail_arcs[idx[int(np.argmin(np.linalg.norm(self._trail[idx] - here, axis=1)))]])
+        ahead = np.flatnonzero(reached & (self._trail_arcs > self.trail_arc + 1.0))
+        if len(ahead):
+            d = np.linalg.norm(self._trail[ahead] - here, axis=1)
+            j = int(np.argmin(d))
+            if d[j] < SHORTCUT:
+                line = resample_path(np.stack([here, self._trail[ahead[j]]]), TRAIL_SPACING)
+                if np.all(self.obstacles.signed_distance(line) > self.robot.radius):
+                    self.trail_arc = float(self._trail_arcs[ahead[j]])
 
     def collides(self, xy, humans_xy) -> bool:
         """Whether the robot disc at ``xy`` [2] overlaps an obstacle or a human."""
@@ -181,15 +192,17 @@ class PlanarWorld:
     # ------------------------------------------------------------------ dynamics
     def _walk_humans(self, t: int) -> None:
         """Advance every human by its speed of step ``t``; one whose next position would come within
-        ``HUMAN_YIELD`` of the robot (and closer than now) waits instead: people do not walk into a
-        robot, so only the robot's own motion can cause a robot-human contact."""
-        dt, robot_xy = self.robot.dt, self.robot_pose[:2]
+        ``HUMAN_YIELD`` of the robot, where it is or where it is heading at its last velocity (and
+        closer than now), waits instead: people do not walk into a robot, so only the robot's own
+        motion can cause a robot-human contact."""
+        dt = self.robot.dt
+        robot_xy = np.stack([self.robot_pose[:2], integrate_pose(self.robot_pose, self.prev_action, dt)[:2]])
         for i, (path, speeds) in enumerate(zip(self.paths, self.speeds)):
             s_next = min(self.human_progress[i] + speeds[min(t - 1, len(speeds) - 1)] * dt, self.path_lengths[i])
             xy_next, heading = point_along_path(path, s_next)
             now = point_along_path(path, self.human_progress[i])[0]
-            gap_next = np.linalg.norm(xy_next - robot_xy)
-            if gap_next < np.linalg.norm(now - robot_xy) and gap_next < HUMAN_YIELD:
+            gap_next = np.linalg.norm(xy_next - robot_xy, axis=1)
+            if np.any((gap_next < np.linalg.norm(now - robot_xy, axis=1)) & (gap_next < HUMAN_YIELD)):
                 continue
             if s_next > self.human_progress[i]:
                 self.human_yaw[i] = turn_toward(self.human_yaw[i], heading, dt)

@@ -30,8 +30,9 @@ def test_expert_tracks_standard_val_episodes(family):
     assert tr >= 0.8
 
 
-def test_pid_reacquires_less_often_than_expert_after_a_distractor_crossing():
-    expert = mean_metric("expert", "distractor_crossing", "hall", 10, "Re-acq")
-    pid = mean_metric("pid", "distractor_crossing", "hall", 10, "Re-acq")
-    print(f"Re-acq on hall/val/distractor_crossing: expert {expert:.3f}, pid {pid:.3f}")
+@pytest.mark.parametrize("family", ["apartment", "hall"])
+def test_pid_reacquires_less_often_than_expert_under_long_occlusion(family):
+    expert = mean_metric("expert", "long_occlusion", family, 10, "Re-acq")
+    pid = mean_metric("pid", "long_occlusion", family, 10, "Re-acq")
+    print(f"Re-acq on {family}/val/long_occlusion: expert {expert:.3f}, pid {pid:.3f}")
     assert pid < expert
