@@ -14,8 +14,8 @@ setup:
 demo: setup
 	$(PY) recipes/run_episodes.py --policy expert --family apartment --split test --protocol standard --episodes 3 --out results/demo/expert_standard
 	$(PY) recipes/run_episodes.py --policy pid --family apartment --split test --protocol standard --episodes 3 --out results/demo/pid_standard
-	$(PY) recipes/run_episodes.py --policy expert --family hall --split test --protocol distractor_crossing --episodes 3 --out results/demo/expert_distractor_crossing
-	$(PY) recipes/run_episodes.py --policy pid --family hall --split test --protocol distractor_crossing --episodes 3 --out results/demo/pid_distractor_crossing
+	$(PY) recipes/run_episodes.py --policy expert --family hall --split test --protocol long_occlusion --episodes 3 --out results/demo/expert_long_occlusion
+	$(PY) recipes/run_episodes.py --policy pid --family hall --split test --protocol long_occlusion --episodes 3 --out results/demo/pid_long_occlusion
 
 test: setup
 	$(PY) -m pytest -q

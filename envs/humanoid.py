@@ -1,11 +1,16 @@
 """Walking humanoids: ManiSkill's shipped Unitree G1, decimated once, animated kinematically.
 
-The G1 meshes that ship with ``mani_skill`` total about 343k triangles; CPU rendering
-(lavapipe) then costs about 100 ms a frame. :func:`decimated_g1_urdf` simplifies every
-mesh once (quadric decimation through ``trimesh`` / ``fast_simplification``) to a
-triangle budget, writes a visual-only URDF beside the simplified meshes in a cache
-directory, and returns its path; later calls reuse the cache. The cache key covers the
-source files and the budget, so a new mani_skill version or budget makes a new entry.
+The G1 meshes that ship with ``mani_skill`` total about 343k triangles in 43 links.
+:func:`decimated_g1_urdf` simplifies every mesh once (quadric decimation through
+``trimesh`` / ``fast_simplification``) toward a triangle budget, merges the links into the
+12 rigid parts the gait moves, writes a visual-only URDF beside the merged meshes in a
+cache directory, and returns its path; later calls reuse the cache. The cache key covers
+the source files and the budget, so a new mani_skill version or budget makes a new entry.
+The budget is a request: a few meshes (torso, ankles, palms) resist quadric decimation,
+so the default budget of 12k ends at about 43k triangles (``provenance.json`` records the
+counts). That matters little: on the CPU renderer a humanoid's cost is mostly per render
+body, which the merge cuts from 43 to 12 (measured: 2 distractors went from 40 to 51
+steps/s at 64 px, see ``benchmarks/bench_env.py``).
 
 A :class:`Humanoid` is a kinematic articulation (root fixed, no collision shapes, no
 gravity): the task sets its root pose and joint angles every control step. The gait is
@@ -38,11 +43,12 @@ def default_cache_dir() -> Path:
 
 
 def decimated_g1_urdf(triangle_budget: int = 12000, cache_dir: str | os.PathLike | None = None) -> Path:
-    """Path to a visual-only G1 URDF whose meshes total about ``triangle_budget`` triangles.
+    """Path to a visual-only, merged G1 URDF decimated toward ``triangle_budget`` triangles.
 
     Args:
-        triangle_budget: total triangles over all meshes after decimation (each mesh
-            keeps its share of the original count, at least 64 triangles).
+        triangle_budget: requested total triangles over all meshes after decimation (each
+            mesh aims at its share of the original count, at least 64 triangles; see the
+            module docstring for what is reached).
         cache_dir: where the decimated meshes are kept; default :func:`default_cache_dir`.
 
     Returns:

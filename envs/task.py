@@ -77,7 +77,7 @@ class TrackingEnv(BaseEnv):
         num_distractors: other humanoids, 0-3.
         max_episode_steps: step limit (truncation).
         robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
-        humanoid_triangles: triangle budget of each decimated G1.
+        humanoid_triangles: requested triangle budget of each decimated G1 (see :mod:`cstwm_envs.humanoid`).
         mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
 
     Example:
