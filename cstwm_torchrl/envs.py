@@ -27,6 +27,7 @@ key                           shape, dtype     meaning
 ``action_limited``            [1] bool         the platform limited the command
 ``expert_action``             [3] float32      privileged follower's command (logging)
 ``scene_seed``                [1] int64        scene of the episode
+``episode_seed``              [1] int64        seed the episode was generated from
 ============================  ===============  ======================================
 
 Example:
@@ -60,6 +61,7 @@ INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info
     "action_limited": ((1,), torch.bool),
     "expert_action": ((3,), torch.float32),
     "scene_seed": ((1,), torch.int64),
+    "episode_seed": ((1,), torch.int64),
 }
 
 
@@ -72,6 +74,16 @@ class UnbatchedTrackingEnv(gym.Wrapper):
 
     ``unwrapped`` is this adapter itself (TorchRL reads ``unwrapped.num_envs`` to
     batch ManiSkill envs, which this adapter removes); the ManiSkill task is ``task``.
+
+    Args:
+        env: a ``gym.make("CSTWM-Track-v0", ...)`` env.
+        episode_seeds: optional sequence of episode seeds. A ``reset`` without a seed
+            (as TorchRL's collectors and ``rollout`` do after the first episode) takes the
+            next one, so a collection visits exactly these episodes. Past the end the
+            schedule goes on with ``last + 1, last + 2, ...``: a collector always starts one
+            more episode after the last one it returns, and that episode must not fail (the
+            collection driver keeps only the seeds it planned). Without ``episode_seeds``, a
+            reset without a seed draws a fresh random one (not reproducible).
     """
 
     @property
@@ -83,8 +95,12 @@ class UnbatchedTrackingEnv(gym.Wrapper):
         """The ManiSkill task under the adapter."""
         return self.env.unwrapped
 
-    def __init__(self, env: gym.Env):
+    def __init__(self, env: gym.Env, episode_seeds=None):
         super().__init__(env)
+        self.episode_seeds = None if episode_seeds is None else [int(s) for s in episode_seeds]
+        if self.episode_seeds is not None and not self.episode_seeds:
+            raise ValueError("episode_seeds must hold at least one seed (or be None)")
+        self._next_seed = 0
         task = env.unwrapped
         s = task.image_size
         high = task.robot_config.action_high
@@ -109,6 +125,10 @@ class UnbatchedTrackingEnv(gym.Wrapper):
         return out
 
     def reset(self, *, seed=None, options=None):
+        if seed is None and self.episode_seeds is not None:
+            k = self._next_seed
+            seed = self.episode_seeds[k] if k < len(self.episode_seeds) else self.episode_seeds[-1] + k - len(self.episode_seeds) + 1
+            self._next_seed += 1
         obs, info = self.env.reset(seed=seed, options=options)
         return self._obs(obs), self._info(info)
 
@@ -120,19 +140,20 @@ class UnbatchedTrackingEnv(gym.Wrapper):
 
 def make_env(scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
              image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
-             device: str | torch.device = "cpu", **task_kwargs) -> GymWrapper:
+             device: str | torch.device = "cpu", episode_seeds=None, **task_kwargs) -> GymWrapper:
     """A TorchRL env over ``CSTWM-Track-v0`` (``batch_size=()``).
 
     Args:
         scene_family, split, protocol, image_size, num_distractors, max_episode_steps:
             task options (see :class:`cstwm_envs.TrackingEnv`).
         device: device of the output tensordicts.
+        episode_seeds: optional sequence of episode seeds that resets without a seed take
+            in order (see :class:`UnbatchedTrackingEnv`); give each collector worker its own.
         **task_kwargs: further task options (``robot=``, ``humanoid_triangles=`` ...).
 
     Returns:
-        ``GymWrapper`` with the info keys of :data:`INFO_KEYS`. Seed it with
-        ``env.set_seed(s)`` (episode seeds then follow from ``s``) or reset with a
-        tensordict holding no seed to continue the sequence.
+        ``GymWrapper`` with the info keys of :data:`INFO_KEYS`. For reproducible episodes
+        give ``episode_seeds``; ``env.set_seed(s)`` seeds only the first reset.
 
     Example:
         >>> env = make_env("apartment", "val", protocol="long_occlusion")
@@ -142,7 +163,7 @@ def make_env(scene_family: str = "apartment", split: str = "train", protocol: st
     task = gym.make(cstwm_envs.ENV_ID, scene_family=scene_family, split=split, protocol=protocol,
                     image_size=image_size, num_distractors=num_distractors,
                     max_episode_steps=max_episode_steps, **task_kwargs)
-    env = GymWrapper(UnbatchedTrackingEnv(task), device=device)
+    env = GymWrapper(UnbatchedTrackingEnv(task, episode_seeds), device=device)
     spec = Composite({k: (Unbounded(shape, dtype=dt) if dt != torch.bool else
                           Bounded(0, 1, shape, dtype=torch.bool)) for k, (shape, dt) in INFO_KEYS.items()})
     env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=spec))
