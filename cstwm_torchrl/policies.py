@@ -5,7 +5,11 @@ TensorDict module that TorchRL collectors run: it reads the privileged follower'
 ``expert_action`` that :func:`~cstwm_torchrl.make_env` copies from the task's info, and
 adds the exploration noise of :class:`cstwm_envs.policies.ExpertPolicy` (one noise
 process per env of the batch, restarted from the episode seed at every episode start),
-so that the same seed gives the same logged actions in every run.
+so that the same seed gives the same logged actions in every run. Its output is kept
+inside the platform's limits (the velocity box and the per-step change ``delta_max``
+from the previous executed action), as a logging pipeline that records only valid
+commands would: the executed action then equals the logged one, and the data filter of
+:mod:`cstwm_torchrl.data` drops only what another policy sent outside the limits.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from cstwm_envs.robot import RobotConfig
 class ExpertActor(TensorDictModuleBase):
     """The privileged expert with exploration noise, for TorchRL collectors.
 
-    Reads ``expert_action`` [*B, 3], ``is_init`` [*B, 1] (add ``torchrl.envs.InitTracker()``
-    to the env) and ``episode_seed`` [*B, 1]; writes ``action`` [*B, 3] float32. Any batch
+    Reads ``expert_action`` [*B, 3], ``prev_action`` [*B, 3], ``is_init`` [*B, 1] (add
+    ``torchrl.envs.InitTracker()`` to the env) and ``episode_seed`` [*B, 1]; writes
+    ``action`` [*B, 3] float32, within the platform's limits. Any batch
     shape ``B`` (``()`` for one env, ``[N]`` for N envs) works; each env keeps its own
     noise process.
 
@@ -42,7 +47,7 @@ class ExpertActor(TensorDictModuleBase):
         torch.Size([3, 3])
     """
 
-    in_keys = ["expert_action", "is_init", "episode_seed"]
+    in_keys = ["expert_action", "prev_action", "is_init", "episode_seed"]
     out_keys = ["action"]
 
     def __init__(self, robot: RobotConfig, noise_std: float = 0.0, burst_prob: float = 0.0):
@@ -57,12 +62,13 @@ class ExpertActor(TensorDictModuleBase):
             raise ValueError(f"expert_action must end in 3 = (vx, vy, omega), got shape {tuple(command.shape)}")
         batch = command.shape[:-1]
         commands = command.reshape(-1, 3).detach().cpu().numpy()
+        previous = tensordict.get("prev_action").reshape(-1, 3).detach().cpu().numpy().astype(np.float64)
         starts = tensordict.get("is_init").reshape(-1).cpu().numpy()
         seeds = tensordict.get("episode_seed").reshape(-1).cpu().numpy()
         actions = np.empty_like(commands, dtype=np.float32)
-        for i, (a, start, seed) in enumerate(zip(commands, starts, seeds)):
+        for i, (a, prev, start, seed) in enumerate(zip(commands, previous, starts, seeds)):
             if start or i not in self._noise:
                 self._noise[i] = ExpertPolicy(self.robot, self.noise_std, self.burst_prob, seed=int(seed))
-            actions[i] = self._noise[i].act(None, {"expert_action": a})
+            actions[i] = self.robot.saturate(self._noise[i].act(None, {"expert_action": a}), prev)[0]
         tensordict.set("action", torch.as_tensor(actions, device=command.device).reshape(*batch, 3))
         return tensordict

@@ -40,8 +40,12 @@ def test_episode_seed_schedule_is_followed_then_continued():
 
 def test_expert_actor_is_the_command_without_noise_and_seeded_with_it():
     env = tiny_env([5])
-    clean = env.rollout(6, ExpertActor(RobotConfig()))
-    assert torch.equal(clean["action"], clean["expert_action"])
+    robot = RobotConfig()
+    clean = env.rollout(6, ExpertActor(robot))
+    for a, command, prev in zip(clean["action"], clean["expert_action"], clean["prev_action"]):
+        limited, _ = robot.saturate(command.double().numpy(), prev.double().numpy())
+        assert torch.equal(a, torch.as_tensor(limited, dtype=torch.float32))   # the command, kept valid
+    assert not clean["next", "action_limited"].any()
     env.close()
     noisy = [tiny_env([5]).rollout(6, ExpertActor(RobotConfig(), noise_std=0.3, burst_prob=0.2)) for _ in range(2)]
     assert torch.equal(noisy[0]["action"], noisy[1]["action"])           # same episode seed, same noise

@@ -1,0 +1,334 @@
+"""Logged tracking data sets: TorchRL collection into memory-mapped replay-buffer storage.
+
+A data set is a directory::
+
+    manifest.json        what was collected (settings, planned and committed episode
+                         seeds, rows per shard, dropped counts, code version)
+    shards/run_000/      a ``LazyMemmapStorage`` directory (TensorDict memmap layout:
+    shards/run_001/ ...  ``meta.json`` + one ``.memmap`` file per key), one per collection run
+
+:func:`collect` runs TorchRL's ``Collector`` (one worker) or ``MultiSyncCollector``
+(spawned workers, each visiting its own list of episode seeds) with any policy module
+(the logging :class:`~cstwm_torchrl.ExpertActor` by default) and receives *whole
+episodes only* (``trajs_per_batch``). Each episode is filtered, written to the run's
+``TensorDictReplayBuffer`` over ``LazyMemmapStorage``, and only then recorded in the
+manifest, which is replaced atomically. A killed collection therefore loses at most the
+episodes in flight; rows written past the manifest's count are ignored on reopening,
+and a new run (``collect`` again with the same directory) collects the planned seeds
+that were not committed, into a new shard.
+
+Rows (one per executed step t; the next observation is the next row of the same
+segment, so ``("next", ...)`` entries are not stored):
+
+=====================  ===============  ==============================================
+key                    shape, dtype     meaning
+=====================  ===============  ==============================================
+``rgb``                [S, S, 3] uint8  the view x_t
+``pose``               [3] float32      odometry before the action
+``prev_action``        [3] float32      a_{t-1} (executed)
+``action``             [3] float32      a_t, the executed action
+``evidence_any``       [2] float32      label H_t = (H_vis, H_area), any humanoid
+``box_any``            [4] float32      its box
+``evidence_target``    [2] float32      label from the target's pixels only
+``box_target``         [4] float32      its box
+``distance``           [1] float32      robot-target distance (privileged)
+``in_range``           [1] bool         training-only label: 1 m <= distance <= 3 m
+``contact``            [1] bool         the move of step t was blocked (collision)
+``done``,              [1] bool         the episode ended with step t (as TorchRL's
+``terminated``,                         ``("next", ...)`` flags)
+``truncated``
+``episode_id``         int64            index of the episode in the manifest
+``segment_id``         int64            contiguous run of kept rows (trajectory key)
+``step``               int64            t within the episode
+``episode_seed``,      int64            the episode and its scene
+``scene_seed``
+``family``, ``split``, int64            codes into ``FAMILIES``, ``SPLIT_NAMES``,
+``protocol``                            ``PROTOCOLS``
+=====================  ===============  ==============================================
+
+Filtering (paper App. C): a row whose executed action was limited by the platform
+(``action_limited``, |a|_inf > v_max, |omega| > omega_max or a change > delta_max) is
+dropped, and the episode's rows around it become separate segments, so that
+sub-trajectories sampled with ``SliceSampler(traj_key="segment_id")`` never contain it
+nor cross episodes. Whole-episode collection leaves no reset fragments; an episode of
+a seed that was not planned (workers go on past their lists) is discarded. Both counts
+go to the manifest.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs import InitTracker, StepCounter, TransformedEnv
+
+from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS
+from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.envs import make_env
+from cstwm_torchrl.policies import ExpertActor
+
+FORMAT = 1
+SPLIT_NAMES = tuple(sorted(SPLITS))
+# observation keys of step t stored as they are (the labels of x_t come with it: TorchRL puts the
+# info of the step that produced x_t beside it)
+OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "evidence_target", "box_target")
+RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
+
+
+@dataclass
+class CollectionConfig:
+    """What to collect; validated on construction.
+
+    Args:
+        family: scene family (``apartment`` / ``hall``).
+        split: ``train`` / ``val`` / ``test`` (scene-disjoint seed ranges).
+        protocol: one of ``PROTOCOLS``.
+        episodes: number of episodes; seeds ``seed_start .. seed_start + episodes - 1``.
+        seed_start: first episode seed.
+        workers: simulator processes (1: ``Collector`` in this process; more:
+            ``MultiSyncCollector`` with spawned workers).
+        noise_std, burst_prob: exploration noise of the logging expert.
+        image_size, num_distractors, max_episode_steps: task options.
+    """
+
+    family: str = "apartment"
+    split: str = "train"
+    protocol: str = "standard"
+    episodes: int = 10
+    seed_start: int = 0
+    workers: int = 1
+    noise_std: float = 0.2
+    burst_prob: float = 0.05
+    image_size: int = 64
+    num_distractors: int = 2
+    max_episode_steps: int = 200
+
+    def __post_init__(self):
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLIT_NAMES}, got {self.split!r}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        for name in ("episodes", "workers"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+        if self.workers > self.episodes:
+            raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
+        if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:
+            raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {self.noise_std}, {self.burst_prob}")
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed_start, self.seed_start + self.episodes))
+
+
+def _code_version() -> str:
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _worker_env(config: CollectionConfig, seeds: list[int]):
+    env = make_env(config.family, config.split, protocol=config.protocol, image_size=config.image_size,
+                   num_distractors=config.num_distractors, max_episode_steps=config.max_episode_steps,
+                   episode_seeds=seeds)
+    env = TransformedEnv(env, InitTracker())
+    env.append_transform(StepCounter())
+    return env
+
+
+def read_manifest(path: str | os.PathLike) -> dict | None:
+    file = Path(path) / "manifest.json"
+    return json.loads(file.read_text()) if file.exists() else None
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    tmp = path / "manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, path / "manifest.json")  # atomic: a reader sees the old or the new manifest
+
+
+def episode_rows(episode: TensorDict, config: CollectionConfig, episode_id: int, first_segment: int
+                 ) -> tuple[TensorDict, int, int]:
+    """The stored rows of one whole episode [T] from a collector (see the module table).
+
+    Returns (rows [K], rows dropped for limited actions, number of segments).
+    """
+    n = episode.shape[0]
+    limited = episode["next", "action_limited"].reshape(n)
+    keep = ~limited
+    # a new segment starts at every kept row that follows a dropped one
+    starts = keep & torch.cat([torch.ones(1, dtype=torch.bool), ~keep[:-1]])
+    segment = first_segment + torch.cumsum(starts.long(), 0) - 1
+    distance = episode["distance"].reshape(n, 1)
+    codes = {"family": FAMILIES.index(config.family), "split": SPLIT_NAMES.index(config.split),
+             "protocol": PROTOCOLS.index(config.protocol)}
+    rows = TensorDict({
+        **{k: episode[k] for k in OBSERVATION_KEYS},
+        "action": episode["next", "prev_action"],   # what the platform executed at step t
+        "distance": distance,
+        "in_range": (distance >= RANGE[0]) & (distance <= RANGE[1]),
+        "contact": episode["next", "contact"].reshape(n, 1),
+        "done": episode["next", "done"].reshape(n, 1),
+        "terminated": episode["next", "terminated"].reshape(n, 1),
+        "truncated": episode["next", "truncated"].reshape(n, 1),
+        "episode_id": torch.full((n,), episode_id, dtype=torch.int64),
+        "segment_id": segment,
+        "step": episode["step_count"].reshape(n).long(),
+        "episode_seed": episode["episode_seed"].reshape(n).long(),
+        "scene_seed": episode["scene_seed"].reshape(n).long(),
+        **{k: torch.full((n,), v, dtype=torch.int64) for k, v in codes.items()},
+    }, batch_size=[n])
+    return rows[keep], int(limited.sum()), int(starts.sum())
+
+
+def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, progress: bool = True,
+            max_new_episodes: int | None = None) -> dict:
+    """Collect (or finish collecting) the data set of ``config`` into ``path``.
+
+    Args:
+        path: the data set directory (created if needed). If it holds a manifest of the
+            same settings, the planned seeds it has not committed are collected into a
+            new shard; other settings raise ``ValueError``.
+        config: what to collect.
+        policy: a TensorDict module writing ``action`` (default: the logging expert with
+            ``config``'s noise).
+        progress: show a tqdm bar with transitions/s.
+        max_new_episodes: stop after committing this many episodes (None: all planned).
+
+    Returns:
+        The manifest (also in ``path/manifest.json``).
+
+    Example:
+        >>> manifest = collect("data/hall_val", CollectionConfig("hall", "val", episodes=4, workers=2))
+        >>> manifest["rows"], manifest["dropped"]
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from tqdm import tqdm
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    settings = asdict(config)
+    manifest = read_manifest(path) or {"format": FORMAT, "what": "CST-WM logged tracking data (cstwm_torchrl.data)",
+                                       "settings": settings, "planned_seeds": config.seeds, "shards": [],
+                                       "episodes": [], "rows": 0, "segments": 0,
+                                       "dropped": {"action_limited": 0, "unplanned_episodes": 0}}
+    if manifest["settings"] != settings:
+        raise ValueError(f"{path} holds a data set with other settings: {manifest['settings']} != {settings}")
+    done = {e["episode_seed"] for e in manifest["episodes"]}
+    todo = [s for s in config.seeds if s not in done]
+    if max_new_episodes is not None:
+        todo = todo[:max_new_episodes]
+    if not todo:
+        return manifest
+    shard = f"run_{len(manifest['shards']):03d}"
+    manifest["shards"].append({"dir": shard, "rows": 0, "code_version": _code_version(),
+                               "policy": "expert" if policy is None else type(policy).__name__})
+    workers = min(config.workers, len(todo))
+    policy = policy if policy is not None else ExpertActor(RobotConfig(), config.noise_std, config.burst_prob)
+    env_fns = [functools.partial(_worker_env, config, todo[i::workers]) for i in range(workers)]
+    frames = config.max_episode_steps
+    if workers == 1:
+        collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1, trajs_per_batch=1,
+                              traj_format="cat")
+    else:
+        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames * workers, total_frames=-1,
+                                       trajs_per_batch=1, traj_format="cat")
+    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(
+        len(todo) * config.max_episode_steps, scratch_dir=path / "shards" / shard, existsok=True))
+    wanted, bar, start = set(todo), tqdm(total=len(todo), unit="episode", disable=not progress), time.time()
+    try:
+        for episode in collector:
+            seed = int(episode["episode_seed"].reshape(-1)[0])
+            if seed not in wanted:
+                manifest["dropped"]["unplanned_episodes"] += 1
+                continue
+            wanted.discard(seed)
+            episode_id = len(manifest["episodes"])
+            rows, dropped, segments = episode_rows(episode.cpu(), config, episode_id, manifest["segments"])
+            if len(rows):
+                buffer.extend(rows)
+            manifest["episodes"].append({"episode_id": episode_id, "episode_seed": seed, "shard": shard,
+                                         "scene_seed": int(episode["scene_seed"].reshape(-1)[0]),
+                                         "steps": int(episode.shape[0]), "rows": len(rows),
+                                         "dropped_action_limited": dropped})
+            manifest["rows"] += len(rows)
+            manifest["segments"] += segments
+            manifest["shards"][-1]["rows"] += len(rows)
+            manifest["dropped"]["action_limited"] += dropped
+            _write_manifest(path, manifest)   # the episode is committed from here on
+            bar.update(1)
+            bar.set_postfix(transitions_per_s=f"{manifest['shards'][-1]['rows'] / (time.time() - start):.1f}")
+            if not wanted:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+    return manifest
+
+
+def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_size: int | None = None
+                 ) -> tuple[TensorDictReplayBuffer, dict]:
+    """The committed rows of a data set as a replay buffer, and its manifest.
+
+    The shards' memmaps are read with ``TensorDict.load_memmap`` (no pickle) and cut to
+    the committed row counts; the rows are concatenated in memory.
+
+    Args:
+        path: the data set directory.
+        slice_len: if given, sample sub-trajectories of this length with ``SliceSampler``
+            over ``segment_id`` (they never cross an episode or a dropped row).
+        batch_size: default sample size (rows; a multiple of ``slice_len`` with slices).
+    """
+    path = Path(path)
+    manifest = read_manifest(path)
+    if manifest is None:
+        raise FileNotFoundError(f"{path} has no manifest.json: not a data set")
+    if manifest.get("format") != FORMAT:
+        raise ValueError(f"{path}: data set format {manifest.get('format')} is not {FORMAT}")
+    parts = [TensorDict.load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in manifest["shards"] if s["rows"]]
+    if not parts:
+        raise ValueError(f"{path} holds no committed rows")
+    rows = torch.cat([p.to_tensordict() for p in parts])
+    sampler = SliceSampler(slice_len=slice_len, traj_key="segment_id") if slice_len else None
+    kwargs = {"sampler": sampler} if sampler is not None else {}
+    return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
+
+
+def summarise(path: str | os.PathLike) -> dict:
+    """Counts and distributions of a data set: rows, episodes, scenes, the fraction of rows with the
+    target visible (label H_vis >= the visibility threshold), in-range and contact fractions, and a
+    10-bin histogram of each action component over its limits.
+
+    Example:
+        >>> print(json.dumps(summarise("data/apartment/train"), indent=1))
+    """
+    from cstwm_envs.evidence import VISIBILITY_THRESHOLD
+
+    buffer, manifest = open_dataset(path)
+    rows = buffer[:]
+    high = torch.as_tensor(RobotConfig().action_high, dtype=torch.float32)
+    action = rows["action"]
+    histograms = {name: torch.histc(action[:, i], bins=10, min=-float(high[i]), max=float(high[i])).long().tolist()
+                  for i, name in enumerate(("vx", "vy", "omega"))}
+    return {
+        "settings": manifest["settings"], "rows": manifest["rows"], "episodes": len(manifest["episodes"]),
+        "scenes": sorted({e["scene_seed"] for e in manifest["episodes"]}),
+        "segments": manifest["segments"], "dropped": manifest["dropped"],
+        "visible_fraction": float((rows["evidence_target"][:, 0] >= VISIBILITY_THRESHOLD).float().mean()),
+        "any_humanoid_visible_fraction": float((rows["evidence_any"][:, 0] >= VISIBILITY_THRESHOLD).float().mean()),
+        "in_range_fraction": float(rows["in_range"].float().mean()),
+        "contact_fraction": float(rows["contact"].float().mean()),
+        "action_histograms": histograms,
+    }
