@@ -68,7 +68,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
-from torchrl.envs import InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import StepCounter, TransformedEnv
 
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS
 from cstwm_envs.robot import RobotConfig
@@ -95,7 +95,8 @@ class CollectionConfig:
         seed_start: first episode seed.
         workers: simulator processes (1: ``Collector`` in this process; more:
             ``MultiSyncCollector`` with spawned workers).
-        noise_std, burst_prob: exploration noise of the logging expert.
+        noise_std, burst_prob: exploration noise of the logging expert (task options
+            ``expert_noise_std`` / ``expert_burst_prob``).
         image_size, num_distractors, max_episode_steps: task options.
     """
 
@@ -142,10 +143,8 @@ def _code_version() -> str:
 def _worker_env(config: CollectionConfig, seeds: list[int]):
     env = make_env(config.family, config.split, protocol=config.protocol, image_size=config.image_size,
                    num_distractors=config.num_distractors, max_episode_steps=config.max_episode_steps,
-                   episode_seeds=seeds)
-    env = TransformedEnv(env, InitTracker())
-    env.append_transform(StepCounter())
-    return env
+                   episode_seeds=seeds, expert_noise_std=config.noise_std, expert_burst_prob=config.burst_prob)
+    return TransformedEnv(env, StepCounter())  # the step index of each row
 
 
 def read_manifest(path: str | os.PathLike) -> dict | None:
@@ -236,7 +235,7 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
     manifest["shards"].append({"dir": shard, "rows": 0, "code_version": _code_version(),
                                "policy": "expert" if policy is None else type(policy).__name__})
     workers = min(config.workers, len(todo))
-    policy = policy if policy is not None else ExpertActor(RobotConfig(), config.noise_std, config.burst_prob)
+    policy = policy if policy is not None else ExpertActor(RobotConfig())
     env_fns = [functools.partial(_worker_env, config, todo[i::workers]) for i in range(workers)]
     frames = config.max_episode_steps
     if workers == 1:

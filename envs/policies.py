@@ -4,17 +4,21 @@ All take ``act(obs, info) -> action [3]`` on the raw (batch-1) gymnasium outputs
 ``reset(seed)`` at episode start.
 
 - ``expert`` (privileged; the behaviour policy for logging, paper Sec. 3.2.2). The task
-  computes its noise-free command as ``info["expert_action"]`` (:func:`expert_command`):
-  walk the target's own trail (collision-free, so this goes round corners and through
-  doors) holding a gap of ``FOLLOW_LAG`` = 2 m along it, keep away from other humans
-  and obstacles, and turn toward the target. :class:`ExpertPolicy`
-  adds exploration noise: an Ornstein-Uhlenbeck perturbation (``noise_std``, a fraction
-  of each limit) and random bursts (probability ``burst_prob`` per step) of 3-8 steps of
-  one uniformly drawn action. Because the expert turns toward a target drifting out of
+  computes its command as ``info["expert_action"]`` (:func:`expert_command`): walk the
+  target's own trail (collision-free, so this goes round corners and through doors)
+  holding a gap of ``FOLLOW_LAG`` = 2 m along it, turn toward the target, and keep away
+  from people and obstacles. With the task options ``expert_noise_std`` /
+  ``expert_burst_prob`` the command carries exploration noise
+  (:class:`ExplorationNoise`): an Ornstein-Uhlenbeck perturbation (a fraction of each
+  limit) and random bursts (probability per step) of 3-8 steps of one uniformly drawn
+  action. The noise perturbs the trail-following command *before* the keep-away and
+  braking rules, so that exploration does not drive the robot into furniture, and its
+  state is part of the task state (seeded by the episode seed, restored exactly).
+  :class:`ExpertPolicy` returns that command. Because the expert turns toward a target drifting out of
   view and slows near it, its action and the next target evidence share a cause (the
   target's position): this is the confounding of the logged data that the paper's
   masked transition is built against. The bursts make forward speed independent of the
-  target's distance for part of the data. ``noise_std = burst_prob = 0`` gives the
+  target's distance for part of the data. No noise (the default) gives the
   upper-bound reference used in evaluation.
 - ``pid`` (reactive, reads only the current frame's evidence box ``box_any`` /
   ``evidence_any``, no privileged state): EVT-Bench GT-box / OA-VAT style PID. Yaw
@@ -41,7 +45,7 @@ PERSON_RADIUS = 0.3  # a person's disc (0.25 m) plus a margin, for braking
 
 def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float, robot_arc: float,
                    robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3,
-                   pass_by: float = 0.9, prev_action=None) -> np.ndarray:
+                   pass_by: float = 0.9, prev_action=None, explore=None) -> np.ndarray:
     """The privileged follower's command [3] (vx, vy, omega), within the velocity limits.
 
     The robot walks the target's own trail (collision-free by construction) by pure
@@ -68,6 +72,9 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
         prev_action: [3] the last executed action, or None. With it, a command whose executed
             (rate-limited) move would close in on a person to within ``PERSON_RADIUS`` of the
             disc, or on an obstacle to within 0.03 m, brakes as hard as the platform allows.
+        explore: optional map of the trail-following command [3] (body frame) to the one
+            to pursue instead (:meth:`ExplorationNoise.perturb`), applied before the
+            keep-away and braking rules.
     """
     from cstwm_envs.robot import integrate_pose
     from cstwm_envs.geometry import point_along_path
@@ -82,6 +89,11 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     aim, _ = point_along_path(trail, min(mine + LOOK_AHEAD, target_arc))
     to_aim = aim - here
     v_world = along * to_aim / max(np.linalg.norm(to_aim), 1e-6) + 1.0 * (aim - here) * (np.linalg.norm(to_aim) > LOOK_AHEAD)
+    rel = np.asarray(target_xy) - here
+    omega = 2.0 * ((np.arctan2(rel[1], rel[0]) - yaw + np.pi) % (2 * np.pi) - np.pi)
+    if explore is not None:
+        desired = np.asarray(explore(np.array([*(to_world.T @ v_world), omega])), dtype=np.float64)
+        v_world, omega = to_world @ desired[:2], float(desired[2])
     people = np.concatenate([np.asarray(target_xy, dtype=np.float64).reshape(1, 2),
                              np.asarray(others_xy, dtype=np.float64).reshape(-1, 2)])
     for i, h in enumerate(people):
@@ -106,10 +118,8 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
             normal /= max(np.linalg.norm(normal), 1e-9)
             v_world = v_world - min(0.0, float(v_world @ normal)) * normal
     v_body = to_world.T @ v_world
-    rel = np.asarray(target_xy) - here
-    bearing = (np.arctan2(rel[1], rel[0]) - yaw + np.pi) % (2 * np.pi) - np.pi
     high = robot.action_high
-    command = np.clip(np.array([v_body[0], v_body[1], 2.0 * bearing]), -high, high)
+    command = np.clip(np.array([v_body[0], v_body[1], omega]), -high, high)
     if prev_action is None:
         return command
     executed, _ = robot.saturate(command, np.asarray(prev_action, dtype=np.float64))
@@ -124,40 +134,73 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     return command
 
 
-class ExpertPolicy:
-    """The privileged logging policy: ``info["expert_action"]`` plus exploration noise.
+class ExplorationNoise:
+    """The logging expert's exploration noise: OU perturbation and random-action bursts.
 
     Args:
-        robot: limits (noise is scaled by them).
+        high: [3] the action limits (the noise is a fraction of each).
         noise_std: OU noise scale as a fraction of each limit (0 = none).
-        burst_prob: per-step probability of starting a random-action burst (0 = none).
-        seed: noise seed (also settable per episode via ``reset(seed)``).
+        burst_prob: per-step probability of starting a 3-8 step burst of one action drawn
+            uniformly in the box (0 = none).
+        seed: the noise seed (the task uses the episode seed).
+
+    :meth:`perturb` is a pure function of the state; :meth:`advance` moves to the next
+    step; :meth:`state` / :meth:`load` copy the whole state, the RNG's included.
     """
+
+    def __init__(self, high, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0):
+        if not (np.isfinite(noise_std) and noise_std >= 0) or not 0 <= burst_prob <= 1:
+            raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {noise_std}, {burst_prob}")
+        self.high = np.asarray(high, dtype=np.float64).reshape(3)
+        self.noise_std, self.burst_prob = float(noise_std), float(burst_prob)
+        self.rng = np.random.default_rng([int(seed), 101])
+        self.ou, self.burst_left, self.burst_action = np.zeros(3), 0, np.zeros(3)
+        self.advance()
+
+    def perturb(self, command: np.ndarray) -> np.ndarray:
+        """The command [3] to pursue this step instead of ``command`` [3]."""
+        if self.burst_left > 0:
+            return self.burst_action.copy()
+        return np.asarray(command, dtype=np.float64) + self.ou * self.high
+
+    def advance(self) -> None:
+        if self.burst_left > 0:
+            self.burst_left -= 1
+        if self.burst_left == 0 and self.rng.random() < self.burst_prob:
+            self.burst_left = int(self.rng.integers(3, 9))
+            self.burst_action = self.rng.uniform(-self.high, self.high)
+        self.ou = self.ou - 0.3 * self.ou + self.noise_std * np.sqrt(0.6) * self.rng.normal(size=3)
+
+    def state(self) -> dict:
+        """Numpy arrays only (ManiSkill turns task states into tensors); the PCG64 generator's
+        128-bit state and increment are stored as 64-bit halves."""
+        rng = self.rng.bit_generator.state
+        halves = [v >> shift & (2**64 - 1) for v in (rng["state"]["state"], rng["state"]["inc"]) for shift in (0, 64)]
+        return {"ou": self.ou.copy(), "burst_left": np.array(self.burst_left), "burst_action": self.burst_action.copy(),
+                "rng": np.array(halves + [rng["has_uint32"], rng["uinteger"]], dtype=np.uint64)}
+
+    def load(self, state: dict) -> None:
+        self.ou, self.burst_action = np.array(state["ou"], dtype=np.float64), np.array(state["burst_action"], dtype=np.float64)
+        self.burst_left = int(state["burst_left"])
+        r = [int(v) for v in np.asarray(state["rng"], dtype=np.uint64)]
+        self.rng.bit_generator.state = {"bit_generator": "PCG64", "state": {"state": r[0] | r[1] << 64, "inc": r[2] | r[3] << 64},
+                                        "has_uint32": r[4], "uinteger": r[5]}
+
+
+class ExpertPolicy:
+    """The privileged logging policy: ``info["expert_action"]`` (noisy when the task was made with
+    ``expert_noise_std`` / ``expert_burst_prob``)."""
 
     name = "expert"
 
-    def __init__(self, robot: RobotConfig, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0):
-        if noise_std < 0 or not 0 <= burst_prob <= 1:
-            raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {noise_std}, {burst_prob}")
-        self.robot, self.noise_std, self.burst_prob = robot, noise_std, burst_prob
-        self.reset(seed)
+    def __init__(self, robot: RobotConfig):
+        self.robot = robot
 
     def reset(self, seed: int = 0):
-        self.rng = np.random.default_rng([seed, 101])
-        self.ou = np.zeros(3)
-        self.burst_left, self.burst_action = 0, np.zeros(3)
+        pass
 
     def act(self, obs, info) -> np.ndarray:
-        high = self.robot.action_high
-        action = np.asarray(info["expert_action"]).reshape(3).astype(np.float64)
-        if self.burst_left == 0 and self.rng.random() < self.burst_prob:
-            self.burst_left = int(self.rng.integers(3, 9))
-            self.burst_action = self.rng.uniform(-high, high)
-        if self.burst_left > 0:
-            self.burst_left -= 1
-            return self.burst_action.astype(np.float32)
-        self.ou += -0.3 * self.ou + self.noise_std * np.sqrt(0.6) * self.rng.normal(size=3)
-        return np.clip(action + self.ou * high, -high, high).astype(np.float32)
+        return np.asarray(info["expert_action"]).reshape(3).astype(np.float32)
 
 
 @dataclass

@@ -39,7 +39,7 @@ noise-free privileged expert on the task's own planar dynamics
 (:class:`~cstwm_envs.world.PlanarWorld`, the code the task steps, with float32 actions
 as the task hands them to a policy), first with the target alone and then with every
 human, and keeps the episode only when the event happens there as stated. Running the
-expert with ``noise_std = burst_prob = 0`` in the task therefore reproduces the
+expert without exploration noise in the task therefore reproduces the
 rehearsal exactly (tested), and the tests check on the rendered frames that the target
 has no evidence box while occluded / out of view. Sight is geometric
 (:meth:`~cstwm_envs.world.PlanarWorld.target_line_of_sight`,
@@ -60,6 +60,7 @@ from cstwm_envs.metrics import MetricThresholds
 from cstwm_envs.geometry import Box, ObstacleMap, path_length, point_along_path, resample_path
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import EYE_LINE, Scene
+from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.world import HUMAN_RADIUS, PlanarWorld, turn_toward
 
 PROTOCOLS = ("standard", "short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")
@@ -123,11 +124,16 @@ class EpisodeSpec:
         """Static obstacles of the scene plus this episode's occluders."""
         return with_occluders(scene.obstacle_map, self.occluders)
 
-    def world(self, scene: Scene, robot: RobotConfig) -> PlanarWorld:
-        """The episode's planar world at step 0 (what the task steps and renders)."""
+    def world(self, scene: Scene, robot: RobotConfig, noise_std: float = 0.0, burst_prob: float = 0.0) -> PlanarWorld:
+        """The episode's planar world at step 0 (what the task steps and renders); with
+        exploration noise of the expert seeded by the episode seed if ``noise_std`` or
+        ``burst_prob`` is set."""
         tracks = self.tracks
+        noise = None
+        if noise_std > 0 or burst_prob > 0:
+            noise = ExplorationNoise(robot.action_high, noise_std, burst_prob, seed=self.episode_seed)
         return PlanarWorld(robot, self.obstacle_map(scene), self.robot_start, [t.path for t in tracks],
-                           [t.speeds for t in tracks], [t.yaw[0] for t in tracks])
+                           [t.speeds for t in tracks], [t.yaw[0] for t in tracks], noise=noise)
 
 
 def with_occluders(obstacles: ObstacleMap, occluders: dict) -> ObstacleMap:

@@ -55,6 +55,7 @@ from cstwm_envs import metrics as metrics_lib
 from cstwm_envs.evidence import read_evidence
 from cstwm_envs.geometry import Box
 from cstwm_envs.humanoid import Humanoid, decimated_g1_urdf
+from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.protocols import (OCCLUDER_HEIGHT, OCCLUDERS, PROTOCOLS, STRIDE, EpisodeGenerationError,
                                   EpisodeGenerator, EpisodeSpec)
 from cstwm_envs.robot import RobotConfig, relative_pose
@@ -77,6 +78,9 @@ class TrackingEnv(BaseEnv):
         num_distractors: other humanoids, 0-3.
         max_episode_steps: step limit (truncation).
         robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
+        expert_noise_std, expert_burst_prob: exploration noise of the privileged expert's
+            command ``info["expert_action"]`` (see :mod:`cstwm_envs.policies`); 0 (default)
+            for the noise-free reference, e.g. 0.2 / 0.05 for logging.
         humanoid_triangles: requested triangle budget of each decimated G1 (see :mod:`cstwm_envs.humanoid`).
         mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
 
@@ -93,7 +97,8 @@ class TrackingEnv(BaseEnv):
 
     def __init__(self, *args, scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
                  image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
-                 robot: RobotConfig | dict | None = None, humanoid_triangles: int = 12000,
+                 robot: RobotConfig | dict | None = None, expert_noise_std: float = 0.0,
+                 expert_burst_prob: float = 0.0, humanoid_triangles: int = 12000,
                  mesh_cache_dir: str | None = None, **kwargs):
         if scene_family not in FAMILIES:
             raise ValueError(f"scene_family must be one of {FAMILIES}, got {scene_family!r}")
@@ -110,6 +115,8 @@ class TrackingEnv(BaseEnv):
         if not (isinstance(max_episode_steps, int) and max_episode_steps >= 10):
             raise ValueError(f"max_episode_steps must be an int >= 10, got {max_episode_steps!r}")
         self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
+        ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob)  # validates now
+        self.expert_noise = (float(expert_noise_std), float(expert_burst_prob))
         self.scene_family, self.split, self.protocol = scene_family, split, protocol
         self.image_size, self.num_distractors = image_size, num_distractors
         self.max_episode_steps = max_episode_steps
@@ -234,7 +241,7 @@ class TrackingEnv(BaseEnv):
         for human, track in zip(self.humans, [spec.target] + spec.distractors):
             human.set_colors(track.shirt_rgb, track.trouser_rgb)
         self._events = np.array([[s, e] for _, s, e in spec.events], dtype=np.int64).reshape(-1, 2)
-        self.world = spec.world(self.layout, self.robot_config)
+        self.world = spec.world(self.layout, self.robot_config, *self.expert_noise)
         self._place_actors()
 
     def human_positions(self) -> np.ndarray:

@@ -13,7 +13,8 @@ State (numpy, world frame): ``step``, ``robot_pose`` [3], ``prev_action`` [3],
 ``human_progress`` [N] (arc length walked along each path), ``human_yaw`` [N],
 ``lost_steps``, ``contact``, ``action_limited``, ``trail_arc`` (the robot's progress along
 the expert's trail: robot start -> target start -> the target's walked path, found each
-step near the previous value). :meth:`state` / :meth:`load` copy it.
+step near the previous value), ``noise`` (the expert's exploration noise state, ``{}``
+without noise). :meth:`state` / :meth:`load` copy it.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import math
 import numpy as np
 
 from cstwm_envs.geometry import ObstacleMap, path_length, point_along_path, resample_path
-from cstwm_envs.policies import expert_command
+from cstwm_envs.policies import ExplorationNoise, expert_command
 from cstwm_envs.metrics import MetricThresholds
 from cstwm_envs.robot import RobotConfig, integrate_pose, wrap_angle
 from cstwm_envs.scenes import EYE_LINE
@@ -38,7 +39,7 @@ FOV_HALF_WIDTH = 0.4
 _LOST_DISTANCE = MetricThresholds().lost_distance
 
 _STATE_KEYS = ("step", "robot_pose", "prev_action", "human_progress", "human_yaw", "lost_steps", "contact",
-               "action_limited", "trail_arc")
+               "action_limited", "trail_arc", "noise")
 TRAIL_SPACING = 0.05   # the expert's trail is resampled at this spacing (m)
 SHORTCUT = 2.0         # the expert skips a loop of the trail that comes back this close (m)
 
@@ -60,6 +61,8 @@ class PlanarWorld:
         speeds: one [T] array of walking speeds (m/s) per human; step ``t`` (1-based)
             uses ``speeds[t - 1]``.
         start_yaw: [N] the humans' headings at step 0.
+        noise: optional exploration noise of the expert's command (advanced every step,
+            part of the state).
 
     Example:
         >>> import numpy as np
@@ -71,11 +74,12 @@ class PlanarWorld:
         (1, (1, 2))
     """
 
-    def __init__(self, robot: RobotConfig, obstacles: ObstacleMap, robot_start, paths, speeds, start_yaw):
+    def __init__(self, robot: RobotConfig, obstacles: ObstacleMap, robot_start, paths, speeds, start_yaw,
+                 noise: ExplorationNoise | None = None):
         if len(paths) != len(speeds) or len(paths) != len(start_yaw) or len(paths) < 1:
             raise ValueError(f"need one path, speed array and start yaw per human (target first), got "
                              f"{len(paths)}, {len(speeds)}, {len(start_yaw)}")
-        self.robot, self.obstacles = robot, obstacles
+        self.robot, self.obstacles, self.noise = robot, obstacles, noise
         self.robot_start = np.asarray(robot_start, dtype=np.float64).reshape(3)
         self.paths = [np.asarray(p, dtype=np.float64) for p in paths]
         self.speeds = [np.asarray(s, dtype=np.float64) for s in speeds]
@@ -87,7 +91,8 @@ class PlanarWorld:
         self._target_arc0 = float(np.linalg.norm(self.paths[0][0] - self.robot_start[:2]))
         self.load(dict(step=0, robot_pose=self.robot_start, prev_action=np.zeros(3),
                        human_progress=np.zeros(len(paths)), human_yaw=np.asarray(start_yaw, dtype=np.float64),
-                       lost_steps=0, contact=False, action_limited=False, trail_arc=0.0))
+                       lost_steps=0, contact=False, action_limited=False, trail_arc=0.0,
+                       noise={} if noise is None else noise.state()))
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -95,7 +100,7 @@ class PlanarWorld:
         return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in
                 zip(_STATE_KEYS, (self.step_count, self.robot_pose, self.prev_action, self.human_progress,
                                   self.human_yaw, self.lost_steps, self.contact, self.action_limited,
-                                  self.trail_arc))}
+                                  self.trail_arc, {} if self.noise is None else self.noise.state()))}
 
     def load(self, state: dict) -> None:
         """Restore :meth:`state` (copies)."""
@@ -111,6 +116,10 @@ class PlanarWorld:
         self.contact = bool(state["contact"])
         self.action_limited = bool(state["action_limited"])
         self.trail_arc = float(state["trail_arc"])
+        if bool(state["noise"]) != (self.noise is not None):
+            raise ValueError("the state and the world disagree on whether the expert has exploration noise")
+        if self.noise is not None:
+            self.noise.load(state["noise"])
         self._positions = None
 
     # ------------------------------------------------------------------ queries
@@ -161,7 +170,8 @@ class PlanarWorld:
         trail = np.concatenate([self._trail[walked], target_xy[None]])
         return expert_command(self.robot_pose, target_xy, speed, trail, target_arc, self.trail_arc, self.robot,
                               others_xy=self.human_positions()[1:], obstacles=self.obstacles,
-                              prev_action=self.prev_action)
+                              prev_action=self.prev_action,
+                              explore=None if self.noise is None else self.noise.perturb)
 
     def _update_trail_arc(self) -> None:
         """The robot's progress along the trail: its projection near the previous value (it moves
@@ -224,4 +234,6 @@ class PlanarWorld:
         distance = float(np.linalg.norm(humans_xy[0] - new_pose[:2]))
         self.lost_steps = self.lost_steps + 1 if distance > _LOST_DISTANCE else 0
         self._update_trail_arc()
+        if self.noise is not None:
+            self.noise.advance()
         return executed

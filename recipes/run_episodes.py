@@ -51,10 +51,9 @@ def main(argv=None):
 
     env = gym.make(cstwm_envs.ENV_ID, scene_family=args.family, split=args.split, protocol=args.protocol,
                    image_size=args.image_size, num_distractors=args.num_distractors,
-                   max_episode_steps=args.max_steps)
-    robot = env.unwrapped.robot_config
-    kwargs = {"noise_std": args.noise_std, "burst_prob": args.burst_prob} if args.policy == "expert" else {}
-    policy = make_policy(args.policy, robot, **kwargs)
+                   max_episode_steps=args.max_steps, expert_noise_std=args.noise_std,
+                   expert_burst_prob=args.burst_prob)
+    policy = make_policy(args.policy, env.unwrapped.robot_config)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos
     records, start = [], time.time()

@@ -6,7 +6,7 @@ import functools
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
-from torchrl.envs import InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import StepCounter, TransformedEnv
 
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl import ExpertActor, make_env
@@ -14,11 +14,10 @@ from cstwm_torchrl import ExpertActor, make_env
 STEPS = 10
 
 
-def tiny_env(seeds):
-    env = make_env("hall", "val", max_episode_steps=STEPS, image_size=32, num_distractors=0, episode_seeds=seeds)
-    env = TransformedEnv(env, InitTracker())
-    env.append_transform(StepCounter())
-    return env
+def tiny_env(seeds, **options):
+    env = make_env("hall", "val", max_episode_steps=STEPS, image_size=32, num_distractors=0, episode_seeds=seeds,
+                   **options)
+    return TransformedEnv(env, StepCounter())
 
 
 def segments(values):
@@ -38,7 +37,7 @@ def test_episode_seed_schedule_is_followed_then_continued():
     env.close()
 
 
-def test_expert_actor_is_the_command_without_noise_and_seeded_with_it():
+def test_expert_actor_is_the_command_kept_valid_and_the_noise_is_seeded():
     env = tiny_env([5])
     robot = RobotConfig()
     clean = env.rollout(6, ExpertActor(robot))
@@ -47,13 +46,14 @@ def test_expert_actor_is_the_command_without_noise_and_seeded_with_it():
         assert torch.equal(a, torch.as_tensor(limited, dtype=torch.float32))   # the command, kept valid
     assert not clean["next", "action_limited"].any()
     env.close()
-    noisy = [tiny_env([5]).rollout(6, ExpertActor(RobotConfig(), noise_std=0.3, burst_prob=0.2)) for _ in range(2)]
+    noisy = [tiny_env([5], expert_noise_std=0.3, expert_burst_prob=0.2).rollout(6, ExpertActor(robot))
+             for _ in range(2)]
     assert torch.equal(noisy[0]["action"], noisy[1]["action"])           # same episode seed, same noise
-    assert not torch.equal(noisy[0]["action"], noisy[0]["expert_action"])
+    assert not torch.equal(noisy[0]["action"], clean["action"])
 
 
 def test_collector_writes_whole_episodes_to_a_memmap_buffer_and_slices_stay_inside_them(tmp_path):
-    collector = Collector(functools.partial(tiny_env, [3, 4, 5]), ExpertActor(RobotConfig(), noise_std=0.2),
+    collector = Collector(functools.partial(tiny_env, [3, 4, 5]), ExpertActor(RobotConfig()),
                           frames_per_batch=STEPS, total_frames=-1, trajs_per_batch=1, traj_format="cat")
     buffer = TensorDictReplayBuffer(
         storage=LazyMemmapStorage(1000, scratch_dir=tmp_path / "storage"),

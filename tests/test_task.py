@@ -53,8 +53,10 @@ def test_seeded_determinism(make_task):
     assert_identical(frames_a, infos_a, frames_b, infos_b)
 
 
-def test_restore_and_replay_is_bit_exact(make_task):
-    env = make_task(scene_family="hall", split="val", protocol="distractor_crossing")
+@pytest.mark.parametrize("noise", [{}, {"expert_noise_std": 0.3, "expert_burst_prob": 0.2}], ids=["clean", "noisy"])
+def test_restore_and_replay_is_bit_exact(make_task, noise):
+    """Frames and info (the noisy expert command included: its noise state is task state) replay exactly."""
+    env = make_task(scene_family="hall", split="val", protocol="distractor_crossing", **noise)
     env.reset(seed=2)
     rollout(env, ACTIONS[:4])
     state = env.unwrapped.get_state_dict()
