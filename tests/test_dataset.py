@@ -82,3 +82,39 @@ def test_collect_recipe_end_to_end(tmp_path):
     assert not set(train["scenes"]) & set(val["scenes"])                   # scene-disjoint splits
     assert sum(train["action_histograms"]["vx"]) == train["rows"]
     assert 0.0 <= train["visible_fraction"] <= 1.0
+
+
+def test_a_killed_collection_resumes_without_losing_or_duplicating_episodes(tmp_path):
+    """Kill the collect recipe's process (SIGKILL) once it has committed an episode, then run it again."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "collect.py"
+    argv = [sys.executable, str(recipe), "--family", "hall", "--train-episodes", "4", "--val-episodes", "0",
+            "--test-episodes", "0", "--workers", "1", "--image-size", "32", "--num-distractors", "0",
+            "--max-steps", "30", "--out", str(tmp_path)]
+    manifest_file = tmp_path / "train" / "manifest.json"
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not manifest_file.exists():
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)   # the recipe and anything it started
+    process.wait()
+    assert manifest_file.exists(), "the collection committed nothing within the time limit"
+    first = json.loads(manifest_file.read_text())
+    assert 1 <= len(first["episodes"]) < 4
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    buffer, manifest = open_dataset(tmp_path / "train")
+    assert sorted(e["episode_seed"] for e in manifest["episodes"]) == [0, 1, 2, 3]     # each planned seed once
+    assert manifest["episodes"][: len(first["episodes"])] == first["episodes"]       # committed ones kept
+    rows = buffer[:]
+    for episode in manifest["episodes"]:
+        mine = rows["episode_id"] == episode["episode_id"]
+        assert int(mine.sum()) == episode["rows"]
+        assert torch.all(rows["episode_seed"][mine] == episode["episode_seed"])
+        assert rows["step"][mine].tolist() == sorted(rows["step"][mine].tolist())
