@@ -296,6 +296,9 @@ class EpisodeGenerator:
             target, robot_start, occluders, horizon = made
             spec = EpisodeSpec(protocol, self.scene.seed, int(episode_seed), robot_start, target, [], occluders,
                                target_speed=v)
+            if protocol == "standard":  # no event: nothing to rehearse
+                self._add_distractors(rng, spec, shirt, trouser, follower=None)
+                return spec
             # the target alone first (cheap, and most maneuvers fail here), then with every human
             alone = self._rehearse(spec, horizon, with_distractors=False)
             if self._events(spec, alone) is None:
@@ -339,9 +342,9 @@ class EpisodeGenerator:
                                 world.human_yaw[:1])
         return rehearse(world, min(steps, self.max_steps))
 
-    def _add_distractors(self, rng, spec: EpisodeSpec, shirt, trouser, follower: np.ndarray) -> bool:
-        """Add the distractors to ``spec``; ``follower`` [L+1, 2] is the rehearsed expert's path (for the
-        crossing). False when the crossing cannot be placed."""
+    def _add_distractors(self, rng, spec: EpisodeSpec, shirt, trouser, follower: np.ndarray | None) -> bool:
+        """Add the distractors to ``spec``; ``follower`` [L+1, 2] is the rehearsed expert's path (used by
+        the crossing only). False when the crossing cannot be placed."""
         obstacles = spec.obstacle_map(self.scene)
         crossing = spec.protocol == "distractor_crossing"
         for i in range(self.num_distractors):
