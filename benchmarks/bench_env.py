@@ -200,6 +200,16 @@ def bench_resets(image_size: int = 64, num_distractors: int = 2) -> dict:
 
 
 # ---------------------------------------------------------------------------- 3. ParallelEnv
+def _timed_reset_and_rollout(env, steps: int):
+    """(reset seconds rounded to ms, rollout seconds, rollout) of one reset then ``steps`` steps."""
+    t0 = time.perf_counter()
+    td0 = env.reset()
+    reset_s = round(time.perf_counter() - t0, 3)
+    t0 = time.perf_counter()
+    td = env.rollout(steps, break_when_any_done=False, auto_reset=False, tensordict=td0)
+    return reset_s, time.perf_counter() - t0, td
+
+
 def _count_dones(td) -> int:
     done = td.get(("next", "done"))
     return int(done.sum().item())
@@ -221,12 +231,7 @@ def bench_parallel(steps: int, num_workers: int = 2, image_size: int = 64) -> di
     try:
         env.set_seed(0)
         env.rollout(WARMUP_STEPS, break_when_any_done=False)
-        t0 = time.perf_counter()
-        td0 = env.reset()
-        out["single_reset_s"] = round(time.perf_counter() - t0, 3)
-        t0 = time.perf_counter()
-        td = env.rollout(steps, break_when_any_done=False, auto_reset=False, tensordict=td0)
-        single_s = time.perf_counter() - t0
+        out["single_reset_s"], single_s, td = _timed_reset_and_rollout(env, steps)
         out["single_episode_ends"] = _count_dones(td)
     finally:
         env.close()
@@ -239,12 +244,7 @@ def bench_parallel(steps: int, num_workers: int = 2, image_size: int = 64) -> di
         penv.set_seed(0)
         penv.rollout(WARMUP_STEPS, break_when_any_done=False)  # starts the workers
         out["parallel_construct_and_warmup_s"] = round(time.perf_counter() - t0, 3)
-        t0 = time.perf_counter()
-        td0 = penv.reset()
-        out["parallel_reset_s"] = round(time.perf_counter() - t0, 3)
-        t0 = time.perf_counter()
-        td = penv.rollout(steps, break_when_any_done=False, auto_reset=False, tensordict=td0)
-        parallel_s = time.perf_counter() - t0
+        out["parallel_reset_s"], parallel_s, td = _timed_reset_and_rollout(penv, steps)
         out["parallel_episode_ends"] = _count_dones(td)
         assert td.batch_size[:2] == torch.Size([num_workers, steps]), td.batch_size
     finally:

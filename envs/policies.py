@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cstwm_envs.robot import RobotConfig
+from cstwm_envs.robot import RobotConfig, integrate_pose
 
 FOLLOW_LAG = 2.0   # gap along the trail the expert holds (m)
 LOOK_AHEAD = 0.6  # pure-pursuit look-ahead along the trail (m)
@@ -76,7 +76,6 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
             to pursue instead (:meth:`ExplorationNoise.perturb`), applied before the
             keep-away and braking rules.
     """
-    from cstwm_envs.robot import integrate_pose
     from cstwm_envs.geometry import point_along_path
 
     x, y, yaw = robot_pose

@@ -153,10 +153,6 @@ class Rehearsal:
     in_fov: np.ndarray       # [L+1] bool, :meth:`PlanarWorld.target_in_fov`
     failed: bool             # the expert's episode would have ended (contact or lost)
 
-    @property
-    def visible(self) -> np.ndarray:
-        return self.clear & self.in_fov
-
 
 def rehearse(world: PlanarWorld, steps: int) -> Rehearsal:
     """Run the noise-free expert for ``steps`` control steps on ``world`` (modified in place)."""
@@ -371,7 +367,7 @@ class EpisodeGenerator:
             return []
         if r.failed:
             return None
-        walking = ~spec.target.finished[: len(r.visible)]
+        walking = ~spec.target.finished[: len(r.clear)]
         if protocol in OCCLUSION_WINDOWS:
             lo, hi = OCCLUSION_WINDOWS[protocol]
             runs = [w for w in merged_runs(~r.clear, GLIMPSE) if w[1] - w[0] >= 1]

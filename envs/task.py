@@ -233,7 +233,6 @@ class TrackingEnv(BaseEnv):
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         self.spec_episode = spec = self._next_spec
-        self.obstacles = spec.obstacle_map(self.layout)
         for name, actor in self.occluder_actors.items():
             box = spec.occluders.get(name)
             actor.set_pose(_PARKED if box is None else sapien.Pose(

@@ -155,11 +155,6 @@ class PlanarWorld:
         ends = np.stack([target, target + side, target - side])
         return bool(np.any(self.obstacles.line_of_sight(np.repeat(here[None], 3, 0), ends, EYE_LINE)))
 
-    def target_in_view(self) -> bool:
-        """Geometric visibility of the target from the robot's camera (no rendering): in the field of
-        view (:meth:`target_in_fov`) and not occluded (:meth:`target_line_of_sight`)."""
-        return self.target_in_fov() and self.target_line_of_sight()
-
     def expert_action(self) -> np.ndarray:
         """The noise-free privileged follower's command [3] (:func:`~cstwm_envs.policies.expert_command`)."""
         speeds = self.speeds[0]
@@ -207,10 +202,9 @@ class PlanarWorld:
         motion can cause a robot-human contact."""
         dt = self.robot.dt
         robot_xy = np.stack([self.robot_pose[:2], integrate_pose(self.robot_pose, self.prev_action, dt)[:2]])
-        for i, (path, speeds) in enumerate(zip(self.paths, self.speeds)):
+        for i, (path, speeds, now) in enumerate(zip(self.paths, self.speeds, self.human_positions())):
             s_next = min(self.human_progress[i] + speeds[min(t - 1, len(speeds) - 1)] * dt, self.path_lengths[i])
             xy_next, heading = point_along_path(path, s_next)
-            now = point_along_path(path, self.human_progress[i])[0]
             gap_next = np.linalg.norm(xy_next - robot_xy, axis=1)
             if np.any((gap_next < np.linalg.norm(now - robot_xy, axis=1)) & (gap_next < HUMAN_YIELD)):
                 continue
