@@ -132,7 +132,8 @@ class CollectionConfig:
         return list(range(self.seed_start, self.seed_start + self.episodes))
 
 
-def _code_version() -> str:
+def code_version() -> str:
+    """``git describe --always --dirty`` of this checkout ("unknown" outside git), for manifests and provenance."""
     try:
         return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).parent,
                               capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
@@ -232,7 +233,7 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
     if not todo:
         return manifest
     shard = f"run_{len(manifest['shards']):03d}"
-    manifest["shards"].append({"dir": shard, "rows": 0, "code_version": _code_version(),
+    manifest["shards"].append({"dir": shard, "rows": 0, "code_version": code_version(),
                                "policy": "expert" if policy is None else type(policy).__name__})
     workers = min(config.workers, len(todo))
     policy = policy if policy is not None else ExpertActor(RobotConfig())

@@ -82,5 +82,8 @@ def read_evidence(segmentation: np.ndarray, humanoid_ids: list[np.ndarray]) -> d
 
 
 def evidence_scalar(h_vis, h_area):
-    """The transition's scalar input 0.4 H_vis + 0.6 sqrt(H_area) (paper Sec. 3.2.1)."""
-    return 0.4 * np.asarray(h_vis) + 0.6 * np.sqrt(np.asarray(h_area))
+    """The transition's scalar input 0.4 H_vis + 0.6 sqrt(H_area) (paper Sec. 3.2.1).
+
+    Works on floats, numpy arrays and torch tensors alike (differentiable for tensors).
+    """
+    return 0.4 * h_vis + 0.6 * h_area ** 0.5

@@ -20,8 +20,12 @@ All take ``act(obs, info) -> action [3]`` on the raw (batch-1) gymnasium outputs
   masked transition is built against. The bursts make forward speed independent of the
   target's distance for part of the data. No noise (the default) gives the
   upper-bound reference used in evaluation.
-- ``pid`` (reactive, reads only the current frame's evidence box ``box_any`` /
-  ``evidence_any``, no privileged state): EVT-Bench GT-box / OA-VAT style PID. Yaw
+- ``pid`` (reactive, reads only the current frame's evidence box, no privileged state):
+  EVT-Bench GT-box / OA-VAT style PID. The box comes from ``detector`` (a callable from the
+  view ``obs["rgb"]`` to (evidence [2], box [4]), e.g. the learned RGB detector's
+  ``read_frame`` in :mod:`cstwm_torchrl.evidence`, the default of the episode recipe) or,
+  without one, from the segmentation labels ``info["evidence_any"]`` / ``info["box_any"]``
+  (the privileged GT-box reference). Yaw
   rate from the box centre error (0.5 - cx), forward speed from the error of the square
   root of the box area to the set-point sqrt(``target_area``) (the G1's box at about
   2 m with the default camera), zeroed inside a dead band. When no box is seen it keeps
@@ -219,14 +223,17 @@ class PIDPolicy:
         target_area: box-area set-point (fraction of the image).
         dead_band: |sqrt-area error| below which forward speed is zero.
         coast_steps: steps to keep the last command after losing the box.
+        detector: ``frame -> (evidence [2], box [4])`` on the view; None reads the
+            segmentation labels from ``info`` (privileged reference).
     """
 
     name = "pid"
 
     def __init__(self, robot: RobotConfig, yaw_gains=PIDGains(2.4, 0.0, 0.4), forward_gains=PIDGains(8.0, 0.0, 1.0),
-                 target_area: float = 0.04, dead_band: float = 0.015, coast_steps: int = 5):
+                 target_area: float = 0.04, dead_band: float = 0.015, coast_steps: int = 5, detector=None):
         self.robot, self.yaw_gains, self.forward_gains = robot, yaw_gains, forward_gains
         self.target_area, self.dead_band, self.coast_steps = target_area, dead_band, coast_steps
+        self.detector = detector
         self.reset()
 
     def reset(self, seed: int = 0):
@@ -237,8 +244,12 @@ class PIDPolicy:
         self.unseen = 0
 
     def act(self, obs, info) -> np.ndarray:
-        box = np.asarray(info["box_any"]).reshape(4)
-        h_vis, h_area = np.asarray(info["evidence_any"]).reshape(2)
+        if self.detector is None:
+            evidence, box = info["evidence_any"], info["box_any"]
+        else:
+            evidence, box = self.detector(obs["rgb"])
+        box = np.asarray(box).reshape(4)
+        h_vis, h_area = np.asarray(evidence).reshape(2)
         r = self.robot
         if h_vis <= 0:
             self.unseen += 1

@@ -10,6 +10,8 @@ Writes ``OUT/episodes.json`` (per-episode metrics and settings), ``OUT/summary.j
 ``OUT/videos/seed_XXXX.mp4`` (egocentric view | top-down map | evidence).
 Episode seeds are ``--seed-start .. --seed-start + episodes - 1``; with the default
 start 0 on val/test, episode i uses scene i of the split (see ``cstwm_envs.scenes``).
+The PID tracker reads the learned RGB detector by default (``--detector``), so nothing
+privileged is read at test time; ``--detector segmentation`` gives the GT-box reference.
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ def main(argv=None):
     p.add_argument("--videos", type=int, default=None, help="videos for the first K episodes (default: all)")
     p.add_argument("--noise-std", type=float, default=0.0, help="expert only: OU exploration noise")
     p.add_argument("--burst-prob", type=float, default=0.0, help="expert only: random-burst probability")
+    p.add_argument("--detector", default="learned",
+                   help="pid only: evidence detector, 'learned' (the shipped RGB CNN, default), 'segmentation' "
+                        "(privileged labels), a CNN checkpoint directory or 'grounding-dino:PATH'")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -53,7 +58,12 @@ def main(argv=None):
                    image_size=args.image_size, num_distractors=args.num_distractors,
                    max_episode_steps=args.max_steps, expert_noise_std=args.noise_std,
                    expert_burst_prob=args.burst_prob)
-    policy = make_policy(args.policy, env.unwrapped.robot_config)
+    kwargs = {}
+    if args.policy == "pid" and args.detector != "segmentation":
+        from cstwm_torchrl.evidence import load_detector
+
+        kwargs["detector"] = load_detector(args.detector).read_frame
+    policy = make_policy(args.policy, env.unwrapped.robot_config, **kwargs)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos
     records, start = [], time.time()
@@ -67,7 +77,8 @@ def main(argv=None):
         bar.set_postfix(TR=f"{m['TR']:.2f}", end=log.terminated_by)
     env.close()
     summary = metrics.aggregate([r["metrics"] for r in records])
-    name = f"{args.policy} ({args.family}/{args.split}/{args.protocol})"
+    method = f"{args.policy} [{args.detector} detector]" if args.policy == "pid" else args.policy
+    name = f"{method} ({args.family}/{args.split}/{args.protocol})"
     table = metrics.markdown_table({name: summary}, TABLE_METRICS)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     (args.out / "episodes.json").write_text(json.dumps({"settings": settings, "episodes": records}, indent=1))

@@ -23,3 +23,18 @@ def make_task():
     yield make
     for env in cache.values():
         env.close()
+
+
+@pytest.fixture(scope="session")
+def recipe():
+    """``recipe("collect")``: the module ``recipes/collect.py`` (recipes are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

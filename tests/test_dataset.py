@@ -66,14 +66,8 @@ def test_two_workers_collect_resume_reopen_and_sample(tmp_path):
         assert int(mine.sum()) == episode["rows"]
 
 
-def test_collect_recipe_end_to_end(tmp_path):
-    import importlib.util
-    import pathlib
-
-    spec = importlib.util.spec_from_file_location("collect", pathlib.Path(__file__).parent.parent / "recipes" / "collect.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
-    summaries = recipe.main(["--family", "hall", "--train-episodes", "2", "--val-episodes", "1", "--test-episodes", "0",
+def test_collect_recipe_end_to_end(tmp_path, recipe):
+    summaries = recipe("collect").main(["--family", "hall", "--train-episodes", "2", "--val-episodes", "1", "--test-episodes", "0",
                              "--workers", "1", "--image-size", "32", "--num-distractors", "0", "--max-steps", "10",
                              "--out", str(tmp_path)])
     assert set(summaries) == {"train", "val"}

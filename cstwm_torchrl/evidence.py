@@ -1,0 +1,408 @@
+"""Target evidence H from the egocentric frame (paper Eq. 1, Sec. 3.2.1, App. A).
+
+A detector reads a batch of views and reports, per image, the top-scoring "humanoid"
+box: H_vis (its confidence), H_area (its area over the image area) and the box itself.
+Below the box threshold no box is reported: H = (0, 0) and the box is (-1, -1, -1, -1),
+as the simulator's labels are (:mod:`cstwm_envs.evidence`). The transition's scalar
+input 0.4 H_vis + 0.6 sqrt(H_area) (:func:`evidence_scalar`), the box threshold and the
+visibility threshold 0.35 (:func:`is_visible`) are defined once, in
+:mod:`cstwm_envs.evidence`, where the labels are made, and re-exported here.
+
+Detectors are TensorDict modules: they read ``rgb`` [*B, H, W, 3] uint8 and write
+``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] = (x0, y0, x1, y1)
+in [0, 1] image coordinates, so a TorchRL policy can put one in front of a planner.
+``detect(images)`` is the same reading on a plain [B, H, W, 3] uint8 tensor, and
+``read_frame(frame)`` on one numpy frame (for the gymnasium runners).
+
+- :class:`SegmentationEvidence`: the simulator's segmentation reading (exact labels,
+  "any humanoid" or "target" semantics), a privileged reference. It reads the label
+  keys ``evidence_any`` / ``box_any`` (or ``_target``) that the env copies from its
+  segmentation camera, not the frame.
+- :class:`CNNEvidenceDetector`: a small CNN trained on logged frames against the
+  segmentation labels (``recipes/train_detector.py``), reading RGB only: the default at
+  test time, so that nothing privileged is read there. It stands in for the paper's
+  GroundingDINO, whose weights cannot be downloaded here.
+- :class:`GroundingDinoDetector`: GroundingDINO through transformers, loaded from a
+  local directory (prompt "humanoid.", box and text thresholds 0.20, 800x800 input).
+
+Example:
+    >>> from cstwm_torchrl.evidence import load_detector
+    >>> detector = load_detector()  # the shipped CNN
+    >>> td = detector(make_env("hall", "val").reset())
+    >>> td["evidence"].shape, td["evidence_box"].shape
+    (torch.Size([2]), torch.Size([4]))
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from cstwm_envs.evidence import BOX_THRESHOLD, VISIBILITY_THRESHOLD, evidence_scalar
+
+__all__ = [
+    "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
+    "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
+    "is_visible", "load_detector", "SHIPPED_DETECTOR",
+]
+
+SHIPPED_DETECTOR = Path(__file__).parent / "checkpoints" / "evidence_cnn"
+NO_BOX = (-1.0, -1.0, -1.0, -1.0)
+
+
+def is_visible(h_vis):
+    """The target counts as visible when H_vis >= :data:`VISIBILITY_THRESHOLD` (0.35, paper)."""
+    return h_vis >= VISIBILITY_THRESHOLD
+
+
+def auroc(scores, labels) -> float:
+    """Area under the ROC curve of ``scores`` for binary ``labels`` (Mann-Whitney U, ties count 1/2).
+
+    Args:
+        scores: [N] real scores (higher = more likely positive).
+        labels: [N] bool.
+
+    Returns:
+        AUROC in [0, 1]; NaN when one class is absent.
+
+    Example:
+        >>> auroc([0.1, 0.4, 0.35, 0.8], [False, False, True, True])
+        0.75
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels, dtype=bool).reshape(-1)
+    if scores.shape != labels.shape:
+        raise ValueError(f"scores {scores.shape} and labels {labels.shape} must have the same length")
+    positives, negatives = int(labels.sum()), int((~labels).sum())
+    if positives == 0 or negatives == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="stable")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # average ranks over ties (1-based)
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    ranks[order] = np.repeat(first + (counts + 1) / 2.0, counts)
+    u = ranks[labels].sum() - positives * (positives + 1) / 2.0
+    return float(u / (positives * negatives))
+
+
+def _reading(h_vis: torch.Tensor, box: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(evidence [B, 2], box [B, 4]) in the labels' convention: the box clipped to the image,
+    H_area its area, and H = (0, 0), box -1 where no box was reported (``seen`` [B] False)."""
+    box = box.clamp(0.0, 1.0)
+    area = (box[:, 2] - box[:, 0]).clamp_min(0) * (box[:, 3] - box[:, 1]).clamp_min(0)
+    evidence = torch.stack([h_vis, area], dim=-1) * seen[:, None]
+    box = torch.where(seen[:, None], box, box.new_tensor(NO_BOX))
+    return evidence, box
+
+
+class EvidenceDetector(TensorDictModuleBase):
+    """Base of the detectors: writes ``evidence`` [*B, 2] (H_vis, H_area) and ``evidence_box`` [*B, 4].
+
+    Subclasses set ``in_keys`` and implement :meth:`read` on the flattened batch.
+    """
+
+    out_keys = ["evidence", "evidence_box"]
+
+    def read(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """(evidence [*B, 2], box [*B, 4]) for the entries of ``tensordict`` (batch shape *B)."""
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        evidence, box = self.read(tensordict)
+        tensordict.set("evidence", evidence)
+        tensordict.set("evidence_box", box)
+        return tensordict
+
+
+class SegmentationEvidence(EvidenceDetector):
+    """The simulator's segmentation reading (privileged reference; exact labels).
+
+    Reads ``evidence_{semantics}`` [*B, 2] and ``box_{semantics}`` [*B, 4] (made by the env
+    from its segmentation camera, :mod:`cstwm_envs.evidence`) and writes them as the
+    detector's ``evidence`` / ``evidence_box``.
+
+    Args:
+        semantics: ``"any"`` (top box over every humanoid, as a "humanoid" prompt reads;
+            the default, as in the task) or ``"target"`` (the target's pixels only).
+
+    Example:
+        >>> td = SegmentationEvidence()(make_env("hall", "val").reset())
+    """
+
+    def __init__(self, semantics: str = "any"):
+        super().__init__()
+        if semantics not in ("any", "target"):
+            raise ValueError(f"semantics must be 'any' or 'target', got {semantics!r}")
+        self.semantics = semantics
+        self.in_keys = [f"evidence_{semantics}", f"box_{semantics}"]
+
+    def read(self, tensordict):
+        return tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])
+
+
+class ImageEvidenceDetector(EvidenceDetector):
+    """A detector that reads the view only: ``rgb`` [*B, H, W, 3] uint8 -> evidence, box.
+
+    Subclasses implement :meth:`detect`.
+    """
+
+    in_keys = ["rgb"]
+
+    def detect(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Evidence of a batch of views.
+
+        Args:
+            images: [B, H, W, 3] uint8 RGB.
+
+        Returns:
+            (evidence [B, 2] float32 = (H_vis, H_area), box [B, 4] float32 (x0, y0, x1, y1) in
+            [0, 1], -1 where no box passes the box threshold).
+        """
+        raise NotImplementedError
+
+    @staticmethod
+    def check_images(images: torch.Tensor) -> torch.Tensor:
+        """``images`` as a [B, H, W, 3] uint8 tensor, or a clear error."""
+        images = torch.as_tensor(images)
+        if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"images must be uint8 [B, H, W, 3], got {images.dtype} {tuple(images.shape)}")
+        return images
+
+    def read(self, tensordict):
+        rgb = tensordict.get("rgb")
+        if rgb.ndim < 3:
+            raise ValueError(f"rgb must be [*B, H, W, 3], got {tuple(rgb.shape)}")
+        batch = rgb.shape[:-3]
+        evidence, box = self.detect(rgb.reshape(-1, *rgb.shape[-3:]))
+        return evidence.reshape(*batch, 2).to(rgb.device), box.reshape(*batch, 4).to(rgb.device)
+
+    def read_frame(self, frame) -> tuple[np.ndarray, np.ndarray]:
+        """(evidence [2], box [4]) of one view ([H, W, 3] or [1, H, W, 3] uint8, numpy or torch)."""
+        frame = torch.as_tensor(np.asarray(frame.cpu() if isinstance(frame, torch.Tensor) else frame))
+        if frame.ndim == 3:
+            frame = frame[None]
+        if frame.shape[0] != 1:
+            raise ValueError(f"read_frame takes one frame, got shape {tuple(frame.shape)}")
+        with torch.no_grad():
+            evidence, box = self.detect(frame)
+        return evidence[0].numpy(), box[0].numpy()
+
+
+@dataclass
+class CNNDetectorConfig:
+    """Sizes of :class:`CNNEvidenceDetector`; validated on construction.
+
+    Args:
+        image_size: side of the square input views (the data set's; 64 for the ``cpu`` preset).
+        channels: output channels of the stride-2 conv stages (each halves the side).
+        hidden: width of the fully connected layer before the heads.
+    """
+
+    image_size: int = 64
+    channels: tuple[int, ...] = (32, 64, 96, 128)
+    hidden: int = 256
+
+    def __post_init__(self):
+        self.channels = tuple(int(c) for c in self.channels)
+        if not self.channels or any(c < 1 for c in self.channels):
+            raise ValueError(f"channels must be positive, got {self.channels}")
+        if self.image_size < 2 ** len(self.channels) or self.image_size % 2 ** len(self.channels):
+            raise ValueError(f"image_size must be a multiple of 2**len(channels) = {2 ** len(self.channels)}, "
+                             f"got {self.image_size}")
+        if self.hidden < 1:
+            raise ValueError(f"hidden must be >= 1, got {self.hidden}")
+
+
+class CNNEvidenceDetector(ImageEvidenceDetector):
+    """A small CNN from the view to H and the box (the learned RGB evidence detector).
+
+    Stride-2 3x3 conv stages (GroupNorm, SiLU), a fully connected layer and two heads: a
+    visibility logit (sigmoid -> H_vis, trained against the label's confidence) and the box
+    (sigmoid of (x0, y0, x1 - x0, y1 - y0) -> corners; H_area is its area, as for the labels).
+
+    Args:
+        config: :class:`CNNDetectorConfig`.
+
+    Example:
+        >>> detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=64))
+        >>> evidence, box = detector.detect(torch.zeros(8, 64, 64, 3, dtype=torch.uint8))
+        >>> evidence.shape, box.shape
+        (torch.Size([8, 2]), torch.Size([8, 4]))
+    """
+
+    def __init__(self, config: CNNDetectorConfig = CNNDetectorConfig()):
+        super().__init__()
+        self.config = config
+        layers, previous = [], 3
+        for c in config.channels:
+            layers += [nn.Conv2d(previous, c, 3, stride=2, padding=1), nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
+            previous = c
+        side = config.image_size // 2 ** len(config.channels)
+        self.features = nn.Sequential(*layers, nn.Flatten(), nn.Linear(previous * side * side, config.hidden), nn.SiLU())
+        self.head = nn.Linear(config.hidden, 5)  # visibility logit, box (x0, y0, width, height) logits
+
+    def outputs(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(visibility logit [B], box [B, 4] corners in [0, 1]) before thresholding (for training)."""
+        images = self.check_images(images)
+        s = self.config.image_size
+        if images.shape[1:3] != (s, s):
+            raise ValueError(f"images must be {s}x{s} (the detector's image_size), got {tuple(images.shape[1:3])}")
+        x = images.to(self.head.weight.device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
+        out = self.head(self.features(x))
+        x0y0, size = out[:, 1:3].sigmoid(), out[:, 3:5].sigmoid()
+        return out[:, 0], torch.cat([x0y0, x0y0 + size * (1 - x0y0)], dim=-1)
+
+    def detect(self, images):
+        logit, box = self.outputs(images)
+        h_vis = logit.sigmoid()
+        return _reading(h_vis, box, h_vis >= BOX_THRESHOLD)
+
+    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
+        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` under "extra") to ``path``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, path / "model.safetensors")
+        config = {"class": type(self).__name__, "config": asdict(self.config), "extra": extra or {}}
+        (path / "config.json").write_text(json.dumps(config, indent=1))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "CNNEvidenceDetector":
+        """A detector saved with :meth:`save` (safetensors: nothing is unpickled)."""
+        path = Path(path)
+        if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
+            raise FileNotFoundError(f"{path} must hold config.json and model.safetensors (CNNEvidenceDetector.save)")
+        meta = json.loads((path / "config.json").read_text())
+        if meta.get("class") != cls.__name__:
+            raise ValueError(f"{path} holds a {meta.get('class')!r}, not a {cls.__name__}")
+        detector = cls(CNNDetectorConfig(**meta["config"]))
+        detector.load_state_dict(load_file(path / "model.safetensors", device=str(device)))
+        return detector.to(device).eval()
+
+
+class GroundingDinoDetector(ImageEvidenceDetector):
+    """GroundingDINO (transformers) with the paper's reading (App. A), from a local directory.
+
+    The processor resizes each view to ``input_size`` x ``input_size`` and tokenises the
+    prompt; ``post_process_grounded_object_detection`` keeps boxes whose best prompt-token
+    score passes ``box_threshold`` (and tokens past ``text_threshold``); the top-scoring
+    box gives H_vis (its score) and H_area (its area over the image, after clipping the box
+    to the image).
+
+    Args:
+        path: a directory with a ``GroundingDinoForObjectDetection`` checkpoint and its
+            processor (``save_pretrained`` layout, e.g. a local copy of
+            ``IDEA-Research/grounding-dino-base``). Nothing is downloaded.
+        prompt: the text query ("humanoid." as in the paper; GroundingDINO prompts end in ".").
+        box_threshold, text_threshold: post-processing thresholds (0.20, paper).
+        input_size: side of the model input (800, paper).
+        device: where the model runs.
+
+    Example:
+        >>> detector = GroundingDinoDetector("/models/grounding-dino-base")
+        >>> evidence, box = detector.detect(frames)  # frames: [B, H, W, 3] uint8
+    """
+
+    def __init__(self, path: str | os.PathLike, prompt: str = "humanoid.", box_threshold: float = BOX_THRESHOLD,
+                 text_threshold: float = 0.20, input_size: int = 800, device: str | torch.device = "cpu"):
+        super().__init__()
+        from transformers import AutoProcessor, GroundingDinoForObjectDetection
+
+        path = Path(path)
+        if not path.is_dir():
+            raise FileNotFoundError(f"GroundingDINO checkpoint directory {path} does not exist (nothing is downloaded)")
+        for name, value in (("box_threshold", box_threshold), ("text_threshold", text_threshold)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
+        self.model = GroundingDinoForObjectDetection.from_pretrained(path, local_files_only=True).to(device).eval()
+        self.prompt, self.box_threshold, self.text_threshold = prompt, box_threshold, text_threshold
+        self.input_size = int(input_size)
+
+    @torch.no_grad()
+    def detect(self, images):
+        images = self.check_images(images)
+        b, h, w, _ = images.shape
+        frames = list(images.cpu().numpy())
+        inputs = self.processor(images=frames, text=[self.prompt] * b, return_tensors="pt",
+                                size={"height": self.input_size, "width": self.input_size})
+        inputs = inputs.to(self.model.device)
+        outputs = self.model(**inputs)
+        results = self.processor.post_process_grounded_object_detection(
+            outputs, inputs["input_ids"], threshold=self.box_threshold, text_threshold=self.text_threshold,
+            target_sizes=[(h, w)] * b)
+        h_vis, box, seen = torch.zeros(b), torch.tensor([NO_BOX] * b), torch.zeros(b, dtype=torch.bool)
+        for i, result in enumerate(results):
+            seen[i] = len(result["scores"]) > 0
+            if seen[i]:
+                top = int(result["scores"].argmax())
+                h_vis[i] = result["scores"][top].float().cpu()
+                box[i] = result["boxes"][top].float().cpu() / torch.tensor([w, h, w, h], dtype=torch.float32)
+        return _reading(h_vis, box, seen)
+
+
+def load_detector(name_or_path: str | os.PathLike = "learned", device: str | torch.device = "cpu") -> EvidenceDetector:
+    """A detector by name: ``"learned"`` (the shipped CNN), ``"segmentation"`` (privileged
+    reference), a directory saved by :meth:`CNNEvidenceDetector.save`, or
+    ``"grounding-dino:PATH"`` (a local GroundingDINO checkpoint)."""
+    name = str(name_or_path)
+    if name == "segmentation":
+        return SegmentationEvidence("any")
+    if name.startswith("grounding-dino:"):
+        return GroundingDinoDetector(name.split(":", 1)[1], device=device)
+    path = SHIPPED_DETECTOR if name == "learned" else Path(name)
+    return CNNEvidenceDetector.load(path, device)
+
+
+@torch.no_grad()
+def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evidence: torch.Tensor,
+                      box: torch.Tensor, batch_size: int = 512) -> dict[str, float]:
+    """Accuracy of a detector against evidence labels.
+
+    Args:
+        detector: an image detector.
+        images: [N, H, W, 3] uint8 views.
+        evidence: [N, 2] label (H_vis, H_area); box: [N, 4] label box (-1 where none).
+        batch_size: views per detector call.
+
+    Returns:
+        ``mae_h_vis``, ``mae_sqrt_area``, ``mae_scalar`` (of 0.4 H_vis + 0.6 sqrt(H_area)):
+        mean absolute errors over all views; ``auroc_visibility``: AUROC of the predicted
+        H_vis for the label's visibility (label H_vis >= 0.35); ``accuracy_visibility``:
+        agreement of the two at the threshold; ``centre_error``: mean distance of the box
+        centres (image widths) over views where both report a box; ``rows``, ``visible``.
+    """
+    if images.shape[0] != evidence.shape[0] or evidence.shape[1:] != (2,) or box.shape[1:] != (4,):
+        raise ValueError(f"expected images [N, H, W, 3], evidence [N, 2], box [N, 4]; got "
+                         f"{tuple(images.shape)}, {tuple(evidence.shape)}, {tuple(box.shape)}")
+    readings = [detector.detect(images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
+    predicted = torch.cat([r[0] for r in readings]).cpu().double()
+    predicted_box = torch.cat([r[1] for r in readings]).cpu().double()
+    evidence, box = evidence.cpu().double(), box.cpu().double()
+    visible = is_visible(evidence[:, 0])
+    both = (predicted_box[:, 0] >= 0) & (box[:, 0] >= 0)
+
+    def centre(b):
+        return torch.stack([b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]], dim=-1) / 2
+
+    return {
+        "rows": int(len(images)),
+        "visible": int(visible.sum()),
+        "mae_h_vis": float((predicted[:, 0] - evidence[:, 0]).abs().mean()),
+        "mae_sqrt_area": float((predicted[:, 1].sqrt() - evidence[:, 1].sqrt()).abs().mean()),
+        "mae_scalar": float((evidence_scalar(predicted[:, 0], predicted[:, 1])
+                             - evidence_scalar(evidence[:, 0], evidence[:, 1])).abs().mean()),
+        "auroc_visibility": auroc(predicted[:, 0].numpy(), visible.numpy()),
+        "accuracy_visibility": float((is_visible(predicted[:, 0]) == visible).double().mean()),
+        "centre_error": float((centre(predicted_box[both]) - centre(box[both])).norm(dim=-1).mean()) if both.any()
+        else float("nan"),
+    }

@@ -1,0 +1,131 @@
+"""Train the learned RGB evidence detector on logged frames against the segmentation labels.
+
+Usage (from the repository root; data sets from ``recipes/collect.py``):
+
+    python recipes/train_detector.py --train data/apartment/train data/hall/train \
+        --val data/apartment/val data/hall/val --out checkpoints/evidence_cnn
+
+The detector (:class:`cstwm_torchrl.evidence.CNNEvidenceDetector`) reads the view only and
+learns the "any humanoid" label (``evidence_any``, ``box_any``): the visibility logit
+with binary cross-entropy against the label's confidence H_vis, the box with an L1 loss
+on views that have a labelled box. Augmentation: horizontal flips (box mirrored) and a
+brightness scale. Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
+``OUT/provenance.json`` (command, data manifests, seed, code version, training time and
+the val figures of :func:`cstwm_torchrl.evidence.evaluate_detector`), and prints the
+val figures (MAE of H_vis, sqrt(H_area) and the scalar input; visibility AUROC).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from cstwm_torchrl.data import code_version, open_dataset
+from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
+
+LABEL_KEYS = ("rgb", "evidence_any", "box_any")
+
+
+def load_rows(paths: list[Path]):
+    """(rgb [N, S, S, 3] uint8, evidence [N, 2], box [N, 4]) of the committed rows of data sets, and their manifests."""
+    parts, manifests = [], []
+    for path in paths:
+        buffer, manifest = open_dataset(path)
+        parts.append(buffer[:].select(*LABEL_KEYS))
+        manifests.append({"path": str(path), "settings": manifest["settings"], "rows": manifest["rows"],
+                          "code_version": sorted({s["code_version"] for s in manifest["shards"]})})
+    rows = torch.cat(parts)
+    return rows["rgb"], rows["evidence_any"], rows["box_any"], manifests
+
+
+def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
+    """Random horizontal flip (box mirrored; -1 boxes stay -1) and brightness scale in [0.7, 1.3]."""
+    flip = torch.rand(len(rgb), generator=generator) < 0.5
+    rgb = torch.where(flip[:, None, None, None], rgb.flip(2), rgb)
+    mirrored = torch.stack([1 - box[:, 2], box[:, 1], 1 - box[:, 0], box[:, 3]], dim=-1)
+    box = torch.where((flip & (box[:, 0] >= 0))[:, None], mirrored, box)
+    scale = 0.7 + 0.6 * torch.rand(len(rgb), 1, 1, 1, generator=generator)
+    return (rgb.float() * scale).clamp(0, 255).to(torch.uint8), box
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
+    p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories (other scenes)")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--box-weight", type=float, default=4.0, help="weight of the box L1 loss")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    if args.epochs < 1 or args.batch_size < 1:
+        p.error("--epochs and --batch-size must be >= 1")
+    torch.manual_seed(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+
+    rgb, evidence, box, train_manifests = load_rows(args.train)
+    val_rgb, val_evidence, val_box, val_manifests = load_rows(args.val)
+    image_size = rgb.shape[1]
+    if val_rgb.shape[1:] != rgb.shape[1:]:
+        raise ValueError(f"train views are {tuple(rgb.shape[1:])} but val views are {tuple(val_rgb.shape[1:])}")
+    train_scenes = {m["settings"]["family"] + "/" + m["settings"]["split"] for m in train_manifests}
+    print(f"[train_detector] {len(rgb)} train rows ({sorted(train_scenes)}), {len(val_rgb)} val rows, "
+          f"{image_size} px", flush=True)
+
+    detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size))
+    optimizer = torch.optim.AdamW(detector.parameters(), lr=args.lr, weight_decay=1e-4)
+    steps_per_epoch = math.ceil(len(rgb) / args.batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch)
+    start, history = time.time(), []
+    bar = tqdm(total=args.epochs * steps_per_epoch, desc="detector", unit="step")
+    for epoch in range(args.epochs):
+        detector.train()
+        order = torch.randperm(len(rgb), generator=generator)
+        for i in range(0, len(rgb), args.batch_size):
+            index = order[i:i + args.batch_size]
+            images, target_box = augment(rgb[index], box[index], generator)
+            logit, predicted_box = detector.outputs(images)
+            has_box = target_box[:, 0] >= 0
+            visibility_loss = F.binary_cross_entropy_with_logits(logit, evidence[index, 0])
+            box_loss = (F.l1_loss(predicted_box[has_box], target_box[has_box]) if has_box.any()
+                        else predicted_box.sum() * 0)
+            loss = visibility_loss + args.box_weight * box_loss
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            bar.update()
+            bar.set_postfix(epoch=epoch, bce=f"{visibility_loss.item():.3f}", box=f"{box_loss.item():.3f}")
+        detector.eval()
+        val = evaluate_detector(detector, val_rgb, val_evidence, val_box)
+        history.append({"epoch": epoch, **{k: round(v, 4) for k, v in val.items()}})
+        bar.write(f"epoch {epoch}: val MAE H_vis {val['mae_h_vis']:.3f}, sqrt-area {val['mae_sqrt_area']:.3f}, "
+                  f"scalar {val['mae_scalar']:.3f}; visibility AUROC {val['auroc_visibility']:.3f}")
+    bar.close()
+    seconds = time.time() - start
+
+    provenance = {
+        "command": "python recipes/train_detector.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "code_version": code_version(), "seed": args.seed, "train_seconds": round(seconds, 1),
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                     if k not in ("train", "val", "out")},
+        "train_data": train_manifests, "val_data": val_manifests, "train_rows": len(rgb),
+        "val": history[-1], "history": history,
+    }
+    detector.save(args.out, extra={"labels": "evidence_any / box_any (any humanoid)", "val": history[-1]})
+    (args.out / "provenance.json").write_text(json.dumps(provenance, indent=1))
+    print(json.dumps({"val": history[-1], "train_seconds": round(seconds, 1)}, indent=1))
+    return provenance
+
+
+if __name__ == "__main__":
+    main()
