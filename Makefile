@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup demo test test-slow bench data detector clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -25,6 +25,24 @@ test-slow: setup
 
 bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
+
+# The logged data sets the shipped models are trained on (about 25 minutes on 2 cores): per family,
+# 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert.
+data: setup
+	for f in apartment hall; do \
+	  $(PY) recipes/collect.py --family $$f --train-episodes 30 --val-episodes 6 --test-episodes 0 --out data/$$f && \
+	  $(PY) recipes/collect.py --family $$f --protocol long_occlusion --train-episodes 20 --val-episodes 6 \
+	    --test-episodes 0 --out data/$${f}_long_occlusion || exit 1; \
+	done
+
+DETECTOR_TRAIN := data/apartment/train data/hall/train data/apartment_long_occlusion/train data/hall_long_occlusion/train
+DETECTOR_VAL := data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
+
+# Retrain the shipped RGB evidence detector (about 3 minutes) and score it on the val scenes.
+detector: data
+	$(PY) recipes/train_detector.py --train $(DETECTOR_TRAIN) --val $(DETECTOR_VAL) --epochs 20 \
+	  --out cstwm_torchrl/checkpoints/evidence_cnn
+	$(PY) recipes/eval_detector.py --detector learned --data $(DETECTOR_VAL) --out results/detector_eval_val.json
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

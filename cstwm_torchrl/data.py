@@ -148,6 +148,20 @@ def _worker_env(config: CollectionConfig, seeds: list[int]):
     return TransformedEnv(env, StepCounter())  # the step index of each row
 
 
+def provenance(script: str, argv, args, **record) -> dict:
+    """What a training recipe records beside its weights: the command that reproduces them (``script``
+    and its arguments, ``sys.argv[1:]`` when ``argv`` is None), the code version, the settings (the
+    parsed ``args``, paths as strings) and ``record`` (data descriptions, figures, times).
+    """
+    import sys
+
+    arguments = sys.argv[1:] if argv is None else list(argv)
+    settings = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
+                for k, v in vars(args).items()}
+    return {"command": " ".join(["python", script, *arguments]), "code_version": code_version(),
+            "settings": settings, **record}
+
+
 def read_manifest(path: str | os.PathLike) -> dict | None:
     file = Path(path) / "manifest.json"
     return json.loads(file.read_text()) if file.exists() else None
@@ -304,6 +318,22 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     sampler = SliceSampler(slice_len=slice_len, traj_key="segment_id") if slice_len else None
     kwargs = {"sampler": sampler} if sampler is not None else {}
     return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
+
+
+def read_rows(paths, keys) -> tuple[TensorDict, list[dict]]:
+    """The committed rows of several data sets, concatenated, with only ``keys``; and per data set a
+    short description (path, settings, rows, code versions) for provenance files.
+
+    Example:
+        >>> rows, sources = read_rows(["data/apartment/train", "data/hall/train"], ["rgb", "evidence_any"])
+    """
+    parts, sources = [], []
+    for path in paths:
+        buffer, manifest = open_dataset(path)
+        parts.append(buffer[:].select(*keys))
+        sources.append({"path": str(path), "settings": manifest["settings"], "rows": manifest["rows"],
+                         "code_version": sorted({s["code_version"] for s in manifest["shards"]})})
+    return torch.cat(parts), sources
 
 
 def summarise(path: str | os.PathLike) -> dict:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -28,23 +27,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from cstwm_torchrl.data import code_version, open_dataset
+from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
-
-LABEL_KEYS = ("rgb", "evidence_any", "box_any")
-
-
-def load_rows(paths: list[Path]):
-    """(rgb [N, S, S, 3] uint8, evidence [N, 2], box [N, 4]) of the committed rows of data sets, and their manifests."""
-    parts, manifests = [], []
-    for path in paths:
-        buffer, manifest = open_dataset(path)
-        parts.append(buffer[:].select(*LABEL_KEYS))
-        manifests.append({"path": str(path), "settings": manifest["settings"], "rows": manifest["rows"],
-                          "code_version": sorted({s["code_version"] for s in manifest["shards"]})})
-    rows = torch.cat(parts)
-    return rows["rgb"], rows["evidence_any"], rows["box_any"], manifests
-
 
 def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
     """Random horizontal flip (box mirrored; -1 boxes stay -1) and brightness scale in [0.7, 1.3]."""
@@ -60,7 +44,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
     p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories (other scenes)")
-    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--box-weight", type=float, default=4.0, help="weight of the box L1 loss")
@@ -72,8 +56,11 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     generator = torch.Generator().manual_seed(args.seed)
 
-    rgb, evidence, box, train_manifests = load_rows(args.train)
-    val_rgb, val_evidence, val_box, val_manifests = load_rows(args.val)
+    # the "any humanoid" labels, as a "humanoid" prompt reads
+    rows, train_manifests = read_rows(args.train, ["rgb", "evidence_any", "box_any"])
+    rgb, evidence, box = rows["rgb"], rows["evidence_any"], rows["box_any"]
+    rows, val_manifests = read_rows(args.val, ["rgb", "evidence_any", "box_any"])
+    val_rgb, val_evidence, val_box = rows["rgb"], rows["evidence_any"], rows["box_any"]
     image_size = rgb.shape[1]
     if val_rgb.shape[1:] != rgb.shape[1:]:
         raise ValueError(f"train views are {tuple(rgb.shape[1:])} but val views are {tuple(val_rgb.shape[1:])}")
@@ -113,18 +100,12 @@ def main(argv=None):
     bar.close()
     seconds = time.time() - start
 
-    provenance = {
-        "command": "python recipes/train_detector.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "code_version": code_version(), "seed": args.seed, "train_seconds": round(seconds, 1),
-        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-                     if k not in ("train", "val", "out")},
-        "train_data": train_manifests, "val_data": val_manifests, "train_rows": len(rgb),
-        "val": history[-1], "history": history,
-    }
+    record = provenance("recipes/train_detector.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
+                        train_data=train_manifests, val_data=val_manifests, train_rows=len(rgb), val=history[-1], history=history)
     detector.save(args.out, extra={"labels": "evidence_any / box_any (any humanoid)", "val": history[-1]})
-    (args.out / "provenance.json").write_text(json.dumps(provenance, indent=1))
+    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
     print(json.dumps({"val": history[-1], "train_seconds": round(seconds, 1)}, indent=1))
-    return provenance
+    return record
 
 
 if __name__ == "__main__":

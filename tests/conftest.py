@@ -38,3 +38,13 @@ def recipe():
         return module
 
     return load
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory, recipe):
+    """A tiny logged data set (hall, 1 train + 1 val episode of at most 16 steps, 32 px) for recipe smoke runs."""
+    out = tmp_path_factory.mktemp("tiny_data")
+    recipe("collect").main(["--family", "hall", "--train-episodes", "1", "--val-episodes", "1", "--test-episodes", "0",
+                            "--workers", "1", "--image-size", "32", "--num-distractors", "1", "--max-steps", "16",
+                            "--out", str(out)])
+    return out

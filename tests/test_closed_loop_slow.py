@@ -8,13 +8,16 @@ import cstwm_envs
 from cstwm_envs import metrics
 from cstwm_envs.episodes import run_episode
 from cstwm_envs.policies import make_policy
+from cstwm_torchrl.evidence import load_detector
 
 pytestmark = pytest.mark.slow
 
 
 def mean_metric(policy_name, protocol, family, episodes, key):
     env = gym.make(cstwm_envs.ENV_ID, scene_family=family, split="val", protocol=protocol, max_episode_steps=200)
-    policy = make_policy(policy_name, env.unwrapped.robot_config)
+    # the PID tracker reads the shipped RGB detector, as at test time in the episode recipe
+    kwargs = {"detector": load_detector("learned").read_frame} if policy_name == "pid" else {}
+    policy = make_policy(policy_name, env.unwrapped.robot_config, **kwargs)
     values = []
     for seed in range(episodes):
         log, _ = run_episode(env, policy, seed)

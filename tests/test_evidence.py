@@ -141,21 +141,22 @@ def test_shipped_detector_reads_rendered_frames_close_to_the_labels(make_task):
     assert result["accuracy_visibility"] >= 0.9, result
 
 
-def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tmp_path, recipe):
-    recipe("collect").main(["--family", "hall", "--train-episodes", "1", "--val-episodes", "1", "--test-episodes", "0",
-                            "--workers", "1", "--image-size", "32", "--num-distractors", "1", "--max-steps", "16",
-                            "--out", str(tmp_path / "data")])
+def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tmp_path, recipe, tiny_data):
     out = tmp_path / "detector"
-    provenance = recipe("train_detector").main(["--train", str(tmp_path / "data" / "train"), "--val",
-                                                str(tmp_path / "data" / "val"), "--epochs", "2", "--batch-size", "8",
-                                                "--out", str(out)])
+    provenance = recipe("train_detector").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"),
+                                                "--epochs", "2", "--batch-size", "8", "--out", str(out)])
     assert {p.name for p in out.iterdir()} == {"model.safetensors", "config.json", "provenance.json"}
     assert json.loads((out / "provenance.json").read_text()) == provenance
     assert provenance["train_rows"] == provenance["train_data"][0]["rows"] and len(provenance["history"]) == 2
     # the recorded val figures are those of the saved weights
     from cstwm_torchrl.data import open_dataset
 
-    rows = open_dataset(tmp_path / "data" / "val")[0][:]
+    rows = open_dataset(tiny_data / "val")[0][:]
     again = evaluate_detector(load_detector(out), rows["rgb"], rows["evidence_any"], rows["box_any"])
     for key in ("mae_h_vis", "mae_scalar", "rows"):
         assert round(again[key], 4) == provenance["val"][key]
+    # the evaluation recipe reads the same checkpoint and data to the same figures
+    table = recipe("eval_detector").main(["--detector", str(out), "--data", str(tiny_data / "val"),
+                                          "--out", str(tmp_path / "eval.json")])
+    assert table[str(tiny_data / "val")] == again
+    assert json.loads((tmp_path / "eval.json").read_text())["results"][str(tiny_data / "val")]["rows"] == again["rows"]

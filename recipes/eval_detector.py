@@ -1,0 +1,59 @@
+"""Score an evidence detector against the segmentation labels of logged data sets.
+
+Usage (from the repository root):
+
+    python recipes/eval_detector.py --detector learned \
+        --data data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
+
+``--detector`` is ``learned`` (the shipped CNN), a CNN checkpoint directory, or
+``grounding-dino:PATH`` (a local GroundingDINO checkpoint). Prints a markdown table, one
+row per data set and one for all of them together (:func:`cstwm_torchrl.evidence.evaluate_detector`:
+MAE of H_vis, sqrt(H_area) and the scalar input, visibility AUROC and accuracy at 0.35,
+box-centre error), and writes it as JSON with ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from cstwm_torchrl.data import read_rows
+from cstwm_torchrl.evidence import ImageEvidenceDetector, evaluate_detector, load_detector
+
+COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
+           "centre_error")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--detector", default="learned")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="data set directories")
+    p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
+    args = p.parse_args(argv)
+    detector = load_detector(args.detector)
+    if not isinstance(detector, ImageEvidenceDetector):
+        p.error(f"--detector {args.detector} does not read images (the segmentation reference scores 0 error)")
+    results, everything = {}, []
+    for path in args.data:
+        rows = read_rows([path], ["rgb", "evidence_any", "box_any"])[0]
+        everything.append(rows)
+        results[str(path)] = evaluate_detector(detector, rows["rgb"], rows["evidence_any"], rows["box_any"])
+    if len(args.data) > 1:
+        rows = torch.cat(everything)
+        results["all"] = evaluate_detector(detector, rows["rgb"], rows["evidence_any"], rows["box_any"])
+    lines = ["| data | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}"
+                                                 for c in COLUMNS) + " |")
+    print("\n".join(lines))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"detector": args.detector, "results": results}, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    main()
