@@ -3,9 +3,10 @@
 Two presets of one config (:class:`CodecConfig`):
 
 - ``cpu``: a small ``AutoencoderKL`` trained from scratch on logged frames
-  (``recipes/train_vae.py``), 64 px -> 4 x 16 x 16. Its sizes (three blocks of 32, 64, 64
-  channels, one ResNet layer each, no mid-block attention) keep training on 2 CPU cores
-  to minutes; its scaling factor is measured on the training frames (1 / std of the
+  (``recipes/train_vae.py``), 64 px -> 4 x 16 x 16. Its sizes (three blocks of 16, 32, 64
+  channels, one ResNet layer each, GroupNorm of 8 groups, no mid-block attention; 0.65M
+  parameters) train at about 60 frames/s on 2 CPU cores, against 27 with 32, 64, 64
+  channels; its scaling factor is measured on the training frames (1 / std of the
   latents, the latent-diffusion convention) so that the scaled latents have unit variance.
 - ``paper``: ``stabilityai/sd-vae-ft-ema``'s configuration, loaded with
   ``from_pretrained`` from a local directory (scaling factor 0.18215, 224 px ->
@@ -50,10 +51,10 @@ class CodecConfig:
     """
 
     image_size: int = 64
-    block_out_channels: tuple[int, ...] = (32, 64, 64)
+    block_out_channels: tuple[int, ...] = (16, 32, 64)
     layers_per_block: int = 1
     latent_channels: int = 4
-    norm_num_groups: int = 16
+    norm_num_groups: int = 8
     mid_block_attention: bool = False
     scaling_factor: float = 1.0
 

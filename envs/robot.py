@@ -12,6 +12,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
 
 
 @dataclass(frozen=True)
@@ -88,8 +89,16 @@ class RobotConfig:
         return limited, changed
 
 
-def integrate_pose(pose: np.ndarray, action: np.ndarray, dt: float) -> np.ndarray:
+def _array_module(*values):
+    """torch when any value is a tensor (the world model's kinematics, batched and differentiable), else numpy."""
+    return torch if any(isinstance(v, torch.Tensor) for v in values) else np
+
+
+def integrate_pose(pose, action, dt: float):
     """x_{l+1} = f_x(x_l, a_l): exact integration of constant body velocities over dt.
+
+    Works on numpy arrays (float64) and on torch tensors (their dtype and device; used by
+    the world model and the planner), with any leading batch shape.
 
     Args:
         pose: [..., 3] (px, py, yaw).
@@ -99,30 +108,34 @@ def integrate_pose(pose: np.ndarray, action: np.ndarray, dt: float) -> np.ndarra
     Returns:
         [..., 3] next pose, yaw wrapped to (-pi, pi].
     """
-    pose = np.asarray(pose, dtype=np.float64)
-    action = np.asarray(action, dtype=np.float64)
+    xp = _array_module(pose, action)
+    if xp is np:
+        pose, action = np.asarray(pose, dtype=np.float64), np.asarray(action, dtype=np.float64)
+    else:
+        reference = pose if isinstance(pose, torch.Tensor) else action
+        pose, action = (torch.as_tensor(v, dtype=reference.dtype, device=reference.device) for v in (pose, action))
     if pose.shape[-1] != 3 or action.shape[-1] != 3:
-        raise ValueError(f"pose and action must end in 3, got {pose.shape} and {action.shape}")
+        raise ValueError(f"pose and action must end in 3, got {tuple(pose.shape)} and {tuple(action.shape)}")
     yaw, vx, vy, w = pose[..., 2], action[..., 0], action[..., 1], action[..., 2]
     dyaw = w * dt
-    small = np.abs(dyaw) < 1e-9
-    safe = np.where(small, 1.0, dyaw)
+    small = xp.abs(dyaw) < 1e-9
+    safe = xp.where(small, 1.0, dyaw)
+    w_safe = xp.where(small, 1.0, w)
     # body-frame displacement of an arc: integral of R(w t) v dt
-    a = np.where(small, dt, np.sin(safe) / np.where(small, 1.0, w))
-    b = np.where(small, 0.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, w))
+    a = xp.where(small, dt, xp.sin(safe) / w_safe)
+    b = xp.where(small, 0.0, (1.0 - xp.cos(safe)) / w_safe)
     dx_body = a * vx - b * vy
     dy_body = b * vx + a * vy
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = np.empty(np.broadcast_shapes(pose.shape, action.shape))
-    out[..., 0] = pose[..., 0] + c * dx_body - s * dy_body
-    out[..., 1] = pose[..., 1] + s * dx_body + c * dy_body
-    out[..., 2] = wrap_angle(yaw + dyaw)
-    return out
+    c, s = xp.cos(yaw), xp.sin(yaw)
+    return xp.stack([pose[..., 0] + c * dx_body - s * dy_body, pose[..., 1] + s * dx_body + c * dy_body,
+                     wrap_angle(yaw + dyaw)], -1)
 
 
 def wrap_angle(angle):
-    """Wrap radians to (-pi, pi]."""
-    return -((-np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi)
+    """Wrap radians to (-pi, pi] (numpy arrays or torch tensors)."""
+    if not isinstance(angle, torch.Tensor):
+        angle = np.asarray(angle)
+    return -((-angle + np.pi) % (2 * np.pi) - np.pi)
 
 
 def relative_pose(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -6,8 +6,8 @@ Usage (from the repository root; data sets from ``recipes/collect.py``):
         --val data/apartment/val data/hall/val --out checkpoints/vae_cpu
 
 Loss: mean squared pixel error of the reconstruction from a posterior sample plus
-``--kl-weight`` times the KL to N(0, I) (small: the latent only has to stay bounded; the
-scaling factor fixes its scale). After training, the scaling factor is set to
+``--kl-weight`` times the KL to N(0, I) per latent element (small: the latent only has to
+stay bounded; the scaling factor fixes its scale). After training, the scaling factor is set to
 1 / std of the posterior means over up to 2048 training frames, so the scaled latents
 that the transition models see have unit variance. Writes the diffusers
 ``save_pretrained`` layout plus ``codec.json`` and ``provenance.json`` (command, data,
@@ -47,11 +47,11 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
     p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--kl-weight", type=float, default=1e-6)
-    p.add_argument("--val-every", type=int, default=1000)
+    p.add_argument("--kl-weight", type=float, default=1e-5, help="per latent element")
+    p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)

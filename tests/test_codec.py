@@ -29,7 +29,7 @@ def test_cpu_codec_shapes_round_trip_and_errors(tmp_path):
     with pytest.raises(ValueError, match=r"latents must be \[B, 4, 16, 16\]"):
         codec.decode(torch.zeros(1, 4, 8, 8))
     with pytest.raises(ValueError, match="must divide"):
-        CodecConfig(block_out_channels=(24, 48), norm_num_groups=16)
+        CodecConfig(block_out_channels=(12, 24), norm_num_groups=8)
     with pytest.raises(ValueError, match="codec preset"):
         CodecConfig.preset("large")
 
