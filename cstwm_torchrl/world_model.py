@@ -1,0 +1,162 @@
+"""The world model: the transition with its diffusion schedule, its training loss and imagination.
+
+Training (paper Sec. 3.2.4, App. A): diffusers' ``DDPMScheduler`` (linear betas, 1000
+steps, the transition's ``prediction_type``) noises the next latent,
+L = L_diff + lambda_ev L_ev + lambda_dist L_dist with L_ev the smooth-L1 (threshold
+0.05) between the head's reading and [H_vis, sqrt(H_area)] of the real next frame, and
+L_dist the binary cross-entropy of g_dist for the in-range next distance. The heads
+join after a diffusion-only warm start (``heads=False`` in :meth:`WorldModel.loss`).
+A deterministic transition regresses the next latent in one pass (L_diff = MSE).
+
+Imagination (:meth:`WorldModel.imagine`, used by the planner and the diagnostics): from
+start states (Z_0, H_0, x_0) and action sequences [B, T, 3], each imagined step samples
+the next latent with S DDIM steps (``DDIMScheduler``, the train schedule's config), the
+step context computed once and reused in every pass (cacheable variants); the head is
+read from the final pass (u = 0), and its reading becomes the next evidence input
+0.4 H_vis + 0.6 sqrt(H_area) (App. D protocol); the pose follows the kinematics.
+
+Example:
+    >>> model = WorldModel(CausalTransition(TransitionConfig.preset("cpu")))
+    >>> out = model.imagine(z0, h0, x0, actions, sampling_steps=4)   # actions [B, T, 3]
+    >>> out["latent"].shape, out["evidence"].shape, out["pose"].shape
+    (torch.Size([B, T, 4, 16, 16]), torch.Size([B, T, 2]), torch.Size([B, T, 3]))
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cstwm_envs.evidence import evidence_scalar
+from cstwm_envs.robot import integrate_pose
+from cstwm_torchrl.transition import CausalTransition
+
+EVIDENCE_LOSS_THRESHOLD = 0.05  # smooth-L1 beta of L_ev (paper App. A)
+
+
+def scalar_from_head(reading: torch.Tensor) -> torch.Tensor:
+    """The transition's evidence input from a head reading [..., 2] = (H_vis, sqrt(H_area))."""
+    return evidence_scalar(reading[..., 0], reading[..., 1].clamp_min(0) ** 2)
+
+
+class WorldModel(nn.Module):
+    """A :class:`~cstwm_torchrl.transition.CausalTransition` with its diffusion schedules.
+
+    Args:
+        transition: the transition (any variant).
+        train_timesteps: DDPM steps (1000, paper).
+    """
+
+    def __init__(self, transition: CausalTransition, train_timesteps: int = 1000):
+        super().__init__()
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        self.transition = transition
+        self.noise_scheduler = DDPMScheduler(num_train_timesteps=train_timesteps, beta_schedule="linear",
+                                             prediction_type=transition.config.prediction_type, clip_sample=False)
+        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config)
+
+    @property
+    def config(self):
+        return self.transition.config
+
+    def loss(self, batch: dict, heads: bool = True, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Training losses on a batch of one-step transitions.
+
+        Args:
+            batch: ``latent`` [B, C, h, w] (Z_l), ``next_latent`` [B, C, h, w] (Z_{l+1}),
+                ``evidence`` [B, 2] label H_l = (H_vis, H_area), ``next_evidence`` [B, 2] label
+                H_{l+1}, ``pose`` [B, 3], ``action`` [B, 3], ``next_in_range`` [B] bool.
+            heads: add L_ev and L_dist (False during the diffusion-only warm start).
+            generator: for the noise and the diffusion steps.
+
+        Returns:
+            ``loss`` (the total), ``diffusion``, ``evidence``, ``distance`` (the last two 0 without heads).
+        """
+        c = self.config
+        z, target_latent = batch["latent"], batch["next_latent"]
+        b = z.shape[0]
+        h = evidence_scalar(batch["evidence"][:, 0], batch["evidence"][:, 1])
+        if c.deterministic:
+            timestep = torch.zeros(b, dtype=torch.long, device=z.device)
+            out = self.transition(z, timestep, z, h, batch["pose"], batch["action"])
+            diffusion = F.mse_loss(out.prediction, target_latent)
+        else:
+            noise = torch.randn(target_latent.shape, generator=generator, device=z.device)
+            timestep = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (b,), generator=generator,
+                                     device=z.device)
+            noisy = self.noise_scheduler.add_noise(target_latent, noise, timestep)
+            target = {"epsilon": noise, "sample": target_latent,
+                      "v_prediction": None}[c.prediction_type]
+            if target is None:
+                target = self.noise_scheduler.get_velocity(target_latent, noise, timestep)
+            out = self.transition(noisy, timestep, z, h, batch["pose"], batch["action"])
+            diffusion = F.mse_loss(out.prediction, target)
+        zero = diffusion.new_zeros(())
+        evidence = distance = zero
+        if heads:
+            label = torch.stack([batch["next_evidence"][:, 0], batch["next_evidence"][:, 1].clamp_min(0).sqrt()], dim=-1)
+            evidence = F.smooth_l1_loss(out.evidence, label, beta=EVIDENCE_LOSS_THRESHOLD)
+            if out.distance_logit is not None and c.distance_loss_weight > 0:
+                distance = F.binary_cross_entropy_with_logits(out.distance_logit, batch["next_in_range"].float())
+        total = diffusion + c.evidence_loss_weight * evidence + c.distance_loss_weight * distance
+        return {"loss": total, "diffusion": diffusion, "evidence": evidence, "distance": distance}
+
+    @torch.no_grad()
+    def imagine(self, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor, actions: torch.Tensor,
+                sampling_steps: int = 10, generator: torch.Generator | None = None, first_step_evidence: bool = False,
+                use_cache: bool = True) -> dict[str, torch.Tensor]:
+        """Roll the model out under action sequences.
+
+        Args:
+            latent: [B, C, h, w] Z_0 (scaled latents).
+            evidence: [B, 2] H_0 = (H_vis, H_area) from the detector on the current view.
+            pose: [B, 3] x_0.
+            actions: [B, T, 3] a_0 .. a_{T-1}.
+            sampling_steps: S DDIM steps per imagined step (ignored when deterministic).
+            generator: seeds the initial noise of every step.
+            first_step_evidence: also return the head's reading at the first sampling pass.
+            use_cache: reuse the step context in every pass (cacheable variants; same output).
+
+        Returns:
+            ``latent`` [B, T, C, h, w], ``evidence`` [B, T, 2] = (H_vis, sqrt(H_area)) read at u = 0,
+            ``pose`` [B, T, 3] and, if asked, ``first_step_evidence`` [B, T, 2].
+        """
+        c, model = self.config, self.transition
+        if actions.ndim != 3 or actions.shape[-1] != 3 or actions.shape[0] != latent.shape[0]:
+            raise ValueError(f"actions must be [B={latent.shape[0]}, T, 3], got {tuple(actions.shape)}")
+        if evidence.shape != (latent.shape[0], 2):
+            raise ValueError(f"evidence must be [B, 2] = (H_vis, H_area), got {tuple(evidence.shape)}")
+        if sampling_steps < 1:
+            raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
+        h = evidence_scalar(evidence[:, 0], evidence[:, 1])
+        cache = use_cache and c.cacheable
+        self.sampler.set_timesteps(sampling_steps, device=latent.device)
+        latents, readings, poses, firsts = [], [], [], []
+        z, x = latent, pose
+        for t in range(actions.shape[1]):
+            a = actions[:, t]
+            if c.deterministic:
+                out = model(z, torch.zeros(z.shape[0], dtype=torch.long, device=z.device), z, h, x, a)
+                sample, first = out.prediction, out.evidence
+            else:
+                step = model.context(z, h, x, a) if cache else None
+                sample = torch.randn(z.shape, generator=generator, device=z.device)
+                first = None
+                for u in self.sampler.timesteps:
+                    timestep = u.expand(z.shape[0])
+                    out = model.denoise(sample, timestep, step) if cache else model(sample, timestep, z, h, x, a)
+                    if first is None:
+                        first = out.evidence
+                    sample = self.sampler.step(out.prediction, u, sample).prev_sample
+            z, x = sample, integrate_pose(x, a, model.robot.dt)
+            h = scalar_from_head(out.evidence)
+            latents.append(z)
+            readings.append(out.evidence)
+            poses.append(x)
+            firsts.append(first)
+        result = {"latent": torch.stack(latents, 1), "evidence": torch.stack(readings, 1), "pose": torch.stack(poses, 1)}
+        if first_step_evidence:
+            result["first_step_evidence"] = torch.stack(firsts, 1)
+        return result

@@ -1,0 +1,81 @@
+"""Diffusion training loss and imagination of the world model."""
+
+import pytest
+import torch
+
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig
+from cstwm_torchrl.world_model import WorldModel, scalar_from_head
+
+
+def tiny(variant="full"):
+    return TransitionConfig(latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64).variant_of(variant)
+
+
+def batch(b=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    latent = torch.randn(b, 4, 8, 8, generator=g)
+    return {"latent": latent, "next_latent": latent.roll(1, dims=-1) + 0.1 * torch.randn(b, 4, 8, 8, generator=g),
+            "evidence": torch.rand(b, 2, generator=g) * torch.tensor([1.0, 0.1]),
+            "next_evidence": torch.rand(b, 2, generator=g) * torch.tensor([1.0, 0.1]),
+            "pose": torch.randn(b, 3, generator=g), "action": torch.rand(b, 3, generator=g) - 0.5,
+            "next_in_range": torch.rand(b, generator=g) > 0.5}
+
+
+@pytest.mark.parametrize("variant", ["full", "deterministic", "nwm"])
+def test_a_few_training_steps_on_a_fixed_batch_reduce_the_loss(variant):
+    torch.manual_seed(0)
+    model = WorldModel(CausalTransition(tiny(variant)))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
+    data = batch()
+
+    def loss():
+        return model.loss(data, generator=torch.Generator().manual_seed(1))  # same noise and steps every time
+
+    first = loss()["loss"].item()
+    for _ in range(40):
+        optimizer.zero_grad()
+        loss()["loss"].backward()
+        optimizer.step()
+    assert loss()["loss"].item() < 0.7 * first
+
+
+def test_warm_start_and_distance_weight():
+    model = WorldModel(CausalTransition(tiny()))
+    losses = model.loss(batch(), heads=False)
+    assert losses["evidence"] == 0 and losses["distance"] == 0 and losses["loss"] == losses["diffusion"]
+    losses = WorldModel(CausalTransition(tiny("no_distance_loss"))).loss(batch())
+    assert losses["distance"] == 0 and losses["evidence"] > 0
+
+
+def test_imagination_shapes_cache_equivalence_and_evidence_feedback():
+    torch.manual_seed(0)
+    model = WorldModel(CausalTransition(tiny())).eval()
+    data = batch(b=3)
+    actions = torch.rand(3, 4, 3) - 0.5
+
+    def run(**kwargs):
+        return model.imagine(data["latent"], data["evidence"], data["pose"], actions, sampling_steps=3,
+                             generator=torch.Generator().manual_seed(7), first_step_evidence=True, **kwargs)
+
+    cached, uncached = run(), run(use_cache=False)
+    assert cached["latent"].shape == (3, 4, 4, 8, 8) and cached["evidence"].shape == (3, 4, 2)
+    assert cached["pose"].shape == (3, 4, 3) and cached["first_step_evidence"].shape == (3, 4, 2)
+    for key in cached:
+        torch.testing.assert_close(cached[key], uncached[key], rtol=1e-4, atol=1e-5)
+    # the pose follows the kinematics exactly
+    from cstwm_envs.robot import integrate_pose
+
+    torch.testing.assert_close(cached["pose"][:, 0], integrate_pose(data["pose"], actions[:, 0], 0.2))
+    # the head's reading is fed back: 0.4 H_vis + 0.6 sqrt(H_area) with the head giving sqrt(H_area) directly
+    reading = torch.tensor([[0.5, 0.3]])
+    assert scalar_from_head(reading).item() == pytest.approx(0.4 * 0.5 + 0.6 * 0.3)
+    with pytest.raises(ValueError, match=r"actions must be \[B=3, T, 3\]"):
+        model.imagine(data["latent"], data["evidence"], data["pose"], actions[0])
+
+
+def test_deterministic_imagination_is_one_pass_per_step():
+    model = WorldModel(CausalTransition(tiny("deterministic"))).eval()
+    data = batch(b=2)
+    out = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
+    again = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
+    torch.testing.assert_close(out["latent"], again["latent"], rtol=0, atol=0)   # no noise
