@@ -60,6 +60,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shutil
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -320,20 +321,75 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
 
 
-def read_rows(paths, keys) -> tuple[TensorDict, list[dict]]:
+def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list[dict]]:
     """The committed rows of several data sets, concatenated, with only ``keys``; and per data set a
     short description (path, settings, rows, code versions) for provenance files.
+
+    ``segment_id`` and ``episode_id`` (when asked for) are offset per data set so that they stay
+    unique in the concatenation (a ``SliceSampler`` over it never joins two data sets).
+
+    Args:
+        paths: data set directories.
+        keys: row keys to keep.
+        latents: also attach the ``latent`` rows written by :func:`write_latents` under this name.
 
     Example:
         >>> rows, sources = read_rows(["data/apartment/train", "data/hall/train"], ["rgb", "evidence_any"])
     """
-    parts, sources = [], []
+    parts, sources, offsets = [], [], {"segment_id": 0, "episode_id": 0}
     for path in paths:
         buffer, manifest = open_dataset(path)
-        parts.append(buffer[:].select(*keys))
+        rows = buffer[:].select(*(k for k in keys if k != "latent"))
+        for key in offsets:
+            if key in rows.keys():
+                rows[key] = rows[key] + offsets[key]
+        offsets["segment_id"] += manifest["segments"]
+        offsets["episode_id"] += len(manifest["episodes"])
+        if latents is not None:
+            rows["latent"] = read_latents(path, latents, manifest["rows"])
+        parts.append(rows)
         sources.append({"path": str(path), "settings": manifest["settings"], "rows": manifest["rows"],
-                         "code_version": sorted({s["code_version"] for s in manifest["shards"]})})
+                        "code_version": sorted({s["code_version"] for s in manifest["shards"]})})
     return torch.cat(parts), sources
+
+
+def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 256, progress: bool = True) -> dict:
+    """Encode every committed row's view once with ``codec`` (a :class:`~cstwm_torchrl.codec.LatentCodec`)
+    into ``path/latents/NAME/`` (a TensorDict memmap with ``latent`` [N, C, h, w] float32) and
+    ``path/latents/NAME.json`` (rows, shape, the codec's config). Returns that JSON record."""
+    from tqdm import tqdm
+
+    path = Path(path)
+    buffer, manifest = open_dataset(path)
+    rgb = buffer[:]["rgb"]
+    chunks = []
+    with torch.no_grad():
+        for i in tqdm(range(0, len(rgb), batch_size), desc=f"latents {path}", disable=not progress, unit="batch"):
+            chunks.append(codec.encode(rgb[i:i + batch_size]).float().cpu())
+    latent = torch.cat(chunks)
+    target, record_path = path / "latents" / name, path / "latents" / f"{name}.json"
+    # the JSON record is written last: latents without one are never read
+    record_path.unlink(missing_ok=True)
+    if target.exists():
+        shutil.rmtree(target)
+    TensorDict({"latent": latent}, batch_size=[len(latent)]).memmap(target)
+    record = {"rows": int(len(latent)), "shape": list(latent.shape[1:]), "codec": asdict(codec.config),
+              "code_version": code_version()}
+    record_path.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
+    """The ``latent`` rows [rows, C, h, w] written by :func:`write_latents`, or a clear error."""
+    path = Path(path)
+    record_path = path / "latents" / f"{name}.json"
+    if not record_path.is_file():
+        raise FileNotFoundError(f"{path} has no latents named {name!r}: run recipes/encode_latents.py first")
+    record = json.loads(record_path.read_text())
+    if record["rows"] != rows:
+        raise ValueError(f"{path}: latents {name!r} cover {record['rows']} rows but the data set has {rows} "
+                         f"(episodes were added): run recipes/encode_latents.py again")
+    return TensorDict.load_memmap(path / "latents" / name)["latent"].clone()
 
 
 def summarise(path: str | os.PathLike) -> dict:

@@ -79,3 +79,27 @@ def test_deterministic_imagination_is_one_pass_per_step():
     out = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
     again = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
     torch.testing.assert_close(out["latent"], again["latent"], rtol=0, atol=0)   # no noise
+
+
+def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data):
+    """VAE -> latents -> transition training on a tiny data set; a second run with more steps resumes."""
+    import json
+
+    recipe("train_vae").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"), "--steps", "2",
+                              "--batch-size", "4", "--out", str(tmp_path / "vae_tiny")])
+    recipe("encode_latents").main(["--codec", str(tmp_path / "vae_tiny"), "--data", str(tiny_data / "train"),
+                                   str(tiny_data / "val")])
+    common = ["--preset", "cpu", "--variant", "full", "--latents", "vae_tiny", "--train", str(tiny_data / "train"),
+              "--val", str(tiny_data / "val"), "--set", "latent_size=8", "--set", "hidden=32", "--set", "depth=2",
+              "--set", "heads=2", "--set", "ffn=64", "--batch-size", "4", "--warmup-steps", "2", "--val-every", "2",
+              "--val-starts", "2", "--sampling-steps", "2", "--out", str(tmp_path / "wm")]
+    first = recipe("train_world_model").main(common + ["--steps", "2"])
+    assert [h["step"] for h in first["history"]] == [2]
+    second = recipe("train_world_model").main(common + ["--steps", "4"])
+    assert [h["step"] for h in second["history"]] == [2, 4]             # resumed: step 2 was not redone
+    assert set(second["history"][-1]) >= {"val_diffusion", "evidence_mae_1", "evidence_mae_8", "visibility_auroc_8"}
+    from cstwm_torchrl.transition import load_transition
+
+    best = load_transition(tmp_path / "wm" / "best")
+    assert best.config.hidden == 32 and json.loads((tmp_path / "wm" / "best" / "config.json").read_text())["extra"]["ema"]
+    assert (tmp_path / "wm" / "logs").is_dir()

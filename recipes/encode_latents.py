@@ -1,0 +1,40 @@
+"""Precompute the VAE latents of data sets once, so that training the transition never re-encodes frames.
+
+Usage (from the repository root):
+
+    python recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu \
+        --data data/apartment/train data/apartment/val data/hall/train data/hall/val
+
+Writes ``DATA/latents/NAME/`` (memory-mapped ``latent`` rows aligned with the data set's
+rows) and ``DATA/latents/NAME.json``; NAME defaults to the codec directory's name.
+Run it again after appending episodes to a data set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from cstwm_torchrl.codec import LatentCodec
+from cstwm_torchrl.data import write_latents
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--codec", type=Path, required=True, help="a LatentCodec directory (LatentCodec.save)")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="data set directories")
+    p.add_argument("--name", default=None, help="name of the latents (default: the codec directory's name)")
+    args = p.parse_args(argv)
+    codec = LatentCodec.load(args.codec)
+    name = args.name or args.codec.name
+    records = {}
+    for path in args.data:
+        records[str(path)] = write_latents(path, codec, name)
+        print(f"[encode_latents] {path}: {records[str(path)]['rows']} rows -> {path / 'latents' / name}", flush=True)
+    print(json.dumps({k: {"rows": v["rows"], "shape": v["shape"]} for k, v in records.items()}, indent=1))
+    return records
+
+
+if __name__ == "__main__":
+    main()
