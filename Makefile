@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data detector clean
+.PHONY: setup demo test test-slow bench data detector vae latents world-model clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -35,14 +35,27 @@ data: setup
 	    --test-episodes 0 --out data/$${f}_long_occlusion || exit 1; \
 	done
 
-DETECTOR_TRAIN := data/apartment/train data/hall/train data/apartment_long_occlusion/train data/hall_long_occlusion/train
-DETECTOR_VAL := data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
+TRAIN_SETS := data/apartment/train data/hall/train data/apartment_long_occlusion/train data/hall_long_occlusion/train
+VAL_SETS := data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
 
 # Retrain the shipped RGB evidence detector (about 3 minutes) and score it on the val scenes.
 detector: data
-	$(PY) recipes/train_detector.py --train $(DETECTOR_TRAIN) --val $(DETECTOR_VAL) --epochs 20 \
+	$(PY) recipes/train_detector.py --train $(TRAIN_SETS) --val $(VAL_SETS) --epochs 20 \
 	  --out cstwm_torchrl/checkpoints/evidence_cnn
-	$(PY) recipes/eval_detector.py --detector learned --data $(DETECTOR_VAL) --out results/detector_eval_val.json
+	$(PY) recipes/eval_detector.py --detector learned --data $(VAL_SETS) --out results/detector_eval_val.json
+
+# Retrain the shipped cpu VAE (about 25 minutes) and precompute the latents of every data set.
+vae: data
+	$(PY) recipes/train_vae.py --train $(TRAIN_SETS) --val $(VAL_SETS) --out cstwm_torchrl/checkpoints/vae_cpu
+
+latents: setup
+	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(TRAIN_SETS) $(VAL_SETS)
+
+# Train one transition variant at the cpu preset: make world-model VARIANT=no_mask
+VARIANT ?= full
+world-model: latents
+	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu \
+	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -129,7 +129,7 @@ def main(argv=None):
     model = WorldModel(CausalTransition(config)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
     schedule = get_constant_schedule_with_warmup(optimizer, num_warmup_steps=min(500, args.steps // 10))
-    ema = EMAModel(model.parameters(), decay=args.ema_decay)
+    ema = EMAModel(model.parameters(), decay=args.ema_decay, foreach=True)
     last, best_dir = args.out / "last", args.out / "best"
     step, best, history, seconds = 0, float("inf"), [], 0.0
     if (last / "state.pt").is_file():  # resume after an interruption
