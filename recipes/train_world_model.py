@@ -20,7 +20,8 @@ What it does, top to bottom:
    (diffusers' ``EMAModel``), bf16 autocast on CUDA.
 3. Every ``--val-every`` steps, with the EMA weights: the val diffusion loss on fixed val
    pairs, and the head's evidence after 1 and 8 imagined steps from fixed val starts under
-   the logged actions (MAE of (H_vis, sqrt(H_area)) and visibility AUROC against the labels).
+   the logged actions (MAE of (H_vis, sqrt(H_area)) and visibility AUROC against the labels,
+   beside the same figures for copying the start's evidence, ``copy_*``).
    The checkpoint with the lowest 8-step evidence MAE is kept in ``OUT/best``.
 4. ``OUT/last`` is rewritten at every validation (weights, EMA, optimizer, step); running
    the same command again after a kill resumes from it. Scalars go to a TorchRL
@@ -79,6 +80,11 @@ def validate(model: WorldModel, val_pairs: list[dict], starts, sampling_steps: i
         target = torch.stack([label[:, 0], label[:, 1].clamp_min(0).sqrt()], dim=-1)
         figures[f"evidence_mae_{horizon}"] = float((reading - target).abs().mean())
         figures[f"visibility_auroc_{horizon}"] = auroc(reading[:, 0].numpy(), is_visible(label[:, 0]).numpy())
+        # reference: copying the start's evidence (what a model that ignores the action and the view would say)
+        start = s["evidence_any"][:, 0]
+        copied = torch.stack([start[:, 0], start[:, 1].clamp_min(0).sqrt()], dim=-1)
+        figures[f"copy_evidence_mae_{horizon}"] = float((copied - target).abs().mean())
+        figures[f"copy_visibility_auroc_{horizon}"] = auroc(copied[:, 0].numpy(), is_visible(label[:, 0]).numpy())
     model.train()
     return figures
 
