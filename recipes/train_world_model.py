@@ -7,7 +7,9 @@ Usage (from the repository root; data from ``make data``, latents from ``recipes
         --out runs/cstwm_cpu_full
 
 ``--set FIELD=VALUE`` overrides a field of the preset's ``TransitionConfig`` (e.g.
-``--set depth=6``); the variant is applied first.
+``--set depth=6``); the variant is applied first. ``--evaluate OUT/best`` (with the same
+``--latents``, ``--val``, ``--train``) only validates a saved transition on the same fixed
+val material and prints the figures.
 
 What it does, top to bottom:
 
@@ -45,7 +47,7 @@ from tqdm import tqdm
 
 from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import auroc, is_visible
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig, save_transition
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig, load_transition, save_transition
 from cstwm_torchrl.world_model import WorldModel
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
@@ -107,14 +109,21 @@ def main(argv=None):
     p.add_argument("--val-starts", type=int, default=128, help="9-row val slices for the 1- and 8-step evidence")
     p.add_argument("--sampling-steps", type=int, default=10, help="DDIM steps per imagined step in validation")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=None, help="run directory (required unless --evaluate)")
+    p.add_argument("--evaluate", type=Path, default=None, metavar="CHECKPOINT",
+                   help="only validate a saved transition (e.g. OUT/best) on the same fixed val material")
     args = p.parse_args(argv)
+    if args.out is None and args.evaluate is None:
+        p.error("--out is required (or --evaluate CHECKPOINT)")
     if args.steps < 1 or args.batch_size < 1 or args.val_every < 1:
         p.error("--steps, --batch-size and --val-every must be >= 1")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(args.seed)
 
-    config = TransitionConfig.preset(args.preset, args.variant)
+    if args.evaluate is not None:
+        config = load_transition(args.evaluate).config
+    else:
+        config = TransitionConfig.preset(args.preset, args.variant)
     try:
         overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     except ValueError as error:
@@ -131,6 +140,10 @@ def main(argv=None):
     val_pairs = [pairs(buffer_over(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
     starts = buffer_over(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
     torch.manual_seed(args.seed)
+    if args.evaluate is not None:
+        figures = validate(WorldModel(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
+        print(json.dumps(figures, indent=1))
+        return figures
 
     model = WorldModel(CausalTransition(config)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)

@@ -103,3 +103,22 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     best = load_transition(tmp_path / "wm" / "best")
     assert best.config.hidden == 32 and json.loads((tmp_path / "wm" / "best" / "config.json").read_text())["extra"]["ema"]
     assert (tmp_path / "wm" / "logs").is_dir()
+    # --evaluate re-scores the best checkpoint on the same fixed val material
+    figures = recipe("train_world_model").main(common + ["--evaluate", str(tmp_path / "wm" / "best")])
+    recorded = min(second["history"], key=lambda h: h["evidence_mae_8"])
+    assert round(figures["evidence_mae_8"], 5) == recorded["evidence_mae_8"]
+    assert "copy_evidence_mae_8" in figures
+
+
+@pytest.mark.parametrize("variant", ["no_mask", "mask_partial", "single_branch", "shuffled", "no_distance_loss",
+                                     "trackvla", "nwm"])
+def test_every_variant_trains_and_imagines(variant):
+    torch.manual_seed(0)
+    model = WorldModel(CausalTransition(tiny(variant)))
+    losses = model.loss(batch(b=4))
+    losses["loss"].backward()
+    assert torch.isfinite(losses["loss"]) and losses["evidence"] > 0
+    assert all(p.grad is not None for p in model.transition.evidence_head.parameters())
+    data = batch(b=2)
+    out = model.eval().imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 2, 3), sampling_steps=2)
+    assert out["latent"].shape == (2, 2, 4, 8, 8) and torch.isfinite(out["latent"]).all()
