@@ -336,6 +336,8 @@ def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list
     Example:
         >>> rows, sources = read_rows(["data/apartment/train", "data/hall/train"], ["rgb", "evidence_any"])
     """
+    if "latent" in keys and latents is None:
+        raise ValueError("the 'latent' key needs latents=NAME (the name given to write_latents)")
     parts, sources, offsets = [], [], {"segment_id": 0, "episode_id": 0}
     for path in paths:
         buffer, manifest = open_dataset(path)
