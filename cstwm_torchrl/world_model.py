@@ -35,6 +35,11 @@ from cstwm_torchrl.transition import CausalTransition
 EVIDENCE_LOSS_THRESHOLD = 0.05  # smooth-L1 beta of L_ev (paper App. A)
 
 
+def head_target(evidence: torch.Tensor) -> torch.Tensor:
+    """What the evidence head reads out, [..., 2] = (H_vis, sqrt(H_area)), from a detector reading (H_vis, H_area)."""
+    return torch.stack([evidence[..., 0], evidence[..., 1].clamp_min(0).sqrt()], dim=-1)
+
+
 def scalar_from_head(reading: torch.Tensor) -> torch.Tensor:
     """The transition's evidence input from a head reading [..., 2] = (H_vis, sqrt(H_area))."""
     return evidence_scalar(reading[..., 0], reading[..., 1].clamp_min(0) ** 2)
@@ -96,8 +101,7 @@ class WorldModel(nn.Module):
         zero = diffusion.new_zeros(())
         evidence = distance = zero
         if heads:
-            label = torch.stack([batch["next_evidence"][:, 0], batch["next_evidence"][:, 1].clamp_min(0).sqrt()], dim=-1)
-            evidence = F.smooth_l1_loss(out.evidence, label, beta=EVIDENCE_LOSS_THRESHOLD)
+            evidence = F.smooth_l1_loss(out.evidence, head_target(batch["next_evidence"]), beta=EVIDENCE_LOSS_THRESHOLD)
             if out.distance_logit is not None and c.distance_loss_weight > 0:
                 distance = F.binary_cross_entropy_with_logits(out.distance_logit, batch["next_in_range"].float())
         total = diffusion + c.evidence_loss_weight * evidence + c.distance_loss_weight * distance

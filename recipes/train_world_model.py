@@ -48,7 +48,7 @@ from tqdm import tqdm
 from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition, TransitionConfig, load_transition, save_transition
-from cstwm_torchrl.world_model import WorldModel
+from cstwm_torchrl.world_model import WorldModel, head_target
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
 
@@ -79,12 +79,11 @@ def validate(model: WorldModel, val_pairs: list[dict], starts, sampling_steps: i
     for horizon in (1, 8):
         label = s["evidence_any"][:, horizon]
         reading = out["evidence"][:, horizon - 1]
-        target = torch.stack([label[:, 0], label[:, 1].clamp_min(0).sqrt()], dim=-1)
+        target = head_target(label)
         figures[f"evidence_mae_{horizon}"] = float((reading - target).abs().mean())
         figures[f"visibility_auroc_{horizon}"] = auroc(reading[:, 0].numpy(), is_visible(label[:, 0]).numpy())
         # reference: copying the start's evidence (what a model that ignores the action and the view would say)
-        start = s["evidence_any"][:, 0]
-        copied = torch.stack([start[:, 0], start[:, 1].clamp_min(0).sqrt()], dim=-1)
+        copied = head_target(s["evidence_any"][:, 0])
         figures[f"copy_evidence_mae_{horizon}"] = float((copied - target).abs().mean())
         figures[f"copy_visibility_auroc_{horizon}"] = auroc(copied[:, 0].numpy(), is_visible(label[:, 0]).numpy())
     model.train()
