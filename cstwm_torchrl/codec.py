@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 PRESETS = ("cpu", "paper")
+SHIPPED_CODEC = Path(__file__).parent / "checkpoints" / "vae_cpu"  # the cpu preset's VAE (recipes/train_vae.py)
 
 
 @dataclass

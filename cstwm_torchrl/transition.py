@@ -150,6 +150,11 @@ class TransitionConfig:
                              "set factorized=False")
 
     @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        """(C, h, w) of Z."""
+        return (self.latent_channels, self.latent_size, self.latent_size)
+
+    @property
     def patches(self) -> int:
         """N, patches per latent frame."""
         return (self.latent_size // self.patch_size) ** 2

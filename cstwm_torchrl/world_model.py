@@ -108,6 +108,45 @@ class WorldModel(nn.Module):
         return {"loss": total, "diffusion": diffusion, "evidence": evidence, "distance": distance}
 
     @torch.no_grad()
+    def sample_next(self, latent: torch.Tensor, evidence_input: torch.Tensor, pose: torch.Tensor,
+                    action: torch.Tensor, sampling_steps: int = 10, generator: torch.Generator | None = None,
+                    use_cache: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One imagined step: sample Z_{l+1} with S DDIM passes and read the head.
+
+        Args:
+            latent: [B, C, h, w] Z_l.
+            evidence_input: [B] the scalar evidence input h_l = 0.4 H_vis + 0.6 sqrt(H_area).
+            pose: [B, 3] x_l.
+            action: [B, 3] a_l.
+            sampling_steps: S (ignored when deterministic).
+            generator: seeds the initial noise.
+            use_cache: compute the step context once and reuse it in every pass (cacheable variants).
+
+        Returns:
+            (next latent [B, C, h, w], the head's reading at the final pass (u = 0) [B, 2] =
+            (H_vis, sqrt(H_area)), its reading at the first pass [B, 2]).
+        """
+        model = self.transition
+        if self.config.deterministic:
+            out = model(latent, torch.zeros(latent.shape[0], dtype=torch.long, device=latent.device), latent,
+                        evidence_input, pose, action)
+            return out.prediction, out.evidence, out.evidence
+        if sampling_steps < 1:
+            raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
+        self.sampler.set_timesteps(sampling_steps, device=latent.device)
+        step = model.context(latent, evidence_input, pose, action) if use_cache and self.config.cacheable else None
+        sample = torch.randn(latent.shape, generator=generator, device=latent.device)
+        first = None
+        for u in self.sampler.timesteps:
+            timestep = u.expand(latent.shape[0])
+            out = (model.denoise(sample, timestep, step) if step is not None
+                   else model(sample, timestep, latent, evidence_input, pose, action))
+            if first is None:
+                first = out.evidence
+            sample = self.sampler.step(out.prediction, u, sample).prev_sample
+        return sample, out.evidence, first
+
+    @torch.no_grad()
     def imagine(self, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor, actions: torch.Tensor,
                 sampling_steps: int = 10, generator: torch.Generator | None = None, first_step_evidence: bool = False,
                 use_cache: bool = True) -> dict[str, torch.Tensor]:
@@ -127,7 +166,6 @@ class WorldModel(nn.Module):
             ``latent`` [B, T, C, h, w], ``evidence`` [B, T, 2] = (H_vis, sqrt(H_area)) read at u = 0,
             ``pose`` [B, T, 3] and, if asked, ``first_step_evidence`` [B, T, 2].
         """
-        c, model = self.config, self.transition
         if actions.ndim != 3 or actions.shape[-1] != 3 or actions.shape[0] != latent.shape[0]:
             raise ValueError(f"actions must be [B={latent.shape[0]}, T, 3], got {tuple(actions.shape)}")
         if evidence.shape != (latent.shape[0], 2):
@@ -135,29 +173,15 @@ class WorldModel(nn.Module):
         if sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
         h = evidence_scalar(evidence[:, 0], evidence[:, 1])
-        cache = use_cache and c.cacheable
-        self.sampler.set_timesteps(sampling_steps, device=latent.device)
         latents, readings, poses, firsts = [], [], [], []
         z, x = latent, pose
         for t in range(actions.shape[1]):
             a = actions[:, t]
-            if c.deterministic:
-                out = model(z, torch.zeros(z.shape[0], dtype=torch.long, device=z.device), z, h, x, a)
-                sample, first = out.prediction, out.evidence
-            else:
-                step = model.context(z, h, x, a) if cache else None
-                sample = torch.randn(z.shape, generator=generator, device=z.device)
-                first = None
-                for u in self.sampler.timesteps:
-                    timestep = u.expand(z.shape[0])
-                    out = model.denoise(sample, timestep, step) if cache else model(sample, timestep, z, h, x, a)
-                    if first is None:
-                        first = out.evidence
-                    sample = self.sampler.step(out.prediction, u, sample).prev_sample
-            z, x = sample, integrate_pose(x, a, model.robot.dt)
-            h = scalar_from_head(out.evidence)
+            z, reading, first = self.sample_next(z, h, x, a, sampling_steps, generator, use_cache)
+            x = integrate_pose(x, a, self.transition.robot.dt)
+            h = scalar_from_head(reading)
             latents.append(z)
-            readings.append(out.evidence)
+            readings.append(reading)
             poses.append(x)
             firsts.append(first)
         result = {"latent": torch.stack(latents, 1), "evidence": torch.stack(readings, 1), "pose": torch.stack(poses, 1)}

@@ -21,15 +21,16 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
 
     Args:
         env: a ``gym.make("CSTWM-Track-v0", ...)`` env (batch-1 ManiSkill outputs).
-        policy: an object with ``reset(seed)`` and ``act(obs, info) -> [3]``.
+        policy: an object with ``reset(seed)`` and ``act(obs, info) -> [3]``; if it has a
+            ``plan_evidence`` attribute (a planner's imagined evidence [T, 2]), videos show it.
         seed: the episode seed.
         video_path: if given, an mp4 of the egocentric view beside the top-down map and
             the current evidence is written there.
 
     Returns:
         (log, extra): the :class:`~cstwm_envs.metrics.EpisodeLog` and a dict with the
-        episode's scene seed, protocol events, actions [L, 3] and the any-humanoid
-        evidence [L, 2].
+        episode's scene seed, protocol events, actions [L, 3], the any-humanoid
+        evidence [L, 2] and the fraction of steps whose command the platform limited.
     """
     task = env.unwrapped
     obs, info = env.reset(seed=seed)
@@ -40,8 +41,9 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
 
         writer = VideoWriter(video_path, fps=int(round(1.0 / task.robot_config.dt)))
         trail = [task.world.robot_pose[:2].copy()]
-        writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t=0"))
-    steps, actions, evidence = [], [], []
+        show_plan = hasattr(policy, "plan_evidence")
+        writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t=0", show_plan=show_plan))
+    steps, actions, evidence, limited = [], [], [], []
     try:
         while True:
             action = policy.act(obs, info)
@@ -49,9 +51,11 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
             steps.append({k: _scalar(info[k]) for k in ("distance", "target_pixel_fraction", "contact", "target_finished")})
             actions.append(np.asarray(action, dtype=np.float64).reshape(3))
             evidence.append(np.asarray(info["evidence_any"]).reshape(2))
+            limited.append(bool(_scalar(info["action_limited"])))
             if writer is not None:
                 trail.append(task.world.robot_pose[:2].copy())
-                writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t={len(steps)}"))
+                writer.write(frame_for_env(env, np.array(trail), caption=f"{policy.name} seed {seed} t={len(steps)}",
+                                           show_plan=show_plan, plan_evidence=getattr(policy, "plan_evidence", None)))
             if bool(_scalar(terminated)) or bool(_scalar(truncated)):
                 break
     finally:
@@ -62,5 +66,6 @@ def run_episode(env, policy, seed: int, video_path: str | Path | None = None) ->
     log = EpisodeLog.from_steps(steps, terminated_by=ended_by, reference_length=task.max_episode_steps,
                                 event_windows=list(spec.events))
     extra = {"seed": int(seed), "scene_seed": int(spec.scene_seed), "protocol": spec.protocol,
-             "events": [list(e) for e in spec.events], "actions": np.array(actions), "evidence_any": np.array(evidence)}
+             "events": [list(e) for e in spec.events], "actions": np.array(actions), "evidence_any": np.array(evidence),
+             "action_limited_rate": float(np.mean(limited)) if limited else 0.0}
     return log, extra

@@ -14,6 +14,7 @@ with an optional one-line caption strip on top.
   episode's occluders, the humans' planned paths, the humans, the robot and its field of view.
   :class:`MapTransform` is the world-to-pixel mapping it uses (metres, y up -> pixels, rows down).
 * :func:`draw_evidence_panel` shows the detector reading H = (H_vis, sqrt(H_area)) as two bars.
+* :func:`draw_plan_panel` shows a planner's imagined evidence over its horizon.
 * :func:`overlay_box` draws a normalised (x0, y0, x1, y1) box on an image.
 * :class:`VideoWriter` writes frames to an mp4 (fourcc ``mp4v``).
 
@@ -395,6 +396,56 @@ def draw_evidence_panel(evidence_any, box_any, evidence_target, height: int, wid
     return panel
 
 
+def draw_plan_panel(plan_evidence, height: int, width: int = 96) -> np.ndarray:
+    """The planner's expectation: the imagined evidence of its chosen sequence, one column per step.
+
+    Top half ``plan vis``: H_vis at imagined steps 1..T (red line at the visibility threshold);
+    bottom half ``plan area``: sqrt(H_area). Drawn beside the view so a video shows what the
+    planner expected when it chose the action.
+
+    Args:
+        plan_evidence: (H_vis, H_area) per imagined step, [T, 2] in [0, 1]; None draws the empty
+            tracks (no plan yet, e.g. the first frame of an episode).
+        height: panel height in pixels (>= 48).
+        width: panel width in pixels (>= 2 T + 8).
+
+    Returns:
+        uint8 [height, width, 3] RGB image.
+    """
+    plan = np.zeros((1, 2)) if plan_evidence is None else np.asarray(plan_evidence, dtype=np.float64)
+    if plan.ndim != 2 or plan.shape[1] != 2 or plan.shape[0] < 1:
+        raise ValueError(f"plan_evidence must have shape [T, 2], got {plan.shape}")
+    steps = plan.shape[0]
+    if not (isinstance(height, (int, np.integer)) and height >= 48):
+        raise ValueError(f"height must be an int >= 48, got {height!r}")
+    if not (isinstance(width, (int, np.integer)) and width >= 2 * steps + 8):
+        raise ValueError(f"width must be an int >= 2 T + 8 = {2 * steps + 8}, got {width!r}")
+    height, width = int(height), int(width)
+    panel = np.empty((height, width, 3), dtype=np.uint8)
+    panel[:] = _PANEL_BG
+    label_height, gap = 12, 4
+    half = height // 2
+    column = (width - 2 * gap) / steps
+    for row, (values, rgb, label) in enumerate(((plan[:, 0], _VIS_RGB, "plan vis"),
+                                                (np.sqrt(np.clip(plan[:, 1], 0, 1)), _AREA_RGB, "plan area"))):
+        top, bottom = row * half + 3, row * half + half - label_height - 2
+        cv2.rectangle(panel, (gap, top), (width - gap - 1, bottom), _BAR_TRACK, -1)
+        for t, value in enumerate(values if plan_evidence is not None else []):
+            c0 = int(round(gap + t * column)) + 1
+            c1 = max(c0, int(round(gap + (t + 1) * column)) - 1)
+            if _unit(value) > 0:
+                r = int(round(bottom - _unit(value) * (bottom - top)))
+                cv2.rectangle(panel, (c0, r), (c1, bottom), rgb, -1)
+        if row == 0:
+            r = int(round(bottom - VISIBILITY_THRESHOLD * (bottom - top)))
+            cv2.line(panel, (gap - 2, r), (width - gap + 1, r), _THRESHOLD_RGB, 1)
+        scale = _fit_text_scale(label, width - 2 * gap)
+        (text_w, text_h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_PLAIN, scale, 1)
+        origin = ((width - text_w) // 2, row * half + half - (label_height - text_h) // 2 - 1)
+        cv2.putText(panel, label, origin, cv2.FONT_HERSHEY_PLAIN, scale, _LABEL_RGB, 1, cv2.LINE_AA)
+    return panel
+
+
 # ---------------------------------------------------------------------------------------- images
 def _check_image(image, name: str) -> np.ndarray:
     image = np.asarray(image)
@@ -567,7 +618,7 @@ class VideoWriter:
 
 # ---------------------------------------------------------------------------------------- env
 def frame_for_env(env, trail=None, caption: str | None = None, size: int = 256,
-                  panel_width: int = 64) -> np.ndarray:
+                  panel_width: int = 64, show_plan: bool = False, plan_evidence=None) -> np.ndarray:
     """The full frame of a :class:`~cstwm_envs.task.TrackingEnv`'s current step.
 
     Reads from ``env.unwrapped``: ``_rgb`` (the last view, [1, S, S, 3]), ``_last_reading`` (the
@@ -581,6 +632,9 @@ def frame_for_env(env, trail=None, caption: str | None = None, size: int = 256,
         caption: caption strip text, or None.
         size: side of the top-down map and height of the frame body, pixels.
         panel_width: width of the evidence panel, pixels.
+        show_plan: draw a planner's imagined evidence right of the evidence panel
+            (:func:`draw_plan_panel`).
+        plan_evidence: that evidence [T, 2] (H_vis, H_area), or None (no plan yet).
 
     Returns:
         uint8 [size (+ CAPTION_HEIGHT), W, 3] RGB frame (see :func:`compose_frame`).
@@ -595,4 +649,6 @@ def frame_for_env(env, trail=None, caption: str | None = None, size: int = 256,
                            size=size, trail=trail)
     panel = draw_evidence_panel(reading["evidence_any"], reading["box_any"], np.asarray(reading["evidence"])[0],
                                 height=size, width=panel_width)
+    if show_plan:
+        panel = np.concatenate([panel, draw_plan_panel(plan_evidence, height=size)], axis=1)
     return compose_frame(ego, topdown, panel, caption=caption)

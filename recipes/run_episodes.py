@@ -10,8 +10,19 @@ Writes ``OUT/episodes.json`` (per-episode metrics and settings), ``OUT/summary.j
 ``OUT/videos/seed_XXXX.mp4`` (egocentric view | top-down map | evidence).
 Episode seeds are ``--seed-start .. --seed-start + episodes - 1``; with the default
 start 0 on val/test, episode i uses scene i of the split (see ``cstwm_envs.scenes``).
-The PID tracker reads the learned RGB detector by default (``--detector``), so nothing
-privileged is read at test time; ``--detector segmentation`` gives the GT-box reference.
+The PID tracker and the MPC planner read the learned RGB detector by default
+(``--detector``), so nothing privileged is read at test time; ``--detector segmentation``
+gives the GT-box reference.
+
+CST-WM (``--policy mpc``): the MPC policy of :mod:`cstwm_torchrl.mpc` (detector, VAE,
+CEM planner on the world model) from a transition checkpoint, e.g.
+
+    python recipes/run_episodes.py --policy mpc --world-model runs/cpu_full/best --budget cpu \
+        --family apartment --split val --protocol long_occlusion --episodes 5 --out results/mpc_val
+
+Its videos show the imagined evidence of the chosen sequence beside the view. The
+objective's reference scale alpha defaults to the task's (``--target-scale``, see
+:data:`cstwm_torchrl.reward.TASK_TARGET_SCALE`), not the paper's 0.5.
 """
 
 from __future__ import annotations
@@ -34,7 +45,7 @@ TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TT
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random"])
+    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random", "mpc"])
     p.add_argument("--family", default="apartment", choices=list(cstwm_envs.FAMILIES))
     p.add_argument("--split", default="val", choices=list(cstwm_envs.SPLITS))
     p.add_argument("--protocol", default="standard", choices=list(cstwm_envs.PROTOCOLS))
@@ -49,21 +60,37 @@ def main(argv=None):
     p.add_argument("--detector", default="learned",
                    help="pid only: evidence detector, 'learned' (the shipped RGB CNN, default), 'segmentation' "
                         "(privileged labels), a CNN checkpoint directory or 'grounding-dino:PATH'")
+    p.add_argument("--world-model", type=Path, help="mpc only: transition checkpoint directory")
+    p.add_argument("--budget", default="cpu", help="mpc only: planner budget (paper, fast, robot, cpu)")
+    p.add_argument("--target-scale", type=float, default=None,
+                   help="mpc only: alpha, the reference sqrt(H_area) of the objective (default: the task's)")
+    p.add_argument("--covariance", default="diagonal", choices=["diagonal", "full"], help="mpc only: CEM covariance")
+    p.add_argument("--seed", type=int, default=0, help="mpc only: planner and imagination seed")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
+    if args.policy == "mpc" and args.world_model is None:
+        p.error("--policy mpc needs --world-model (a transition checkpoint directory)")
 
     env = gym.make(cstwm_envs.ENV_ID, scene_family=args.family, split=args.split, protocol=args.protocol,
                    image_size=args.image_size, num_distractors=args.num_distractors,
                    max_episode_steps=args.max_steps, expert_noise_std=args.noise_std,
                    expert_burst_prob=args.burst_prob)
-    kwargs = {}
-    if args.policy == "pid" and args.detector != "segmentation":
-        from cstwm_torchrl.evidence import load_detector
+    if args.policy == "mpc":
+        from cstwm_torchrl.mpc import MPCPolicy
+        from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig
 
-        kwargs["detector"] = load_detector(args.detector).read_frame
-    policy = make_policy(args.policy, env.unwrapped.robot_config, **kwargs)
+        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if args.target_scale is None else args.target_scale)
+        policy = MPCPolicy.from_checkpoint(args.world_model, args.budget, args.detector, reward=reward,
+                                           seed=args.seed, covariance=args.covariance)
+    else:
+        kwargs = {}
+        if args.policy == "pid" and args.detector != "segmentation":
+            from cstwm_torchrl.evidence import load_detector
+
+            kwargs["detector"] = load_detector(args.detector).read_frame
+        policy = make_policy(args.policy, env.unwrapped.robot_config, **kwargs)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos
     records, start = [], time.time()
@@ -73,11 +100,14 @@ def main(argv=None):
         log, extra = run_episode(env, policy, seed, video)
         m = metrics.episode_metrics(log)
         records.append({"seed": seed, "scene_seed": extra["scene_seed"], "events": extra["events"],
+                        "action_limited_rate": extra["action_limited_rate"],
                         "terminated_by": log.terminated_by, "metrics": m, "log": log.to_dict()})
         bar.set_postfix(TR=f"{m['TR']:.2f}", end=log.terminated_by)
     env.close()
     summary = metrics.aggregate([r["metrics"] for r in records])
-    method = f"{args.policy} [{args.detector} detector]" if args.policy == "pid" else args.policy
+    method = f"{args.policy} [{args.detector} detector]" if args.policy in ("pid", "mpc") else args.policy
+    if args.policy == "mpc":
+        method = f"CST-WM {args.world_model.name} [{args.budget} budget, {args.detector} detector]"
     name = f"{method} ({args.family}/{args.split}/{args.protocol})"
     table = metrics.markdown_table({name: summary}, TABLE_METRICS)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

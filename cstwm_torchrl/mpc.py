@@ -1,0 +1,130 @@
+"""The MPC policy: detector -> H_0, encoder -> Z_0, odometry -> x_0, CEM planner -> action.
+
+:class:`MPCPolicy` is a ``TensorDictSequential`` that TorchRL collectors run on the
+simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'s [B]):
+
+1. an evidence detector (default: the shipped RGB CNN) reads ``rgb`` and writes
+   ``evidence`` (H_0 = (H_vis, H_area)) and ``evidence_box``;
+2. :class:`ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
+3. the :class:`~cstwm_torchrl.planner.CEMPlanner` reads ``latent``, ``evidence``, ``pose``
+   (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
+   sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
+   and ``plan_return`` [*B, 1].
+
+Nothing privileged is read (unless the segmentation reference detector is chosen).
+The planner warm-starts from its previous plan; call :meth:`MPCPolicy.reset` at an
+episode start, or add TorchRL's ``InitTracker`` to the env (``is_init`` drops it).
+:meth:`MPCPolicy.act` adapts the policy to the gymnasium episode runner of
+:mod:`cstwm_envs.episodes` (the expert/PID runner).
+
+Example:
+    >>> policy = MPCPolicy.from_checkpoint("runs/cpu_full/best", budget="cpu")
+    >>> env = make_env("apartment", "val", episode_seeds=[0])
+    >>> td = env.rollout(3, policy)
+    >>> td["plan_evidence"].shape
+    torch.Size([3, 4, 2])
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.evidence import EvidenceDetector, load_detector
+from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
+from cstwm_torchrl.reward import RewardConfig, TrackingReward
+from cstwm_torchrl.world_model import WorldModel
+
+
+class ViewEncoder(nn.Module):
+    """Z = E(O): uint8 views [*B, S, S, 3] -> scaled latents [*B, C, h, w] (posterior mean).
+
+    Args:
+        codec: the :class:`~cstwm_torchrl.codec.LatentCodec` the world model was trained on.
+    """
+
+    def __init__(self, codec: LatentCodec):
+        super().__init__()
+        self.codec = codec
+
+    @torch.no_grad()
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        if rgb.ndim < 3:
+            raise ValueError(f"rgb must be [*B, H, W, 3] uint8, got {tuple(rgb.shape)}")
+        batch = rgb.shape[:-3]
+        latent = self.codec.encode(rgb.reshape(-1, *rgb.shape[-3:]))
+        return latent.reshape(*batch, *latent.shape[1:]).to(rgb.device)
+
+
+class MPCPolicy(TensorDictSequential):
+    """Detector, encoder and planner as one TorchRL policy module (see the module docstring).
+
+    Args:
+        detector: an :class:`~cstwm_torchrl.evidence.EvidenceDetector` writing ``evidence``.
+        codec: the VAE of the world model's latents.
+        planner: the :class:`~cstwm_torchrl.planner.CEMPlanner` (on the world model's env).
+    """
+
+    name = "cst-wm"
+
+    def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: CEMPlanner):
+        if tuple(codec.config.latent_shape) != tuple(planner.env.latent_shape):
+            raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
+                             f"imagines {tuple(planner.env.latent_shape)}")
+        super().__init__(detector, TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"]), planner)
+        self.planner = planner
+        self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
+
+    @classmethod
+    def from_checkpoint(cls, world_model: str | os.PathLike, budget: PlannerBudget | str = "cpu",
+                        detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
+                        reward: RewardConfig = RewardConfig(), seed: int = 0, device: str | torch.device = "cpu",
+                        **planner_kwargs) -> "MPCPolicy":
+        """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
+
+        Args:
+            world_model: checkpoint directory of the transition.
+            budget: planner budget (a :class:`PlannerBudget` or preset name).
+            detector: a detector or a :func:`~cstwm_torchrl.evidence.load_detector` name.
+            codec: directory of the VAE (default: the shipped ``cpu`` codec).
+            reward: the objective's weights (paper defaults).
+            seed: seeds the planner and the imagined noise.
+            **planner_kwargs: further :class:`CEMPlanner` options (``covariance=``, ``init_std=`` ...).
+        """
+        from cstwm_torchrl.transition import load_transition
+
+        transition = load_transition(world_model).to(device).eval()
+        model = WorldModel(transition)
+        planner = CEMPlanner.from_world_model(model, budget, reward=TrackingReward(reward, transition.robot),
+                                              seed=seed, **planner_kwargs)
+        detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
+        return cls(detector, LatentCodec.load(codec, device).eval(), planner)
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given)."""
+        self.planner.reset(seed)
+        self.plan_evidence = None
+
+    @torch.no_grad()
+    def forward(self, tensordict, *args, **kwargs):
+        out = super().forward(tensordict, *args, **kwargs)
+        self.plan_evidence = out.get("plan_evidence").reshape(-1, *out.get("plan_evidence").shape[-2:])[0].cpu()
+        return out
+
+    @torch.no_grad()
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        """One action [3] for the gymnasium runner (obs: ``rgb`` [1, S, S, 3], ``pose`` [1, 3], ``prev_action`` [1, 3])."""
+        device = self.planner.action_high.device
+        td = TensorDict({k: torch.as_tensor(np.asarray(obs[k].cpu() if hasattr(obs[k], "cpu") else obs[k]))
+                         .reshape(shape).to(device) for k, shape in (("rgb", obs["rgb"].shape[-3:]),
+                                                                     ("pose", (3,)), ("prev_action", (3,)))},
+                        batch_size=[], device=device)
+        td["pose"], td["prev_action"] = td["pose"].float(), td["prev_action"].float()
+        return self(td).get("action").cpu().numpy().astype(np.float32)

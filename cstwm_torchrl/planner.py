@@ -1,0 +1,300 @@
+"""The CEM planner of CST-WM (paper Sec. 3.3, App. A "CEM update", Algorithm 2) as a TorchRL planner.
+
+:class:`CEMPlanner` subclasses ``torchrl.modules.MPCPlannerBase`` and plans on any env
+that accepts batched start states, usually the :class:`~cstwm_torchrl.world_model_env.WorldModelEnv`.
+One call:
+
+1. start from the previous plan's mean shifted by one step (warm start; zeros at an
+   episode start) and the initial standard deviation;
+2. for M iterations: sample N sequences a_{0:T-1} ~ N(mu, Sigma) (diagonal Sigma by
+   default, the full [3T, 3T] covariance of App. A as an option), clamp them to the
+   action bounds, roll all N out as one batch through the env's world model, sum the
+   per-step rewards, refit mu and Sigma to the top K (biased estimates, as App. A writes
+   them), keep the standard deviation above ``min_std``;
+3. return the first action of the best sequence seen in any iteration (Algorithm 2,
+   step 6; TorchRL's ``CEMPlanner`` returns the elite mean instead), with that sequence,
+   its imagined evidence and its return.
+
+How it differs from TorchRL's ``CEMPlanner`` (which runs on the same env, unchanged):
+warm start, best sequence, full-covariance option, a seeded generator, and the rollout
+calls the env's world model (the same ``TensorDictSequential``, so a swapped reward or
+read-out is used) in a plain loop over the horizon instead of ``env.rollout``: imagined
+episodes never end, so there is nothing for the rollout machinery (done checks, spec
+checks, ``step_mdp``, stacking) to do.
+
+Named budgets (:class:`PlannerBudget`): ``paper`` (T=10, N=128, K=16, M=4, S=20),
+``fast`` (6, 64, 8, 2, 10), ``robot`` (4, 24, 8, 2, 10) and ``cpu`` (4, 32, 8, 2, 3),
+chosen for the ``cpu`` model on 2 CPU cores (see the README for its measured rate).
+
+Example:
+    >>> planner = CEMPlanner.from_world_model(world_model, budget="cpu")
+    >>> out = planner(start_state(z0, h0, x0, a_prev))   # batch () or [B]
+    >>> out["action"].shape, out["plan_actions"].shape, out["plan_evidence"].shape
+    (torch.Size([3]), torch.Size([4, 3]), torch.Size([4, 2]))
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.modules.planners.common import MPCPlannerBase
+
+from cstwm_torchrl.world_model_env import STATE_KEYS, WorldModelEnv
+
+
+@dataclass(frozen=True)
+class PlannerBudget:
+    """How much a CEM planning step may compute.
+
+    Args:
+        horizon: T, imagined steps per candidate.
+        candidates: N, sequences per iteration (one batch).
+        elites: K, top sequences the distribution is refit to (>= 2 to estimate a spread).
+        iterations: M, CEM iterations.
+        sampling_steps: S, DDIM passes per imagined step.
+
+    A planning step runs M T S denoising passes over N candidates.
+
+    Example:
+        >>> PlannerBudget.preset("robot")
+        PlannerBudget(horizon=4, candidates=24, elites=8, iterations=2, sampling_steps=10)
+    """
+
+    horizon: int = 4
+    candidates: int = 32
+    elites: int = 8
+    iterations: int = 2
+    sampling_steps: int = 3
+
+    def __post_init__(self):
+        for name, value in asdict(self).items():
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"PlannerBudget.{name} must be an integer >= 1, got {value!r}")
+        if not 2 <= self.elites <= self.candidates:
+            raise ValueError(f"PlannerBudget.elites must lie in [2, candidates={self.candidates}], got {self.elites}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "PlannerBudget":
+        """A named budget (``paper``, ``fast``, ``robot``, ``cpu``), optionally with fields replaced."""
+        presets = {
+            "paper": cls(horizon=10, candidates=128, elites=16, iterations=4, sampling_steps=20),
+            # the paper leaves K of the fast budget open ("-"); 8 keeps its N/K ratio of 8
+            "fast": cls(horizon=6, candidates=64, elites=8, iterations=2, sampling_steps=10),
+            "robot": cls(horizon=4, candidates=24, elites=8, iterations=2, sampling_steps=10),
+            "cpu": cls(horizon=4, candidates=32, elites=8, iterations=2, sampling_steps=3),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown planner budget {name!r}; choose one of {sorted(presets)}")
+        return replace(presets[name], **overrides)
+
+    @property
+    def denoising_passes(self) -> int:
+        """M T S, the sequential denoising passes of one planning step (each over N candidates)."""
+        return self.iterations * self.horizon * self.sampling_steps
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class CEMPlanner(MPCPlannerBase):
+    """CEM over whole action sequences with warm start, returning the best sequence's first action.
+
+    Args:
+        env: an env with ``batch_size=()`` that accepts batched start states; its
+            ``world_model`` (a ``TensorDictSequential``) maps a state with ``action`` to the
+            next state with ``reward`` [..., 1] (a :class:`WorldModelEnv`). If the env has an
+            :class:`~cstwm_torchrl.world_model_env.ImaginedStep`, its sampling steps must equal
+            the budget's S.
+        budget: a :class:`PlannerBudget` or a preset name.
+        init_std: initial standard deviation, as a fraction of each action bound.
+        min_std: the floor of the standard deviation, as a fraction of each action bound.
+        covariance: ``"diagonal"`` (default) or ``"full"`` (App. A: Sigma over all 3T entries).
+        warm_start: start from the previous plan shifted by one step.
+        seed: seed of the planner's generator (candidate sampling).
+        evidence_key: the state key whose per-step values are returned as ``plan_evidence``.
+
+    Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
+    [B]) and, if present, ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
+    for that element; add TorchRL's ``InitTracker`` to a collector's env). Writes
+    ``action`` [*B, 3], ``plan_actions`` [*B, T, 3] (the best sequence), ``plan_evidence``
+    [*B, T, 2] (its imagined evidence, H_vis and H_area) and ``plan_return`` [*B, 1].
+
+    Example:
+        >>> planner = CEMPlanner.from_world_model(world_model, budget=PlannerBudget.preset("robot"))
+        >>> planner.reset()                          # new episode: no warm start
+        >>> action = planner(state)["action"]        # [3]
+    """
+
+    def __init__(self, env: WorldModelEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.5,
+                 min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
+                 evidence_key: str = "evidence"):
+        super().__init__(env=env, action_key="action")
+        self.budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
+        if covariance not in ("diagonal", "full"):
+            raise ValueError(f"covariance must be 'diagonal' or 'full', got {covariance!r}")
+        if not (0 < min_std <= init_std and math.isfinite(init_std)):
+            raise ValueError(f"need 0 < min_std <= init_std, got min_std={min_std}, init_std={init_std}")
+        step = getattr(env, "imagined_step", None)
+        if step is not None and step.sampling_steps != self.budget.sampling_steps:
+            raise ValueError(f"the env samples {step.sampling_steps} DDIM steps per imagined step but the budget asks "
+                             f"for S={self.budget.sampling_steps}; build the env with the budget's sampling steps "
+                             f"(CEMPlanner.from_world_model does)")
+        self.init_std, self.min_std, self.covariance = init_std, min_std, covariance
+        self.warm_start, self.seed, self.evidence_key = warm_start, seed, evidence_key
+        self.out_keys = ["action", "plan_actions", "plan_evidence", "plan_return"]
+        high = self.action_spec.space.high
+        self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32).reshape(3), persistent=False)
+        self.generator = None
+        self.reset()
+
+    @classmethod
+    def from_world_model(cls, world_model, budget: PlannerBudget | str = "cpu", reward: nn.Module | None = None,
+                         readout=None, use_cache: bool = True, seed: int = 0, **kwargs) -> "CEMPlanner":
+        """The planner on a :class:`WorldModelEnv` built for the budget's sampling steps.
+
+        Args:
+            world_model: a trained :class:`~cstwm_torchrl.world_model.WorldModel`.
+            budget: a :class:`PlannerBudget` or preset name.
+            reward, readout, use_cache: passed to :meth:`WorldModelEnv.from_world_model`.
+            seed: seeds the planner's generator and the env's noise.
+            **kwargs: further :class:`CEMPlanner` options.
+        """
+        budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
+        env = WorldModelEnv.from_world_model(world_model, budget.sampling_steps, use_cache, reward, readout, seed)
+        return cls(env, budget, seed=seed, **kwargs)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the warm start (call at an episode start); optionally re-seed the generators."""
+        self._previous_mean = None
+        if seed is not None:
+            self.seed = seed
+            step = getattr(self.env, "imagined_step", None)
+            if step is not None:
+                step.seed(seed)
+        self.generator = None
+
+    def _generator(self, device) -> torch.Generator:
+        if self.generator is None or self.generator.device != torch.device(device):
+            self.generator = torch.Generator(device).manual_seed(self.seed)
+        return self.generator
+
+    def warm_start_mean(self, batch: int, is_init: torch.Tensor | None = None,
+                        device: str | torch.device = "cpu") -> torch.Tensor:
+        """The sampling mean a planning call starts from, [batch, T, 3]: the previous call's final mean
+        shifted by one step (its last step repeated), or zeros at an episode start (``reset``,
+        ``is_init`` [batch] true, no previous call, another batch size or ``warm_start=False``)."""
+        t = self.budget.horizon
+        mean = torch.zeros(batch, t, 3, device=device)
+        previous = self._previous_mean
+        if self.warm_start and previous is not None and previous.shape[0] == batch:
+            mean = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1).to(device)
+            if is_init is not None:
+                mean = torch.where(is_init.reshape(batch, 1, 1), torch.zeros_like(mean), mean)
+        return mean
+
+    @torch.no_grad()
+    def rollout_returns(self, state: TensorDictBase, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Imagine every candidate and sum its rewards.
+
+        Args:
+            state: start states, batch [B].
+            actions: [B, N, T, 3].
+
+        Returns:
+            (returns [B, N], imagined ``evidence_key`` values [B, N, T, ...]).
+        """
+        b, n, t, _ = actions.shape
+        td = state.unsqueeze(1).expand(b, n).reshape(b * n).clone()
+        total, evidence = actions.new_zeros(b * n), []
+        for step in range(t):
+            td.set("action", actions[:, :, step].reshape(b * n, 3))
+            td = self.env.world_model(td)
+            total = total + td.get("reward").reshape(b * n)
+            evidence.append(td.get(self.evidence_key))
+        evidence = torch.stack(evidence, 1)
+        return total.reshape(b, n), evidence.reshape(b, n, t, *evidence.shape[2:])
+
+    @torch.no_grad()
+    def plan(self, state: TensorDictBase, is_init: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """One CEM planning step from start states of batch [B] (see the class docstring).
+
+        Returns:
+            ``action`` [B, 3], ``plan_actions`` [B, T, 3], ``plan_evidence`` [B, T, ...],
+            ``plan_return`` [B], ``mean`` [B, T, 3] (the final sampling mean).
+        """
+        bud = self.budget
+        b, n, t, k = state.shape[0], bud.candidates, bud.horizon, bud.elites
+        device = state.get("latent").device
+        high = self.action_high.to(device)
+        gen = self._generator(device)
+        mean = self.warm_start_mean(b, is_init, device)
+        if self.covariance == "diagonal":
+            std = (self.init_std * high).expand(b, t, 3).clone()
+        else:
+            scale = (self.init_std * high).repeat(t)
+            cov = torch.diag_embed(scale ** 2).expand(b, 3 * t, 3 * t).clone()
+        floor = self.min_std * high
+        best_return = torch.full((b,), -torch.inf, device=device)
+        best_actions, best_evidence = mean.clone(), None
+        for _ in range(bud.iterations):
+            noise = torch.randn(b, n, t, 3, generator=gen, device=device)
+            if self.covariance == "diagonal":
+                actions = mean[:, None] + std[:, None] * noise
+            else:
+                chol = torch.linalg.cholesky(cov)
+                actions = mean[:, None] + (chol[:, None] @ noise.reshape(b, n, 3 * t, 1)).reshape(b, n, t, 3)
+            actions = torch.maximum(torch.minimum(actions, high), -high)
+            returns, evidence = self.rollout_returns(state, actions)
+            if best_evidence is None:
+                best_evidence = evidence.new_zeros(b, *evidence.shape[2:])
+            top, index = returns.max(1)
+            better = top > best_return
+            rows = torch.arange(b, device=device)
+            best_return = torch.where(better, top, best_return)
+            best_actions[better] = actions[rows, index][better]
+            best_evidence[better] = evidence[rows, index][better]
+            elites = actions.gather(1, returns.topk(k, dim=1).indices[:, :, None, None].expand(b, k, t, 3))
+            mean = elites.mean(1)
+            if self.covariance == "diagonal":
+                std = torch.maximum(elites.std(1, unbiased=False), floor)
+            else:
+                centred = (elites - mean[:, None]).reshape(b, k, 3 * t)
+                cov = centred.transpose(1, 2) @ centred / k + torch.diag_embed(floor.repeat(t) ** 2)
+        self._previous_mean = mean
+        return {"action": best_actions[:, 0], "plan_actions": best_actions, "plan_evidence": best_evidence,
+                "plan_return": best_return, "mean": mean}
+
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self._plan_tensordict(tensordict)["action"]
+
+    def _plan_tensordict(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
+        missing = [k for k in STATE_KEYS if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"the planner needs the start state {list(STATE_KEYS)}; missing {missing}")
+        if tensordict.batch_dims > 1:
+            raise ValueError(f"the planner takes a start state of batch () or [B], got {tuple(tensordict.batch_size)}")
+        state = tensordict.select(*STATE_KEYS)
+        unbatched = tensordict.batch_dims == 0
+        if unbatched:
+            state = state.unsqueeze(0)
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            is_init = is_init.reshape(state.shape[0])
+        out = self.plan(state, is_init)
+        if unbatched:
+            out = {key: value[0] for key, value in out.items()}
+        return out
+
+    def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None,
+                **kwargs) -> TensorDictBase:
+        out = self._plan_tensordict(tensordict)
+        target = tensordict if tensordict_out is None else tensordict_out
+        target.set("action", self.action_spec.project(out["action"]))
+        target.set("plan_actions", out["plan_actions"])
+        target.set("plan_evidence", out["plan_evidence"])
+        target.set("plan_return", out["plan_return"].unsqueeze(-1))
+        return target

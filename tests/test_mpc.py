@@ -1,0 +1,77 @@
+"""The MPC policy on the real simulator: inside a TorchRL collector, and through the episode recipe."""
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from cstwm_envs.visualize import draw_plan_panel
+from cstwm_torchrl.planner import PlannerBudget
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig, save_transition
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "run_episodes.py"
+TINY_BUDGET = PlannerBudget(horizon=2, candidates=4, elites=2, iterations=1, sampling_steps=1)
+
+
+@pytest.fixture(scope="module")
+def cpu_checkpoint(tmp_path_factory):
+    """An untrained transition at the ``cpu`` preset (the shipped VAE's 4x16x16 latents), saved to disk."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("world_model")
+    save_transition(CausalTransition(TransitionConfig.preset("cpu")), path)
+    return path
+
+
+def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpoint):
+    from torchrl.collectors import Collector
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from cstwm_torchrl import make_env
+    from cstwm_torchrl.mpc import MPCPolicy
+
+    policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET)
+    env = TransformedEnv(make_env("hall", "val", episode_seeds=[0, 1], max_episode_steps=3), InitTracker())
+    collector = Collector(env, policy, frames_per_batch=4, total_frames=4)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["action"].shape == (4, 3) and batch["plan_actions"].shape == (4, 2, 3)
+    assert batch["plan_evidence"].shape == (4, 2, 2) and batch["plan_return"].shape == (4, 1)
+    assert batch["latent"].shape == (4, 4, 16, 16) and batch["evidence"].shape == (4, 2)
+    high = torch.as_tensor(env.base_env._env.task.robot_config.action_high)
+    assert torch.all(batch["action"].abs() <= high + 1e-6)
+    # the first action is the first step of the chosen sequence; episodes restart after 3 steps
+    torch.testing.assert_close(batch["action"], batch["plan_actions"][:, 0])
+    assert batch["is_init"].reshape(-1).tolist() == [True, False, False, True]
+    env.close()
+
+
+def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
+    out = tmp_path / "mpc"
+    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--policy", "mpc", "--world-model", str(cpu_checkpoint),
+                                      "--budget", "cpu", "--family", "hall", "--split", "val", "--episodes", "1",
+                                      "--max-steps", "3", "--out", str(out)])
+    runpy.run_path(str(RECIPE), run_name="__main__")
+    episodes = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert len(episodes) == 1 and 0 <= episodes[0]["action_limited_rate"] <= 1
+    assert "CST-WM" in (out / "summary.md").read_text()
+    video = cv2.VideoCapture(str(out / "videos" / "seed_0000.mp4"))
+    ok, frame = video.read()
+    # egocentric view + map (256 each) + evidence bars (64) + the plan panel (96)
+    assert ok and frame.shape[1] == 256 + 256 + 64 + 96
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == episodes[0]["metrics"]["length"] + 1
+
+
+def test_plan_panel_draws_one_column_per_imagined_step():
+    empty = draw_plan_panel(None, height=64)
+    full = draw_plan_panel(np.array([[1.0, 1.0], [1.0, 1.0]]), height=64)
+    none = draw_plan_panel(np.array([[0.0, 0.0], [0.0, 0.0]]), height=64)
+    assert empty.shape == full.shape == (64, 96, 3) and empty.dtype == np.uint8
+    assert np.array_equal(empty, none)                # zero evidence draws no bars
+    assert (full != empty).any(axis=2).sum() > 500    # full bars fill both tracks
+    with pytest.raises(ValueError, match=r"\[T, 2\]"):
+        draw_plan_panel(np.zeros((3, 3)), height=64)

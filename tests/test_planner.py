@@ -1,0 +1,218 @@
+"""The planning objective, the world-model env and the CEM planner (paper Sec. 3.3, App. A, Algorithm 2)."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs.utils import check_env_specs
+
+from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
+from cstwm_torchrl.reward import RewardConfig, TrackingReward, invalid_actions, unsafe_states
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig
+from cstwm_torchrl.world_model import WorldModel
+from cstwm_torchrl.world_model_env import WorldModelEnv, start_state
+
+ROBOT = RobotConfig()  # v_max 1.2, omega_max 1.2, delta_max 0.5, dt 0.2: v_max dt + d_safe = 0.44 m
+
+
+# ------------------------------------------------------------------------------------------ stub envs
+class StepCounter(nn.Module):
+    """The stub's 'latent' [..., 1, 1, 1] counts imagined steps, so a reward can depend on t."""
+
+    def forward(self, latent):
+        return latent + 1
+
+
+class PeakedReward(nn.Module):
+    """r_t = -||a_t - target_t||^2: the optimum of the summed reward is exactly ``target`` [T, 3]."""
+
+    def __init__(self, target):
+        super().__init__()
+        self.target = target
+
+    def forward(self, latent, action):
+        t = latent.reshape(action.shape[:-1]).long() - 1
+        return -((action - self.target[t]) ** 2).sum(-1, keepdim=True)
+
+
+class TwoPeakReward(nn.Module):
+    """A one-step reward with two narrow peaks, vx = +1 and vx = -1 (their mean, vx = 0, scores ~0)."""
+
+    def forward(self, action):
+        vx = action[..., :1]
+        return torch.maximum(torch.exp(-(vx - 1) ** 2 / 0.02), torch.exp(-(vx + 1) ** 2 / 0.02))
+
+
+def stub_env(reward_module, reward_in_keys):
+    modules = TensorDictSequential(
+        TensorDictModule(StepCounter(), in_keys=["latent"], out_keys=["latent"]),
+        TensorDictModule(reward_module, in_keys=reward_in_keys, out_keys=["reward"]),
+    )
+    return WorldModelEnv(modules, latent_shape=(1, 1, 1), robot=ROBOT)
+
+
+def stub_state(batch=()):
+    return start_state(torch.zeros(*batch, 1, 1, 1), torch.zeros(*batch, 2), torch.zeros(*batch, 3),
+                       torch.zeros(*batch, 3))
+
+
+TARGET = torch.tensor([[0.5, -0.3, 0.8], [-0.6, 0.2, 0.1], [0.9, 0.9, -1.0]])
+
+
+# The full covariance is estimated from K elites in 3T dimensions; with T = 3 and K = 16 it shrinks
+# in noisy directions and converges more slowly than the diagonal one (as plain CEM does on an
+# isotropic quadratic), so its test uses a 2-step horizon.
+@pytest.mark.parametrize("covariance,horizon", [("diagonal", 3), ("full", 2)])
+def test_planner_finds_the_known_optimum_of_a_peaked_reward(covariance, horizon):
+    target = TARGET[:horizon]
+    env = stub_env(PeakedReward(target), ["latent", "action"])
+    budget = PlannerBudget(horizon=horizon, candidates=256, elites=16, iterations=10, sampling_steps=1)
+    planner = CEMPlanner(env, budget, covariance=covariance, min_std=0.01, warm_start=False, seed=3)
+    out = planner(stub_state())
+    torch.testing.assert_close(out["plan_actions"], target, atol=0.05, rtol=0)
+    torch.testing.assert_close(out["action"], target[0], atol=0.05, rtol=0)
+    assert out["plan_return"].shape == (1,) and out["plan_return"].item() > -horizon * 3 * 0.05 ** 2
+    # a batch of start states plans each element
+    batched = CEMPlanner(env, budget, covariance=covariance, min_std=0.01, warm_start=False, seed=3)(stub_state((2,)))
+    assert batched["action"].shape == (2, 3) and batched["plan_evidence"].shape == (2, horizon, 2)
+    torch.testing.assert_close(batched["plan_actions"], target.expand(2, horizon, 3), atol=0.05, rtol=0)
+
+
+def test_best_sequence_is_returned_not_the_elite_mean():
+    from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
+
+    env = stub_env(TwoPeakReward(), ["action"])
+    budget = PlannerBudget(horizon=1, candidates=512, elites=64, iterations=1, sampling_steps=1)
+    ours = CEMPlanner(env, budget, init_std=1.0, warm_start=False, seed=0)
+    out = ours.plan(stub_state((1,)))
+    reward = TwoPeakReward()
+    # the returned action is the best sample, and its return is the reward of the returned sequence
+    assert out["plan_return"].item() == pytest.approx(reward(out["action"]).item(), abs=1e-6)
+    assert reward(out["action"]).item() > 0.95 and abs(out["action"][0, 0].abs().item() - 1) < 0.05
+    # the elites sit on both peaks, so their mean falls between them, where the reward is low
+    assert reward(out["mean"][:, 0]).item() < 0.5
+    torch.manual_seed(0)
+    elite_mean = TorchRLCEMPlanner(env, 1, 1, 512, 64)(stub_state())["action"]
+    assert reward(elite_mean).item() < reward(out["action"][0]).item()
+
+
+def test_warm_start_shifts_the_previous_mean_and_resets_at_an_episode_start():
+    env = stub_env(PeakedReward(TARGET), ["latent", "action"])
+    budget = PlannerBudget(horizon=3, candidates=128, elites=16, iterations=6, sampling_steps=1)
+    planner = CEMPlanner(env, budget, seed=0)
+    assert torch.equal(planner.warm_start_mean(1), torch.zeros(1, 3, 3))
+    out = planner.plan(stub_state((1,)))
+    shifted = planner.warm_start_mean(1)
+    torch.testing.assert_close(shifted[:, :2], out["mean"][:, 1:])
+    torch.testing.assert_close(shifted[:, 2], out["mean"][:, 2])
+    assert torch.equal(planner.warm_start_mean(1, is_init=torch.tensor([True])), torch.zeros(1, 3, 3))
+    # ``is_init`` in the input tensordict (TorchRL's InitTracker) drops it for that element
+    state = stub_state()
+    state["is_init"] = torch.tensor([True])
+    planner(state)
+    planner.reset()
+    assert torch.equal(planner.warm_start_mean(1), torch.zeros(1, 3, 3))
+    assert torch.equal(CEMPlanner(env, budget, warm_start=False).warm_start_mean(1), torch.zeros(1, 3, 3))
+
+
+# ------------------------------------------------------------------------------------------ objective
+# a_{-1} = 0; commands: valid, valid, |vx| > v_max, |omega| > omega_max, |omega| at the limit, a jump > delta_max
+ACTIONS = torch.tensor([[0.4, 0.0, 0.0], [0.8, 0.0, 0.0], [1.4, 0.0, 0.0], [1.0, 0.0, 1.3], [1.0, 0.0, 1.2],
+                        [0.4, 0.0, 1.2]])
+PREVIOUS = torch.cat([torch.zeros(1, 3), ACTIONS[:-1]])
+
+
+def test_each_penalty_is_counted_on_hand_made_sequences():
+    assert invalid_actions(ACTIONS, PREVIOUS, ROBOT).tolist() == [False, False, True, True, False, True]
+    displacement = torch.tensor([0.1, 0.3, 0.45, 0.5, 0.0, 0.43])
+    assert unsafe_states(displacement, ROBOT, 0.20).tolist() == [False, False, True, True, False, False]
+    reward = TrackingReward(RewardConfig(), ROBOT)
+    on_target = torch.tensor([1.0, 0.25]).expand(6, 2)  # H_vis 1, sqrt(H_area) = alpha = 0.5
+    r = reward(on_target, ACTIONS, PREVIOUS, displacement)
+    assert r.shape == (6, 1)
+    assert r.squeeze(-1).tolist() == pytest.approx([1, 1, -1, -1, 1, 0])  # 6 - 3 invalid - 2 unsafe = 1 in all
+    # the evidence terms: beta_vis H_vis - beta_dist |sqrt(H_area) - alpha|
+    one = reward(torch.tensor([[0.5, 0.04]]), torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1))
+    assert one.item() == pytest.approx(0.5 - abs(0.2 - 0.5))
+    weighted = TrackingReward(RewardConfig(vis_weight=2.0, target_scale=0.2, invalid_action_penalty=5.0), ROBOT)
+    assert weighted(torch.tensor([[0.5, 0.04]]), torch.zeros(1, 3), torch.full((1, 3), 0.9),
+                    torch.zeros(1)).item() == pytest.approx(1.0 - 5.0)
+    with pytest.raises(ValueError, match="target_scale"):
+        RewardConfig(target_scale=1.5)
+    with pytest.raises(ValueError, match="evidence must be"):
+        reward(torch.zeros(6, 3), ACTIONS, PREVIOUS, displacement)
+
+
+# ------------------------------------------------------------------------------------------ real model
+def tiny_world_model():
+    torch.manual_seed(0)
+    config = TransitionConfig(latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64)
+    return WorldModel(CausalTransition(config, ROBOT)).eval()
+
+
+def tiny_state(batch=()):
+    g = torch.Generator().manual_seed(1)
+    return start_state(torch.randn(*batch, 4, 8, 8, generator=g), torch.tensor([0.8, 0.03]).expand(*batch, 2),
+                       torch.zeros(*batch, 3), torch.zeros(*batch, 3))
+
+
+def test_world_model_env_specs_rollout_and_penalties_through_the_modules():
+    model = tiny_world_model()
+    env = WorldModelEnv.from_world_model(model, sampling_steps=2)
+    check_env_specs(env)
+    start = env.reset(tiny_state())
+    assert torch.equal(start["latent"], tiny_state()["latent"])
+    rollout = env.rollout(3, auto_reset=False, tensordict=start.expand(5).clone())
+    assert rollout["next", "latent"].shape == (5, 3, 4, 8, 8) and rollout["next", "reward"].shape == (5, 3, 1)
+    assert rollout["next", "evidence"].min() >= 0 and rollout["next", "evidence"].max() <= 1
+    torch.testing.assert_close(rollout["next", "prev_action"], rollout["action"])
+    # the A_valid count of the hand-made sequence through the whole chain (evidence terms weighted 0)
+    penalties_only = TrackingReward(RewardConfig(vis_weight=0, scale_weight=0), ROBOT)
+    planner = CEMPlanner.from_world_model(model, PlannerBudget(6, 2, 2, 1, 2), reward=penalties_only)
+    returns, evidence = planner.rollout_returns(tiny_state((1,)), ACTIONS[None, None])
+    assert returns.item() == pytest.approx(-3.0)  # displacements stay under 0.44 m under the kinematics
+    assert evidence.shape == (1, 1, 6, 2)
+    with pytest.raises(KeyError, match="missing"):
+        env.reset(TensorDict(latent=torch.zeros(4, 8, 8)))
+
+
+def test_swapping_the_reward_module_changes_what_the_planner_optimises():
+    class ConstantReward(nn.Module):
+        def forward(self, evidence, action, prev_action, displacement):
+            return torch.full((*action.shape[:-1], 1), 0.25)
+
+    planner = CEMPlanner.from_world_model(tiny_world_model(), PlannerBudget(3, 4, 2, 1, 1), reward=ConstantReward())
+    assert planner(tiny_state())["plan_return"].item() == pytest.approx(0.75)
+
+
+def test_torchrl_cem_planner_runs_on_the_env_unchanged():
+    from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
+
+    env = WorldModelEnv.from_world_model(tiny_world_model(), sampling_steps=1)
+    action = TorchRLCEMPlanner(env, planning_horizon=2, optim_steps=2, num_candidates=6, top_k=3)(tiny_state())["action"]
+    assert action.shape == (3,) and torch.all(action.abs() <= torch.as_tensor(ROBOT.action_high))
+
+
+def test_planner_outputs_bounds_seeding_and_budget_checks():
+    model = tiny_world_model()
+    budget = PlannerBudget(horizon=3, candidates=8, elites=2, iterations=2, sampling_steps=2)
+    first = CEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
+    again = CEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
+    assert first["plan_actions"].shape == (3, 3) and first["plan_evidence"].shape == (3, 2)
+    torch.testing.assert_close(first["plan_actions"], again["plan_actions"])
+    torch.testing.assert_close(first["plan_evidence"], again["plan_evidence"])
+    assert torch.all(first["plan_actions"].abs() <= torch.as_tensor(ROBOT.action_high) + 1e-6)
+    assert PlannerBudget.preset("paper") == PlannerBudget(10, 128, 16, 4, 20)
+    assert PlannerBudget.preset("robot") == PlannerBudget(4, 24, 8, 2, 10)
+    assert PlannerBudget.preset("fast").denoising_passes == 120 and PlannerBudget.preset("paper").denoising_passes == 800
+    with pytest.raises(ValueError, match="elites must lie"):
+        PlannerBudget(candidates=8, elites=1)
+    with pytest.raises(ValueError, match="unknown planner budget"):
+        PlannerBudget.preset("gpu")
+    env = WorldModelEnv.from_world_model(model, sampling_steps=4)
+    with pytest.raises(ValueError, match="samples 4 DDIM steps"):
+        CEMPlanner(env, budget)
+    with pytest.raises(KeyError, match="start state"):
+        CEMPlanner.from_world_model(model, budget)(TensorDict(latent=torch.zeros(4, 8, 8)))
