@@ -25,6 +25,7 @@ test-slow: setup
 
 bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
+	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
 
 # The logged data sets the shipped models are trained on (about 25 minutes on 2 cores): per family,
 # 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert.

@@ -110,7 +110,10 @@ class CEMPlanner(MPCPlannerBase):
             :class:`~cstwm_torchrl.world_model_env.ImaginedStep`, its sampling steps must equal
             the budget's S.
         budget: a :class:`PlannerBudget` or a preset name.
-        init_std: initial standard deviation, as a fraction of each action bound.
+        init_std: initial standard deviation, as a fraction of each action bound (the paper does
+            not give one; 0.25, i.e. 0.3 m/s and 0.3 rad/s on the task's platform, keeps a fair share
+            of independently sampled steps within the smoothness limit delta_max = 0.5, whose
+            violations the objective penalises by 1 each).
         min_std: the floor of the standard deviation, as a fraction of each action bound.
         covariance: ``"diagonal"`` (default) or ``"full"`` (App. A: Sigma over all 3T entries).
         warm_start: start from the previous plan shifted by one step.
@@ -129,7 +132,7 @@ class CEMPlanner(MPCPlannerBase):
         >>> action = planner(state)["action"]        # [3]
     """
 
-    def __init__(self, env: WorldModelEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.5,
+    def __init__(self, env: WorldModelEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.25,
                  min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
                  evidence_key: str = "evidence"):
         super().__init__(env=env, action_key="action")

@@ -1,0 +1,151 @@
+"""Planner benchmark: one CEM planning step against the denoising passes it runs, TorchRL's
+``CEMPlanner`` on the same env and budget, and the effect of context caching.
+
+For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one run:
+
+* ``step_s``: median wall time of :meth:`CEMPlanner.plan` from one start state (after a
+  warm-up call), everything included (sampling, the M T imagined steps of N candidates,
+  the S DDIM passes of each with the sampler update, read-out, kinematics, reward, refits);
+* ``passes_s``: the M T S denoising passes of that step timed alone, back to back
+  (``CausalTransition.denoise`` on N candidates with a precomputed step context), and
+  ``contexts_s``: its M T step-context computations (``CausalTransition.context``);
+  ``step_over_passes`` = step_s / passes_s (goal <= 1.10) and
+  ``step_over_passes_and_contexts`` (the overhead beyond the model's own compute);
+* ``torchrl_cem_s``: TorchRL's ``CEMPlanner`` on the same :class:`WorldModelEnv`, same
+  T, N, K, M and S (the same number of model evaluations; it calls ``env.rollout`` per
+  iteration), and ``speedup_over_torchrl`` = torchrl_cem_s / step_s (goal >= 2);
+* ``no_cache_s``: our planner on an env built with ``use_cache=False`` (every pass
+  recomputes E, R_x and C), and ``cache_speedup`` = no_cache_s / step_s.
+
+Timings do not depend on the weights (same shapes, same work), so the default model is an
+untrained ``cpu`` transition; ``--world-model DIR`` times a checkpoint instead. All ratios
+are measured in the same process, timed round-robin (the order rotating every repeat) and
+reported as medians, because these machines are noisy. ``--paper`` adds the ``paper`` preset in
+bf16 on CUDA when a GPU is present (skipped, and said so, without one).
+
+Usage::
+
+    python benchmarks/bench_planner.py [--budgets cpu robot] [--repeats 5] [--quick]
+        [--out benchmarks/results/bench_planner.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_env import machine_info  # noqa: E402
+
+from cstwm_torchrl.planner import CEMPlanner, PlannerBudget  # noqa: E402
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
+from cstwm_torchrl.world_model import WorldModel  # noqa: E402
+from cstwm_torchrl.world_model_env import WorldModelEnv, start_state  # noqa: E402
+
+
+def interleaved_medians(fns: dict, repeats: int, device) -> dict:
+    """Median wall time of each function, timed round-robin (the order rotates every repeat) so
+    that the machine's load drifts over all of them alike."""
+    names, times = list(fns), {name: [] for name in fns}
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            fns[name]()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def bench_budget(model: WorldModel, budget: PlannerBudget, repeats: int, device, autocast: bool) -> dict:
+    from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
+
+    c = model.config
+    g = torch.Generator(device).manual_seed(0)
+    state = start_state(torch.randn(c.latent_shape, generator=g, device=device), torch.tensor([0.8, 0.04], device=device),
+                        torch.zeros(3, device=device), torch.zeros(3, device=device))
+    batched = state.unsqueeze(0)
+    n, imagined_steps = budget.candidates, budget.iterations * budget.horizon
+    ctx = torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast)
+
+    ours = CEMPlanner.from_world_model(model, budget)
+    no_cache = CEMPlanner.from_world_model(model, budget, use_cache=False)
+    env = WorldModelEnv.from_world_model(model, budget.sampling_steps)
+    theirs = TorchRLCEMPlanner(env, budget.horizon, budget.iterations, n, budget.elites)
+
+    transition = model.transition
+    z = torch.randn(n, *c.latent_shape, generator=g, device=device)
+    h, x, a = torch.rand(n, device=device), torch.zeros(n, 3, device=device), torch.zeros(n, 3, device=device)
+    timestep = torch.full((n,), 500, device=device, dtype=torch.long)
+    with torch.inference_mode(), ctx:
+        step_context = transition.context(z, h, x, a)
+
+        def passes():  # the M T S denoising passes of one planning step, back to back, over N candidates
+            for _ in range(budget.denoising_passes):
+                transition.denoise(z, timestep, step_context)
+
+        def contexts():  # the M T step contexts
+            for _ in range(imagined_steps):
+                transition.context(z, h, x, a)
+
+        fns = {"step": lambda: ours.plan(batched), "passes": passes, "contexts": contexts,
+               "torchrl_cem": lambda: theirs(state.clone()), "no_cache": lambda: no_cache.plan(batched)}
+        for fn in fns.values():
+            fn()  # warm-up
+        t = interleaved_medians(fns, repeats, device)
+    return {"budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
+            "step_s": round(t["step"], 4), "planning_steps_per_s": round(1 / t["step"], 3),
+            "passes_s": round(t["passes"], 4), "pass_ms": round(t["passes"] / budget.denoising_passes * 1e3, 3),
+            "contexts_s": round(t["contexts"], 4),
+            "step_over_passes": round(t["step"] / t["passes"], 3),
+            "step_over_passes_and_contexts": round(t["step"] / (t["passes"] + t["contexts"]), 3),
+            "torchrl_cem_s": round(t["torchrl_cem"], 4), "speedup_over_torchrl": round(t["torchrl_cem"] / t["step"], 3),
+            "no_cache_s": round(t["no_cache"], 4), "cache_speedup": round(t["no_cache"] / t["step"], 3)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--budgets", nargs="+", default=["cpu", "robot"])
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--world-model", type=Path, default=None, help="a cpu-preset checkpoint (default: untrained)")
+    p.add_argument("--quick", action="store_true", help="one repeat, the cpu budget only (smoke run)")
+    p.add_argument("--paper", action="store_true", help="also the paper preset in bf16 (CUDA only)")
+    p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "bench_planner.json")
+    args = p.parse_args(argv)
+    budgets, repeats = (["cpu"], 1) if args.quick else (args.budgets, args.repeats)
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    transition = (load_transition(args.world_model) if args.world_model else
+                  CausalTransition(TransitionConfig.preset("cpu")))
+    model = WorldModel(transition.to(device).eval())
+    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False) for b in budgets]}
+    if args.paper:
+        if torch.cuda.is_available():
+            cuda = torch.device("cuda")
+            paper = WorldModel(CausalTransition(TransitionConfig.preset("paper")).to(cuda).eval())
+            results["paper_bf16"] = [bench_budget(paper, PlannerBudget.preset(b), repeats, cuda, True)
+                                     for b in ("robot", "fast")]
+        else:
+            results["paper_bf16"] = "skipped: no CUDA device"
+    report = {"benchmark": "bench_planner", "machine": machine_info(), "threads": torch.get_num_threads(),
+              "model": str(args.world_model) if args.world_model else "untrained cpu preset", "results": results}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1))
+    for r in results["cpu"]:
+        print(f"{r['budget']}: step {r['step_s']:.3f} s ({r['planning_steps_per_s']:.2f}/s), "
+              f"step/passes {r['step_over_passes']:.2f}, step/(passes+contexts) {r['step_over_passes_and_contexts']:.2f}, "
+              f"x{r['speedup_over_torchrl']:.2f} vs TorchRL CEMPlanner, cache x{r['cache_speedup']:.2f}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
