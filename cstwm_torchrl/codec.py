@@ -162,7 +162,8 @@ class LatentCodec(nn.Module):
         if not (path / "codec.json").is_file():
             raise FileNotFoundError(f"{path} has no codec.json (write it with LatentCodec.save)")
         config = CodecConfig(**json.loads((path / "codec.json").read_text())["config"])
-        vae = AutoencoderKL.from_pretrained(path, local_files_only=True, use_safetensors=True)
+        # low_cpu_mem_usage=False: the default asks for `accelerate` (not a dependency) and warns without it
+        vae = AutoencoderKL.from_pretrained(path, local_files_only=True, use_safetensors=True, low_cpu_mem_usage=False)
         return cls(config, vae).to(device).eval()
 
     @classmethod

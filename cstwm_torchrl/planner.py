@@ -205,21 +205,22 @@ class CEMPlanner(MPCPlannerBase):
 
         Args:
             state: start states, batch [B].
-            actions: [B, N, T, 3].
+            actions: [B, N, T, 3]; the world model sees batches [B, N] (with the env's default
+                :class:`~cstwm_torchrl.world_model_env.ImaginedStep`, the N candidates of a start
+                state share their sampling noise).
 
         Returns:
             (returns [B, N], imagined ``evidence_key`` values [B, N, T, ...]).
         """
         b, n, t, _ = actions.shape
-        td = state.unsqueeze(1).expand(b, n).reshape(b * n).clone()
-        total, evidence = actions.new_zeros(b * n), []
+        td = state.unsqueeze(1).expand(b, n).clone()  # [B, N]: the candidates are the last batch dimension
+        total, evidence = actions.new_zeros(b, n), []
         for step in range(t):
-            td.set("action", actions[:, :, step].reshape(b * n, 3))
+            td.set("action", actions[:, :, step])
             td = self.env.world_model(td)
-            total = total + td.get("reward").reshape(b * n)
+            total = total + td.get("reward").reshape(b, n)
             evidence.append(td.get(self.evidence_key))
-        evidence = torch.stack(evidence, 1)
-        return total.reshape(b, n), evidence.reshape(b, n, t, *evidence.shape[2:])
+        return total, torch.stack(evidence, 2)
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase, is_init: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

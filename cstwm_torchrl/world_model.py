@@ -110,7 +110,8 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def sample_next(self, latent: torch.Tensor, evidence_input: torch.Tensor, pose: torch.Tensor,
                     action: torch.Tensor, sampling_steps: int = 10, generator: torch.Generator | None = None,
-                    use_cache: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    use_cache: bool = True, noise: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One imagined step: sample Z_{l+1} with S DDIM passes and read the head.
 
         Args:
@@ -121,6 +122,7 @@ class WorldModel(nn.Module):
             sampling_steps: S (ignored when deterministic).
             generator: seeds the initial noise.
             use_cache: compute the step context once and reuse it in every pass (cacheable variants).
+            noise: the initial noise [B, C, h, w] (default: drawn from ``generator``).
 
         Returns:
             (next latent [B, C, h, w], the head's reading at the final pass (u = 0) [B, 2] =
@@ -135,7 +137,9 @@ class WorldModel(nn.Module):
             raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
         self.sampler.set_timesteps(sampling_steps, device=latent.device)
         step = model.context(latent, evidence_input, pose, action) if use_cache and self.config.cacheable else None
-        sample = torch.randn(latent.shape, generator=generator, device=latent.device)
+        if noise is not None and noise.shape != latent.shape:
+            raise ValueError(f"noise must be the latent's shape {tuple(latent.shape)}, got {tuple(noise.shape)}")
+        sample = torch.randn(latent.shape, generator=generator, device=latent.device) if noise is None else noise
         first = None
         for u in self.sampler.timesteps:
             timestep = u.expand(latent.shape[0])

@@ -62,6 +62,10 @@ class ImaginedStep(nn.Module):
         world_model: the transition with its schedules.
         sampling_steps: S, DDIM passes per imagined step.
         use_cache: reuse the step context (E, R_x, C tokens) in every pass (cacheable variants).
+        common_noise: every entry along the *last* batch dimension (the candidates of one start
+            state, for a planner) starts its DDIM sampling from the same noise (common random
+            numbers), so candidates differ by their actions and not by their noise draws; False
+            draws independent noise for every entry.
         seed: seed of the module's own noise generator (:meth:`seed` re-seeds it).
 
     Inputs: ``latent`` [*N, C, h, w], ``evidence`` [*N, 2] = (H_vis, H_area), ``pose`` [*N, 3],
@@ -69,11 +73,13 @@ class ImaginedStep(nn.Module):
     [*N, 2] = (H_vis, sqrt(H_area)) at the final pass (u = 0).
     """
 
-    def __init__(self, world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True, seed: int = 0):
+    def __init__(self, world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
+                 common_noise: bool = True, seed: int = 0):
         super().__init__()
         if sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
         self.world_model, self.sampling_steps, self.use_cache = world_model, sampling_steps, use_cache
+        self.common_noise = common_noise
         self.generator = None
         self._seed = seed
 
@@ -93,8 +99,12 @@ class ImaginedStep(nn.Module):
             self.generator = torch.Generator(latent.device).manual_seed(self._seed)
         flat = (latent.reshape(-1, *shape), evidence.reshape(-1, 2), pose.reshape(-1, 3), action.reshape(-1, 3))
         h = evidence_scalar(flat[1][:, 0], flat[1][:, 1])
+        noise = None
+        if self.common_noise and len(batch) >= 1:
+            noise = torch.randn(*batch[:-1], 1, *shape, generator=self.generator, device=latent.device)
+            noise = noise.expand(*batch, *shape).reshape(-1, *shape)
         z, reading, _ = self.world_model.sample_next(flat[0], h, flat[2], flat[3], self.sampling_steps,
-                                                     self.generator, self.use_cache)
+                                                     self.generator, self.use_cache, noise)
         return z.reshape(*batch, *shape), reading.reshape(*batch, 2)
 
 
@@ -147,12 +157,12 @@ class Kinematics(nn.Module):
 
 def world_model_modules(world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
                         reward: nn.Module | None = None, readout: TensorDictModule | None = None,
-                        seed: int = 0) -> TensorDictSequential:
+                        seed: int = 0, common_noise: bool = True) -> TensorDictSequential:
     """The default ``TensorDictSequential`` of :class:`WorldModelEnv` (see the module docstring).
 
     Args:
         world_model: the trained world model.
-        sampling_steps, use_cache, seed: of the :class:`ImaginedStep`.
+        sampling_steps, use_cache, seed, common_noise: of the :class:`ImaginedStep`.
         reward: a module ``(evidence, action, prev_action, displacement) -> reward [..., 1]``;
             default :class:`TrackingReward` with the paper's weights and the model's robot.
         readout: a ``TensorDictModule`` writing ``evidence``; default :class:`HeadEvidence` on
@@ -160,7 +170,7 @@ def world_model_modules(world_model: WorldModel, sampling_steps: int = 10, use_c
     """
     robot = world_model.transition.robot
     return TensorDictSequential(
-        TensorDictModule(ImaginedStep(world_model, sampling_steps, use_cache, seed),
+        TensorDictModule(ImaginedStep(world_model, sampling_steps, use_cache, common_noise, seed),
                          in_keys=["latent", "evidence", "pose", "action"], out_keys=["latent", "head_evidence"]),
         readout if readout is not None else
         TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"]),
@@ -213,10 +223,11 @@ class WorldModelEnv(ModelBasedEnvBase):
     @classmethod
     def from_world_model(cls, world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
                          reward: nn.Module | None = None, readout: TensorDictModule | None = None,
-                         seed: int = 0, device: str | torch.device | None = None) -> "WorldModelEnv":
+                         seed: int = 0, common_noise: bool = True,
+                         device: str | torch.device | None = None) -> "WorldModelEnv":
         """The env over a trained :class:`~cstwm_torchrl.world_model.WorldModel` (see :func:`world_model_modules`)."""
         device = device if device is not None else next(world_model.parameters()).device
-        modules = world_model_modules(world_model, sampling_steps, use_cache, reward, readout, seed)
+        modules = world_model_modules(world_model, sampling_steps, use_cache, reward, readout, seed, common_noise)
         return cls(modules, world_model.config.latent_shape, world_model.transition.robot, device)
 
     @property

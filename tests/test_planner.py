@@ -69,13 +69,14 @@ def test_planner_finds_the_known_optimum_of_a_peaked_reward(covariance, horizon)
     target = TARGET[:horizon]
     env = stub_env(PeakedReward(target), ["latent", "action"])
     budget = PlannerBudget(horizon=horizon, candidates=256, elites=16, iterations=10, sampling_steps=1)
-    planner = CEMPlanner(env, budget, covariance=covariance, min_std=0.01, warm_start=False, seed=3)
+    planner = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False, seed=3)
     out = planner(stub_state())
     torch.testing.assert_close(out["plan_actions"], target, atol=0.05, rtol=0)
     torch.testing.assert_close(out["action"], target[0], atol=0.05, rtol=0)
     assert out["plan_return"].shape == (1,) and out["plan_return"].item() > -horizon * 3 * 0.05 ** 2
     # a batch of start states plans each element
-    batched = CEMPlanner(env, budget, covariance=covariance, min_std=0.01, warm_start=False, seed=3)(stub_state((2,)))
+    batched = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False,
+                         seed=3)(stub_state((2,)))
     assert batched["action"].shape == (2, 3) and batched["plan_evidence"].shape == (2, horizon, 2)
     torch.testing.assert_close(batched["plan_actions"], target.expand(2, horizon, 3), atol=0.05, rtol=0)
 

@@ -1,0 +1,343 @@
+"""Measures of the offline causal diagnostics (paper Sec. "Offline World-Model Evaluation",
+"Structural and Invariance Analysis", App. C "Metrics", App. D).
+
+Pure functions of what a diagnostics recipe has gathered (scores, latents, readings) or of a
+:class:`~cstwm_torchrl.transition.CausalTransition` at given inputs; saving simulator states and
+executing candidates happen elsewhere. Means come with a 95% percentile-bootstrap interval
+(:func:`bootstrap_interval`) as ``{"mean", "lo", "hi", "count"}``.
+
+====================================  ====================================================================
+measure                               feeds
+====================================  ====================================================================
+:func:`ranking_agreement`             tab:structural (ranking rows), the Plan. rho of the ablations
+:func:`rollout_fidelity`              fig:offline_rollout_vis (latent error, visibility AUROC)
+:func:`evidence_action_sensitivity`   tab:structural |dE/da| row, tab:jacobian_distribution, tab causal
+:func:`jacobian_distribution`         tab:jacobian_distribution (all / in-view / out-of-view)
+:func:`pearson_correlation`           tab:jacobian_distribution (corr. with performance)
+:func:`action_swap_invariance`        tab:structural (action-swap rows), tab:interventional_invariance
+:func:`turn_reversal_gap`             tab:evidence_readout (Delta_turn)
+====================================  ====================================================================
+
+E is the target representation ``model.evidence_representation(out)`` [B, F] (the final E tokens,
+or the evidence head's input for variants without an E branch), a the action [B, 3] = (v_x, v_y,
+omega), H_vis the visibility confidence.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+import scipy.stats
+import torch
+
+from cstwm_torchrl.evidence import auroc, is_visible
+from cstwm_torchrl.transition import CausalTransition
+
+__all__ = ["action_swap_invariance", "bootstrap_interval", "evidence_action_sensitivity", "jacobian_distribution",
+           "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap"]
+
+
+def _array(x, name: str, ndim: int) -> np.ndarray:
+    """``x`` (tensor, array or sequence) as a finite float64 array of ``ndim`` dimensions."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} must be finite")
+    return x
+
+
+def _same_shape(a: np.ndarray, b: np.ndarray, names: str) -> None:
+    if a.shape != b.shape:
+        raise ValueError(f"{names} must have the same shape, got {a.shape} and {b.shape}")
+
+
+def bootstrap_interval(values, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of ``values`` and its 95% percentile-bootstrap interval.
+
+    The interval is the 2.5th and 97.5th percentiles of the means of ``resamples`` resamples with
+    replacement (``scipy.stats.bootstrap``, ``method="percentile"``, ``rng=seed``). One value gives the
+    degenerate interval (v, v, v), the exact bootstrap distribution of one value.
+
+    Args:
+        values: [N] finite values, N >= 1.
+        resamples: number of bootstrap resamples.
+        seed: generator seed (the interval is reproducible).
+
+    Returns:
+        (mean, lo, hi).
+    """
+    values = _array(values, "values", 1)
+    if values.size == 0:
+        raise ValueError("values must not be empty")
+    mean = float(values.mean())
+    if values.size == 1:
+        return mean, mean, mean
+    ci = scipy.stats.bootstrap((values,), np.mean, n_resamples=resamples, method="percentile",
+                               rng=seed).confidence_interval
+    return mean, float(ci.low), float(ci.high)
+
+
+def _summary(values) -> dict[str, float] | None:
+    """``{"mean", "lo", "hi", "count"}`` of :func:`bootstrap_interval`; None for no values."""
+    if len(values) == 0:
+        return None
+    mean, lo, hi = bootstrap_interval(values)
+    return {"mean": mean, "lo": lo, "hi": hi, "count": len(values)}
+
+
+def ranking_agreement(model_scores, simulator_scores) -> dict:
+    """Planning-value consistency: per state, Spearman rho and Kendall tau-b between the model's scores of
+    its C candidates (Eq. reward on imagined rollouts) and their simulated outcomes.
+
+    Ties take average ranks (``scipy.stats.spearmanr``) and tau-b's tie correction
+    (``scipy.stats.kendalltau``). A state whose model or simulator row is constant has no defined
+    correlation: it is excluded (None in the per-state lists) and counted in ``excluded``.
+
+    Args:
+        model_scores: [K, C] scores of C >= 2 candidates from each of K states.
+        simulator_scores: [K, C] the simulated outcomes of the same candidates.
+
+    Returns:
+        ``spearman``, ``kendall``: mean over the included states with bootstrap interval (None if no state
+        is included); ``per_state_spearman``, ``per_state_kendall``: [K] lists (None where excluded);
+        ``states``: included states; ``excluded``: excluded states.
+    """
+    model_scores = _array(model_scores, "model_scores", 2)
+    simulator_scores = _array(simulator_scores, "simulator_scores", 2)
+    _same_shape(model_scores, simulator_scores, "model_scores and simulator_scores")
+    if model_scores.shape[1] < 2:
+        raise ValueError(f"need at least 2 candidates per state, got {model_scores.shape[1]}")
+    rho, tau = [], []
+    for m, s in zip(model_scores, simulator_scores):
+        if np.ptp(m) == 0 or np.ptp(s) == 0:
+            rho.append(None)
+            tau.append(None)
+            continue
+        rho.append(float(scipy.stats.spearmanr(m, s).statistic))
+        tau.append(float(scipy.stats.kendalltau(m, s).statistic))
+    included = [r for r in rho if r is not None]
+    return {"spearman": _summary(included), "kendall": _summary([t for t in tau if t is not None]),
+            "per_state_spearman": rho, "per_state_kendall": tau,
+            "states": len(included), "excluded": len(rho) - len(included)}
+
+
+def rollout_fidelity(predicted_latents, simulated_latents, predicted_visibility, simulated_visibility,
+                     horizons=(1, 5, 10, 20, 40)) -> dict:
+    """Multi-step rollout fidelity: latent error and visibility AUROC of imagined against simulated futures.
+
+    At horizon h (step index h - 1): the latent MSE of rollout k is the mean over the latent's entries of
+    (predicted - simulated)^2, averaged over the K rollouts with a bootstrap interval; the visibility AUROC
+    scores the predicted H_vis against the label ``is_visible(simulated H_vis)`` (H_vis >= 0.35), None when
+    the labels at that horizon are all one class.
+
+    Args:
+        predicted_latents: [K, L, C, h, w] imagined latents of K rollouts of L steps.
+        simulated_latents: [K, L, C, h, w] encoder latents of the simulated frames.
+        predicted_visibility: [K, L] the evidence head's H_vis on the imagined steps.
+        simulated_visibility: [K, L] the detector's H_vis on the simulated frames.
+        horizons: horizons h >= 1 (steps); those beyond L are skipped.
+
+    Returns:
+        ``horizons``: {h: {"latent_mse": summary, "visibility_auroc": float | None, "visible": labels that
+        are visible}} for the evaluated horizons; ``skipped``: the horizons beyond L.
+    """
+    predicted_latents = _array(predicted_latents, "predicted_latents", 5)
+    simulated_latents = _array(simulated_latents, "simulated_latents", 5)
+    predicted_visibility = _array(predicted_visibility, "predicted_visibility", 2)
+    simulated_visibility = _array(simulated_visibility, "simulated_visibility", 2)
+    _same_shape(predicted_latents, simulated_latents, "predicted_latents and simulated_latents")
+    _same_shape(predicted_visibility, simulated_visibility, "predicted_visibility and simulated_visibility")
+    if predicted_visibility.shape != predicted_latents.shape[:2]:
+        raise ValueError(f"visibility must be [K, L] = {list(predicted_latents.shape[:2])}, "
+                         f"got {list(predicted_visibility.shape)}")
+    if any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1 for h in horizons):
+        raise ValueError(f"horizons must be integers >= 1, got {horizons}")
+    steps = predicted_latents.shape[1]
+    result, skipped = {}, []
+    for h in horizons:
+        if h > steps:
+            skipped.append(int(h))
+            continue
+        mse = ((predicted_latents[:, h - 1] - simulated_latents[:, h - 1]) ** 2).reshape(len(predicted_latents), -1)
+        labels = is_visible(simulated_visibility[:, h - 1])
+        area = auroc(predicted_visibility[:, h - 1], labels)
+        result[int(h)] = {"latent_mse": _summary(mse.mean(axis=1)),
+                          "visibility_auroc": None if np.isnan(area) else area, "visible": int(labels.sum())}
+    return {"horizons": result, "skipped": skipped}
+
+
+def _check_state(latent, evidence_input, pose, noisy, timestep) -> int:
+    """The batch size B shared by the state inputs (the model checks the per-sample shapes)."""
+    batch = pose.shape[0] if pose.ndim == 2 else None
+    if batch is None or pose.shape[1] != 3:
+        raise ValueError(f"pose must be [B, 3], got {tuple(pose.shape)}")
+    for name, x in (("latent", latent), ("evidence_input", evidence_input), ("noisy", noisy)):
+        if x.ndim < 1 or x.shape[0] != batch:
+            raise ValueError(f"{name} must have batch size B = {batch}, got shape {tuple(x.shape)}")
+    if evidence_input.ndim != 1:
+        raise ValueError(f"evidence_input must be [B], got {tuple(evidence_input.shape)}")
+    if torch.as_tensor(timestep).numel() not in (1, batch):
+        raise ValueError(f"timestep must be a scalar or [B] = [{batch}], got {tuple(torch.as_tensor(timestep).shape)}")
+    return batch
+
+
+def evidence_action_sensitivity(model: CausalTransition, latent: torch.Tensor, evidence_input: torch.Tensor,
+                                pose: torch.Tensor, action: torch.Tensor, noisy: torch.Tensor,
+                                timestep: torch.Tensor) -> torch.Tensor:
+    """Per sample, max_{f, i} |dE_{b,f} / da_{b,i}|: the largest entry of the exact Jacobian of the target
+    representation E [F] with respect to the action a [3], at the given inputs.
+
+    Exact, by forward-mode autograd (``torch.func.jvp``), one pass per action component over the whole
+    batch (samples are independent in the model, so the tangent of sample b is its own column). SDPA runs
+    its math backend, which supports forward-mode AD. Zero exactly when E cannot read the action (``full``).
+
+    Args:
+        model: the transition.
+        latent: [B, C, h, w] (or [B, F, C, h, w]) the clean context latent Z_l.
+        evidence_input: [B] the scalar evidence input h_l.
+        pose: [B, 3] x_l.
+        action: [B, 3] a_l.
+        noisy: [B, C, h, w] the noisy next latent.
+        timestep: [B] (or a scalar) diffusion step.
+
+    Returns:
+        [B] the per-sample sensitivities.
+    """
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    batch = _check_state(latent, evidence_input, pose, noisy, timestep)
+    if tuple(action.shape) != (batch, 3):
+        raise ValueError(f"action must be [B, 3] = [{batch}, 3], got {tuple(action.shape)}")
+
+    def representation(a):
+        return model.evidence_representation(model(noisy, timestep, latent, evidence_input, pose, a))
+
+    columns = []
+    with sdpa_kernel(SDPBackend.MATH), torch.no_grad():
+        for i in range(3):
+            tangent = torch.zeros_like(action)
+            tangent[:, i] = 1.0
+            columns.append(torch.func.jvp(representation, (action,), (tangent,))[1].abs().amax(dim=1))
+    return torch.stack(columns, dim=1).amax(dim=1)
+
+
+def jacobian_distribution(sensitivities, visible) -> dict:
+    """The distribution of per-state sensitivities |dE/da| over all states, in view and out of view.
+
+    Args:
+        sensitivities: [N] per-state values (:func:`evidence_action_sensitivity`).
+        visible: [N] bool, whether the target is in view at that state.
+
+    Returns:
+        ``all``, ``in_view``, ``out_of_view``: each {"mean", "median", "p95" (95th percentile, linear
+        interpolation), "max", "count"}; the statistics are None for an empty group.
+    """
+    sensitivities = _array(sensitivities, "sensitivities", 1)
+    if isinstance(visible, torch.Tensor):
+        visible = visible.detach().cpu().numpy()
+    visible = np.asarray(visible)
+    if visible.dtype != bool:
+        raise ValueError(f"visible must be bool, got {visible.dtype}")
+    if visible.shape != sensitivities.shape:
+        raise ValueError(f"visible must be [N] = {list(sensitivities.shape)}, got {list(visible.shape)}")
+
+    def stats(x: np.ndarray) -> dict:
+        if x.size == 0:
+            return {"mean": None, "median": None, "p95": None, "max": None, "count": 0}
+        return {"mean": float(x.mean()), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+                "max": float(x.max()), "count": int(x.size)}
+
+    return {"all": stats(sensitivities), "in_view": stats(sensitivities[visible]),
+            "out_of_view": stats(sensitivities[~visible])}
+
+
+def action_swap_invariance(model: CausalTransition, latent: torch.Tensor, evidence_input: torch.Tensor,
+                           pose: torch.Tensor, noisy: torch.Tensor, timestep: torch.Tensor,
+                           actions: torch.Tensor) -> dict:
+    """Spread of the target representation when the action at a fixed state is swapped for others.
+
+    E [B, A, F] is ``model.evidence_representation`` at the B states under each of the A actions (one pass
+    per action). Per state: the variance is the mean over the F entries of the population variance over
+    the A actions; the pairwise W_1 is the mean over the A(A-1)/2 unordered action pairs of the 1-D
+    Wasserstein-1 distance between the empirical distributions of the F entries of E under the two actions
+    (``scipy.stats.wasserstein_distance``). Both are averaged over the states. Exactly 0 when E cannot read
+    the action (``full``).
+
+    Args:
+        model: the transition.
+        latent, evidence_input, pose, noisy, timestep: the B states, as in :func:`evidence_action_sensitivity`.
+        actions: [A, 3] valid actions (within the model's robot limits), A >= 2.
+
+    Returns:
+        ``variance``, ``pairwise_w1``: summaries over states; ``per_state_variance``, ``per_state_w1``: [B]
+        lists; ``states``: B; ``actions``: A.
+    """
+    batch = _check_state(latent, evidence_input, pose, noisy, timestep)
+    if actions.ndim != 2 or actions.shape[1] != 3 or actions.shape[0] < 2:
+        raise ValueError(f"actions must be [A, 3] with A >= 2, got {tuple(actions.shape)}")
+    high = torch.as_tensor(model.robot.action_high, dtype=actions.dtype, device=actions.device)
+    if (actions.abs() > high).any():
+        raise ValueError(f"actions must be valid: |a| <= {model.robot.action_high.tolist()} componentwise")
+    with torch.no_grad():
+        e = torch.stack([model.evidence_representation(
+            model(noisy, timestep, latent, evidence_input, pose, a.expand(batch, 3))) for a in actions], dim=1)
+    e = e.double().cpu().numpy()
+    # the variance is shift-invariant: centring on the first action keeps identical E's at exactly 0
+    variance = (e - e[:, :1]).var(axis=1).mean(axis=1)
+    w1 = [float(np.mean([scipy.stats.wasserstein_distance(s[i], s[j]) for i, j in combinations(range(len(s)), 2)]))
+          for s in e]
+    return {"variance": _summary(variance), "pairwise_w1": _summary(w1), "per_state_variance": variance.tolist(),
+            "per_state_w1": w1, "states": batch, "actions": len(actions)}
+
+
+def pearson_correlation(x, y) -> dict | None:
+    """Pearson r of paired values (e.g. per-episode mean |dE/da| against closed-loop performance), with a
+    95% percentile-bootstrap interval over resampled pairs (2000 resamples, seed 0; scipy's ``pearsonr``
+    ``confidence_interval``).
+
+    Args:
+        x, y: [N] paired values, N >= 2.
+
+    Returns:
+        {"r", "lo", "hi", "count"}, or None when x or y is constant (r undefined). ``lo``/``hi`` are None
+        when some resample is constant (likely only for a handful of pairs).
+    """
+    x, y = _array(x, "x", 1), _array(y, "y", 1)
+    _same_shape(x, y, "x and y")
+    if x.size < 2:
+        raise ValueError(f"need at least 2 pairs, got {x.size}")
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    result = scipy.stats.pearsonr(x, y)
+    ci = result.confidence_interval(method=scipy.stats.BootstrapMethod(method="percentile", n_resamples=2000, rng=0))
+    lo, hi = (None if np.isnan(v) else float(v) for v in (ci.low, ci.high))
+    return {"r": float(result.statistic), "lo": lo, "hi": hi, "count": int(x.size)}
+
+
+def turn_reversal_gap(readings_forward, readings_reversed) -> dict:
+    """Delta_turn of tab:evidence_readout: "the change of predicted confidence after 8 steps when every
+    turn is reversed"; "the angular velocity of every action is negated and the rollout is repeated with
+    the same noise" (App. D).
+
+    Per start k: |H_vis[k, T] (logged actions) - H_vis[k, T] (every omega negated)|, the absolute change
+    of the head's predicted H_vis at the final step T (8 in the paper); Delta_turn is its mean over the K
+    starts, with a bootstrap interval.
+
+    Args:
+        readings_forward: [K, T] predicted H_vis along the rollouts under the logged actions.
+        readings_reversed: [K, T] the same along the rollouts with every turn reversed, same noise.
+
+    Returns:
+        ``delta_turn``: summary over starts; ``per_start``: [K] list; ``step``: T.
+    """
+    forward = _array(readings_forward, "readings_forward", 2)
+    reversed_ = _array(readings_reversed, "readings_reversed", 2)
+    _same_shape(forward, reversed_, "readings_forward and readings_reversed")
+    if forward.size == 0:
+        raise ValueError(f"readings must be non-empty [K, T], got {forward.shape}")
+    gap = np.abs(forward[:, -1] - reversed_[:, -1])
+    return {"delta_turn": _summary(gap), "per_start": gap.tolist(), "step": forward.shape[1]}

@@ -1,0 +1,149 @@
+"""The offline diagnostics' measures on synthetic inputs with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cstwm_torchrl.diagnostics import (
+    action_swap_invariance, bootstrap_interval, evidence_action_sensitivity, jacobian_distribution,
+    pearson_correlation, ranking_agreement, rollout_fidelity, turn_reversal_gap,
+)
+from cstwm_torchrl.transition import CausalTransition, TransitionConfig, random_inputs
+
+
+# --------------------------------------------------------------------------- ranking
+def test_identical_and_reversed_rankings():
+    scores = np.array([[0.1, 0.5, 0.3, 0.9], [3.0, 1.0, 2.0, 0.0]])
+    same = ranking_agreement(scores, scores)
+    assert same["per_state_spearman"] == [1.0, 1.0] and same["per_state_kendall"] == [1.0, 1.0]
+    assert (same["spearman"]["mean"], same["spearman"]["lo"], same["spearman"]["hi"]) == (1.0, 1.0, 1.0)
+    reversed_ = ranking_agreement(torch.tensor(scores), torch.tensor(-scores))
+    assert reversed_["spearman"]["mean"] == pytest.approx(-1.0) and reversed_["kendall"]["mean"] == pytest.approx(-1.0)
+    assert (reversed_["states"], reversed_["excluded"]) == (2, 0)
+
+
+def test_ranking_with_ties_matches_hand_computation():
+    # model ranks [1, 2.5, 2.5, 4], simulator ranks [2, 1, 3, 4]: rho = 3 / sqrt(4.5 * 5);
+    # pairs: 4 concordant, 1 discordant, 1 tied in the model: tau_b = (4 - 1) / sqrt((6 - 1) * 6)
+    out = ranking_agreement([[1.0, 2.0, 2.0, 3.0]], [[2.0, 1.0, 3.0, 4.0]])
+    assert out["per_state_spearman"][0] == pytest.approx(3 / math.sqrt(22.5))
+    assert out["per_state_kendall"][0] == pytest.approx(3 / math.sqrt(30))
+    assert out["spearman"]["count"] == 1
+
+
+def test_constant_rows_are_excluded_and_counted():
+    model = [[1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [5.0, 5.0, 5.0]]
+    simulator = [[1.0, 2.0, 3.0], [4.0, 4.0, 4.0], [1.0, 2.0, 3.0]]
+    out = ranking_agreement(model, simulator)
+    assert (out["states"], out["excluded"]) == (1, 2)
+    assert out["per_state_spearman"] == [1.0, None, None] and out["spearman"]["mean"] == 1.0
+    none = ranking_agreement([[2.0, 2.0]], [[1.0, 3.0]])
+    assert none["spearman"] is None and none["kendall"] is None and none["excluded"] == 1
+    with pytest.raises(ValueError, match="same shape"):
+        ranking_agreement(np.zeros((2, 3)), np.zeros((2, 4)))
+
+
+def test_bootstrap_interval():
+    assert bootstrap_interval([0.0, 1.0], resamples=2000) == (0.5, 0.0, 1.0)
+    mean, lo, hi = bootstrap_interval(np.arange(20.0))
+    assert mean == 9.5 and lo < 9.5 < hi and bootstrap_interval(np.arange(20.0)) == (mean, lo, hi)
+    assert bootstrap_interval([0.3]) == (0.3, 0.3, 0.3)
+    with pytest.raises(ValueError, match="finite"):
+        bootstrap_interval([0.1, float("nan")])
+
+
+# --------------------------------------------------------------------------- rollout fidelity
+def test_rollout_fidelity_on_hand_built_latents():
+    k, steps = 4, 5
+    simulated = torch.randn(k, steps, 2, 3, 3)
+    offset = torch.zeros_like(simulated)
+    offset[:, 2] = 0.5  # the prediction is off by 0.5 everywhere at step 3 only
+    sim_vis = torch.tensor([[0.9] * steps, [0.8] * steps, [0.1] * steps, [0.2] * steps])
+    pred_vis = torch.tensor([[0.6] * steps, [0.7] * steps, [0.3] * steps, [0.4] * steps])  # separates perfectly
+    pred_vis[:, 0] = torch.tensor([0.3, 0.4, 0.6, 0.7])  # step 1: exactly reversed
+    sim_vis[:, 1] = 0.5  # step 2: every label visible
+    out = rollout_fidelity(simulated + offset, simulated, pred_vis, sim_vis, horizons=(1, 2, 3, 5, 10))
+    assert out["skipped"] == [10] and list(out["horizons"]) == [1, 2, 3, 5]
+    assert out["horizons"][1]["latent_mse"]["mean"] == 0.0 and out["horizons"][5]["latent_mse"]["hi"] == 0.0
+    assert out["horizons"][3]["latent_mse"]["mean"] == pytest.approx(0.25)
+    assert out["horizons"][5]["visibility_auroc"] == 1.0 and out["horizons"][1]["visibility_auroc"] == 0.0
+    assert out["horizons"][2]["visibility_auroc"] is None and out["horizons"][2]["visible"] == 4
+    with pytest.raises(ValueError, match="visibility must be"):
+        rollout_fidelity(simulated, simulated, pred_vis[:, :3], sim_vis[:, :3])
+
+
+# --------------------------------------------------------------------------- structure
+def tiny_model(variant):
+    config = TransitionConfig(latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64).variant_of(variant)
+    torch.manual_seed(0)
+    return CausalTransition(config).eval()
+
+
+def state(model, batch=3):
+    x = random_inputs(model.config, batch=batch, seed=1)
+    return {"latent": x["context"], "evidence_input": x["evidence"], "pose": x["pose"], "noisy": x["noisy"],
+            "timestep": x["timestep"]}, x["action"]
+
+
+def test_action_sensitivity_is_exactly_zero_only_under_the_mask():
+    full = tiny_model("full")
+    inputs, action = state(full)
+    assert torch.equal(evidence_action_sensitivity(full, action=action, **inputs), torch.zeros(3))
+    leaky = tiny_model("no_mask")
+    values = evidence_action_sensitivity(leaky, action=action, **inputs)
+    assert values.shape == (3,) and (values > 1e-6).all()
+    # batched jvp gives each sample its own Jacobian
+    one = evidence_action_sensitivity(leaky, action=action[1:2], **{k: v[1:2] for k, v in inputs.items()})
+    assert one[0].item() == pytest.approx(values[1].item(), rel=1e-4)
+    with pytest.raises(ValueError, match="action must be"):
+        evidence_action_sensitivity(leaky, action=action[:2], **inputs)
+
+
+def test_action_swap_invariance_is_exactly_zero_only_under_the_mask():
+    high = torch.tensor(tiny_model("full").robot.action_high)
+    actions = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 1.0], [-0.5, 0.5, -1.0]]) * high
+    for variant, zero in (("full", True), ("no_mask", False)):
+        model = tiny_model(variant)
+        inputs, _ = state(model)
+        out = action_swap_invariance(model, actions=actions, **inputs)
+        assert (out["states"], out["actions"]) == (3, 3)
+        if zero:
+            assert out["per_state_variance"] == [0.0] * 3 and out["per_state_w1"] == [0.0] * 3
+        else:
+            assert min(out["per_state_variance"]) > 0 and min(out["per_state_w1"]) > 0
+    with pytest.raises(ValueError, match="valid"):
+        action_swap_invariance(model, actions=actions * 2, **inputs)
+
+
+def test_jacobian_distribution_groups():
+    values = torch.tensor([0.1, 0.2, 0.3, 0.4, 1.0])
+    visible = torch.tensor([True, False, True, False, False])
+    out = jacobian_distribution(values, visible)
+    assert out["all"]["count"] == 5 and out["all"]["max"] == pytest.approx(1.0)
+    assert out["in_view"]["mean"] == pytest.approx(0.2) and out["in_view"]["count"] == 2
+    assert out["out_of_view"]["median"] == pytest.approx(0.4)
+    assert out["out_of_view"]["p95"] == pytest.approx(0.94)  # 0.4 + 0.9 * (1.0 - 0.4)
+    empty = jacobian_distribution([0.1, 0.2], [True, True])["out_of_view"]
+    assert empty == {"mean": None, "median": None, "p95": None, "max": None, "count": 0}
+    with pytest.raises(ValueError, match="bool"):
+        jacobian_distribution([0.1, 0.2], [0.9, 0.1])
+
+
+def test_pearson_correlation():
+    x = np.arange(12.0)
+    perfect = pearson_correlation(x, 3 * x - 2)
+    assert perfect["r"] == pytest.approx(1.0) and perfect["lo"] == pytest.approx(1.0) and perfect["count"] == 12
+    assert pearson_correlation(x, -x)["r"] == pytest.approx(-1.0)
+    assert pearson_correlation(x, np.full(12, 0.5)) is None
+
+
+def test_turn_reversal_gap_on_hand_made_readings():
+    forward = [[0.5, 0.6, 0.70], [0.2, 0.2, 0.10], [0.9, 0.9, 0.90]]
+    reversed_ = [[0.5, 0.9, 0.60], [0.2, 0.1, 0.30], [0.0, 0.0, 0.90]]  # final-step changes 0.1, 0.2, 0
+    out = turn_reversal_gap(forward, reversed_)
+    assert out["per_start"] == pytest.approx([0.1, 0.2, 0.0]) and out["step"] == 3
+    assert out["delta_turn"]["mean"] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="same shape"):
+        turn_reversal_gap(forward, [r[:2] for r in reversed_])
