@@ -4,7 +4,8 @@
 Pure functions of what a diagnostics recipe has gathered (scores, latents, readings) or of a
 :class:`~cstwm_torchrl.transition.CausalTransition` at given inputs; saving simulator states and
 executing candidates happen elsewhere. Means come with a 95% percentile-bootstrap interval
-(:func:`bootstrap_interval`) as ``{"mean", "lo", "hi", "count"}``.
+(:func:`cstwm_envs.metrics.mean_interval`, the same as the episode tables) as
+``{"mean", "lo", "hi", "count"}``.
 
 ====================================  ====================================================================
 measure                               feeds
@@ -31,10 +32,11 @@ import numpy as np
 import scipy.stats
 import torch
 
+from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition
 
-__all__ = ["action_swap_invariance", "bootstrap_interval", "evidence_action_sensitivity", "jacobian_distribution",
+__all__ = ["action_swap_invariance", "evidence_action_sensitivity", "jacobian_distribution",
            "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap"]
 
 
@@ -55,38 +57,12 @@ def _same_shape(a: np.ndarray, b: np.ndarray, names: str) -> None:
         raise ValueError(f"{names} must have the same shape, got {a.shape} and {b.shape}")
 
 
-def bootstrap_interval(values, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of ``values`` and its 95% percentile-bootstrap interval.
-
-    The interval is the 2.5th and 97.5th percentiles of the means of ``resamples`` resamples with
-    replacement (``scipy.stats.bootstrap``, ``method="percentile"``, ``rng=seed``). One value gives the
-    degenerate interval (v, v, v), the exact bootstrap distribution of one value.
-
-    Args:
-        values: [N] finite values, N >= 1.
-        resamples: number of bootstrap resamples.
-        seed: generator seed (the interval is reproducible).
-
-    Returns:
-        (mean, lo, hi).
-    """
-    values = _array(values, "values", 1)
-    if values.size == 0:
-        raise ValueError("values must not be empty")
-    mean = float(values.mean())
-    if values.size == 1:
-        return mean, mean, mean
-    ci = scipy.stats.bootstrap((values,), np.mean, n_resamples=resamples, method="percentile",
-                               rng=seed).confidence_interval
-    return mean, float(ci.low), float(ci.high)
-
-
 def _summary(values) -> dict[str, float] | None:
-    """``{"mean", "lo", "hi", "count"}`` of :func:`bootstrap_interval`; None for no values."""
+    """``{"mean", "lo", "hi", "count"}`` (:func:`cstwm_envs.metrics.mean_interval`, as the episode tables);
+    None for no values."""
     if len(values) == 0:
         return None
-    mean, lo, hi = bootstrap_interval(values)
-    return {"mean": mean, "lo": lo, "hi": hi, "count": len(values)}
+    return mean_interval(_array(values, "values", 1))
 
 
 def ranking_agreement(model_scores, simulator_scores) -> dict:

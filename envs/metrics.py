@@ -651,28 +651,39 @@ def aggregate(
             raise ValueError(
                 f"episodes[{i}] has metrics {sorted(ep.keys())}, expected the same keys as episodes[0]: {sorted(keys)}"
             )
-    alpha = 100.0 * (1.0 - confidence) / 2.0
     result: dict[str, dict[str, float]] = {}
     for key in keys:
         try:
             values = np.array([ep[key] for ep in episodes], dtype=np.float64)
         except (TypeError, ValueError):
             raise ValueError(f"metric {key!r} has non-numeric values") from None
-        values = values[~np.isnan(values)]
-        n = len(values)
-        if n == 0:
-            result[key] = {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "count": 0}
-            continue
-        mean = float(values.mean())
-        if np.all(values == values[0]):
-            lo = hi = mean
-        else:
-            rng = np.random.default_rng(seed)
-            idx = rng.integers(0, n, size=(n_resamples, n))
-            boot = values[idx].mean(axis=1)
-            lo, hi = (float(x) for x in np.percentile(boot, [alpha, 100.0 - alpha]))
-        result[key] = {"mean": mean, "lo": lo, "hi": hi, "count": n}
+        result[key] = mean_interval(values, n_resamples, seed, confidence)
     return result
+
+
+def mean_interval(values, n_resamples: int = 1000, seed: int = 0, confidence: float = 0.95) -> dict[str, float]:
+    """Mean, percentile-bootstrap interval and count of ``values`` [N] (NaN values dropped first).
+
+    The interval resamples the ``count`` remaining values with replacement ``n_resamples`` times
+    (``np.random.default_rng(seed)``) and takes the ``(1-confidence)/2`` and ``(1+confidence)/2``
+    percentiles of the resampled means. Constant data gives ``[mean, mean]``; no values give NaN.
+
+    Returns:
+        ``{"mean", "lo", "hi", "count"}``.
+    """
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    values = values[~np.isnan(values)]
+    n = len(values)
+    if n == 0:
+        return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "count": 0}
+    mean = float(values.mean())
+    if np.all(values == values[0]):
+        lo = hi = mean
+    else:
+        alpha = 100.0 * (1.0 - confidence) / 2.0
+        idx = np.random.default_rng(seed).integers(0, n, size=(n_resamples, n))
+        lo, hi = (float(x) for x in np.percentile(values[idx].mean(axis=1), [alpha, 100.0 - alpha]))
+    return {"mean": mean, "lo": lo, "hi": hi, "count": n}
 
 
 def markdown_table(

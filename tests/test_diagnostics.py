@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cstwm_torchrl.diagnostics import (
-    action_swap_invariance, bootstrap_interval, evidence_action_sensitivity, jacobian_distribution,
+    action_swap_invariance, evidence_action_sensitivity, jacobian_distribution,
     pearson_correlation, ranking_agreement, rollout_fidelity, turn_reversal_gap,
 )
 from cstwm_torchrl.transition import CausalTransition, TransitionConfig, random_inputs
@@ -45,13 +45,13 @@ def test_constant_rows_are_excluded_and_counted():
         ranking_agreement(np.zeros((2, 3)), np.zeros((2, 4)))
 
 
-def test_bootstrap_interval():
-    assert bootstrap_interval([0.0, 1.0], resamples=2000) == (0.5, 0.0, 1.0)
-    mean, lo, hi = bootstrap_interval(np.arange(20.0))
-    assert mean == 9.5 and lo < 9.5 < hi and bootstrap_interval(np.arange(20.0)) == (mean, lo, hi)
-    assert bootstrap_interval([0.3]) == (0.3, 0.3, 0.3)
-    with pytest.raises(ValueError, match="finite"):
-        bootstrap_interval([0.1, float("nan")])
+def test_mean_interval_shared_with_the_episode_tables():
+    from cstwm_envs.metrics import mean_interval
+
+    summary = mean_interval(np.arange(20.0))
+    assert summary["mean"] == 9.5 and summary["lo"] < 9.5 < summary["hi"] and summary["count"] == 20
+    assert mean_interval([0.3]) == {"mean": 0.3, "lo": 0.3, "hi": 0.3, "count": 1}
+    assert mean_interval([0.1, float("nan")])["count"] == 1   # NaN (undefined) values are dropped
 
 
 # --------------------------------------------------------------------------- rollout fidelity
