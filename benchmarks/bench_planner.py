@@ -17,6 +17,10 @@ For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one ru
 * ``no_cache_s``: our planner on an env built with ``use_cache=False`` (every pass
   recomputes E, R_x and C), and ``cache_speedup`` = no_cache_s / step_s.
 
+``results["tiny"]`` repeats the ``cpu`` budget with a transition so small (hidden 32, one
+layer, patch 4) that a pass takes about a millisecond: there the fixed cost of the
+rollout machinery, not the model, sets the planning time.
+
 Timings do not depend on the weights (same shapes, same work), so the default model is an
 untrained ``cpu`` transition; ``--world-model DIR`` times a checkpoint instead. All ratios
 are measured in the same process, timed round-robin (the order rotating every repeat) and
@@ -128,6 +132,10 @@ def main(argv=None):
                   CausalTransition(TransitionConfig.preset("cpu")))
     model = WorldModel(transition.to(device).eval())
     results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False) for b in budgets]}
+    # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
+    tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
+    results["tiny"] = [bench_budget(WorldModel(CausalTransition(tiny).eval()), PlannerBudget.preset("cpu"), repeats,
+                                    device, False)]
     if args.paper:
         if torch.cuda.is_available():
             cuda = torch.device("cuda")
@@ -140,7 +148,7 @@ def main(argv=None):
               "model": str(args.world_model) if args.world_model else "untrained cpu preset", "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
-    for r in results["cpu"]:
+    for r in results["cpu"] + results["tiny"]:
         print(f"{r['budget']}: step {r['step_s']:.3f} s ({r['planning_steps_per_s']:.2f}/s), "
               f"step/passes {r['step_over_passes']:.2f}, step/(passes+contexts) {r['step_over_passes_and_contexts']:.2f}, "
               f"x{r['speedup_over_torchrl']:.2f} vs TorchRL CEMPlanner, cache x{r['cache_speedup']:.2f}")

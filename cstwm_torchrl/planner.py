@@ -43,7 +43,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
-from cstwm_torchrl.world_model_env import STATE_KEYS, WorldModelEnv
+from cstwm_torchrl.world_model_env import STATE_KEYS, WorldModelEnv, imagine_candidates
 
 
 @dataclass(frozen=True)
@@ -212,15 +212,8 @@ class CEMPlanner(MPCPlannerBase):
         Returns:
             (returns [B, N], imagined ``evidence_key`` values [B, N, T, ...]).
         """
-        b, n, t, _ = actions.shape
-        td = state.unsqueeze(1).expand(b, n).clone()  # [B, N]: the candidates are the last batch dimension
-        total, evidence = actions.new_zeros(b, n), []
-        for step in range(t):
-            td.set("action", actions[:, :, step])
-            td = self.env.world_model(td)
-            total = total + td.get("reward").reshape(b, n)
-            evidence.append(td.get(self.evidence_key))
-        return total, torch.stack(evidence, 2)
+        out = imagine_candidates(self.env.world_model, state, actions, keys=("reward", self.evidence_key))
+        return out["reward"].sum((2, 3)), out[self.evidence_key]
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase, is_init: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

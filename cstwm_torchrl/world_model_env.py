@@ -252,6 +252,38 @@ class WorldModelEnv(ModelBasedEnvBase):
             step.seed(int(seed))
 
 
+@torch.no_grad()
+def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase, actions: torch.Tensor,
+                       keys=("reward", "evidence")) -> dict[str, torch.Tensor]:
+    """Roll N candidate sequences from each of B start states through a world model, step by step.
+
+    The planner's rollout and the diagnostics' imagination both go through here: the world
+    model's modules on a [B, N] batch (the N candidates of a start state share their DDIM
+    noise with the default :class:`ImaginedStep`), without ``env.rollout``'s machinery
+    (imagined episodes never end, so there are no done checks or ``step_mdp``).
+
+    Args:
+        world_model: the env's ``TensorDictSequential`` (``WorldModelEnv.world_model``).
+        state: start states, batch [B] (``latent``, ``evidence``, ``pose``, ``prev_action``).
+        actions: [B, N, T, 3].
+        keys: the keys to return after every step.
+
+    Returns:
+        ``{key: [B, N, T, ...]}``.
+    """
+    if actions.ndim != 4 or actions.shape[-1] != 3 or actions.shape[0] != state.shape[0]:
+        raise ValueError(f"actions must be [B={state.shape[0]}, N, T, 3], got {tuple(actions.shape)}")
+    b, n, t, _ = actions.shape
+    td = state.select(*STATE_KEYS).unsqueeze(1).expand(b, n).clone()
+    steps = {key: [] for key in keys}
+    for step in range(t):
+        td.set("action", actions[:, :, step])
+        td = world_model(td)
+        for key in keys:
+            steps[key].append(td.get(key))
+    return {key: torch.stack(values, 2) for key, values in steps.items()}
+
+
 def start_state(latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor,
                 prev_action: torch.Tensor) -> TensorDict:
     """A start-state tensordict S_0 for :class:`WorldModelEnv` from tensors with a common batch shape."""

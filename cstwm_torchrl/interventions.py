@@ -1,0 +1,263 @@
+"""Paired interventions: saved simulator states, the same candidate action sequences executed from each.
+
+The paper's offline diagnostics (App. C "Metrics") compare every model on identical
+interventions: K states saved from held-out episodes and, from each, C = 32 candidate
+action sequences executed in the simulator (the state restored bit-exactly before each,
+:meth:`cstwm_envs.TrackingEnv.set_state_dict`), so the simulated outcome of a candidate is
+its interventional outcome from that state. :func:`collect_interventions` makes that
+bank once and caches it on disk; every model is then imagined on the same bank.
+
+States: the noise-free expert runs each held-out episode; from step ``first_step`` on,
+every ``stride`` steps its state is saved (up to ``states_per_episode``).
+
+Candidates (:func:`candidate_actions`, 32 per state, all executable: each is passed
+through the platform's rate limiter from the state's previous action, so the simulator
+executes exactly what the models are given):
+
+* 1: the behaviour policy's own continuation (the expert run on from the state);
+* 20: constant commands, turn rate omega in {-1, -0.5, 0, 0.5, 1} rad/s x forward speed
+  vx in {-0.3, 0, 0.4, 0.8} m/s (turning toward, away and still);
+* 2: sideways, vy = +-0.5 m/s;
+* 9: smooth random sequences (a new uniform command in the velocity box every 5 steps).
+
+Per state the bank stores (``state_XXXX.safetensors``, one file per state, so a killed
+collection resumes): the start ``rgb`` [S, S, 3], ``latent`` [C, h, w] (the codec's),
+``evidence`` [2] (the detector's reading H_0), ``evidence_label`` [2] (segmentation,
+privileged), ``pose`` [3], ``prev_action`` [3]; and per candidate ``actions`` [32, T, 3],
+the simulated ``sim_latent`` [32, T, C, h, w], ``sim_evidence`` [32, T, 2] (the detector
+on the simulated frames), ``sim_evidence_label`` [32, T, 2], ``sim_pose`` [32, T, 3] and
+``sim_contact`` [32, T] (the move was blocked).
+
+Example:
+    >>> config = InterventionConfig(family="hall", episodes=2, states_per_episode=2, horizon=10)
+    >>> bank = collect_interventions("results/interventions_hall", config, detector, codec)
+    >>> bank["sim_evidence"].shape           # [K, 32, T, 2]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+import cstwm_envs
+from cstwm_envs.robot import RobotConfig
+
+CANDIDATES = 32
+TURN_RATES = (-1.0, -0.5, 0.0, 0.5, 1.0)
+FORWARD_SPEEDS = (-0.3, 0.0, 0.4, 0.8)
+SIDEWAYS_SPEED = 0.5
+RANDOM_HOLD_STEPS = 5
+
+
+@dataclass(frozen=True)
+class InterventionConfig:
+    """Where the saved states come from and how far candidates run.
+
+    Args:
+        family, split, protocol: the held-out episodes (``val`` or ``test``).
+        episodes: episodes (seeds ``seed_start ..``) to save states from.
+        states_per_episode: states saved per episode (fewer if the episode ends first).
+        first_step, stride: the first saved step and the steps between saved states.
+        horizon: T, steps every candidate is executed (and imagined) for.
+        image_size, num_distractors, max_episode_steps: task options.
+        seed_start: first episode seed; seed: seed of the random candidates.
+    """
+
+    family: str = "apartment"
+    split: str = "val"
+    protocol: str = "standard"
+    episodes: int = 4
+    states_per_episode: int = 4
+    first_step: int = 10
+    stride: int = 25
+    horizon: int = 40
+    image_size: int = 64
+    num_distractors: int = 2
+    max_episode_steps: int = 200
+    seed_start: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.split not in ("val", "test"):
+            raise ValueError(f"interventions come from held-out scenes: split must be 'val' or 'test', got {self.split!r}")
+        for name in ("episodes", "states_per_episode", "stride", "horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"InterventionConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.first_step < 0:
+            raise ValueError(f"InterventionConfig.first_step must be >= 0, got {self.first_step}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def candidate_actions(robot: RobotConfig, prev_action: np.ndarray, horizon: int, behaviour: np.ndarray,
+                      rng: np.random.Generator) -> np.ndarray:
+    """The 32 candidate sequences of one state (see the module docstring), executable from ``prev_action``.
+
+    Args:
+        robot: the platform (velocity box, rate limit delta_max).
+        prev_action: [3] the state's previous executed action.
+        horizon: T.
+        behaviour: [T, 3] the behaviour policy's continuation (already executed, so valid).
+        rng: draws the random candidates.
+
+    Returns:
+        [32, T, 3] float32: every step within the box and within delta_max of the step before.
+    """
+    if behaviour.shape != (horizon, 3):
+        raise ValueError(f"behaviour must be [T={horizon}, 3], got {behaviour.shape}")
+    commands = [np.tile([vx, 0.0, w], (horizon, 1)) for w in TURN_RATES for vx in FORWARD_SPEEDS]
+    commands += [np.tile([0.0, vy, 0.0], (horizon, 1)) for vy in (-SIDEWAYS_SPEED, SIDEWAYS_SPEED)]
+    high = robot.action_high.astype(np.float64)
+    while len(commands) < CANDIDATES - 1:
+        holds = rng.uniform(-high, high, size=(-(-horizon // RANDOM_HOLD_STEPS), 3))
+        commands.append(np.repeat(holds, RANDOM_HOLD_STEPS, axis=0)[:horizon])
+    sequences = [np.asarray(behaviour, dtype=np.float64)]
+    for command in commands:
+        previous, executed = np.asarray(prev_action, dtype=np.float64), []
+        for a in command:
+            previous = robot.saturate(a, previous)[0]
+            executed.append(previous)
+        sequences.append(np.stack(executed))
+    return np.stack(sequences).astype(np.float32)
+
+
+def _frame(obs) -> np.ndarray:
+    rgb = obs["rgb"]
+    return np.asarray(rgb.cpu() if hasattr(rgb, "cpu") else rgb)[0]
+
+
+def _run(env, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """Execute ``actions`` [T, 3] from the env's current state: frames, labels, poses, contacts."""
+    frames, labels, poses, contacts = [], [], [], []
+    for a in actions:
+        obs, _, _, _, info = env.step(a)
+        frames.append(_frame(obs))
+        labels.append(np.asarray(info["evidence_any"]).reshape(2))
+        poses.append(np.asarray(obs["pose"].cpu() if hasattr(obs["pose"], "cpu") else obs["pose"]).reshape(3))
+        contacts.append(bool(np.asarray(info["contact"]).reshape(-1)[0]))
+    return {"rgb": np.stack(frames), "label": np.stack(labels), "pose": np.stack(poses), "contact": np.array(contacts)}
+
+
+@torch.no_grad()
+def _encode(frames: np.ndarray, detector, codec, batch: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    images = torch.as_tensor(frames)
+    evidence, latents = [], []
+    for i in range(0, len(images), batch):
+        evidence.append(detector.detect(images[i:i + batch])[0])
+        latents.append(codec.encode(images[i:i + batch]))
+    return torch.cat(evidence).float(), torch.cat(latents).float()
+
+
+def collect_interventions(out: str | os.PathLike, config: InterventionConfig, detector, codec,
+                          progress: bool = True) -> dict[str, torch.Tensor]:
+    """Make (or finish) the bank of paired interventions in ``out`` and return it stacked over states.
+
+    Args:
+        out: cache directory (``config.json`` + one ``state_XXXX.safetensors`` per state).
+        config: where states come from and the horizon.
+        detector: an :class:`~cstwm_torchrl.evidence.ImageEvidenceDetector` (H_0 and the simulated readings).
+        codec: the :class:`~cstwm_torchrl.codec.LatentCodec` of the models under test.
+        progress: show a progress bar over episodes.
+
+    Returns:
+        The bank, every key with a leading state dimension K (see the module docstring).
+
+    Raises:
+        ValueError: when ``out`` holds a bank made with another configuration.
+    """
+    import gymnasium as gym
+
+    from cstwm_envs.policies import make_policy
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"config": config.to_dict(), "candidates": CANDIDATES}
+    if (out / "config.json").exists():
+        saved = json.loads((out / "config.json").read_text())
+        if saved != meta:
+            raise ValueError(f"{out} holds interventions made with {saved}, not {meta}; use another directory")
+    else:
+        (out / "config.json").write_text(json.dumps(meta, indent=1))
+    c = config
+    env = gym.make(cstwm_envs.ENV_ID, scene_family=c.family, split=c.split, protocol=c.protocol,
+                   image_size=c.image_size, num_distractors=c.num_distractors,
+                   max_episode_steps=c.max_episode_steps + c.horizon)
+    task = env.unwrapped
+    expert = make_policy("expert", task.robot_config)
+    index = 0
+    try:
+        for episode in tqdm(range(c.seed_start, c.seed_start + c.episodes), desc="interventions", unit="ep",
+                            disable=not progress):
+            saves = [c.first_step + i * c.stride for i in range(c.states_per_episode)]
+            files = [out / f"state_{index + i:04d}.safetensors" for i in range(len(saves))]
+            if all(f.exists() for f in files):
+                index += len(saves)
+                continue
+            obs, info = env.reset(seed=episode)
+            expert.reset(episode)
+            for step in range(saves[-1] + 1):
+                if step in saves:
+                    file = files[saves.index(step)]
+                    if not file.exists():
+                        rng = np.random.default_rng([c.seed, index])  # per state: a resumed bank is the same
+                        _save_state(file, env, obs, info, expert, c, rng, detector, codec)
+                    index += 1
+                obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+                if bool(np.asarray(terminated).any()) or bool(np.asarray(truncated).any()):
+                    break
+    finally:
+        env.close()
+    return load_interventions(out)
+
+
+def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, detector, codec) -> None:
+    task = env.unwrapped
+    state = task.get_state_dict()
+    start_rgb = _frame(obs)
+    prev_action = np.asarray(obs["prev_action"].cpu() if hasattr(obs["prev_action"], "cpu")
+                             else obs["prev_action"]).reshape(3)
+    pose = np.asarray(obs["pose"].cpu() if hasattr(obs["pose"], "cpu") else obs["pose"]).reshape(3)
+    # the behaviour policy's continuation, then the same state again for every candidate
+    behaviour, o, i = [], obs, info
+    for _ in range(c.horizon):
+        behaviour.append(expert.act(o, i))
+        o, _, _, _, i = env.step(behaviour[-1])
+    task.set_state_dict(state)
+    actions = candidate_actions(task.robot_config, prev_action, c.horizon, np.stack(behaviour), rng)
+    runs = []
+    for sequence in actions:
+        task.set_state_dict(state)
+        runs.append(_run(env, sequence))
+    task.set_state_dict(state)
+    frames = np.concatenate([start_rgb[None]] + [r["rgb"] for r in runs])
+    evidence, latents = _encode(frames, detector, codec)
+    k, t = len(runs), c.horizon
+    tensors = {
+        "rgb": torch.as_tensor(start_rgb), "latent": latents[0], "evidence": evidence[0],
+        "evidence_label": torch.as_tensor(np.asarray(info["evidence_any"]).reshape(2), dtype=torch.float32),
+        "pose": torch.as_tensor(pose, dtype=torch.float32), "prev_action": torch.as_tensor(prev_action, dtype=torch.float32),
+        "actions": torch.as_tensor(actions),
+        "sim_latent": latents[1:].reshape(k, t, *latents.shape[1:]),
+        "sim_evidence": evidence[1:].reshape(k, t, 2),
+        "sim_evidence_label": torch.as_tensor(np.stack([r["label"] for r in runs]), dtype=torch.float32),
+        "sim_pose": torch.as_tensor(np.stack([r["pose"] for r in runs]), dtype=torch.float32),
+        "sim_contact": torch.as_tensor(np.stack([r["contact"] for r in runs])),
+    }
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(file))
+
+
+def load_interventions(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """The bank in ``path`` stacked over its states (safetensors only; nothing is unpickled)."""
+    files = sorted(Path(path).glob("state_*.safetensors"))
+    if not files:
+        raise FileNotFoundError(f"{path} holds no saved states (run collect_interventions first)")
+    states = [load_file(str(f)) for f in files]
+    return {key: torch.stack([s[key] for s in states]) for key in states[0]}

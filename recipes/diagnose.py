@@ -1,0 +1,225 @@
+"""Offline causal diagnostics of trained world models on paired interventions (paper Sec. 4.4-4.5).
+
+Usage (from the repository root):
+
+    python recipes/diagnose.py --models full=runs/cpu_full/best no_mask=runs/cpu_no_mask/best \\
+        --family apartment --split val --out results/diagnostics_apartment
+
+Steps, top to bottom:
+
+1. the bank of paired interventions (:mod:`cstwm_torchrl.interventions`): states saved from
+   held-out episodes, 32 candidates executed from each in the simulator, cached in
+   ``OUT/interventions`` (made once; every model is compared on the same bank);
+2. every model imagines every candidate from every state with the planner's own modules
+   (:func:`~cstwm_torchrl.world_model_env.imagine_candidates`: S DDIM steps, the head's
+   reading fed back, the candidates of a state sharing their noise);
+3. the measures of :mod:`cstwm_torchrl.diagnostics`: planning-value consistency (the
+   paper's objective on the first ``--planning-horizon`` imagined steps against the same
+   objective on the simulated outcomes, read by the same detector, ranked by Spearman and
+   Kendall; plus the simulator-score regret of the model's top candidate), rollout
+   fidelity at horizons 1, 5, 10, 20, 40, and the structure of E (|dE/da| in and out of
+   view, action-swap variance and W1).
+
+Writes ``OUT/diagnostics.json``, ``OUT/diagnostics.md`` (tables laid out like the
+paper's tab:structural, tab:jacobian_distribution and fig:offline_rollout_vis, with our
+numbers only) and ``OUT/fidelity.png``. Per-model results are cached in
+``OUT/models/NAME.json``: a rerun skips finished models (delete the file to redo one).
+``--quick`` is a smoke size (2 states, 5 steps); the default is 16 states of 40 steps;
+``--paper`` is the paper's 500 states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from cstwm_torchrl import diagnostics
+from cstwm_envs.metrics import mean_interval
+from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.data import provenance
+from cstwm_torchrl.evidence import is_visible, load_detector
+from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_interventions)
+from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
+from cstwm_torchrl.transition import load_transition
+from cstwm_torchrl.world_model import WorldModel, scalar_from_head
+from cstwm_torchrl.world_model_env import WorldModelEnv, imagine_candidates, start_state
+
+HORIZONS = (1, 5, 10, 20, 40)
+SIZES = {"quick": dict(episodes=1, states_per_episode=2, first_step=2, stride=3, horizon=5),
+         "default": dict(episodes=4, states_per_episode=4, first_step=10, stride=25, horizon=40),
+         "paper": dict(episodes=125, states_per_episode=4, first_step=10, stride=25, horizon=40)}
+
+
+def simulated_scores(bank: dict, reward: TrackingReward, steps: int) -> torch.Tensor:
+    """The objective on the simulated outcomes [K, 32]: detector readings, executed actions, true displacements."""
+    actions = bank["actions"][:, :, :steps]
+    previous = torch.cat([bank["prev_action"][:, None, None].expand(-1, actions.shape[1], 1, 3), actions[:, :, :-1]], 2)
+    poses = torch.cat([bank["pose"][:, None, None].expand(-1, actions.shape[1], 1, 3), bank["sim_pose"][:, :, :steps]], 2)
+    displacement = (poses[:, :, 1:, :2] - poses[:, :, :-1, :2]).norm(dim=-1)
+    return reward(bank["sim_evidence"][:, :, :steps], actions, previous, displacement).sum((2, 3))
+
+
+@torch.no_grad()
+def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, args) -> dict:
+    transition = load_transition(path).eval()
+    model = WorldModel(transition)
+    env = WorldModelEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
+    k, n, t = bank["actions"].shape[:3]
+    imagined = {key: [] for key in ("latent", "evidence", "reward")}
+    for i in range(k):  # one state at a time: [1, 32] candidates per call
+        state = start_state(bank["latent"][i:i + 1], bank["evidence"][i:i + 1], bank["pose"][i:i + 1],
+                            bank["prev_action"][i:i + 1])
+        out = imagine_candidates(env.world_model, state, bank["actions"][i:i + 1], keys=tuple(imagined))
+        for key in imagined:
+            imagined[key].append(out[key][0])
+    imagined = {key: torch.stack(values) for key, values in imagined.items()}
+    steps = min(args.planning_horizon, t)
+    model_scores = imagined["reward"][:, :, :steps].sum((2, 3))
+    sim_scores = simulated_scores(bank, reward, steps)
+    ranking = diagnostics.ranking_agreement(model_scores, sim_scores)
+    chosen = model_scores.argmax(1)
+    regret = sim_scores.max(1).values - sim_scores.gather(1, chosen[:, None])[:, 0]
+    fidelity = diagnostics.rollout_fidelity(
+        imagined["latent"].reshape(k * n, t, *imagined["latent"].shape[3:]),
+        bank["sim_latent"].reshape(k * n, t, *bank["sim_latent"].shape[3:]),
+        imagined["evidence"][..., 0].reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
+        horizons=HORIZONS)
+    # structure of E at the saved states: a random noisy latent at a middle diffusion step
+    g = torch.Generator().manual_seed(args.seed)
+    noisy = torch.randn(bank["latent"].shape, generator=g)
+    timestep = torch.full((k,), 500, dtype=torch.long)
+    h = scalar_from_head(torch.stack([bank["evidence"][:, 0], bank["evidence"][:, 1].clamp_min(0).sqrt()], -1))
+    sensitivity = diagnostics.evidence_action_sensitivity(transition, bank["latent"], h, bank["pose"],
+                                                          bank["actions"][:, 0, 0], noisy, timestep)
+    swap_actions = torch.tensor([[vx, 0.0, w] for w in TURN_RATES for vx in FORWARD_SPEEDS])
+    invariance = diagnostics.action_swap_invariance(transition, bank["latent"], h, bank["pose"], noisy, timestep,
+                                                    swap_actions)
+    invariance = {key: value for key, value in invariance.items() if not key.startswith("per_state")}
+    return {"model": name, "checkpoint": str(path), "variant": transition.config.variant,
+            "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded")},
+            "regret": mean_interval(regret.numpy()),
+            "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),
+            "fidelity": fidelity,
+            "jacobian": diagnostics.jacobian_distribution(sensitivity, is_visible(bank["evidence"][:, 0])),
+            "invariance": invariance}
+
+
+def fmt(summary, digits: int = 3) -> str:
+    if summary is None:
+        return "n/a"
+    if isinstance(summary, dict):
+        return f"{summary['mean']:.{digits}f} [{summary['lo']:.{digits}f}, {summary['hi']:.{digits}f}]"
+    return f"{summary:.{digits}f}"
+
+
+def markdown(results: list[dict], settings: dict, states: int) -> str:
+    names = [r["model"] for r in results]
+    head = "| measure | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n"
+    rows = [("Spearman rho (ranking of the 32 candidates)", lambda r: fmt(r["ranking"]["spearman"])),
+            ("Kendall tau", lambda r: fmt(r["ranking"]["kendall"])),
+            ("regret of the top candidate (simulator objective)", lambda r: fmt(r["regret"])),
+            ("top candidate = simulator's top", lambda r: f"{r['model_top_is_simulator_top']:.2f}"),
+            ("max abs dE/da, mean over states", lambda r: fmt(r["jacobian"]["all"]["mean"], 4)),
+            ("E variance under action swap", lambda r: fmt(r["invariance"]["variance"], 4)),
+            ("E mean pairwise W1 under action swap", lambda r: fmt(r["invariance"]["pairwise_w1"], 4))]
+    text = [f"# Offline diagnostics ({settings['family']}/{settings['split']}/{settings['protocol']}, {states} states x "
+            f"32 candidates)\n",
+            "Planning-value consistency and structure (laid out like the paper's tab:structural; our numbers). "
+            f"Scores: the objective over the first {settings['planning_horizon']} steps; mean [95% bootstrap CI] "
+            "over states.\n", head + "".join(f"| {label} | " + " | ".join(f(r) for r in results) + " |\n"
+                                           for label, f in rows)]
+    jac = "| model | group | mean | median | p95 | max | states |\n|---|---|---|---|---|---|---|\n"
+    for r in results:
+        for group in ("all", "in_view", "out_of_view"):
+            s = r["jacobian"][group]
+            jac += (f"| {r['model']} | {group} | " + " | ".join("n/a" if s[k] is None else f"{s[k]:.4g}"
+                                                             for k in ("mean", "median", "p95", "max")) +
+                    f" | {s['count']} |\n")
+    text += ["\nmax |dE/da| at the saved states (like tab:jacobian_distribution):\n", jac]
+    fid = "| model | horizon | latent MSE | visibility AUROC |\n|---|---|---|---|\n"
+    for r in results:
+        for h, s in r["fidelity"]["horizons"].items():
+            fid += f"| {r['model']} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
+    text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n", fid]
+    return "\n".join(text)
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for r in results:
+        hs = sorted(int(h) for h in r["fidelity"]["horizons"])
+        rows = [r["fidelity"]["horizons"][str(h) if str(h) in r["fidelity"]["horizons"] else h] for h in hs]
+        axes[0].plot(hs, [row["latent_mse"]["mean"] for row in rows], marker="o", label=r["model"])
+        axes[1].plot(hs, [row["visibility_auroc"] if row["visibility_auroc"] is not None else float("nan")
+                          for row in rows], marker="o", label=r["model"])
+    axes[0].set(xlabel="horizon (steps)", ylabel="latent MSE", title="latent error")
+    axes[1].set(xlabel="horizon (steps)", ylabel="AUROC", title="visibility AUROC", ylim=(0.4, 1.0))
+    axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--models", nargs="+", required=True, help="NAME=CHECKPOINT_DIR of each model under test")
+    p.add_argument("--family", default="apartment")
+    p.add_argument("--split", default="val", choices=["val", "test"])
+    p.add_argument("--protocol", default="standard")
+    p.add_argument("--quick", action="store_true", help="smoke size: 2 states, 5 steps")
+    p.add_argument("--paper", action="store_true", help="the paper's 500 states (hours on 2 CPU cores)")
+    p.add_argument("--sampling-steps", type=int, default=3, help="S, DDIM steps per imagined step (the cpu budget's)")
+    p.add_argument("--planning-horizon", type=int, default=10, help="steps the candidates are scored over")
+    p.add_argument("--detector", default="learned")
+    p.add_argument("--codec", type=Path, default=SHIPPED_CODEC)
+    p.add_argument("--target-scale", type=float, default=TASK_TARGET_SCALE)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    models = {}
+    for item in args.models:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            p.error(f"--models takes NAME=CHECKPOINT_DIR, got {item!r}")
+        models[name] = Path(path)
+    size = SIZES["quick" if args.quick else "paper" if args.paper else "default"]
+    config = InterventionConfig(family=args.family, split=args.split, protocol=args.protocol, **size)
+    start = time.time()
+    bank = collect_interventions(args.out / "interventions", config, load_detector(args.detector),
+                                 LatentCodec.load(args.codec))
+    reward = TrackingReward(RewardConfig(target_scale=args.target_scale))
+    (args.out / "models").mkdir(parents=True, exist_ok=True)
+    results = []
+    for name, path in models.items():
+        cache = args.out / "models" / f"{name}.json"
+        if cache.exists():
+            results.append(json.loads(cache.read_text()))
+            continue
+        started = time.time()
+        result = diagnose_model(name, path, bank, reward, args)
+        result["seconds"] = round(time.time() - started, 1)
+        cache.write_text(json.dumps(result, indent=1))
+        results.append(result)
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    report = {"settings": settings, "interventions": config.to_dict(), "states": int(bank["actions"].shape[0]),
+              "results": results, "seconds": round(time.time() - start, 1)}
+    (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
+    (args.out / "provenance.json").write_text(json.dumps(provenance("recipes/diagnose.py", argv, args), indent=1))
+    table = markdown(results, settings, report["states"])
+    (args.out / "diagnostics.md").write_text(table)
+    plot(results, args.out / "fidelity.png")
+    print(table)
+    return report
+
+
+if __name__ == "__main__":
+    main()
