@@ -116,7 +116,18 @@ def fmt(summary, digits: int = 3) -> str:
     return f"{summary:.{digits}f}"
 
 
-def markdown(results: list[dict], settings: dict, states: int) -> str:
+def copy_reference(bank: dict) -> dict:
+    """Rollout fidelity of copying the start: Z_0 and the detector's H_0 held for every step (no model)."""
+    k, n, t = bank["actions"].shape[:3]
+    latent = bank["latent"][:, None, None].expand(k, n, t, *bank["latent"].shape[1:])
+    vis = bank["evidence"][:, None, None, 0].expand(k, n, t)
+    return diagnostics.rollout_fidelity(latent.reshape(k * n, t, *latent.shape[3:]),
+                                        bank["sim_latent"].reshape(k * n, t, *bank["sim_latent"].shape[3:]),
+                                        vis.reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
+                                        horizons=HORIZONS)
+
+
+def markdown(results: list[dict], settings: dict, states: int, reference: dict) -> str:
     names = [r["model"] for r in results]
     head = "| measure | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n"
     rows = [("Spearman rho (ranking of the 32 candidates)", lambda r: fmt(r["ranking"]["spearman"])),
@@ -141,9 +152,9 @@ def markdown(results: list[dict], settings: dict, states: int) -> str:
                     f" | {s['count']} |\n")
     text += ["\nmax |dE/da| at the saved states (like tab:jacobian_distribution):\n", jac]
     fid = "| model | horizon | latent MSE | visibility AUROC |\n|---|---|---|---|\n"
-    for r in results:
-        for h, s in r["fidelity"]["horizons"].items():
-            fid += f"| {r['model']} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
+    for name, fidelity in [(r["model"], r["fidelity"]) for r in results] + [("copy the start (no model)", reference)]:
+        for h, s in fidelity["horizons"].items():
+            fid += f"| {name} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
     text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n", fid]
     return "\n".join(text)
 
@@ -210,11 +221,13 @@ def main(argv=None):
         cache.write_text(json.dumps(result, indent=1))
         results.append(result)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    reference = copy_reference(bank)
     report = {"settings": settings, "interventions": config.to_dict(), "states": int(bank["actions"].shape[0]),
-              "results": results, "seconds": round(time.time() - start, 1)}
+              "results": results, "copy_reference": {"fidelity": reference},
+              "visible_states": int(is_visible(bank["evidence"][:, 0]).sum()), "seconds": round(time.time() - start, 1)}
     (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
     (args.out / "provenance.json").write_text(json.dumps(provenance("recipes/diagnose.py", argv, args), indent=1))
-    table = markdown(results, settings, report["states"])
+    table = markdown(results, settings, report["states"], reference)
     (args.out / "diagnostics.md").write_text(table)
     plot(results, args.out / "fidelity.png")
     print(table)

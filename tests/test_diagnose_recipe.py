@@ -52,6 +52,8 @@ def test_diagnose_quick_end_to_end_with_resume(tmp_path, recipe, two_models):
     bank = load_interventions(out / "interventions")
     assert bank["sim_latent"].shape == (2, CANDIDATES, 5, 4, 16, 16) and bank["sim_evidence"].shape == (2, CANDIDATES, 5, 2)
     assert "Spearman" in (out / "diagnostics.md").read_text() and (out / "fidelity.png").stat().st_size > 0
+    copy = report["copy_reference"]["fidelity"]["horizons"]
+    assert set(copy) == {1, 5} and copy[1]["latent_mse"]["mean"] > 0   # the start is not the simulated next view
     # a rerun reuses the bank and the finished models
     cached = json.loads((out / "models" / "full.json").read_text())
     (out / "models" / "full.json").write_text(json.dumps({**cached, "seconds": -1.0}))
