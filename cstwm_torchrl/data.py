@@ -321,6 +321,14 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
 
 
+def slice_buffer(rows: TensorDict, slice_len: int, slices: int) -> TensorDictReplayBuffer:
+    """A replay buffer over ``rows`` (e.g. from :func:`read_rows`) whose samples are ``slices`` runs of
+    ``slice_len`` consecutive rows, never across segments (``SliceSampler`` on ``segment_id``): a
+    sample is [slices * slice_len] rows, ``.reshape(slices, slice_len)`` gives the runs."""
+    return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=slice_len * slices,
+                                  sampler=SliceSampler(slice_len=slice_len, traj_key="segment_id"))
+
+
 def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list[dict]]:
     """The committed rows of several data sets, concatenated, with only ``keys``; and per data set a
     short description (path, settings, rows, code versions) for provenance files.

@@ -17,6 +17,7 @@ measure                               feeds
 :func:`pearson_correlation`           tab:jacobian_distribution (corr. with performance)
 :func:`action_swap_invariance`        tab:structural (action-swap rows), tab:interventional_invariance
 :func:`turn_reversal_gap`             tab:evidence_readout (Delta_turn)
+:func:`evidence_readout`              tab:evidence_readout (read-outs of imagined views, logged rollouts)
 ====================================  ====================================================================
 
 E is the target representation ``model.evidence_representation(out)`` [B, F] (the final E tokens,
@@ -36,7 +37,7 @@ from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition
 
-__all__ = ["action_swap_invariance", "evidence_action_sensitivity", "jacobian_distribution",
+__all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "jacobian_distribution",
            "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap"]
 
 
@@ -317,3 +318,67 @@ def turn_reversal_gap(readings_forward, readings_reversed) -> dict:
         raise ValueError(f"readings must be non-empty [K, T], got {forward.shape}")
     gap = np.abs(forward[:, -1] - reversed_[:, -1])
     return {"delta_turn": _summary(gap), "per_start": gap.tolist(), "step": forward.shape[1]}
+
+
+@torch.no_grad()
+def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor,
+                     actions: torch.Tensor, sampling_steps: int = 3, codec=None, detector=None, seed: int = 0,
+                     horizons=(1, 8)) -> dict:
+    """tab:evidence_readout on logged rollouts (App. D protocol): how well each read-out of the imagined
+    views predicts the detector's reading of the real future frames.
+
+    From K logged starts, the model is rolled out under the logged actions (the head's reading fed back,
+    :meth:`~cstwm_torchrl.world_model.WorldModel.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
+    (the start's reading held, no model), ``head`` (the evidence head at the final pass, u = 0, as the
+    planner reads it), ``head_first_pass`` (at the first sampling pass) and, with a codec and a detector,
+    ``decode_and_detect`` (the detector on the decoded imagined view). Per read-out and horizon h: the
+    visibility AUROC of its H_vis against the label's visibility at step h, and after one step the mean
+    absolute error of (H_vis, sqrt(H_area)) against the label's. ``delta_turn``
+    (:func:`turn_reversal_gap`) repeats the rollout with every omega negated and the same noise.
+
+    Args:
+        world_model: a :class:`~cstwm_torchrl.world_model.WorldModel`.
+        latent: [K, L + 1, C, h, w] logged latents (index 0 = the start).
+        evidence: [K, L + 1, 2] the detector's readings (H_vis, H_area) of the logged frames (labels).
+        pose: [K, L + 1, 3]; actions: [K, L + 1, 3] (the first L are executed).
+        sampling_steps: S.
+        codec, detector: for ``decode_and_detect`` (both or neither).
+        seed: imagination noise.
+        horizons: steps h <= L at which AUROC is reported.
+
+    Returns:
+        ``{reader: {"auroc": {h: float | None}, "mae_1": float}}`` and ``delta_turn``.
+    """
+    k, length = latent.shape[0], latent.shape[1] - 1
+    if max(horizons) > length:
+        raise ValueError(f"horizons {horizons} need rollouts of {max(horizons)} steps, the starts have {length}")
+    steps = max(horizons)
+
+    def imagine(acts):
+        return world_model.imagine(latent[:, 0], evidence[:, 0], pose[:, 0], acts, sampling_steps=sampling_steps,
+                                   generator=torch.Generator().manual_seed(seed), first_step_evidence=True)
+
+    out = imagine(actions[:, :steps])
+    reversed_actions = actions[:, :steps].clone()
+    reversed_actions[..., 2] = -reversed_actions[..., 2]
+    turned = imagine(reversed_actions)
+    start = torch.stack([evidence[:, 0, 0], evidence[:, 0, 1].clamp_min(0).sqrt()], -1)
+    readers = {"copy": start[:, None].expand(k, steps, 2), "head": out["evidence"],
+               "head_first_pass": out["first_step_evidence"]}
+    if (codec is None) != (detector is None):
+        raise ValueError("decode_and_detect needs both a codec and a detector")
+    if codec is not None:
+        views = codec.decode(out["latent"].reshape(k * steps, *out["latent"].shape[2:]))
+        read, _ = detector.detect(views)
+        readers["decode_and_detect"] = torch.stack([read[:, 0], read[:, 1].clamp_min(0).sqrt()], -1).reshape(k, steps, 2)
+    label = torch.stack([evidence[:, 1:, 0], evidence[:, 1:, 1].clamp_min(0).sqrt()], -1)
+    result = {}
+    for name, reading in readers.items():
+        scores = {}
+        for h in horizons:
+            visible = is_visible(label[:, h - 1, 0])
+            area = auroc(reading[:, h - 1, 0].numpy(), visible.numpy())
+            scores[int(h)] = None if np.isnan(area) else float(area)
+        result[name] = {"auroc": scores, "mae_1": float((reading[:, 0] - label[:, 0]).abs().mean())}
+    result["delta_turn"] = turn_reversal_gap(out["evidence"][..., 0], turned["evidence"][..., 0])["delta_turn"]
+    return result

@@ -18,7 +18,12 @@ Steps, top to bottom:
    objective on the simulated outcomes, read by the same detector, ranked by Spearman and
    Kendall; plus the simulator-score regret of the model's top candidate), rollout
    fidelity at horizons 1, 5, 10, 20, 40, and the structure of E (|dE/da| in and out of
-   view, action-swap variance and W1).
+   view, action-swap variance and W1);
+4. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
+   read-out of tab:evidence_readout on fixed 9-row logged slices: copying the start's
+   reading, the head at u = 0 and at the first pass, decode-and-detect, after 1 and 8
+   steps, and Delta_turn (every turn reversed, same noise); the detector's readings of
+   the logged frames are the labels, as GroundingDINO's are in the paper.
 
 Writes ``OUT/diagnostics.json``, ``OUT/diagnostics.md`` (tables laid out like the
 paper's tab:structural, tab:jacobian_distribution and fig:offline_rollout_vis, with our
@@ -40,7 +45,7 @@ import torch
 from cstwm_torchrl import diagnostics
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
-from cstwm_torchrl.data import provenance
+from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
 from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_interventions)
 from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
@@ -63,8 +68,19 @@ def simulated_scores(bank: dict, reward: TrackingReward, steps: int) -> torch.Te
     return reward(bank["sim_evidence"][:, :, :steps], actions, previous, displacement).sum((2, 3))
 
 
+def readout_starts(paths, latents: str, count: int, detector, seed: int) -> dict:
+    """``count`` fixed 9-row slices of the logged val sets, with the detector's readings of their frames."""
+    rows, _ = read_rows(paths, ["rgb", "pose", "action", "segment_id", "latent"], latents=latents)
+    torch.manual_seed(seed)
+    s = slice_buffer(rows, 9, count).sample().reshape(count, 9)
+    with torch.no_grad():
+        evidence = detector.detect(s["rgb"].reshape(-1, *s["rgb"].shape[2:]))[0].reshape(count, 9, 2)
+    return {"latent": s["latent"], "evidence": evidence, "pose": s["pose"], "action": s["action"]}
+
+
 @torch.no_grad()
-def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, args) -> dict:
+def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, args, starts=None, codec=None,
+                   detector=None) -> dict:
     transition = load_transition(path).eval()
     model = WorldModel(transition)
     env = WorldModelEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
@@ -99,7 +115,11 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
     invariance = diagnostics.action_swap_invariance(transition, bank["latent"], h, bank["pose"], noisy, timestep,
                                                     swap_actions)
     invariance = {key: value for key, value in invariance.items() if not key.startswith("per_state")}
-    return {"model": name, "checkpoint": str(path), "variant": transition.config.variant,
+    readout = None
+    if starts is not None:
+        readout = diagnostics.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
+                                               starts["action"], args.sampling_steps, codec, detector, args.seed)
+    return {"readout": readout, "model": name, "checkpoint": str(path), "variant": transition.config.variant,
             "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded")},
             "regret": mean_interval(regret.numpy()),
             "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),
@@ -156,6 +176,23 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict) 
         for h, s in fidelity["horizons"].items():
             fid += f"| {name} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
     text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n", fid]
+    readouts = [r for r in results if r.get("readout")]
+    if readouts:
+        tab = ("| read-out | AUROC after 1 step | AUROC after 8 steps | MAE after 1 step |\n|---|---|---|---|\n")
+        copy = readouts[0]["readout"]["copy"]
+        rows = [("copy the current evidence (no model)", copy)]
+        for r in readouts:
+            rows += [(f"{r['model']}: {label}", r["readout"][key]) for key, label in
+                     (("decode_and_detect", "detect on the decoded view"), ("head_first_pass", "head at the first pass"),
+                      ("head", "head at u = 0")) if key in r["readout"]]
+        for label, row in rows:
+            auc = row["auroc"]
+            tab += (f"| {label} | {fmt(auc.get(1, auc.get('1')))} | {fmt(auc.get(8, auc.get('8')))} | "
+                    f"{row['mae_1']:.3f} |\n")
+        turns = ", ".join(f"{r['model']} {fmt(r['readout']['delta_turn'])}" for r in readouts)
+        text += ["\nEvidence read-out on logged 8-step val rollouts (like tab:evidence_readout):\n", tab,
+                 f"\nDelta_turn (change of the head's H_vis after 8 steps with every turn reversed, same noise): "
+                 f"{turns}\n"]
     return "\n".join(text)
 
 
@@ -193,6 +230,10 @@ def main(argv=None):
     p.add_argument("--detector", default="learned")
     p.add_argument("--codec", type=Path, default=SHIPPED_CODEC)
     p.add_argument("--target-scale", type=float, default=TASK_TARGET_SCALE)
+    p.add_argument("--readout-data", type=Path, nargs="*", default=[],
+                   help="logged val sets for the evidence read-out table (with --latents precomputed)")
+    p.add_argument("--latents", default="vae_cpu", help="the latents' name in the --readout-data sets")
+    p.add_argument("--readout-starts", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -205,8 +246,12 @@ def main(argv=None):
     size = SIZES["quick" if args.quick else "paper" if args.paper else "default"]
     config = InterventionConfig(family=args.family, split=args.split, protocol=args.protocol, **size)
     start = time.time()
-    bank = collect_interventions(args.out / "interventions", config, load_detector(args.detector),
-                                 LatentCodec.load(args.codec))
+    detector, codec = load_detector(args.detector), LatentCodec.load(args.codec)
+    bank = collect_interventions(args.out / "interventions", config, detector, codec)
+    starts = None
+    if args.readout_data:
+        starts = readout_starts(args.readout_data, args.latents, 8 if args.quick else args.readout_starts, detector,
+                                args.seed)
     reward = TrackingReward(RewardConfig(target_scale=args.target_scale))
     (args.out / "models").mkdir(parents=True, exist_ok=True)
     results = []
@@ -216,7 +261,7 @@ def main(argv=None):
             results.append(json.loads(cache.read_text()))
             continue
         started = time.time()
-        result = diagnose_model(name, path, bank, reward, args)
+        result = diagnose_model(name, path, bank, reward, args, starts, codec, detector)
         result["seconds"] = round(time.time() - started, 1)
         cache.write_text(json.dumps(result, indent=1))
         results.append(result)

@@ -41,11 +41,10 @@ import torch
 from diffusers.optimization import get_constant_schedule_with_warmup
 from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
-from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
-from cstwm_torchrl.data import provenance, read_rows
+from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition, TransitionConfig, load_transition, save_transition
 from cstwm_torchrl.world_model import WorldModel, head_target
@@ -59,11 +58,6 @@ def pairs(sample, batch_size: int) -> dict:
     return {"latent": s["latent"][:, 0], "next_latent": s["latent"][:, 1], "evidence": s["evidence_any"][:, 0],
             "next_evidence": s["evidence_any"][:, 1], "pose": s["pose"][:, 0], "action": s["action"][:, 0],
             "next_in_range": s["in_range"][:, 1].reshape(-1)}
-
-
-def buffer_over(rows, slice_len: int, batch_size: int) -> TensorDictReplayBuffer:
-    return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=slice_len * batch_size,
-                                  sampler=SliceSampler(slice_len=slice_len, traj_key="segment_id"))
 
 
 @torch.no_grad()
@@ -133,11 +127,11 @@ def main(argv=None):
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):
         raise ValueError(f"latents {args.latents!r} are {tuple(rows['latent'].shape[1:])}, the {args.preset} preset "
                          f"needs {(config.latent_channels, config.latent_size, config.latent_size)}")
-    train = buffer_over(rows, 2, args.batch_size)
+    train = slice_buffer(rows, 2, args.batch_size)
     # fixed validation material: drawn once with a fixed seed
     torch.manual_seed(args.seed + 1)
-    val_pairs = [pairs(buffer_over(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
-    starts = buffer_over(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
+    val_pairs = [pairs(slice_buffer(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
+    starts = slice_buffer(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
     torch.manual_seed(args.seed)
     if args.evaluate is not None:
         figures = validate(WorldModel(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from cstwm_torchrl import diagnostics
 from cstwm_torchrl.diagnostics import (
     action_swap_invariance, evidence_action_sensitivity, jacobian_distribution,
     pearson_correlation, ranking_agreement, rollout_fidelity, turn_reversal_gap,
@@ -147,3 +148,28 @@ def test_turn_reversal_gap_on_hand_made_readings():
     assert out["delta_turn"]["mean"] == pytest.approx(0.1)
     with pytest.raises(ValueError, match="same shape"):
         turn_reversal_gap(forward, [r[:2] for r in reversed_])
+
+
+def test_evidence_readout_on_logged_style_rollouts():
+    from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
+    from cstwm_torchrl.evidence import load_detector
+    from cstwm_torchrl.world_model import WorldModel
+
+    torch.manual_seed(0)
+    config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
+    model = WorldModel(CausalTransition(config)).eval()
+    k = 6
+    g = torch.Generator().manual_seed(0)
+    latent = torch.randn(k, 9, 4, 16, 16, generator=g)
+    evidence = torch.stack([torch.tensor([0.9, 0.04]), torch.tensor([0.1, 0.0])] * 3)[:, None].expand(k, 9, 2).clone()
+    pose, actions = torch.zeros(k, 9, 3), torch.rand(k, 9, 3, generator=g) * 0.4
+    actions[..., 2] = 0.0  # no turns: reversing every turn changes nothing (same noise)
+    out = diagnostics.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
+                                       codec=LatentCodec.load(SHIPPED_CODEC), detector=load_detector("learned"))
+    assert set(out) == {"copy", "head", "head_first_pass", "decode_and_detect", "delta_turn"}
+    # copying the start's reading is exact here: every start's future keeps its start's label
+    assert out["copy"]["auroc"] == {1: 1.0, 8: 1.0} and out["copy"]["mae_1"] == pytest.approx(0.0, abs=1e-7)
+    assert out["delta_turn"]["mean"] == 0.0
+    assert all(0 <= out[r]["auroc"][8] <= 1 for r in ("head", "head_first_pass", "decode_and_detect"))
+    with pytest.raises(ValueError, match="horizons"):
+        diagnostics.evidence_readout(model, latent[:, :5], evidence[:, :5], pose[:, :5], actions[:, :5])
