@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data detector vae latents world-model clean
+.PHONY: setup demo test test-slow bench data detector vae latents world-model diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -57,6 +57,12 @@ VARIANT ?= full
 world-model: latents
 	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu \
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
+
+# Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
+# `make world-model`, `make world-model VARIANT=no_mask` and `make world-model VARIANT=nwm`.
+diagnostics: setup
+	$(PY) recipes/diagnose.py --models full=runs/cpu_full/best no_mask=runs/cpu_no_mask/best nwm=runs/cpu_nwm/best \
+	  --family apartment --split val --readout-data data/apartment/val data/hall/val --out results/diagnostics_apartment
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -217,3 +217,22 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
         CEMPlanner(env, budget)
     with pytest.raises(KeyError, match="start state"):
         CEMPlanner.from_world_model(model, budget)(TensorDict(latent=torch.zeros(4, 8, 8)))
+
+
+def test_decode_and_detect_readout_swaps_in_for_the_head():
+    from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
+    from cstwm_torchrl.evidence import load_detector
+    from cstwm_torchrl.world_model_env import DecodedViewEvidence, imagine_candidates
+
+    torch.manual_seed(0)
+    config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
+    model = WorldModel(CausalTransition(config, ROBOT)).eval()
+    codec, detector = LatentCodec.load(SHIPPED_CODEC), load_detector("learned")
+    readout = TensorDictModule(DecodedViewEvidence(codec, detector), in_keys=["latent"], out_keys=["evidence"])
+    env = WorldModelEnv.from_world_model(model, sampling_steps=1, readout=readout)
+    state = start_state(torch.randn(1, 4, 16, 16), torch.tensor([[0.8, 0.03]]), torch.zeros(1, 3), torch.zeros(1, 3))
+    out = imagine_candidates(env.world_model, state, torch.rand(1, 3, 2, 3) * 0.4, keys=("latent", "evidence"))
+    # the evidence state is the detector's reading of the decoded imagined views, not the head's
+    latents = out["latent"].reshape(-1, 4, 16, 16)
+    expected, _ = detector.detect(codec.decode(latents))
+    torch.testing.assert_close(out["evidence"].reshape(-1, 2), expected)
