@@ -52,14 +52,15 @@ vae: data
 latents: setup
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(TRAIN_SETS) $(VAL_SETS)
 
-# Train one transition variant at the cpu preset: make world-model VARIANT=no_mask
+# Train one transition variant at the cpu preset: make world-model VARIANT=no_mask STEPS=4000
 VARIANT ?= full
+STEPS ?= 6000
 world-model: latents
-	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu \
+	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) \
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
-# `make world-model`, `make world-model VARIANT=no_mask` and `make world-model VARIANT=nwm`.
+# `make world-model`, `make world-model VARIANT=no_mask STEPS=4000` and `make world-model VARIANT=nwm STEPS=4000`.
 diagnostics: setup
 	$(PY) recipes/diagnose.py --models full=runs/cpu_full/best no_mask=runs/cpu_no_mask/best nwm=runs/cpu_nwm/best \
 	  --family apartment --split val --readout-data data/apartment/val data/hall/val --out results/diagnostics_apartment

@@ -265,13 +265,14 @@ def main(argv=None):
         result["seconds"] = round(time.time() - started, 1)
         cache.write_text(json.dumps(result, indent=1))
         results.append(result)
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    record = provenance("recipes/diagnose.py", argv, args)
+    settings = record["settings"]
     reference = copy_reference(bank)
     report = {"settings": settings, "interventions": config.to_dict(), "states": int(bank["actions"].shape[0]),
               "results": results, "copy_reference": {"fidelity": reference},
               "visible_states": int(is_visible(bank["evidence"][:, 0]).sum()), "seconds": round(time.time() - start, 1)}
     (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    (args.out / "provenance.json").write_text(json.dumps(provenance("recipes/diagnose.py", argv, args), indent=1))
+    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
     table = markdown(results, settings, report["states"], reference)
     (args.out / "diagnostics.md").write_text(table)
     plot(results, args.out / "fidelity.png")
