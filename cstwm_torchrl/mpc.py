@@ -120,11 +120,16 @@ class MPCPolicy(TensorDictSequential):
 
     @torch.no_grad()
     def act(self, obs: dict, info: dict) -> np.ndarray:
-        """One action [3] for the gymnasium runner (obs: ``rgb`` [1, S, S, 3], ``pose`` [1, 3], ``prev_action`` [1, 3])."""
+        """One action [3] for the gymnasium runner (obs: ``rgb`` [1, S, S, 3], ``pose`` [1, 3], ``prev_action`` [1, 3];
+        ``info``'s segmentation labels are passed on for the privileged reference detector only)."""
         device = self.planner.action_high.device
         td = TensorDict({k: torch.as_tensor(np.asarray(obs[k].cpu() if hasattr(obs[k], "cpu") else obs[k]))
                          .reshape(shape).to(device) for k, shape in (("rgb", obs["rgb"].shape[-3:]),
                                                                      ("pose", (3,)), ("prev_action", (3,)))},
                         batch_size=[], device=device)
         td["pose"], td["prev_action"] = td["pose"].float(), td["prev_action"].float()
+        for key, size in (("evidence_any", 2), ("box_any", 4)):  # for the segmentation reference detector
+            if key in info:
+                td[key] = torch.as_tensor(np.asarray(info[key].cpu() if hasattr(info[key], "cpu") else info[key]),
+                                          dtype=torch.float32).reshape(size).to(device)
         return self(td).get("action").cpu().numpy().astype(np.float32)
