@@ -36,7 +36,7 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
 
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET)
     env = TransformedEnv(make_env("hall", "val", episode_seeds=[0, 1], max_episode_steps=3), InitTracker())
-    collector = Collector(env, policy, frames_per_batch=4, total_frames=4)
+    collector = Collector(env, policy, frames_per_batch=4, total_frames=4, auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     assert batch["action"].shape == (4, 3) and batch["plan_actions"].shape == (4, 2, 3)
