@@ -36,6 +36,7 @@ import torch
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition
+from cstwm_torchrl.world_model import head_target
 
 __all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "jacobian_distribution",
            "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap"]
@@ -362,7 +363,7 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
     reversed_actions = actions[:, :steps].clone()
     reversed_actions[..., 2] = -reversed_actions[..., 2]
     turned = imagine(reversed_actions)
-    start = torch.stack([evidence[:, 0, 0], evidence[:, 0, 1].clamp_min(0).sqrt()], -1)
+    start = head_target(evidence[:, 0])
     readers = {"copy": start[:, None].expand(k, steps, 2), "head": out["evidence"],
                "head_first_pass": out["first_step_evidence"]}
     if (codec is None) != (detector is None):
@@ -370,8 +371,8 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
     if codec is not None:
         views = codec.decode(out["latent"].reshape(k * steps, *out["latent"].shape[2:]))
         read, _ = detector.detect(views)
-        readers["decode_and_detect"] = torch.stack([read[:, 0], read[:, 1].clamp_min(0).sqrt()], -1).reshape(k, steps, 2)
-    label = torch.stack([evidence[:, 1:, 0], evidence[:, 1:, 1].clamp_min(0).sqrt()], -1)
+        readers["decode_and_detect"] = head_target(read).reshape(k, steps, 2)
+    label = head_target(evidence[:, 1:])
     result = {}
     for name, reading in readers.items():
         scores = {}

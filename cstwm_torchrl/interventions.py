@@ -129,9 +129,13 @@ def candidate_actions(robot: RobotConfig, prev_action: np.ndarray, horizon: int,
     return np.stack(sequences).astype(np.float32)
 
 
+def _numpy(value) -> np.ndarray:
+    """A task output (a torch tensor on any device, or an array) as numpy."""
+    return np.asarray(value.cpu() if isinstance(value, torch.Tensor) else value)
+
+
 def _frame(obs) -> np.ndarray:
-    rgb = obs["rgb"]
-    return np.asarray(rgb.cpu() if hasattr(rgb, "cpu") else rgb)[0]
+    return _numpy(obs["rgb"])[0]
 
 
 def _run(env, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -140,9 +144,9 @@ def _run(env, actions: np.ndarray) -> dict[str, np.ndarray]:
     for a in actions:
         obs, _, _, _, info = env.step(a)
         frames.append(_frame(obs))
-        labels.append(np.asarray(info["evidence_any"]).reshape(2))
-        poses.append(np.asarray(obs["pose"].cpu() if hasattr(obs["pose"], "cpu") else obs["pose"]).reshape(3))
-        contacts.append(bool(np.asarray(info["contact"]).reshape(-1)[0]))
+        labels.append(_numpy(info["evidence_any"]).reshape(2))
+        poses.append(_numpy(obs["pose"]).reshape(3))
+        contacts.append(bool(_numpy(info["contact"]).reshape(-1)[0]))
     return {"rgb": np.stack(frames), "label": np.stack(labels), "pose": np.stack(poses), "contact": np.array(contacts)}
 
 
@@ -222,9 +226,7 @@ def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, 
     task = env.unwrapped
     state = task.get_state_dict()
     start_rgb = _frame(obs)
-    prev_action = np.asarray(obs["prev_action"].cpu() if hasattr(obs["prev_action"], "cpu")
-                             else obs["prev_action"]).reshape(3)
-    pose = np.asarray(obs["pose"].cpu() if hasattr(obs["pose"], "cpu") else obs["pose"]).reshape(3)
+    prev_action, pose = _numpy(obs["prev_action"]).reshape(3), _numpy(obs["pose"]).reshape(3)
     # the behaviour policy's continuation, then the same state again for every candidate
     behaviour, o, i = [], obs, info
     for _ in range(c.horizon):
@@ -242,7 +244,7 @@ def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, 
     k, t = len(runs), c.horizon
     tensors = {
         "rgb": torch.as_tensor(start_rgb), "latent": latents[0], "evidence": evidence[0],
-        "evidence_label": torch.as_tensor(np.asarray(info["evidence_any"]).reshape(2), dtype=torch.float32),
+        "evidence_label": torch.as_tensor(_numpy(info["evidence_any"]).reshape(2), dtype=torch.float32),
         "pose": torch.as_tensor(pose, dtype=torch.float32), "prev_action": torch.as_tensor(prev_action, dtype=torch.float32),
         "actions": torch.as_tensor(actions),
         "sim_latent": latents[1:].reshape(k, t, *latents.shape[1:]),

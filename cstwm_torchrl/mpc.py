@@ -123,13 +123,13 @@ class MPCPolicy(TensorDictSequential):
         """One action [3] for the gymnasium runner (obs: ``rgb`` [1, S, S, 3], ``pose`` [1, 3], ``prev_action`` [1, 3];
         ``info``'s segmentation labels are passed on for the privileged reference detector only)."""
         device = self.planner.action_high.device
-        td = TensorDict({k: torch.as_tensor(np.asarray(obs[k].cpu() if hasattr(obs[k], "cpu") else obs[k]))
-                         .reshape(shape).to(device) for k, shape in (("rgb", obs["rgb"].shape[-3:]),
-                                                                     ("pose", (3,)), ("prev_action", (3,)))},
-                        batch_size=[], device=device)
-        td["pose"], td["prev_action"] = td["pose"].float(), td["prev_action"].float()
+
+        def tensor(value, shape, dtype=None):  # numpy arrays and (possibly CUDA) tensors alike
+            return torch.as_tensor(value).to(device=device, dtype=dtype).reshape(shape)
+
+        td = TensorDict(rgb=tensor(obs["rgb"], obs["rgb"].shape[-3:]), pose=tensor(obs["pose"], (3,), torch.float32),
+                        prev_action=tensor(obs["prev_action"], (3,), torch.float32), batch_size=[], device=device)
         for key, size in (("evidence_any", 2), ("box_any", 4)):  # for the segmentation reference detector
             if key in info:
-                td[key] = torch.as_tensor(np.asarray(info[key].cpu() if hasattr(info[key], "cpu") else info[key]),
-                                          dtype=torch.float32).reshape(size).to(device)
+                td[key] = tensor(info[key], (size,), torch.float32)
         return self(td).get("action").cpu().numpy().astype(np.float32)

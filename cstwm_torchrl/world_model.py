@@ -40,9 +40,16 @@ def head_target(evidence: torch.Tensor) -> torch.Tensor:
     return torch.stack([evidence[..., 0], evidence[..., 1].clamp_min(0).sqrt()], dim=-1)
 
 
+def evidence_from_head(reading: torch.Tensor) -> torch.Tensor:
+    """The detector format (H_vis, H_area) [..., 2] of a head reading [..., 2] = (H_vis, sqrt(H_area))
+    (the inverse of :func:`head_target`)."""
+    return torch.stack([reading[..., 0], reading[..., 1].clamp_min(0) ** 2], dim=-1)
+
+
 def scalar_from_head(reading: torch.Tensor) -> torch.Tensor:
     """The transition's evidence input from a head reading [..., 2] = (H_vis, sqrt(H_area))."""
-    return evidence_scalar(reading[..., 0], reading[..., 1].clamp_min(0) ** 2)
+    evidence = evidence_from_head(reading)
+    return evidence_scalar(evidence[..., 0], evidence[..., 1])
 
 
 class WorldModel(nn.Module):

@@ -50,7 +50,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.reward import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model import WorldModel
+from cstwm_torchrl.world_model import WorldModel, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 
@@ -112,7 +112,7 @@ class HeadEvidence(nn.Module):
     """Evidence read-out from the head: (H_vis, sqrt(H_area)) [..., 2] -> H = (H_vis, H_area) [..., 2]."""
 
     def forward(self, reading: torch.Tensor) -> torch.Tensor:
-        return torch.stack([reading[..., 0], reading[..., 1].clamp_min(0) ** 2], dim=-1)
+        return evidence_from_head(reading)
 
 
 class DecodedViewEvidence(nn.Module):

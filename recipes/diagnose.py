@@ -42,15 +42,16 @@ from pathlib import Path
 
 import torch
 
-from cstwm_torchrl import diagnostics
+from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval
+from cstwm_torchrl import diagnostics
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
 from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_interventions)
 from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.transition import load_transition
-from cstwm_torchrl.world_model import WorldModel, scalar_from_head
+from cstwm_torchrl.world_model import WorldModel
 from cstwm_torchrl.world_model_env import WorldModelEnv, imagine_candidates, start_state
 
 HORIZONS = (1, 5, 10, 20, 40)
@@ -108,7 +109,7 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
     g = torch.Generator().manual_seed(args.seed)
     noisy = torch.randn(bank["latent"].shape, generator=g)
     timestep = torch.full((k,), 500, dtype=torch.long)
-    h = scalar_from_head(torch.stack([bank["evidence"][:, 0], bank["evidence"][:, 1].clamp_min(0).sqrt()], -1))
+    h = evidence_scalar(bank["evidence"][:, 0], bank["evidence"][:, 1])
     sensitivity = diagnostics.evidence_action_sensitivity(transition, bank["latent"], h, bank["pose"],
                                                           bank["actions"][:, 0, 0], noisy, timestep)
     swap_actions = torch.tensor([[vx, 0.0, w] for w in TURN_RATES for vx in FORWARD_SPEEDS])
