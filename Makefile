@@ -3,19 +3,23 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data detector vae latents world-model diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model reactive diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
 setup:
 	@VENV=$(VENV) bash scripts/setup.sh
 
-# Until the world-model demo exists: expert and PID tracker on held-out scenes.
+# The main job: CST-WM (the shipped cpu checkpoint, CEM at the cpu budget) and the PID tracker on a held-out
+# apartment scene, standard and long-occlusion protocols; prints the tables, writes results/demo (about 10 min).
 demo: setup
-	$(PY) recipes/run_episodes.py --policy expert --family apartment --split test --protocol standard --episodes 3 --out results/demo/expert_standard
-	$(PY) recipes/run_episodes.py --policy pid --family apartment --split test --protocol standard --episodes 3 --out results/demo/pid_standard
-	$(PY) recipes/run_episodes.py --policy expert --family hall --split test --protocol long_occlusion --episodes 3 --out results/demo/expert_long_occlusion
-	$(PY) recipes/run_episodes.py --policy pid --family hall --split test --protocol long_occlusion --episodes 3 --out results/demo/pid_long_occlusion
+	$(PY) recipes/benchmark.py --preset demo --out results/demo
+
+# The full closed-loop benchmark at the cpu preset (resumable; hours on 2 cores). WM_METHODS adds trained
+# transitions planned the same way, e.g. WM_METHODS="nwm=runs/cpu_nwm/best no_mask=runs/cpu_no_mask/best".
+WM_METHODS ?=
+benchmark: setup
+	$(PY) recipes/benchmark.py --preset full --methods pid bc expert random cst-wm $(WM_METHODS) --out results/benchmark
 
 test: setup
 	$(PY) -m pytest -q
@@ -48,6 +52,10 @@ detector: data
 # Retrain the shipped cpu VAE (about 25 minutes) and precompute the latents of every data set.
 vae: data
 	$(PY) recipes/train_vae.py --train $(TRAIN_SETS) --val $(VAL_SETS) --out cstwm_torchrl/checkpoints/vae_cpu
+
+# Retrain the shipped behaviour-cloned reactive baseline (about 2.5 minutes).
+reactive: data
+	OMP_NUM_THREADS=1 $(PY) recipes/train_bc.py --train $(TRAIN_SETS) --val $(VAL_SETS) --out cstwm_torchrl/checkpoints/bc_cpu
 
 latents: setup
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(TRAIN_SETS) $(VAL_SETS)

@@ -24,6 +24,8 @@ key                           shape, dtype     meaning
 ``evidence_target``           [2] float32      label from the target's pixels only
 ``box_target``                [4] float32      its box
 ``contact``                   [1] bool         the move was blocked (collision)
+``lost``                      [1] bool         the task's lost counter ran out (termination)
+``target_finished``           [1] bool         the target reached the end of its path
 ``action_limited``            [1] bool         the platform limited the command
 ``expert_action``             [3] float32      privileged follower's command (logging)
 ``scene_seed``                [1] int64        scene of the episode
@@ -58,6 +60,8 @@ INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info
     "evidence_target": ((2,), torch.float32),
     "box_target": ((4,), torch.float32),
     "contact": ((1,), torch.bool),
+    "lost": ((1,), torch.bool),
+    "target_finished": ((1,), torch.bool),
     "action_limited": ((1,), torch.bool),
     "expert_action": ((3,), torch.float32),
     "scene_seed": ((1,), torch.int64),

@@ -35,19 +35,18 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from cstwm_envs.evidence import BOX_THRESHOLD, VISIBILITY_THRESHOLD, evidence_scalar
+from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
 
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
@@ -269,23 +268,14 @@ class CNNEvidenceDetector(ImageEvidenceDetector):
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` under "extra") to ``path``."""
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, path / "model.safetensors")
-        config = {"class": type(self).__name__, "config": asdict(self.config), "extra": extra or {}}
-        (path / "config.json").write_text(json.dumps(config, indent=1))
+        save_checkpoint(path, self, asdict(self.config), extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "CNNEvidenceDetector":
         """A detector saved with :meth:`save` (safetensors: nothing is unpickled)."""
-        path = Path(path)
-        if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
-            raise FileNotFoundError(f"{path} must hold config.json and model.safetensors (CNNEvidenceDetector.save)")
-        meta = json.loads((path / "config.json").read_text())
-        if meta.get("class") != cls.__name__:
-            raise ValueError(f"{path} holds a {meta.get('class')!r}, not a {cls.__name__}")
+        meta, state = read_checkpoint(path, cls.__name__, device)
         detector = cls(CNNDetectorConfig(**meta["config"]))
-        detector.load_state_dict(load_file(path / "model.safetensors", device=str(device)))
+        detector.load_state_dict(state)
         return detector.to(device).eval()
 
 

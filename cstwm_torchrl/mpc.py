@@ -14,8 +14,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 Nothing privileged is read (unless the segmentation reference detector is chosen).
 The planner warm-starts from its previous plan; call :meth:`MPCPolicy.reset` at an
 episode start, or add TorchRL's ``InitTracker`` to the env (``is_init`` drops it).
-:meth:`MPCPolicy.act` adapts the policy to the gymnasium episode runner of
-:mod:`cstwm_envs.episodes` (the expert/PID runner).
+The benchmark runner (:mod:`cstwm_torchrl.benchmark`) runs it like every other method.
 
 Example:
     >>> policy = MPCPolicy.from_checkpoint("runs/cpu_full/best", budget="cpu")
@@ -30,9 +29,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
@@ -117,19 +114,3 @@ class MPCPolicy(TensorDictSequential):
         out = super().forward(tensordict, *args, **kwargs)
         self.plan_evidence = out.get("plan_evidence").reshape(-1, *out.get("plan_evidence").shape[-2:])[0].cpu()
         return out
-
-    @torch.no_grad()
-    def act(self, obs: dict, info: dict) -> np.ndarray:
-        """One action [3] for the gymnasium runner (obs: ``rgb`` [1, S, S, 3], ``pose`` [1, 3], ``prev_action`` [1, 3];
-        ``info``'s segmentation labels are passed on for the privileged reference detector only)."""
-        device = self.planner.action_high.device
-
-        def tensor(value, shape, dtype=None):  # numpy arrays and (possibly CUDA) tensors alike
-            return torch.as_tensor(value).to(device=device, dtype=dtype).reshape(shape)
-
-        td = TensorDict(rgb=tensor(obs["rgb"], obs["rgb"].shape[-3:]), pose=tensor(obs["pose"], (3,), torch.float32),
-                        prev_action=tensor(obs["prev_action"], (3,), torch.float32), batch_size=[], device=device)
-        for key, size in (("evidence_any", 2), ("box_any", 4)):  # for the segmentation reference detector
-            if key in info:
-                td[key] = tensor(info[key], (size,), torch.float32)
-        return self(td).get("action").cpu().numpy().astype(np.float32)

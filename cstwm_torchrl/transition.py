@@ -538,17 +538,9 @@ class CausalTransition(nn.Module):
 
 def save_transition(model: CausalTransition, path, extra: dict | None = None) -> None:
     """Write ``model.safetensors`` and ``config.json`` (the :class:`TransitionConfig`, the robot and ``extra``)."""
-    import json
-    from pathlib import Path
+    from cstwm_torchrl.checkpoint import save_checkpoint
 
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, path / "model.safetensors")
-    meta = {"class": "CausalTransition", "config": model.config.to_dict(), "robot": model.robot.to_dict(),
-            "extra": extra or {}}
-    (path / "config.json").write_text(json.dumps(meta, indent=1))
+    save_checkpoint(path, model, model.config.to_dict(), extra, robot=model.robot.to_dict())
 
 
 def load_transition(path, expected: TransitionConfig | None = None, device: str | torch.device = "cpu"
@@ -560,22 +552,16 @@ def load_transition(path, expected: TransitionConfig | None = None, device: str 
         expected: if given, the configuration the caller needs; a checkpoint of another configuration or
             variant fails with an error naming the fields that differ.
     """
-    import json
-    from pathlib import Path
+    from cstwm_torchrl.checkpoint import read_checkpoint
 
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
-        raise FileNotFoundError(f"{path} must hold config.json and model.safetensors (save_transition)")
-    meta = json.loads((path / "config.json").read_text())
+    meta, state = read_checkpoint(path, "CausalTransition", device)
     config = TransitionConfig.from_dict(meta["config"])
     if expected is not None and config != expected:
         ours, theirs = expected.to_dict(), config.to_dict()
         diff = {k: (theirs[k], ours[k]) for k in ours if ours[k] != theirs[k]}
         raise ValueError(f"{path} holds a transition of another configuration; (checkpoint, expected): {diff}")
     model = CausalTransition(config, RobotConfig(**meta["robot"]))
-    model.load_state_dict(load_file(path / "model.safetensors", device=str(device)))
+    model.load_state_dict(state)
     return model.to(device).eval()
 
 

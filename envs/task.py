@@ -40,7 +40,6 @@ replays bit-identically.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import gymnasium as gym
 import numpy as np

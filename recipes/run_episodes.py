@@ -5,8 +5,10 @@ Usage (from the repository root):
     python recipes/run_episodes.py --policy expert --family apartment --split val \
         --protocol standard --episodes 10 --out results/expert_val
 
-Writes ``OUT/episodes.json`` (per-episode metrics and settings), ``OUT/summary.json``
-(means with 95% bootstrap intervals), ``OUT/summary.md`` (the table) and
+One policy on one cell; ``recipes/benchmark.py`` runs many methods and cells with the same
+episode loop (:func:`cstwm_torchrl.benchmark.run_episode`) and policies
+(:func:`cstwm_torchrl.benchmark.build_method`). Writes ``OUT/episodes.json`` (per-episode
+metrics and settings), ``OUT/summary.json`` (means with 95% bootstrap intervals), ``OUT/summary.md`` (the table) and
 ``OUT/videos/seed_XXXX.mp4`` (egocentric view | top-down map | evidence).
 Episode seeds are ``--seed-start .. --seed-start + episodes - 1``; with the default
 start 0 on val/test, episode i uses scene i of the split (see ``cstwm_envs.scenes``).
@@ -15,7 +17,7 @@ The PID tracker and the MPC planner read the learned RGB detector by default
 gives the GT-box reference.
 
 CST-WM (``--policy mpc``): the MPC policy of :mod:`cstwm_torchrl.mpc` (detector, VAE,
-CEM planner on the world model) from a transition checkpoint, e.g.
+CEM planner on the world model) on the shipped ``cpu`` checkpoint or on ``--world-model``, e.g.
 
     python recipes/run_episodes.py --policy mpc --world-model runs/cpu_full/best --budget cpu \
         --family apartment --split val --protocol long_occlusion --episodes 5 --out results/mpc_val
@@ -32,20 +34,19 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium as gym
 from tqdm import tqdm
 
 import cstwm_envs
 from cstwm_envs import metrics
-from cstwm_envs.episodes import run_episode
-from cstwm_envs.policies import make_policy
+from cstwm_torchrl.benchmark import MethodSpec, build_method, run_episode
+from cstwm_torchrl.envs import make_env
 
 TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random", "mpc"])
+    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random", "bc", "mpc"])
     p.add_argument("--family", default="apartment", choices=list(cstwm_envs.FAMILIES))
     p.add_argument("--split", default="val", choices=list(cstwm_envs.SPLITS))
     p.add_argument("--protocol", default="standard", choices=list(cstwm_envs.PROTOCOLS))
@@ -58,9 +59,10 @@ def main(argv=None):
     p.add_argument("--noise-std", type=float, default=0.0, help="expert only: OU exploration noise")
     p.add_argument("--burst-prob", type=float, default=0.0, help="expert only: random-burst probability")
     p.add_argument("--detector", default="learned",
-                   help="pid only: evidence detector, 'learned' (the shipped RGB CNN, default), 'segmentation' "
+                   help="pid and mpc: evidence detector, 'learned' (the shipped RGB CNN, default), 'segmentation' "
                         "(privileged labels), a CNN checkpoint directory or 'grounding-dino:PATH'")
-    p.add_argument("--world-model", type=Path, help="mpc only: transition checkpoint directory")
+    p.add_argument("--world-model", type=Path,
+                   help="mpc only: transition checkpoint directory (default: the shipped cpu CST-WM)")
     p.add_argument("--budget", default="cpu", help="mpc only: planner budget (paper, fast, robot, cpu)")
     p.add_argument("--target-scale", type=float, default=None,
                    help="mpc only: alpha, the reference sqrt(H_area) of the objective (default: the task's)")
@@ -70,44 +72,34 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
-    if args.policy == "mpc" and args.world_model is None:
-        p.error("--policy mpc needs --world-model (a transition checkpoint directory)")
+    if args.policy != "mpc" and (args.world_model is not None or args.budget != "cpu"):
+        p.error("--world-model and --budget apply to --policy mpc only")
 
-    env = gym.make(cstwm_envs.ENV_ID, scene_family=args.family, split=args.split, protocol=args.protocol,
-                   image_size=args.image_size, num_distractors=args.num_distractors,
-                   max_episode_steps=args.max_steps, expert_noise_std=args.noise_std,
-                   expert_burst_prob=args.burst_prob)
+    seeds = list(range(args.seed_start, args.seed_start + args.episodes))
+    env = make_env(args.family, args.split, args.protocol, image_size=args.image_size,
+                   num_distractors=args.num_distractors, max_episode_steps=args.max_steps, episode_seeds=seeds,
+                   expert_noise_std=args.noise_std, expert_burst_prob=args.burst_prob)
     if args.policy == "mpc":
-        from cstwm_torchrl.mpc import MPCPolicy
-        from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig
-
-        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if args.target_scale is None else args.target_scale)
-        policy = MPCPolicy.from_checkpoint(args.world_model, args.budget, args.detector, reward=reward,
-                                           seed=args.seed, covariance=args.covariance)
+        spec = MethodSpec("cst-wm" if args.world_model is None else args.world_model.name.replace(" ", "_"),
+                          None if args.world_model is None else str(args.world_model), args.budget)
+        policy = build_method(spec, None, args.detector, args.seed, target_scale=args.target_scale,
+                              covariance=args.covariance)
     else:
-        kwargs = {}
-        if args.policy == "pid" and args.detector != "segmentation":
-            from cstwm_torchrl.evidence import load_detector
-
-            kwargs["detector"] = load_detector(args.detector).read_frame
-        policy = make_policy(args.policy, env.unwrapped.robot_config, **kwargs)
+        policy = build_method(MethodSpec(args.policy), env._env.task.robot_config, args.detector)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos
     records, start = [], time.time()
-    bar = tqdm(range(args.seed_start, args.seed_start + args.episodes), desc=f"{args.policy}/{args.protocol}", unit="ep")
+    bar = tqdm(seeds, desc=f"{args.policy}/{args.protocol}", unit="ep")
     for i, seed in enumerate(bar):
         video = args.out / "videos" / f"seed_{seed:04d}.mp4" if i < videos else None
-        log, extra = run_episode(env, policy, seed, video)
-        m = metrics.episode_metrics(log)
-        records.append({"seed": seed, "scene_seed": extra["scene_seed"], "events": extra["events"],
-                        "action_limited_rate": extra["action_limited_rate"],
-                        "terminated_by": log.terminated_by, "metrics": m, "log": log.to_dict()})
-        bar.set_postfix(TR=f"{m['TR']:.2f}", end=log.terminated_by)
+        record = run_episode(env, policy, args.max_steps, video, caption=args.policy)
+        records.append(record)
+        bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
     env.close()
     summary = metrics.aggregate([r["metrics"] for r in records])
     method = f"{args.policy} [{args.detector} detector]" if args.policy in ("pid", "mpc") else args.policy
     if args.policy == "mpc":
-        method = f"CST-WM {args.world_model.name} [{args.budget} budget, {args.detector} detector]"
+        method = f"CST-WM {spec.name} [{args.budget} budget, {args.detector} detector]"
     name = f"{method} ({args.family}/{args.split}/{args.protocol})"
     table = metrics.markdown_table({name: summary}, TABLE_METRICS)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

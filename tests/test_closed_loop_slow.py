@@ -1,27 +1,19 @@
 """Closed-loop checks of the reference policies (slow: `make test-slow`)."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
-import cstwm_envs
-from cstwm_envs import metrics
-from cstwm_envs.episodes import run_episode
-from cstwm_envs.policies import make_policy
-from cstwm_torchrl.evidence import load_detector
+from cstwm_torchrl.benchmark import MethodSpec, build_method, run_episode
+from cstwm_torchrl.envs import make_env
 
 pytestmark = pytest.mark.slow
 
 
 def mean_metric(policy_name, protocol, family, episodes, key):
-    env = gym.make(cstwm_envs.ENV_ID, scene_family=family, split="val", protocol=protocol, max_episode_steps=200)
-    # the PID tracker reads the shipped RGB detector, as at test time in the episode recipe
-    kwargs = {"detector": load_detector("learned").read_frame} if policy_name == "pid" else {}
-    policy = make_policy(policy_name, env.unwrapped.robot_config, **kwargs)
-    values = []
-    for seed in range(episodes):
-        log, _ = run_episode(env, policy, seed)
-        values.append(metrics.episode_metrics(log)[key])
+    env = make_env(family, "val", protocol, max_episode_steps=200, episode_seeds=range(episodes))
+    # the PID tracker reads the shipped RGB detector, as in the benchmark
+    policy = build_method(MethodSpec(policy_name), env._env.task.robot_config)
+    values = [run_episode(env, policy, 200)["metrics"][key] for _ in range(episodes)]
     env.close()
     return float(np.nanmean(values))
 

@@ -1,0 +1,555 @@
+"""The closed-loop benchmark: methods x protocols x scene families x episode seeds, one runner.
+
+Every method is a TorchRL policy module (:func:`build_method`), evaluated by
+:func:`run_episode` on the TorchRL env of :func:`~cstwm_torchrl.make_env` with
+``env.rollout(..., break_when_any_done=True)``, the evaluation loop TorchRL's own trainers
+use. A ``Collector`` is not used here: it keeps stepping into the next episode after a
+``done`` within its batch, and on the planner (about a second per step on 2 cores) those
+discarded frames cost more than the episodes kept.
+
+Methods (:class:`MethodSpec`, written ``name[=checkpoint][@budget]``):
+
+============  ===========================================================================
+``cst-wm``    CST-WM + CEM (:class:`~cstwm_torchrl.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
+``NAME=DIR``  the same planner on another transition checkpoint (NWM, an ablation, a seed)
+``pid``       the PID tracker on the learned detector (:class:`~cstwm_envs.policies.PIDPolicy`)
+``bc``        the behaviour-cloned reactive CNN (:mod:`cstwm_torchrl.reactive`)
+``expert``    the privileged expert (upper bound; reads the simulator state)
+``random``    uniform actions in the velocity box (lower bound)
+============  ===========================================================================
+
+``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
+``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot.
+
+Layout of a benchmark directory (resumable: an episode whose record exists is not rerun)::
+
+    OUT/config.json                                      the BenchmarkConfig
+    OUT/episodes/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0003.json   one record per episode
+    OUT/videos/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0000.mp4      the first ``videos`` of a cell
+    OUT/report.json, OUT/report.md, OUT/*.png            :func:`write_report`
+
+Example:
+    >>> config = BenchmarkConfig(methods=["pid", "random"], protocols=["standard"], families=["hall"],
+    ...                          split="val", episodes=2, max_steps=40)
+    >>> run_benchmark(config, "results/bench_smoke")
+    >>> report = write_report("results/bench_smoke")
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import cstwm_envs
+from cstwm_envs import metrics
+
+SHIPPED_WORLD_MODEL = Path(__file__).parent / "checkpoints" / "cstwm_cpu"
+BUILTIN_METHODS = ("cst-wm", "pid", "bc", "expert", "random")
+RECOVERY_PROTOCOLS = ("short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")
+# Columns of the tables; which paper table each one mirrors is said in the report.
+MAIN_METRICS = ("SR", "TR", "CR_any", "F", "DRS", "ES")
+RECOVERY_METRICS = ("Re-acq", "TTR", "Post-F", "Rec-ES")
+ABLATION_METRICS = ("F", "DRS", "CR_any", "Re-acq")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method of the benchmark, parsed from ``name[=checkpoint][@budget]``.
+
+    Args:
+        name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
+            label of a world-model method (letters, digits, ``-``, ``_``, ``.``).
+        checkpoint: a transition checkpoint directory (planned with CEM like ``cst-wm``).
+        budget: the planner budget of a world-model method (``cpu``, ``robot``, ``fast``, ``paper``).
+
+    Example:
+        >>> MethodSpec.parse("nwm=runs/cpu_nwm/best@robot")
+        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot')
+    """
+
+    name: str
+    checkpoint: str | None = None
+    budget: str = "cpu"
+
+    def __post_init__(self):
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name):
+            raise ValueError(f"method name {self.name!r}: use letters, digits, '-', '_' or '.'")
+        if self.checkpoint is None and self.name not in BUILTIN_METHODS:
+            raise ValueError(f"unknown method {self.name!r}: choose one of {list(BUILTIN_METHODS)} "
+                             f"or give a world-model checkpoint as NAME=DIR")
+        if self.budget != "cpu" and not self.is_world_model:
+            raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to world-model methods only")
+        from cstwm_torchrl.planner import PlannerBudget
+
+        PlannerBudget.preset(self.budget)  # an unknown budget fails here, before any episode runs
+
+    @classmethod
+    def parse(cls, text: str) -> "MethodSpec":
+        rest, _, budget = text.partition("@")
+        name, _, checkpoint = rest.partition("=")
+        return cls(name, checkpoint or None, budget or "cpu")
+
+    @property
+    def is_world_model(self) -> bool:
+        return self.checkpoint is not None or self.name == "cst-wm"
+
+    @property
+    def label(self) -> str:
+        """The directory and table name: ``name``, plus ``@budget`` for a non-default budget."""
+        return self.name if self.budget == "cpu" else f"{self.name}@{self.budget}"
+
+    @property
+    def denoising_passes(self) -> int:
+        """Sequential denoising passes per planning step (M T S); 0 for a method that does not plan."""
+        from cstwm_torchrl.planner import PlannerBudget
+
+        return PlannerBudget.preset(self.budget).denoising_passes if self.is_world_model else 0
+
+    def __str__(self) -> str:
+        text = self.name if self.checkpoint is None else f"{self.name}={self.checkpoint}"
+        return text if self.budget == "cpu" else f"{text}@{self.budget}"
+
+
+@dataclass
+class BenchmarkConfig:
+    """What the benchmark runs: every method on every (family, protocol) cell, the same episodes.
+
+    Episode ``seed`` of a val/test split is scene ``seed`` of that split (see
+    :mod:`cstwm_envs.scenes`), so every method sees the same scenes, humanoid paths and events.
+
+    Args:
+        methods: method specs (strings ``name[=checkpoint][@budget]`` or :class:`MethodSpec`).
+        protocols: of :data:`cstwm_envs.PROTOCOLS`.
+        families: scene families (of :data:`cstwm_envs.FAMILIES`).
+        split: the held-out split the episodes come from (``test`` for reported numbers).
+        episodes: episodes per cell, seeds ``seed_start .. seed_start + episodes - 1``.
+        seed_start: first episode seed.
+        max_steps: episode length limit (the task's truncation).
+        videos: mp4s written for the first ``videos`` episodes of each cell.
+        detector: the evidence detector of the PID tracker and the planners (``learned``:
+            the shipped RGB CNN; ``segmentation``: the privileged reference).
+        planner_seed: seeds the planner and the imagined noise of world-model methods.
+        image_size, num_distractors: task options.
+    """
+
+    methods: list = field(default_factory=lambda: ["cst-wm", "pid"])
+    protocols: list = field(default_factory=lambda: ["standard", "long_occlusion"])
+    families: list = field(default_factory=lambda: ["apartment", "hall"])
+    split: str = "test"
+    episodes: int = 5
+    seed_start: int = 0
+    max_steps: int = 200
+    videos: int = 1
+    detector: str = "learned"
+    planner_seed: int = 0
+    image_size: int = 64
+    num_distractors: int = 2
+
+    def __post_init__(self):
+        self.methods = [m if isinstance(m, MethodSpec) else MethodSpec.parse(str(m)) for m in self.methods]
+        labels = [m.label for m in self.methods]
+        if not labels or len(set(labels)) != len(labels):
+            raise ValueError(f"methods must be a non-empty list of distinct labels, got {labels}")
+        for name, values, allowed in (("protocols", self.protocols, cstwm_envs.PROTOCOLS),
+                                      ("families", self.families, cstwm_envs.FAMILIES)):
+            bad = [v for v in values if v not in allowed]
+            if not values or bad or len(set(values)) != len(values):
+                raise ValueError(f"{name} must be distinct values of {list(allowed)}, got {list(values)}")
+        if self.split not in cstwm_envs.SPLITS:
+            raise ValueError(f"split must be one of {list(cstwm_envs.SPLITS)}, got {self.split!r}")
+        for name in ("episodes", "max_steps"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.seed_start < 0 or self.videos < 0:
+            raise ValueError(f"seed_start and videos must be >= 0, got {self.seed_start}, {self.videos}")
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed_start, self.seed_start + self.episodes))
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["methods"] = [str(m) for m in self.methods]
+        return out
+
+
+def cell_name(family: str, split: str, protocol: str) -> str:
+    return f"{family}-{split}-{protocol}"
+
+
+def episode_path(out: Path, method: str, family: str, split: str, protocol: str, seed: int) -> Path:
+    return Path(out) / "episodes" / method / cell_name(family, split, protocol) / f"seed_{seed:04d}.json"
+
+
+def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_seed: int = 0,
+                 target_scale: float | None = None, **planner_kwargs):
+    """The TorchRL policy module of a method (each but the expert has ``reset(seed)``).
+
+    Args:
+        spec: the method.
+        robot: the platform (:class:`~cstwm_envs.robot.RobotConfig` of the env).
+        detector: evidence detector of the PID tracker and of the planners.
+        planner_seed: seeds a planner's candidates and imagined noise.
+        target_scale: a planner's alpha (default: the task's,
+            :data:`~cstwm_torchrl.reward.TASK_TARGET_SCALE`).
+        **planner_kwargs: further :class:`~cstwm_torchrl.planner.CEMPlanner` options (``covariance=``).
+    """
+    from cstwm_torchrl.policies import ActPolicyModule, ExpertActor
+
+    if spec.is_world_model:
+        from cstwm_torchrl.mpc import MPCPolicy
+        from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig
+
+        checkpoint = SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint
+        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
+        return MPCPolicy.from_checkpoint(checkpoint, spec.budget, detector, seed=planner_seed, reward=reward,
+                                         **planner_kwargs)
+    if planner_kwargs or target_scale is not None:
+        raise ValueError(f"{spec.name} does not plan; planner options {sorted(planner_kwargs) + ['target_scale'] * (target_scale is not None)} do not apply")
+    if spec.name == "expert":
+        return ExpertActor(robot)
+    if spec.name == "bc":
+        from cstwm_torchrl.reactive import ReactivePolicy
+
+        return ReactivePolicy.load()  # the shipped checkpoint
+    from cstwm_envs.policies import make_policy
+
+    kwargs = {}
+    if spec.name == "pid" and detector != "segmentation":
+        from cstwm_torchrl.evidence import load_detector
+
+        kwargs["detector"] = load_detector(detector).read_frame
+    return ActPolicyModule(make_policy(spec.name, robot, **kwargs))
+
+
+def _item(value) -> float | bool:
+    return value.reshape(-1)[0].item()
+
+
+def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | None = None,
+                caption: str = "") -> dict:
+    """One episode of ``policy`` on ``env`` from its next scheduled reset; returns its record.
+
+    Args:
+        env: a :func:`~cstwm_torchrl.make_env` env (``batch_size=()``); its next reset
+            (``episode_seeds``) decides the episode.
+        policy: a TensorDict module writing ``action``; ``reset(seed)`` is called first if it
+            has one. A ``plan_evidence`` attribute (the planner's) is drawn in the video.
+        max_steps: step limit of the rollout (the task truncates at its own limit first).
+        video_path: an mp4 of view | top-down map | evidence (| plan) if given.
+        caption: prefix of the video caption.
+
+    Returns:
+        ``{"seed", "scene_seed", "protocol", "events", "terminated_by", "steps", "wall_s",
+        "action_limited_rate", "metrics", "log"}`` (JSON-ready).
+    """
+    task = env._env.task  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
+    start = time.perf_counter()
+    td = env.reset()
+    seed = int(_item(td["episode_seed"]))
+    if hasattr(policy, "reset"):
+        policy.reset(seed)
+    writer, trail, callback = None, None, None
+    if video_path is not None:
+        from cstwm_envs.visualize import VideoWriter, frame_for_env
+
+        show_plan = hasattr(policy, "plan_evidence")
+        writer = VideoWriter(video_path, fps=int(round(1.0 / task.robot_config.dt)))
+        trail = [task.world.robot_pose[:2].copy()]
+
+        def frame(t):
+            return frame_for_env(task, np.array(trail), caption=f"{caption} seed {seed} t={t}", show_plan=show_plan,
+                                 plan_evidence=getattr(policy, "plan_evidence", None))
+
+        def callback(_env, _td):
+            trail.append(task.world.robot_pose[:2].copy())
+            writer.write(frame(len(trail) - 1))
+
+        writer.write(frame(0))
+    try:
+        with torch.no_grad():
+            rollout = env.rollout(max_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=True,
+                                  callback=callback)
+        if writer is not None and len(trail) <= rollout.shape[0]:  # rollout() skips its callback on the last step
+            callback(env, None)
+    finally:
+        if writer is not None:
+            writer.close()
+    nxt = rollout["next"]
+    keys = ("distance", "target_pixel_fraction", "contact", "target_finished")
+    columns = {k: nxt[k].reshape(-1).tolist() for k in keys}
+    steps = [{k: columns[k][t] for k in keys} for t in range(rollout.shape[0])]
+    contact, lost = bool(_item(nxt["contact"][-1])), bool(_item(nxt["lost"][-1]))
+    ended_by = "collision" if contact else ("lost" if lost else "step_limit")
+    spec = task.spec_episode
+    log = metrics.EpisodeLog.from_steps(steps, terminated_by=ended_by, reference_length=task.max_episode_steps,
+                                        event_windows=list(spec.events))
+    return {"seed": seed, "scene_seed": int(spec.scene_seed), "protocol": spec.protocol,
+            "events": [list(e) for e in spec.events], "terminated_by": ended_by, "steps": len(steps),
+            "wall_s": time.perf_counter() - start,
+            "action_limited_rate": float(nxt["action_limited"].float().mean()),
+            "metrics": metrics.episode_metrics(log), "log": log.to_dict()}
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)  # a killed run never leaves a half-written record that resume would trust
+
+
+def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True) -> dict:
+    """Run every pending episode of ``config`` into ``out`` (finished episodes are skipped).
+
+    A directory holds one benchmark: rerunning with another config raises unless only
+    ``methods``, ``protocols``, ``families`` or ``episodes`` grew (then the new episodes run).
+
+    Returns:
+        ``{"ran": n, "skipped": n, "seconds": s}``.
+    """
+    from cstwm_torchrl.envs import make_env
+
+    out = Path(out)
+    _write_json(out / "config.json", _merged_config(out, config))
+    pending = {}
+    for method in config.methods:
+        for family in config.families:
+            for protocol in config.protocols:
+                seeds = [s for s in config.seeds
+                         if not episode_path(out, method.label, family, config.split, protocol, s).exists()]
+                if seeds:
+                    pending[method, family, protocol] = seeds
+    total = sum(map(len, pending.values()))
+    skipped = len(config.methods) * len(config.families) * len(config.protocols) * config.episodes - total
+    bar = tqdm(total=total, desc="benchmark", unit="ep", disable=not progress)
+    start, policies = time.perf_counter(), {}
+    for (method, family, protocol), seeds in pending.items():
+        env = make_env(family, config.split, protocol, image_size=config.image_size,
+                       num_distractors=config.num_distractors, max_episode_steps=config.max_steps,
+                       episode_seeds=seeds)
+        if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
+            policies = {method.label: build_method(method, env._env.task.robot_config, config.detector,
+                                                   config.planner_seed)}
+        policy = policies[method.label]
+        cell = cell_name(family, config.split, protocol)
+        for seed in seeds:
+            bar.set_description(f"{method.label} {cell} seed {seed}")
+            video = (out / "videos" / method.label / cell / f"seed_{seed:04d}.mp4"
+                     if seed < config.seed_start + config.videos else None)
+            record = run_episode(env, policy, config.max_steps, video, caption=f"{method.label} {cell}")
+            if record["seed"] != seed:
+                raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
+            record.update(method=str(method), label=method.label, family=family, split=config.split,
+                          denoising_passes=method.denoising_passes)
+            _write_json(episode_path(out, method.label, family, config.split, protocol, seed), record)
+            bar.update(1)
+            bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
+        env.close()
+    bar.close()
+    return {"ran": total, "skipped": skipped, "seconds": time.perf_counter() - start}
+
+
+def _merged_config(out: Path, config: BenchmarkConfig) -> dict:
+    """The directory's config after this run: the union of the methods, protocols and families run
+    so far, the most episodes; raises if a fixed setting differs or a label names another checkpoint."""
+    path, new = out / "config.json", config.to_dict()
+    if not path.exists():
+        return new
+    old = json.loads(path.read_text())
+    fixed = [k for k in new if k not in ("methods", "protocols", "families", "episodes", "videos")]
+    changed = [k for k in fixed if old.get(k) != new[k]]
+    if changed:
+        raise ValueError(f"{out} holds a benchmark with other settings "
+                         f"({', '.join(f'{k}: {old.get(k)!r} -> {new[k]!r}' for k in changed)}); use another directory")
+    ours = {MethodSpec.parse(m).label: m for m in new["methods"]}
+    theirs = {MethodSpec.parse(m).label: m for m in old["methods"]}
+    clash = [label for label in ours if label in theirs and ours[label] != theirs[label]]
+    if clash:
+        raise ValueError(f"{out}: method label(s) {clash} were run as {[theirs[c] for c in clash]}, "
+                         "another checkpoint or budget; give the new one another name")
+    merged = dict(new, episodes=max(old["episodes"], new["episodes"]))
+    for key in ("methods", "protocols", "families"):
+        merged[key] = old[key] + [v for v in new[key] if v not in old[key]]
+    return merged
+
+
+def load_records(out: str | os.PathLike) -> list[dict]:
+    """Every episode record under ``out/episodes`` (sorted by method, cell, seed)."""
+    return [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
+
+
+def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
+    """Aggregate episode records per method and cell, and per method over the recovery protocols.
+
+    Returns:
+        ``{label: {"method", "denoising_passes", "cells": {cell: {"episodes", "wall_s_per_step",
+        "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol episodes}}``;
+        aggregates are :func:`cstwm_envs.metrics.aggregate` (mean, 95% bootstrap interval, count).
+    """
+    grouped: dict = {}
+    for r in records:
+        grouped.setdefault(r["label"], {}).setdefault(cell_name(r["family"], r["split"], r["protocol"]), []).append(r)
+    out = {}
+    for label, cells in grouped.items():
+        first = next(iter(cells.values()))[0]
+        entry = {"method": first["method"], "denoising_passes": first["denoising_passes"], "cells": {}}
+        recovery = []
+        for cell, rs in sorted(cells.items()):
+            entry["cells"][cell] = {
+                "episodes": len(rs), "seeds": [r["seed"] for r in rs],
+                "wall_s_per_step": sum(r["wall_s"] for r in rs) / max(1, sum(r["steps"] for r in rs)),
+                "terminated_by": {k: sum(r["terminated_by"] == k for r in rs) for k in ("collision", "lost", "step_limit")},
+                "metrics": metrics.aggregate([r["metrics"] for r in rs], n_resamples=n_resamples)}
+            recovery += [r["metrics"] for r in rs if r["protocol"] in RECOVERY_PROTOCOLS]
+        entry["recovery"] = metrics.aggregate(recovery, n_resamples=n_resamples) if recovery else None
+        out[label] = entry
+    return out
+
+
+def _cell(agg: dict | None, metric: str, precision: int = 2) -> str:
+    if agg is None or metric not in agg or agg[metric]["count"] == 0:
+        return "n/a"
+    a = agg[metric]
+    return f"{a['mean']:.{precision}f} [{a['lo']:.{precision}f}, {a['hi']:.{precision}f}]"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def report_markdown(summary: dict, config: dict) -> str:
+    """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes)."""
+    labels = list(summary)
+    families = config["families"]
+    split = config["split"]
+    parts = [f"# Closed-loop benchmark ({split} split)\n",
+             f"Methods: {', '.join(config['methods'])}. Episode seeds {config['seed_start']}.."
+             f"{config['seed_start'] + config['episodes'] - 1} per cell, max {config['max_steps']} steps, "
+             f"{config['detector']} detector. Cells: mean [95% bootstrap interval over episodes]. "
+             "CR_any: the episode came within 0.5 m of the target or a move was blocked. "
+             "The paper's numbers are not reproduced here; the tables only mirror its layouts.\n"]
+    if "standard" in config["protocols"]:
+        parts.append("## Standard tracking (layout of the paper's tab:main_quantitative)\n")
+        for family in families:
+            cell = cell_name(family, split, "standard")
+            rows = [[label, str(summary[label]["cells"].get(cell, {}).get("episodes", 0))]
+                    + [_cell(summary[label]["cells"].get(cell, {}).get("metrics"), m) for m in MAIN_METRICS]
+                    for label in labels]
+            parts += [f"### {family}\n", _table(["Method", "n", *MAIN_METRICS], rows), ""]
+    recovery = [p for p in config["protocols"] if p in RECOVERY_PROTOCOLS]
+    if recovery:
+        parts.append("## Recovery after target loss (layout of the paper's tab:reacquisition)\n")
+        for family in families:
+            header = ["Method"] + [f"{p} {m}" for p in recovery for m in ("n", "Re-acq", "TTR")]
+            rows, rows2 = [], []
+            for label in labels:
+                cells = [summary[label]["cells"].get(cell_name(family, split, p), {}) for p in recovery]
+                rows.append([label] + [x for c in cells for x in
+                                       (str(c.get("metrics", {}).get("Re-acq", {}).get("count", 0)),
+                                        _cell(c.get("metrics"), "Re-acq"), _cell(c.get("metrics"), "TTR", 1))])
+                rows2.append([label] + [x for c in cells for x in
+                                        (_cell(c.get("metrics"), "Post-F"), _cell(c.get("metrics"), "Rec-ES"))])
+            header2 = ["Method"] + [f"{p} {m}" for p in recovery for m in ("Post-F", "Rec-ES")]
+            parts += [f"### {family}\n", "n = episodes with a loss event (Re-acq is defined only there).\n",
+                      _table(header, rows), "", _table(header2, rows2), ""]
+    parts.append("## All protocols pooled per method (layout of the paper's tab:extra_ablation_breakdown)\n")
+    rows = []
+    for label in labels:
+        pooled = [c["metrics"] for c in summary[label]["cells"].values()]
+        rows.append([label, str(summary[label]["denoising_passes"])]
+                    + [_pooled_cell(pooled, m) for m in ABLATION_METRICS[:3]]
+                    + [_cell(summary[label]["recovery"], "Re-acq")])
+    parts += ["F, DRS, CR_any: the mean of the per-cell means; Re-acq: over all recovery-protocol episodes.\n",
+              _table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
+    parts.append("## Episode endings and compute\n")
+    rows = []
+    for label in labels:
+        for cell, c in summary[label]["cells"].items():
+            t = c["terminated_by"]
+            rows.append([label, cell, str(c["episodes"]), str(t["collision"]), str(t["lost"]), str(t["step_limit"]),
+                         f"{c['wall_s_per_step']:.3f}"])
+    parts += [_table(["Method", "cell", "episodes", "collision", "lost", "step limit", "wall s/step"], rows), ""]
+    return "\n".join(parts)
+
+
+def _pooled_cell(per_cell: list[dict], metric: str) -> str:
+    means = [a[metric]["mean"] for a in per_cell if metric in a and a[metric]["count"] > 0]
+    return f"{np.mean(means):.2f}" if means else "n/a"
+
+
+def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:
+    """Metric bars with 95% intervals per cell, and Re-acq against denoising passes per planning step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels, written = list(summary), []
+    cells = sorted({c for s in summary.values() for c in s["cells"]})
+    for metric in ("TR", "F", "CR_any", "Re-acq"):
+        fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cells) * len(labels) / 2), 3.5))
+        width = 0.8 / len(labels)
+        for i, label in enumerate(labels):
+            aggs = [summary[label]["cells"].get(c, {}).get("metrics", {}).get(metric) for c in cells]
+            mean = np.array([a["mean"] if a and a["count"] else np.nan for a in aggs])
+            lo = np.array([a["lo"] if a and a["count"] else np.nan for a in aggs])
+            hi = np.array([a["hi"] if a and a["count"] else np.nan for a in aggs])
+            x = np.arange(len(cells)) + (i - (len(labels) - 1) / 2) * width
+            ax.bar(x, mean, width, label=label, yerr=np.nan_to_num(np.stack([mean - lo, hi - mean])), capsize=2)
+        ax.set_xticks(np.arange(len(cells)), [c.replace(f"-{config['split']}-", "\n") for c in cells], fontsize=7)
+        ax.set_ylabel(metric)
+        ax.legend(fontsize=7, ncol=min(4, len(labels)))
+        ax.set_title(f"{metric}, mean and 95% bootstrap interval over episodes")
+        fig.tight_layout()
+        path = out / f"bars_{metric}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    planners = [label for label in labels if summary[label]["denoising_passes"] > 0 and summary[label]["recovery"]
+                and summary[label]["recovery"]["Re-acq"]["count"] > 0]
+    if planners:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for label in planners:
+            s = summary[label]
+            a = s["recovery"]["Re-acq"]
+            ax.errorbar([s["denoising_passes"]], [a["mean"]], yerr=[[a["mean"] - a["lo"]], [a["hi"] - a["mean"]]],
+                        fmt="o", capsize=3, label=label)
+        ax.set_xlabel("denoising passes per planning step (M T S)")
+        ax.set_ylabel("Re-acq (recovery protocols)")
+        ax.set_title("Re-acquisition against planning compute")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = out / "reacq_vs_compute.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
+    """Summarise the records under ``out`` into ``report.json``, ``report.md`` (and plots); returns the summary."""
+    out = Path(out)
+    config = json.loads((out / "config.json").read_text())
+    records = load_records(out)
+    if not records:
+        raise FileNotFoundError(f"no episode records under {out / 'episodes'}; run the benchmark first")
+    summary = summarise(records)
+    order = [MethodSpec.parse(m).label for m in config["methods"]]  # rows in the order the methods were given
+    summary = dict(sorted(summary.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
+    # The tables show every family and protocol that has records (a grown directory keeps older cells).
+    config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
+    config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
+    _write_json(out / "report.json", {"config": config, "summary": summary})
+    (out / "report.md").write_text(report_markdown(summary, config))
+    if plots:
+        plot_report(summary, config, out)
+    return summary

@@ -1,0 +1,47 @@
+"""Checkpoint directories: ``model.safetensors`` (the weights) and ``config.json`` (what to rebuild).
+
+One format for every learned module of the library (the detector, the transition, the
+reactive policy); the VAE uses diffusers' own ``save_pretrained``. ``config.json`` holds
+``{"class": name, "config": {...}, "extra": {...}}`` plus any further fields a module needs
+(the transition's ``robot``). Loading reads safetensors only: nothing is unpickled.
+
+Example:
+    >>> save_checkpoint("runs/x", model, {"hidden": 32}, extra={"step": 10})
+    >>> meta, state = read_checkpoint("runs/x", type(model).__name__)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+
+def save_checkpoint(path: str | os.PathLike, module: nn.Module, config: dict, extra: dict | None = None,
+                    **fields) -> None:
+    """Write ``module``'s weights and ``{"class", "config", **fields, "extra"}`` to the directory ``path``."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, path / "model.safetensors")
+    meta = {"class": type(module).__name__, "config": config, **fields, "extra": extra or {}}
+    (path / "config.json").write_text(json.dumps(meta, indent=1))
+
+
+def read_checkpoint(path: str | os.PathLike, class_name: str, device: str | torch.device = "cpu"
+                    ) -> tuple[dict, dict[str, torch.Tensor]]:
+    """``(config.json as a dict, state dict on device)`` of a :func:`save_checkpoint` directory.
+
+    Raises:
+        FileNotFoundError: a file is missing. ValueError: it holds another class.
+    """
+    path = Path(path)
+    if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{path} must hold config.json and model.safetensors (a {class_name} checkpoint)")
+    meta = json.loads((path / "config.json").read_text())
+    if meta.get("class") != class_name:
+        raise ValueError(f"{path} holds a {meta.get('class')!r}, not a {class_name}")
+    return meta, load_file(path / "model.safetensors", device=str(device))

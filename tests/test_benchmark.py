@@ -1,0 +1,138 @@
+"""The closed-loop benchmark: the recipe end to end, resume, configuration errors, and the report
+on hand-made records with known answers; the shipped CST-WM checkpoint loads and plans."""
+
+import json
+import math
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cstwm_envs.metrics import METRIC_NAMES
+from cstwm_torchrl.benchmark import (SHIPPED_WORLD_MODEL, BenchmarkConfig, MethodSpec, report_markdown, run_benchmark,
+                                     summarise, write_report)
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
+
+
+def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "bench"
+    argv = ["benchmark.py", "--preset", "quick", "--methods", "cst-wm", "pid", "--max-steps", "4", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(RECIPE), run_name="__main__")
+    records = sorted(out.glob("episodes/*/*/seed_*.json"))
+    assert [p.relative_to(out / "episodes").as_posix() for p in records] == [
+        "cst-wm/hall-val-long_occlusion/seed_0000.json", "cst-wm/hall-val-standard/seed_0000.json",
+        "pid/hall-val-long_occlusion/seed_0000.json", "pid/hall-val-standard/seed_0000.json"]
+    record = json.loads(records[0].read_text())
+    assert record["steps"] == 4 and len(record["log"]["distance"]) == 4 and record["denoising_passes"] == 24
+    assert record["seed"] == 0 and record["protocol"] == "long_occlusion"
+    videos = sorted(p.relative_to(out / "videos").as_posix() for p in out.glob("videos/*/*/*.mp4"))
+    assert len(videos) == 4
+    import cv2
+
+    video = cv2.VideoCapture(str(out / "videos" / "cst-wm" / "hall-val-standard" / "seed_0000.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5  # the first view and one per step
+    report = json.loads((out / "report.json").read_text())["summary"]
+    assert set(report) == {"cst-wm", "pid"}
+    assert report["pid"]["cells"]["hall-val-standard"]["metrics"]["TR"]["count"] == 1
+    md = (out / "report.md").read_text()
+    assert "tab:main_quantitative" in md and "tab:reacquisition" in md and "| cst-wm | 1 |" in md
+    assert (out / "bars_TR.png").exists()
+
+    # resume: nothing is rerun (the records keep their bytes), and one more episode per cell runs alone
+    before = {p: p.read_bytes() for p in records}
+    config = BenchmarkConfig(methods=["pid"], protocols=["standard"], families=["hall"], split="val", episodes=2,
+                             max_steps=4, videos=0)
+    assert run_benchmark(config, out, progress=False)["ran"] == 1
+    assert all(p.read_bytes() == b for p, b in before.items())
+    assert (out / "episodes" / "pid" / "hall-val-standard" / "seed_0001.json").exists()
+    assert run_benchmark(config, out, progress=False) == {"ran": 0, "skipped": 2, "seconds": pytest.approx(0, abs=5)}
+    # a directory holds one benchmark: other fixed settings, or a label reused for another checkpoint, raise
+    with pytest.raises(ValueError, match="max_steps"):
+        run_benchmark(BenchmarkConfig(methods=["pid"], protocols=["standard"], families=["hall"], split="val",
+                                      episodes=1, max_steps=5), out)
+    with pytest.raises(ValueError, match="another checkpoint or budget"):
+        run_benchmark(BenchmarkConfig(methods=[f"cst-wm={tmp_path}"], protocols=["standard"], families=["hall"],
+                                      split="val", episodes=1, max_steps=4), out)
+
+
+def test_method_specs_and_config_validate():
+    assert MethodSpec.parse("nwm=runs/cpu_nwm/best@robot") == MethodSpec("nwm", "runs/cpu_nwm/best", "robot")
+    assert MethodSpec.parse("cst-wm@robot").label == "cst-wm@robot" and MethodSpec.parse("cst-wm").denoising_passes == 24
+    assert MethodSpec.parse("pid").denoising_passes == 0 and str(MethodSpec.parse("a=b@fast")) == "a=b@fast"
+    with pytest.raises(ValueError, match="unknown method"):
+        MethodSpec.parse("trackvla")
+    with pytest.raises(ValueError, match="does not plan"):
+        MethodSpec.parse("pid@robot")
+    with pytest.raises(ValueError, match="unknown planner budget"):
+        MethodSpec.parse("cst-wm@huge")
+    with pytest.raises(ValueError, match="distinct labels"):
+        BenchmarkConfig(methods=["pid", "pid"])
+    with pytest.raises(ValueError, match="protocols"):
+        BenchmarkConfig(protocols=["standard", "hide_and_seek"])
+    with pytest.raises(ValueError, match="episodes"):
+        BenchmarkConfig(episodes=0)
+
+
+def _record(label, family, protocol, seed, passes=0, **values):
+    m = {k: math.nan for k in METRIC_NAMES}
+    m.update(values)
+    return {"label": label, "method": label, "family": family, "split": "test", "protocol": protocol, "seed": seed,
+            "denoising_passes": passes, "steps": 10, "wall_s": 2.0, "terminated_by": "step_limit", "metrics": m}
+
+
+def test_summary_and_tables_on_hand_made_records():
+    records = [_record("a", "hall", "standard", s, passes=24, F=f, TR=f, DRS=1.0, CR_any=0.0)
+               for s, f in enumerate([0.2, 0.4, 0.6])]
+    records += [_record("a", "hall", "long_occlusion", 0, passes=24, F=0.0, DRS=0.0, CR_any=1.0, **{"Re-acq": 1.0, "TTR": 4.0}),
+                _record("a", "hall", "long_occlusion", 1, passes=24, F=0.0, DRS=0.0, CR_any=1.0, **{"Re-acq": 0.0}),
+                _record("a", "hall", "long_occlusion", 2, passes=24, F=0.0, DRS=0.0, CR_any=1.0)]  # no loss event
+    records += [_record("b", "hall", "standard", 0, F=1.0, TR=1.0, DRS=1.0, CR_any=0.0)]
+    summary = summarise(records, n_resamples=200)
+    cell = summary["a"]["cells"]["hall-test-standard"]
+    assert cell["episodes"] == 3 and cell["seeds"] == [0, 1, 2] and cell["wall_s_per_step"] == pytest.approx(0.2)
+    assert cell["metrics"]["F"]["mean"] == pytest.approx(0.4)
+    assert cell["metrics"]["F"]["lo"] <= 0.4 <= cell["metrics"]["F"]["hi"]
+    recovery = summary["a"]["recovery"]
+    assert recovery["Re-acq"]["count"] == 2 and recovery["Re-acq"]["mean"] == pytest.approx(0.5)
+    assert recovery["TTR"]["count"] == 1 and recovery["TTR"]["mean"] == 4.0
+    assert summary["b"]["recovery"] is None and summary["b"]["denoising_passes"] == 0
+    config = {"methods": ["a", "b"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
+              "split": "test", "seed_start": 0, "episodes": 3, "max_steps": 10, "detector": "learned"}
+    md = report_markdown(summary, config)
+    assert "| b | 1 | n/a | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] | 1.00 [1.00, 1.00] |" in md
+    # pooled row: F = mean of the cell means (0.4, 0.0); Re-acq over the recovery episodes with an event
+    assert "| a | 24 | 0.20 | 0.50 | 0.50 | 0.50 [0.00, 1.00] |" in md
+    assert "| a | 2 | 0.50 [0.00, 1.00] | 4.0 [4.0, 4.0] |" in md
+
+
+def test_report_needs_records(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid"]).to_dict()))
+    with pytest.raises(FileNotFoundError, match="no episode records"):
+        write_report(tmp_path)
+
+
+def test_shipped_world_model_loads_and_plans_within_the_limits():
+    from cstwm_torchrl.mpc import MPCPolicy
+    from tensordict import TensorDict
+
+    provenance = json.loads((SHIPPED_WORLD_MODEL / "provenance.json").read_text())
+    assert provenance["shipped"]["step"] == json.loads((SHIPPED_WORLD_MODEL / "config.json").read_text())["extra"]["step"]
+    policy = MPCPolicy.from_checkpoint(SHIPPED_WORLD_MODEL, "cpu", detector="segmentation")
+    rgb = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    td = TensorDict(rgb=rgb, pose=torch.zeros(3), prev_action=torch.zeros(3), evidence_any=torch.tensor([1.0, 0.04]),
+                    box_any=torch.tensor([0.4, 0.3, 0.6, 0.7]), batch_size=[])
+    out = policy(td)
+    high = policy.planner.action_high
+    assert out["plan_actions"].shape == (4, 3) and out["plan_evidence"].shape == (4, 2)
+    assert torch.all(out["action"].abs() <= high + 1e-6)
+    assert torch.isfinite(out["plan_return"]).all() and torch.isfinite(out["plan_evidence"]).all()
+    # seeded: the same episode seed plans the same action again
+    policy.reset(0)
+    first = policy(td.exclude("action", "plan_actions", "plan_evidence", "plan_return"))["action"].clone()
+    policy.reset(0)
+    torch.testing.assert_close(policy(td.exclude("action", "plan_actions", "plan_evidence", "plan_return"))["action"], first)
