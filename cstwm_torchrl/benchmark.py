@@ -19,7 +19,8 @@ Methods (:class:`MethodSpec`, written ``name[=checkpoint][@budget]``):
 ============  ===========================================================================
 
 ``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
-``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot.
+``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot. Labels
+``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread.
 
 Layout of a benchmark directory (resumable: an episode whose record exists is not rerun)::
 
@@ -58,6 +59,7 @@ RECOVERY_PROTOCOLS = ("short_occlusion", "long_occlusion", "out_of_view", "distr
 MAIN_METRICS = ("SR", "TR", "CR_any", "F", "DRS", "ES")
 RECOVERY_METRICS = ("Re-acq", "TTR", "Post-F", "Rec-ES")
 ABLATION_METRICS = ("F", "DRS", "CR_any", "Re-acq")
+SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
 @dataclass(frozen=True)
@@ -464,12 +466,26 @@ def report_markdown(summary: dict, config: dict) -> str:
     parts.append("## All protocols pooled per method (layout of the paper's tab:extra_ablation_breakdown)\n")
     rows = []
     for label in labels:
-        pooled = [c["metrics"] for c in summary[label]["cells"].values()]
+        pooled = _pooled_means(summary[label])
         rows.append([label, str(summary[label]["denoising_passes"])]
-                    + [_pooled_cell(pooled, m) for m in ABLATION_METRICS[:3]]
+                    + ["n/a" if np.isnan(pooled[m]) else f"{pooled[m]:.2f}" for m in ABLATION_METRICS[:3]]
                     + [_cell(summary[label]["recovery"], "Re-acq")])
     parts += ["F, DRS, CR_any: the mean of the per-cell means; Re-acq: over all recovery-protocol episodes.\n",
               _table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
+    groups = seed_groups(labels)
+    if groups:
+        parts.append("## Spread over training seeds\n")
+        rows = []
+        for group, members in groups.items():
+            pooled = {label: _pooled_means(summary[label]) for label in members}
+            cells = []
+            for metric in ABLATION_METRICS:
+                values = [v[metric] for v in pooled.values() if not np.isnan(v[metric])]
+                cells.append(f"{np.mean(values):.2f} ± {np.std(values):.2f} ({len(values)})" if values else "n/a")
+            rows.append([group, ", ".join(members), *cells])
+        parts += [f"Methods named NAME{SEED_SUFFIX}K are training seeds of NAME. Each cell: mean ± standard deviation "
+                  "over the seeds (count) of the per-seed values of the pooled table above.\n",
+                  _table(["Method", "seeds", *ABLATION_METRICS], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -481,9 +497,25 @@ def report_markdown(summary: dict, config: dict) -> str:
     return "\n".join(parts)
 
 
-def _pooled_cell(per_cell: list[dict], metric: str) -> str:
-    means = [a[metric]["mean"] for a in per_cell if metric in a and a[metric]["count"] > 0]
-    return f"{np.mean(means):.2f}" if means else "n/a"
+def seed_groups(labels: list[str]) -> dict[str, list[str]]:
+    """Labels that are training seeds of one method: ``NAME`` and ``NAME.seedK`` form group ``NAME``
+    (only groups of two or more are returned)."""
+    groups: dict[str, list[str]] = {}
+    for label in labels:
+        name, at, budget = label.partition("@")
+        groups.setdefault(name.split(SEED_SUFFIX)[0] + at + budget, []).append(label)
+    return {g: m for g, m in groups.items() if len(m) > 1}
+
+
+def _pooled_means(entry: dict) -> dict[str, float]:
+    """A method's pooled values: F, DRS, CR_any as the mean of its cell means, Re-acq over its recovery episodes."""
+    out = {}
+    for metric in ABLATION_METRICS[:3]:
+        means = [c["metrics"][metric]["mean"] for c in entry["cells"].values() if c["metrics"][metric]["count"] > 0]
+        out[metric] = float(np.mean(means)) if means else float("nan")
+    rec = entry["recovery"]
+    out["Re-acq"] = rec["Re-acq"]["mean"] if rec and rec["Re-acq"]["count"] > 0 else float("nan")
+    return out
 
 
 def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:

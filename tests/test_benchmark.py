@@ -110,6 +110,19 @@ def test_summary_and_tables_on_hand_made_records():
     assert "| a | 2 | 0.50 [0.00, 1.00] | 4.0 [4.0, 4.0] |" in md
 
 
+def test_spread_over_training_seeds_on_hand_made_records():
+    from cstwm_torchrl.benchmark import seed_groups
+
+    assert seed_groups(["cst-wm", "cst-wm.seed1", "cst-wm@robot", "pid", "nwm.seed2"]) == {"cst-wm": ["cst-wm", "cst-wm.seed1"]}
+    records = [_record(label, "hall", "standard", s, passes=24, F=f, DRS=1.0, CR_any=0.0)
+               for label, f in (("m", 0.2), ("m.seed1", 0.6)) for s in range(2)]
+    config = {"methods": ["m", "m.seed1"], "families": ["hall"], "protocols": ["standard"], "split": "test",
+              "seed_start": 0, "episodes": 2, "max_steps": 10, "detector": "learned"}
+    md = report_markdown(summarise(records, n_resamples=50), config)
+    # F: per-seed values 0.2 and 0.6 -> mean 0.40, population std 0.20; Re-acq undefined for both
+    assert "| m | m, m.seed1 | 0.40 ± 0.20 (2) | 1.00 ± 0.00 (2) | 0.00 ± 0.00 (2) | n/a |" in md
+
+
 def test_report_needs_records(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid"]).to_dict()))
     with pytest.raises(FileNotFoundError, match="no episode records"):
