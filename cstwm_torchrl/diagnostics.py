@@ -12,6 +12,7 @@ measure                               feeds
 ====================================  ====================================================================
 :func:`ranking_agreement`             tab:structural (ranking rows), the Plan. rho of the ablations
 :func:`rollout_fidelity`              fig:offline_rollout_vis (latent error, visibility AUROC)
+:func:`view_sensitivity`              tab:structural (view-sensitivity row)
 :func:`evidence_action_sensitivity`   tab:structural |dE/da| row, tab:jacobian_distribution, tab causal
 :func:`jacobian_distribution`         tab:jacobian_distribution (all / in-view / out-of-view)
 :func:`pearson_correlation`           tab:jacobian_distribution (corr. with performance)
@@ -39,7 +40,7 @@ from cstwm_torchrl.transition import CausalTransition
 from cstwm_torchrl.world_model import head_target
 
 __all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "jacobian_distribution",
-           "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap"]
+           "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap", "view_sensitivity"]
 
 
 def _array(x, name: str, ndim: int) -> np.ndarray:
@@ -145,6 +146,49 @@ def rollout_fidelity(predicted_latents, simulated_latents, predicted_visibility,
         area = auroc(predicted_visibility[:, h - 1], labels)
         result[int(h)] = {"latent_mse": _summary(mse.mean(axis=1)),
                           "visibility_auroc": None if np.isnan(area) else area, "visible": int(labels.sum())}
+    return {"horizons": result, "skipped": skipped}
+
+
+def view_sensitivity(predicted_latents, simulated_latents, horizons=(1, 5, 10, 20, 40)) -> dict:
+    """How much of the viewpoint-driven change of the view the imagined latents reproduce.
+
+    From one saved state, the N candidates move the robot differently, so their simulated frames
+    differ by viewpoint. At horizon h, for state k, with ``d_c = Z_c - mean_c Z`` the simulated
+    latents' deviations from their candidate mean and ``d^_c`` the imagined ones',
+
+        sensitivity_k = 1 - sum_c ||d^_c - d_c||^2 / sum_c ||d_c||^2,
+
+    the fraction of the across-candidate variation reproduced (1: imagined views move with the
+    viewpoint exactly; 0: as good as ignoring the action, e.g. the same latent for every
+    candidate; < 0: worse). States whose simulated latents do not vary (sum ||d_c||^2 = 0) are
+    excluded.
+
+    Args:
+        predicted_latents: [K, N, L, C, h, w] imagined latents of N candidates from each of K states.
+        simulated_latents: [K, N, L, C, h, w] encoder latents of the simulated frames.
+        horizons: horizons h >= 1 (steps); those beyond L are skipped.
+
+    Returns:
+        ``horizons``: {h: summary over states (mean, 95% bootstrap interval, count)}; ``skipped``.
+    """
+    predicted = _array(predicted_latents, "predicted_latents", 6)
+    simulated = _array(simulated_latents, "simulated_latents", 6)
+    _same_shape(predicted, simulated, "predicted_latents and simulated_latents")
+    if predicted.shape[1] < 2:
+        raise ValueError(f"need N >= 2 candidates per state, got {predicted.shape[1]}")
+    if any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1 for h in horizons):
+        raise ValueError(f"horizons must be integers >= 1, got {horizons}")
+    result, skipped = {}, []
+    for h in horizons:
+        if h > predicted.shape[2]:
+            skipped.append(int(h))
+            continue
+        p, z = predicted[:, :, h - 1], simulated[:, :, h - 1]
+        dp, dz = p - p.mean(1, keepdims=True), z - z.mean(1, keepdims=True)
+        spread = (dz ** 2).reshape(len(z), -1).sum(1)
+        error = ((dp - dz) ** 2).reshape(len(z), -1).sum(1)
+        keep = spread > 0
+        result[int(h)] = _summary(1.0 - error[keep] / spread[keep])
     return {"horizons": result, "skipped": skipped}
 
 

@@ -55,6 +55,7 @@ from cstwm_torchrl.world_model import WorldModel
 from cstwm_torchrl.world_model_env import WorldModelEnv, imagine_candidates, start_state
 
 HORIZONS = (1, 5, 10, 20, 40)
+RESULT_KEYS = {"ranking", "regret", "fidelity", "view_sensitivity", "jacobian", "invariance", "readout"}
 SIZES = {"quick": dict(episodes=1, states_per_episode=2, first_step=2, stride=3, horizon=5),
          "default": dict(episodes=4, states_per_episode=4, first_step=10, stride=25, horizon=40),
          "paper": dict(episodes=125, states_per_episode=4, first_step=10, stride=25, horizon=40)}
@@ -105,6 +106,7 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
         bank["sim_latent"].reshape(k * n, t, *bank["sim_latent"].shape[3:]),
         imagined["evidence"][..., 0].reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
         horizons=HORIZONS)
+    views = diagnostics.view_sensitivity(imagined["latent"], bank["sim_latent"], horizons=HORIZONS)
     # structure of E at the saved states: a random noisy latent at a middle diffusion step
     g = torch.Generator().manual_seed(args.seed)
     noisy = torch.randn(bank["latent"].shape, generator=g)
@@ -124,7 +126,7 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
             "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded")},
             "regret": mean_interval(regret.numpy()),
             "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),
-            "fidelity": fidelity,
+            "fidelity": fidelity, "view_sensitivity": views,
             "jacobian": diagnostics.jacobian_distribution(sensitivity, is_visible(bank["evidence"][:, 0])),
             "invariance": invariance}
 
@@ -177,6 +179,13 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict) 
         for h, s in fidelity["horizons"].items():
             fid += f"| {name} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
     text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n", fid]
+    views = "| model | " + " | ".join(f"h = {h}" for h in HORIZONS) + " |\n|---|" + "---|" * len(HORIZONS) + "\n"
+    for r in results:
+        hs = r["view_sensitivity"]["horizons"]
+        views += f"| {r['model']} | " + " | ".join(fmt(hs.get(h, hs.get(str(h)))) for h in HORIZONS) + " |\n"
+    text += ["\nView sensitivity (tab:structural): the fraction of the simulated frames' across-candidate latent "
+             "variation the imagined latents reproduce (1 = all; 0 = none, as the same latent for every "
+             "candidate):\n", views]
     readouts = [r for r in results if r.get("readout")]
     if readouts:
         tab = ("| read-out | AUROC after 1 step | AUROC after 8 steps | MAE after 1 step |\n|---|---|---|---|\n")
@@ -259,8 +268,10 @@ def main(argv=None):
     for name, path in models.items():
         cache = args.out / "models" / f"{name}.json"
         if cache.exists():
-            results.append(json.loads(cache.read_text()))
-            continue
+            cached = json.loads(cache.read_text())
+            if RESULT_KEYS <= set(cached):  # a cache from before a measure was added is recomputed
+                results.append(cached)
+                continue
         started = time.time()
         result = diagnose_model(name, path, bank, reward, args, starts, codec, detector)
         result["seconds"] = round(time.time() - started, 1)

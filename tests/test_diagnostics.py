@@ -88,6 +88,29 @@ def state(model, batch=3):
             "timestep": x["timestep"]}, x["action"]
 
 
+def test_view_sensitivity_on_hand_built_latents():
+    rng = np.random.default_rng(0)
+    simulated = rng.normal(size=(3, 4, 2, 1, 2, 2))
+    # exact imagined views: 1; one latent for every candidate (the mean, or any constant): 0
+    exact = diagnostics.view_sensitivity(simulated, simulated, horizons=(1, 2, 5))
+    assert exact["skipped"] == [5] and exact["horizons"][1]["mean"] == pytest.approx(1.0)
+    same = np.broadcast_to(simulated.mean(1, keepdims=True) + 3.0, simulated.shape)
+    assert diagnostics.view_sensitivity(same, simulated, horizons=(1,))["horizons"][1]["mean"] == pytest.approx(0.0)
+    # a constant offset does not count (only the across-candidate variation does); half the deviation: 1 - 1/4
+    half = simulated.mean(1, keepdims=True) + 0.5 * (simulated - simulated.mean(1, keepdims=True)) + 7.0
+    assert diagnostics.view_sensitivity(half, simulated, horizons=(2,))["horizons"][2]["mean"] == pytest.approx(0.75)
+    # reversed deviations: 1 - 4 = -3; a state whose simulated latents do not vary is excluded
+    mirrored = 2 * simulated.mean(1, keepdims=True) - simulated
+    flat = simulated.copy()
+    flat[0] = flat[0, :1]
+    out = diagnostics.view_sensitivity(mirrored, flat, horizons=(1,))["horizons"][1]
+    assert out["count"] == 2 and out["mean"] == pytest.approx(-3.0)
+    with pytest.raises(ValueError, match="N >= 2"):
+        diagnostics.view_sensitivity(simulated[:, :1], simulated[:, :1])
+    with pytest.raises(ValueError, match="6 dimensions"):
+        diagnostics.view_sensitivity(simulated[0], simulated[0])
+
+
 def test_action_sensitivity_is_exactly_zero_only_under_the_mask():
     full = tiny_model("full")
     inputs, action = state(full)
