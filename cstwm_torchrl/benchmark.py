@@ -26,6 +26,7 @@ Layout of a benchmark directory (resumable: an episode whose record exists is no
 
     OUT/config.json                                      the BenchmarkConfig
     OUT/episodes/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0003.json   one record per episode
+    OUT/episodes/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0003.states.safetensors   a planner's inputs per step
     OUT/videos/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0000.mp4      the first ``videos`` of a cell
     OUT/report.json, OUT/report.md, OUT/*.png            :func:`write_report`
 
@@ -47,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import save_file
 from tqdm import tqdm
 
 import cstwm_envs
@@ -236,6 +238,9 @@ def _item(value) -> float | bool:
     return value.reshape(-1)[0].item()
 
 
+STATE_KEYS = ("latent", "evidence", "pose", "prev_action", "action")  # what a planner saw and chose, per step
+
+
 def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | None = None,
                 caption: str = "") -> dict:
     """One episode of ``policy`` on ``env`` from its next scheduled reset; returns its record.
@@ -251,7 +256,10 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
 
     Returns:
         ``{"seed", "scene_seed", "protocol", "events", "terminated_by", "steps", "wall_s",
-        "action_limited_rate", "metrics", "log"}`` (JSON-ready).
+        "action_limited_rate", "metrics", "log"}`` (JSON-ready), and for a planner (a policy
+        that writes ``latent``) ``"states"``: {key: tensor [L, ...]} of :data:`STATE_KEYS`, the
+        start state Z, H, x, a_prev and the chosen action of every step (the closed-loop input
+        of the diagnostics' per-episode |dE/da|).
     """
     task = env._env.task  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
     start = time.perf_counter()
@@ -298,7 +306,9 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
             "events": [list(e) for e in spec.events], "terminated_by": ended_by, "steps": len(steps),
             "wall_s": time.perf_counter() - start,
             "action_limited_rate": float(nxt["action_limited"].float().mean()),
-            "metrics": metrics.episode_metrics(log), "log": log.to_dict()}
+            "metrics": metrics.episode_metrics(log), "log": log.to_dict(),
+            **({"states": {k: rollout[k].detach().cpu().contiguous() for k in STATE_KEYS}}
+               if "latent" in rollout.keys() else {})}
 
 
 def _write_json(path: Path, data) -> None:
@@ -351,7 +361,12 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                 raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
             record.update(method=str(method), label=method.label, family=family, split=config.split,
                           denoising_passes=method.denoising_passes)
-            _write_json(episode_path(out, method.label, family, config.split, protocol, seed), record)
+            path = episode_path(out, method.label, family, config.split, protocol, seed)
+            states = record.pop("states", None)
+            if states is not None:  # before the record: a record on disk means the episode is complete
+                path.parent.mkdir(parents=True, exist_ok=True)
+                save_file(states, path.with_suffix(".states.safetensors"))
+            _write_json(path, record)
             bar.update(1)
             bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
         env.close()
@@ -386,6 +401,19 @@ def _merged_config(out: Path, config: BenchmarkConfig) -> dict:
 def load_records(out: str | os.PathLike) -> list[dict]:
     """Every episode record under ``out/episodes`` (sorted by method, cell, seed)."""
     return [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
+
+
+def load_episode_states(out: str | os.PathLike, label: str) -> list[tuple[dict, dict[str, torch.Tensor]]]:
+    """(record, states) of every episode of planner ``label`` under ``out`` that saved its states
+    (see :func:`run_episode`); safetensors only, nothing is unpickled."""
+    from safetensors.torch import load_file
+
+    pairs = []
+    for path in sorted((Path(out) / "episodes" / label).glob("*/seed_*.json")):
+        states = path.with_suffix(".states.safetensors")
+        if states.exists():
+            pairs.append((json.loads(path.read_text()), load_file(states)))
+    return pairs
 
 
 def summarise(records: list[dict], n_resamples: int = 1000) -> dict:

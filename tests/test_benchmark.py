@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from cstwm_envs.metrics import METRIC_NAMES
-from cstwm_torchrl.benchmark import (SHIPPED_WORLD_MODEL, BenchmarkConfig, MethodSpec, report_markdown, run_benchmark,
-                                     summarise, write_report)
+from cstwm_torchrl.benchmark import (SHIPPED_WORLD_MODEL, BenchmarkConfig, MethodSpec, load_episode_states,
+                                     report_markdown, run_benchmark, summarise, write_report)
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
 
@@ -30,6 +30,13 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     record = json.loads(records[0].read_text())
     assert record["steps"] == 4 and len(record["log"]["distance"]) == 4 and record["denoising_passes"] == 24
     assert record["seed"] == 0 and record["protocol"] == "long_occlusion"
+    # a planner's per-step inputs are saved beside its records (the diagnostics' closed-loop input)
+    pairs = load_episode_states(out, "cst-wm")
+    assert len(pairs) == 2 and not list((out / "episodes" / "pid").glob("*/*.safetensors"))
+    states = pairs[0][1]
+    assert states["latent"].shape == (4, 4, 16, 16) and states["evidence"].shape == (4, 2)
+    assert states["action"].shape == (4, 3) and states["pose"].shape == (4, 3)
+    assert pairs[0][0]["steps"] == 4 and all(torch.isfinite(v).all() for v in states.values())
     videos = sorted(p.relative_to(out / "videos").as_posix() for p in out.glob("videos/*/*/*.mp4"))
     assert len(videos) == 4
     import cv2
