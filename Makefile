@@ -68,10 +68,12 @@ world-model: latents
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
-# `make world-model`, `make world-model VARIANT=no_mask STEPS=4000` and `make world-model VARIANT=nwm STEPS=4000`.
+# `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and
+# VARIANT=trackvla; with `make benchmark` run first, also |dE/da| on its closed-loop episodes.
 diagnostics: setup
-	$(PY) recipes/diagnose.py --models full=runs/cpu_full/best no_mask=runs/cpu_no_mask/best nwm=runs/cpu_nwm/best \
-	  --family apartment --split val --readout-data data/apartment/val data/hall/val --out results/diagnostics_apartment
+	$(PY) recipes/diagnose.py --models cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu no_mask=runs/cpu_no_mask/best \
+	  nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best --family apartment --split val \
+	  --readout-data data/apartment/val data/hall/val --closed-loop results/benchmark --out results/diagnostics_apartment
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -19,7 +19,11 @@ Steps, top to bottom:
    Kendall; plus the simulator-score regret of the model's top candidate), rollout
    fidelity at horizons 1, 5, 10, 20, 40, and the structure of E (|dE/da| in and out of
    view, action-swap variance and W1);
-4. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
+4. with ``--closed-loop DIR`` (a ``recipes/benchmark.py`` directory whose method labels
+   are the model names here), |dE/da| at the states each model's planner saw in closed
+   loop, averaged per episode, and its Pearson correlation across episodes with the
+   episode's F and TR (tab:jacobian_distribution's "corr. with performance");
+5. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
    read-out of tab:evidence_readout on fixed 9-row logged slices: copying the start's
    reading, the head at u = 0 and at the first pass, decode-and-detect, after 1 and 8
    steps, and Delta_turn (every turn reversed, same noise); the detector's readings of
@@ -45,6 +49,7 @@ import torch
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl import diagnostics
+from cstwm_torchrl.benchmark import load_episode_states
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
@@ -131,6 +136,28 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
             "invariance": invariance}
 
 
+def closed_loop_sensitivity(transition, pairs: list, seed: int) -> dict:
+    """Per closed-loop episode, the mean over its steps of max |dE/da| at the planner's start states and chosen
+    actions (``benchmark.load_episode_states`` pairs), and its Pearson r across episodes with F and TR."""
+    g = torch.Generator().manual_seed(seed)
+    per_episode, follow, track = [], [], []
+    for record, states in pairs:
+        latent = states["latent"]
+        noisy = torch.randn(latent.shape, generator=g)  # as at the saved states: a middle diffusion step
+        timestep = torch.full((len(latent),), 500, dtype=torch.long)
+        h = evidence_scalar(states["evidence"][:, 0], states["evidence"][:, 1])
+        sensitivity = diagnostics.evidence_action_sensitivity(transition, latent, h, states["pose"], states["action"],
+                                                              noisy, timestep)
+        per_episode.append(float(sensitivity.mean()))
+        follow.append(record["metrics"]["F"])
+        track.append(record["metrics"]["TR"])
+    if len(pairs) < 2:
+        return {"episodes": len(pairs), "sensitivity": None, "corr_F": None, "corr_TR": None}
+    return {"episodes": len(pairs), "sensitivity": mean_interval(per_episode),
+            "corr_F": diagnostics.pearson_correlation(per_episode, follow),
+            "corr_TR": diagnostics.pearson_correlation(per_episode, track)}
+
+
 def fmt(summary, digits: int = 3) -> str:
     if summary is None:
         return "n/a"
@@ -174,6 +201,19 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict) 
                                                              for k in ("mean", "median", "p95", "max")) +
                     f" | {s['count']} |\n")
     text += ["\nmax |dE/da| at the saved states (like tab:jacobian_distribution):\n", jac]
+    loops = [r for r in results if r.get("closed_loop")]
+    if loops:
+        def corr(c):
+            return "n/a (constant)" if c is None else (f"{c['r']:.2f}" + ("" if c["lo"] is None else
+                                                                          f" [{c['lo']:.2f}, {c['hi']:.2f}]"))
+        tab = "| model | episodes | mean max abs dE/da per episode | r with F | r with TR |\n|---|---|---|---|---|\n"
+        for r in loops:
+            c = r["closed_loop"]
+            tab += (f"| {r['model']} | {c['episodes']} | {fmt(c['sensitivity'], 4)} | {corr(c['corr_F'])} | "
+                    f"{corr(c['corr_TR'])} |\n")
+        text += ["\nmax |dE/da| at the states of the closed-loop benchmark episodes, per episode, and its Pearson r "
+                 "across episodes with the episode's F and TR (tab:jacobian_distribution, corr. with performance):\n",
+                 tab]
     fid = "| model | horizon | latent MSE | visibility AUROC |\n|---|---|---|---|\n"
     for name, fidelity in [(r["model"], r["fidelity"]) for r in results] + [("copy the start (no model)", reference)]:
         for h, s in fidelity["horizons"].items():
@@ -244,6 +284,8 @@ def main(argv=None):
                    help="logged val sets for the evidence read-out table (with --latents precomputed)")
     p.add_argument("--latents", default="vae_cpu", help="the latents' name in the --readout-data sets")
     p.add_argument("--readout-starts", type=int, default=128)
+    p.add_argument("--closed-loop", type=Path, default=None,
+                   help="a recipes/benchmark.py directory: per-episode |dE/da| of the models named as its methods")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -271,12 +313,16 @@ def main(argv=None):
             cached = json.loads(cache.read_text())
             if RESULT_KEYS <= set(cached):  # a cache from before a measure was added is recomputed
                 results.append(cached)
-                continue
-        started = time.time()
-        result = diagnose_model(name, path, bank, reward, args, starts, codec, detector)
-        result["seconds"] = round(time.time() - started, 1)
-        cache.write_text(json.dumps(result, indent=1))
-        results.append(result)
+        if not results or results[-1]["model"] != name:
+            started = time.time()
+            result = diagnose_model(name, path, bank, reward, args, starts, codec, detector)
+            result["seconds"] = round(time.time() - started, 1)
+            cache.write_text(json.dumps(result, indent=1))
+            results.append(result)
+        if args.closed_loop is not None:  # cheap, and the benchmark may have grown: never cached
+            pairs = load_episode_states(args.closed_loop, name)
+            results[-1]["closed_loop"] = (closed_loop_sensitivity(load_transition(path).eval(), pairs, args.seed)
+                                          if pairs else None)
     record = provenance("recipes/diagnose.py", argv, args)
     settings = record["settings"]
     reference = copy_reference(bank)

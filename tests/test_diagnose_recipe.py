@@ -59,3 +59,33 @@ def test_diagnose_quick_end_to_end_with_resume(tmp_path, recipe, two_models):
     (out / "models" / "full.json").write_text(json.dumps({**cached, "seconds": -1.0}))
     again = recipe("diagnose").main(argv)
     assert again["results"][0]["seconds"] == -1.0
+
+
+def _closed_loop_dir(root, labels, episodes=3, steps=4):
+    """A benchmark directory by hand: per label, episodes with saved planner states and known F / TR."""
+    from safetensors.torch import save_file
+
+    g = torch.Generator().manual_seed(0)
+    for label in labels:
+        for seed in range(episodes):
+            path = root / "episodes" / label / "hall-val-standard" / f"seed_{seed:04d}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_file({"latent": torch.randn(steps, 4, 16, 16, generator=g), "evidence": torch.rand(steps, 2, generator=g),
+                       "pose": torch.randn(steps, 3, generator=g), "prev_action": torch.zeros(steps, 3),
+                       "action": torch.rand(steps, 3, generator=g) - 0.5}, path.with_suffix(".states.safetensors"))
+            path.write_text(json.dumps({"seed": seed, "steps": steps, "metrics": {"F": 0.1 * seed, "TR": 0.2 * seed}}))
+    return root
+
+
+def test_diagnose_correlates_closed_loop_sensitivity_with_performance(tmp_path, recipe, two_models):
+    loops = _closed_loop_dir(tmp_path / "bench", ["full", "no_mask"])
+    out = tmp_path / "diag"
+    report = recipe("diagnose").main(["--models", f"full={two_models['full']}", f"no_mask={two_models['no_mask']}",
+                                      "--family", "hall", "--quick", "--closed-loop", str(loops), "--out", str(out)])
+    full, leaky = (r["closed_loop"] for r in report["results"])
+    # the mask: exactly zero |dE/da| in every episode, so no correlation is defined; the leaky model has one
+    assert full["episodes"] == 3 and full["sensitivity"]["mean"] == 0.0 and full["corr_F"] is None
+    assert leaky["sensitivity"]["mean"] > 0 and -1 <= leaky["corr_F"]["r"] <= 1 and leaky["corr_TR"]["count"] == 3
+    # F and TR are proportional here, so their correlations with the same sensitivities agree
+    assert leaky["corr_F"]["r"] == pytest.approx(leaky["corr_TR"]["r"])
+    assert "corr. with performance" in (out / "diagnostics.md").read_text()
