@@ -89,6 +89,8 @@ class MethodSpec:
         if self.checkpoint is None and self.name not in BUILTIN_METHODS:
             raise ValueError(f"unknown method {self.name!r}: choose one of {list(BUILTIN_METHODS)} "
                              f"or give a world-model checkpoint as NAME=DIR")
+        if self.checkpoint is not None and self.name in BUILTIN_METHODS and self.name != "cst-wm":
+            raise ValueError(f"{self.name!r} is a built-in method without a checkpoint; name the world model otherwise")
         if self.budget != "cpu" and not self.is_world_model:
             raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to world-model methods only")
         from cstwm_torchrl.planner import PlannerBudget
@@ -217,7 +219,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
         return MPCPolicy.from_checkpoint(checkpoint, spec.budget, detector, seed=planner_seed, reward=reward,
                                          **planner_kwargs)
     if planner_kwargs or target_scale is not None:
-        raise ValueError(f"{spec.name} does not plan; planner options {sorted(planner_kwargs) + ['target_scale'] * (target_scale is not None)} do not apply")
+        given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
+        raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
     if spec.name == "expert":
         return ExpertActor(robot)
     if spec.name == "bc":
@@ -479,16 +482,16 @@ def report_markdown(summary: dict, config: dict) -> str:
     if recovery:
         parts.append("## Recovery after target loss (layout of the paper's tab:reacquisition)\n")
         for family in families:
-            header = ["Method"] + [f"{p} {m}" for p in recovery for m in ("n", "Re-acq", "TTR")]
+            first, second = RECOVERY_METRICS[:2], RECOVERY_METRICS[2:]  # (Re-acq, TTR), (Post-F, Rec-ES)
+            header = ["Method"] + [f"{p} {m}" for p in recovery for m in ("n", *first)]
             rows, rows2 = [], []
             for label in labels:
                 cells = [summary[label]["cells"].get(cell_name(family, split, p), {}) for p in recovery]
                 rows.append([label] + [x for c in cells for x in
                                        (str(c.get("metrics", {}).get("Re-acq", {}).get("count", 0)),
                                         _cell(c.get("metrics"), "Re-acq"), _cell(c.get("metrics"), "TTR", 1))])
-                rows2.append([label] + [x for c in cells for x in
-                                        (_cell(c.get("metrics"), "Post-F"), _cell(c.get("metrics"), "Rec-ES"))])
-            header2 = ["Method"] + [f"{p} {m}" for p in recovery for m in ("Post-F", "Rec-ES")]
+                rows2.append([label] + [_cell(c.get("metrics"), m) for c in cells for m in second])
+            header2 = ["Method"] + [f"{p} {m}" for p in recovery for m in second]
             parts += [f"### {family}\n", "n = episodes with a loss event (Re-acq is defined only there).\n",
                       _table(header, rows), "", _table(header2, rows2), ""]
     parts.append("## All protocols pooled per method (layout of the paper's tab:extra_ablation_breakdown)\n")

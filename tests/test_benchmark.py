@@ -73,6 +73,8 @@ def test_method_specs_and_config_validate():
     assert MethodSpec.parse("pid").denoising_passes == 0 and str(MethodSpec.parse("a=b@fast")) == "a=b@fast"
     with pytest.raises(ValueError, match="unknown method"):
         MethodSpec.parse("trackvla")
+    with pytest.raises(ValueError, match="built-in method without a checkpoint"):
+        MethodSpec.parse("pid=runs/x")
     with pytest.raises(ValueError, match="does not plan"):
         MethodSpec.parse("pid@robot")
     with pytest.raises(ValueError, match="unknown planner budget"):
