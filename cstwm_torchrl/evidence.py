@@ -51,7 +51,7 @@ from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
     "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
-    "is_visible", "load_detector", "SHIPPED_DETECTOR",
+    "is_visible", "load_detector", "SHIPPED_DETECTOR", "view_features", "view_input",
 ]
 
 SHIPPED_DETECTOR = Path(__file__).parent / "checkpoints" / "evidence_cnn"
@@ -222,6 +222,22 @@ class CNNDetectorConfig:
             raise ValueError(f"hidden must be >= 1, got {self.hidden}")
 
 
+def view_features(config: CNNDetectorConfig) -> nn.Sequential:
+    """The image encoder of the learned detector (and of the reactive baseline): stride-2 3x3 conv stages
+    (GroupNorm, SiLU), then a fully connected layer; [B, 3, S, S] (:func:`view_input`) -> [B, hidden]."""
+    layers, previous = [], 3
+    for c in config.channels:
+        layers += [nn.Conv2d(previous, c, 3, stride=2, padding=1), nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
+        previous = c
+    side = config.image_size // 2 ** len(config.channels)
+    return nn.Sequential(*layers, nn.Flatten(), nn.Linear(previous * side * side, config.hidden), nn.SiLU())
+
+
+def view_input(images: torch.Tensor, device: str | torch.device) -> torch.Tensor:
+    """uint8 views [B, S, S, 3] -> float [B, 3, S, S] in [-0.5, 0.5] on ``device``, as :func:`view_features` reads."""
+    return images.to(device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
+
+
 class CNNEvidenceDetector(ImageEvidenceDetector):
     """A small CNN from the view to H and the box (the learned RGB evidence detector).
 
@@ -242,12 +258,7 @@ class CNNEvidenceDetector(ImageEvidenceDetector):
     def __init__(self, config: CNNDetectorConfig = CNNDetectorConfig()):
         super().__init__()
         self.config = config
-        layers, previous = [], 3
-        for c in config.channels:
-            layers += [nn.Conv2d(previous, c, 3, stride=2, padding=1), nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
-            previous = c
-        side = config.image_size // 2 ** len(config.channels)
-        self.features = nn.Sequential(*layers, nn.Flatten(), nn.Linear(previous * side * side, config.hidden), nn.SiLU())
+        self.features = view_features(config)
         self.head = nn.Linear(config.hidden, 5)  # visibility logit, box (x0, y0, width, height) logits
 
     def outputs(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -256,8 +267,7 @@ class CNNEvidenceDetector(ImageEvidenceDetector):
         s = self.config.image_size
         if images.shape[1:3] != (s, s):
             raise ValueError(f"images must be {s}x{s} (the detector's image_size), got {tuple(images.shape[1:3])}")
-        x = images.to(self.head.weight.device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
-        out = self.head(self.features(x))
+        out = self.head(self.features(view_input(images, self.head.weight.device)))
         x0y0, size = out[:, 1:3].sigmoid(), out[:, 3:5].sigmoid()
         return out[:, 0], torch.cat([x0y0, x0y0 + size * (1 - x0y0)], dim=-1)
 

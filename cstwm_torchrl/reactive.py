@@ -36,7 +36,7 @@ from torch import nn
 
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
-from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, ImageEvidenceDetector
+from cstwm_torchrl.evidence import CNNDetectorConfig, ImageEvidenceDetector, view_features, view_input
 
 __all__ = ["ACTION_NAMES", "ReactivePolicyConfig", "ReactivePolicy", "SHIPPED_POLICY", "evaluate_policy"]
 
@@ -81,9 +81,9 @@ class ReactivePolicyConfig:
 class ReactivePolicy(TensorDictModuleBase):
     """The reactive BC policy: (view, previous action) -> action within the platform's limits.
 
-    The image encoder is the evidence detector's (:class:`~cstwm_torchrl.evidence.CNNEvidenceDetector`:
+    The image encoder is the evidence detector's (:func:`~cstwm_torchrl.evidence.view_features`:
     stride-2 3x3 conv stages with GroupNorm and SiLU, then a fully connected layer to
-    ``hidden``), built by that class so the block is defined once. The feature and
+    ``hidden``). The feature and
     ``prev_action / action_high`` go through an MLP to three outputs ``u``; the command is
     ``action_high * tanh(u)``, inside the velocity box by construction (:meth:`command`,
     what training fits). The executed output (:meth:`actions`, ``forward``) is that command
@@ -107,7 +107,7 @@ class ReactivePolicy(TensorDictModuleBase):
     def __init__(self, config: ReactivePolicyConfig = ReactivePolicyConfig()):
         super().__init__()
         self.config = config
-        self.features = CNNEvidenceDetector(config.backbone()).features  # [B, 3, S, S] -> [B, hidden]
+        self.features = view_features(config.backbone())  # [B, 3, S, S] -> [B, hidden]
         self.head = nn.Sequential(nn.Linear(config.hidden + 3, config.hidden), nn.SiLU(), nn.Linear(config.hidden, 3))
         self.register_buffer("action_high", torch.as_tensor(config.robot.action_high, dtype=torch.float32),
                              persistent=False)
@@ -141,9 +141,9 @@ class ReactivePolicy(TensorDictModuleBase):
         """
         images, prev_action = self.check_inputs(images, prev_action)
         device = self.action_high.device
-        x = images.to(device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)  # as the detector reads views
         previous = prev_action.to(device) / self.action_high
-        return self.action_high * torch.tanh(self.head(torch.cat([self.features(x), previous], dim=-1)))
+        features = self.features(view_input(images, device))
+        return self.action_high * torch.tanh(self.head(torch.cat([features, previous], dim=-1)))
 
     @torch.no_grad()
     def actions(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
