@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model reactive diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model reactive latent-head diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -67,13 +67,19 @@ world-model: latents
 	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) \
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
 
+# The separately trained latent evidence head of the read-out table (about 3 minutes on one thread).
+latent-head: latents
+	OMP_NUM_THREADS=1 $(PY) recipes/train_latent_head.py --latents vae_cpu --train $(TRAIN_SETS) --val $(VAL_SETS) \
+	  --out runs/latent_head
+
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
 # `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and
-# VARIANT=trackvla; with `make benchmark` run first, also |dE/da| on its closed-loop episodes.
+# VARIANT=trackvla and `make latent-head`; with `make benchmark` run first, also |dE/da| on its closed-loop episodes.
 diagnostics: setup
 	$(PY) recipes/diagnose.py --models cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu no_mask=runs/cpu_no_mask/best \
 	  nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best --family apartment --split val \
-	  --readout-data data/apartment/val data/hall/val --closed-loop results/benchmark --out results/diagnostics_apartment
+	  --readout-data data/apartment/val data/hall/val --latent-head runs/latent_head --closed-loop results/benchmark \
+	  --out results/diagnostics_apartment
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -368,15 +368,17 @@ def turn_reversal_gap(readings_forward, readings_reversed) -> dict:
 @torch.no_grad()
 def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor,
                      actions: torch.Tensor, sampling_steps: int = 3, codec=None, detector=None, seed: int = 0,
-                     horizons=(1, 8)) -> dict:
+                     horizons=(1, 8), latent_head=None) -> dict:
     """tab:evidence_readout on logged rollouts (App. D protocol): how well each read-out of the imagined
     views predicts the detector's reading of the real future frames.
 
     From K logged starts, the model is rolled out under the logged actions (the head's reading fed back,
     :meth:`~cstwm_torchrl.world_model.WorldModel.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
     (the start's reading held, no model), ``head`` (the evidence head at the final pass, u = 0, as the
-    planner reads it), ``head_first_pass`` (at the first sampling pass) and, with a codec and a detector,
-    ``decode_and_detect`` (the detector on the decoded imagined view). Per read-out and horizon h: the
+    planner reads it), ``head_first_pass`` (at the first sampling pass), with a codec and a detector
+    ``decode_and_detect`` (the detector on the decoded imagined view) and, with ``latent_head``,
+    ``latent_head`` (a separately trained :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` on the
+    imagined latents). All read the same imagined latents. Per read-out and horizon h: the
     visibility AUROC of its H_vis against the label's visibility at step h, and after one step the mean
     absolute error of (H_vis, sqrt(H_area)) against the label's. ``delta_turn``
     (:func:`turn_reversal_gap`) repeats the rollout with every omega negated and the same noise.
@@ -388,6 +390,7 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
         pose: [K, L + 1, 3]; actions: [K, L + 1, 3] (the first L are executed).
         sampling_steps: S.
         codec, detector: for ``decode_and_detect`` (both or neither).
+        latent_head: a module mapping latents [B, C, h, w] to head readings [B, 2], or None.
         seed: imagination noise.
         horizons: steps h <= L at which AUROC is reported.
 
@@ -416,6 +419,8 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
         views = codec.decode(out["latent"].reshape(k * steps, *out["latent"].shape[2:]))
         read, _ = detector.detect(views)
         readers["decode_and_detect"] = head_target(read).reshape(k, steps, 2)
+    if latent_head is not None:
+        readers["latent_head"] = latent_head(out["latent"].reshape(k * steps, *out["latent"].shape[2:])).reshape(k, steps, 2)
     label = head_target(evidence[:, 1:])
     result = {}
     for name, reading in readers.items():

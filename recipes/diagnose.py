@@ -26,8 +26,10 @@ Steps, top to bottom:
 5. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
    read-out of tab:evidence_readout on fixed 9-row logged slices: copying the start's
    reading, the head at u = 0 and at the first pass, decode-and-detect, after 1 and 8
-   steps, and Delta_turn (every turn reversed, same noise); the detector's readings of
-   the logged frames are the labels, as GroundingDINO's are in the paper.
+   steps, and Delta_turn (every turn reversed, same noise), plus with ``--latent-head`` a
+   separately trained latent head (``recipes/train_latent_head.py``) on the same imagined
+   latents; the detector's readings of the logged frames are the labels, as GroundingDINO's
+   are in the paper.
 
 Writes ``OUT/diagnostics.json``, ``OUT/diagnostics.md`` (tables laid out like the
 paper's tab:structural, tab:jacobian_distribution and fig:offline_rollout_vis, with our
@@ -54,6 +56,7 @@ from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
 from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_interventions)
+from cstwm_torchrl.latent_head import LatentEvidenceHead
 from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.transition import load_transition
 from cstwm_torchrl.world_model import WorldModel
@@ -125,8 +128,10 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
     invariance = {key: value for key, value in invariance.items() if not key.startswith("per_state")}
     readout = None
     if starts is not None:
+        latent_head = None if args.latent_head is None else LatentEvidenceHead.load(args.latent_head)
         readout = diagnostics.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
-                                               starts["action"], args.sampling_steps, codec, detector, args.seed)
+                                               starts["action"], args.sampling_steps, codec, detector, args.seed,
+                                               latent_head=latent_head)
     return {"readout": readout, "model": name, "checkpoint": str(path), "variant": transition.config.variant,
             "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded")},
             "regret": mean_interval(regret.numpy()),
@@ -233,8 +238,9 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict) 
         rows = [("copy the current evidence (no model)", copy)]
         for r in readouts:
             rows += [(f"{r['model']}: {label}", r["readout"][key]) for key, label in
-                     (("decode_and_detect", "detect on the decoded view"), ("head_first_pass", "head at the first pass"),
-                      ("head", "head at u = 0")) if key in r["readout"]]
+                     (("decode_and_detect", "detect on the decoded view"),
+                      ("latent_head", "separately trained latent head on the imagined latent"),
+                      ("head_first_pass", "head at the first pass"), ("head", "head at u = 0")) if key in r["readout"]]
         for label, row in rows:
             auc = row["auroc"]
             tab += (f"| {label} | {fmt(auc.get(1, auc.get('1')))} | {fmt(auc.get(8, auc.get('8')))} | "
@@ -284,6 +290,8 @@ def main(argv=None):
                    help="logged val sets for the evidence read-out table (with --latents precomputed)")
     p.add_argument("--latents", default="vae_cpu", help="the latents' name in the --readout-data sets")
     p.add_argument("--readout-starts", type=int, default=128)
+    p.add_argument("--latent-head", type=Path, default=None,
+                   help="a recipes/train_latent_head.py checkpoint: adds its read-out of the imagined latents")
     p.add_argument("--closed-loop", type=Path, default=None,
                    help="a recipes/benchmark.py directory: per-episode |dE/da| of the models named as its methods")
     p.add_argument("--seed", type=int, default=0)
@@ -311,7 +319,8 @@ def main(argv=None):
         cache = args.out / "models" / f"{name}.json"
         if cache.exists():
             cached = json.loads(cache.read_text())
-            if RESULT_KEYS <= set(cached):  # a cache from before a measure was added is recomputed
+            stale = args.latent_head is not None and "latent_head" not in (cached.get("readout") or {"latent_head": 0})
+            if RESULT_KEYS <= set(cached) and not stale:  # a cache from before a measure was added is recomputed
                 results.append(cached)
         if not results or results[-1]["model"] != name:
             started = time.time()

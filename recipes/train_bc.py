@@ -24,17 +24,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
-from tqdm import tqdm
 
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.data import provenance, read_rows
+from cstwm_torchrl.training import fit
 from cstwm_torchrl.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 
 KEYS = ["rgb", "prev_action", "action"]
@@ -77,46 +76,30 @@ def train(rows: TensorDict, val_rows: TensorDict, config: ReactivePolicyConfig, 
     Example:
         >>> policy, history, mean = train(rows, val_rows, ReactivePolicyConfig(image_size=64), 2, 128, 2e-3, 0)
     """
-    if epochs < 1 or batch_size < 1 or not lr > 0:
-        raise ValueError(f"epochs and batch_size must be >= 1 and lr > 0, got {epochs}, {batch_size}, {lr}")
     high = torch.as_tensor(config.robot.action_high)
     for name, part in (("train", rows), ("val", val_rows)):
         if part["action"].abs().gt(high + 1e-5).any() or part["prev_action"].abs().gt(high + 1e-5).any():
             raise ValueError(f"{name} actions leave the velocity box {high.tolist()} of config.robot: "
                              f"the data were logged with other platform limits")
-    torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
     rgb, prev_action, action = rows["rgb"], rows["prev_action"], rows["action"]
     train_mean = action.mean(0)
+    torch.manual_seed(seed)
     policy = ReactivePolicy(config)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=1e-4)
-    steps_per_epoch = math.ceil(len(rgb) / batch_size)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=epochs * steps_per_epoch)
-    history, best = [], (float("inf"), None)
-    bar = tqdm(total=epochs * steps_per_epoch, desc="bc", unit="step", disable=not progress)
-    for epoch in range(epochs):
-        policy.train()
-        order = torch.randperm(len(rgb), generator=generator)
-        for i in range(0, len(rgb), batch_size):
-            index = order[i:i + batch_size]
-            images, previous, target = augment(rgb[index], prev_action[index], action[index], generator)
-            loss = F.mse_loss(policy.command(images, previous) / high, target / high)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            bar.update()
-            bar.set_postfix(epoch=epoch, mse=f"{loss.item():.4f}")
-        policy.eval()
+
+    def batch_loss(index, generator):
+        images, previous, target = augment(rgb[index], prev_action[index], action[index], generator)
+        return F.mse_loss(policy.command(images, previous) / high, target / high)
+
+    def validate():
         val = evaluate_policy(policy, val_rows["rgb"], val_rows["prev_action"], val_rows["action"], train_mean)
-        history.append({"epoch": epoch, **val})
-        if val["bc"]["normalised"] < best[0]:
-            best = (val["bc"]["normalised"], {k: v.clone() for k, v in policy.state_dict().items()})
-        if progress:
-            bar.write(f"epoch {epoch}: val normalised MSE {val['bc']['normalised']:.4f} (prev_action "
-                      f"{val['prev_action']['normalised']:.4f}, train mean {val['train_mean']['normalised']:.4f})")
-    bar.close()
-    policy.load_state_dict(best[1])
+        return val["bc"]["normalised"], val
+
+    def describe(val):
+        return (f"val normalised MSE {val['bc']['normalised']:.4f} (prev_action {val['prev_action']['normalised']:.4f}, "
+                f"train mean {val['train_mean']['normalised']:.4f})")
+
+    history = fit(policy, len(rgb), batch_loss, validate, epochs, batch_size, lr, seed, "bc", progress=progress,
+                  describe=describe)
     return policy, history, train_mean
 
 

@@ -19,16 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
+from cstwm_torchrl.training import fit
+
 
 def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
     """Random horizontal flip (box mirrored; -1 boxes stay -1) and brightness scale in [0.7, 1.3]."""
@@ -54,7 +54,6 @@ def main(argv=None):
     if args.epochs < 1 or args.batch_size < 1:
         p.error("--epochs and --batch-size must be >= 1")
     torch.manual_seed(args.seed)
-    generator = torch.Generator().manual_seed(args.seed)
 
     # the "any humanoid" labels, as a "humanoid" prompt reads
     rows, train_manifests = read_rows(args.train, ["rgb", "evidence_any", "box_any"])
@@ -69,35 +68,27 @@ def main(argv=None):
           f"{image_size} px", flush=True)
 
     detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size))
-    optimizer = torch.optim.AdamW(detector.parameters(), lr=args.lr, weight_decay=1e-4)
-    steps_per_epoch = math.ceil(len(rgb) / args.batch_size)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch)
-    start, history = time.time(), []
-    bar = tqdm(total=args.epochs * steps_per_epoch, desc="detector", unit="step")
-    for epoch in range(args.epochs):
-        detector.train()
-        order = torch.randperm(len(rgb), generator=generator)
-        for i in range(0, len(rgb), args.batch_size):
-            index = order[i:i + args.batch_size]
-            images, target_box = augment(rgb[index], box[index], generator)
-            logit, predicted_box = detector.outputs(images)
-            has_box = target_box[:, 0] >= 0
-            visibility_loss = F.binary_cross_entropy_with_logits(logit, evidence[index, 0])
-            box_loss = (F.l1_loss(predicted_box[has_box], target_box[has_box]) if has_box.any()
-                        else predicted_box.sum() * 0)
-            loss = visibility_loss + args.box_weight * box_loss
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            bar.update()
-            bar.set_postfix(epoch=epoch, bce=f"{visibility_loss.item():.3f}", box=f"{box_loss.item():.3f}")
-        detector.eval()
-        val = evaluate_detector(detector, val_rgb, val_evidence, val_box)
-        history.append({"epoch": epoch, **{k: round(v, 4) for k, v in val.items()}})
-        bar.write(f"epoch {epoch}: val MAE H_vis {val['mae_h_vis']:.3f}, sqrt-area {val['mae_sqrt_area']:.3f}, "
-                  f"scalar {val['mae_scalar']:.3f}; visibility AUROC {val['auroc_visibility']:.3f}")
-    bar.close()
+
+    def batch_loss(index, generator):
+        images, target_box = augment(rgb[index], box[index], generator)
+        logit, predicted_box = detector.outputs(images)
+        has_box = target_box[:, 0] >= 0
+        visibility_loss = F.binary_cross_entropy_with_logits(logit, evidence[index, 0])
+        box_loss = F.l1_loss(predicted_box[has_box], target_box[has_box]) if has_box.any() else predicted_box.sum() * 0
+        return visibility_loss + args.box_weight * box_loss
+
+    def validate():
+        val = {k: round(v, 4) for k, v in evaluate_detector(detector, val_rgb, val_evidence, val_box).items()}
+        return -val["auroc_visibility"], val
+
+    def describe(val):
+        return (f"val MAE H_vis {val['mae_h_vis']:.3f}, sqrt-area {val['mae_sqrt_area']:.3f}, "
+                f"scalar {val['mae_scalar']:.3f}; visibility AUROC {val['auroc_visibility']:.3f}")
+
+    start = time.time()
+    # the last epoch's weights are kept (the shipped detector was trained so)
+    history = fit(detector, len(rgb), batch_loss, validate, args.epochs, args.batch_size, args.lr, args.seed,
+                  "detector", keep="last", describe=describe)
     seconds = time.time() - start
 
     record = provenance("recipes/train_detector.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),

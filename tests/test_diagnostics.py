@@ -196,3 +196,16 @@ def test_evidence_readout_on_logged_style_rollouts():
     assert all(0 <= out[r]["auroc"][8] <= 1 for r in ("head", "head_first_pass", "decode_and_detect"))
     with pytest.raises(ValueError, match="horizons"):
         diagnostics.evidence_readout(model, latent[:, :5], evidence[:, :5], pose[:, :5], actions[:, :5])
+
+    # a separate latent head reads the same imagined latents: a constant one has AUROC 0.5 (all ties) and a
+    # known MAE against the labels (0.9, sqrt 0.04) and (0.1, 0): mean(|0.5-0.9|, 0, |0.5-0.1|, 0.2) = 0.25
+    seen = []
+
+    def constant_head(z):
+        seen.append(tuple(z.shape))
+        return torch.tensor([0.5, 0.2]).expand(len(z), 2)
+
+    out = diagnostics.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
+                                       latent_head=constant_head)
+    assert seen == [(k * 8, 4, 16, 16)] and out["latent_head"]["auroc"] == {1: 0.5, 8: 0.5}
+    assert out["latent_head"]["mae_1"] == pytest.approx(0.25)

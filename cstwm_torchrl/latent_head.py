@@ -1,0 +1,98 @@
+"""A separately trained latent evidence head: H from a VAE latent alone (the paper's App. D baseline).
+
+The world model's own evidence head is trained jointly with the transition, so its loss
+also shapes the dynamics. The paper's tab:evidence_readout compares it with a head trained
+on its own on encoder latents of the training frames, with the same labels, then applied
+to the imagined latents: :class:`LatentEvidenceHead` (a three-stage convolutional network,
+global average pooling and a two-layer MLP), trained by ``recipes/train_latent_head.py``
+and read by :func:`cstwm_torchrl.diagnostics.evidence_readout` (``latent_head=``).
+
+It reads ``latent`` [B, C, h, w] (scaled VAE latents, :class:`~cstwm_torchrl.codec.LatentCodec`)
+and returns a reading in the evidence head's format [B, 2] = (H_vis, sqrt(H_area))
+(:func:`~cstwm_torchrl.world_model.head_target`), both in [0, 1].
+
+Example:
+    >>> head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16))
+    >>> head(torch.zeros(8, 4, 16, 16)).shape
+    torch.Size([8, 2])
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
+
+
+@dataclass
+class LatentHeadConfig:
+    """Sizes of :class:`LatentEvidenceHead`; validated on construction.
+
+    Args:
+        latent_channels, latent_size: the latents' C and side h = w (the codec's; 4 and 16 at ``cpu``).
+        channels: output channels of the conv stages (paper: 64/128/256); the first keeps the
+            side, each later one halves it.
+        hidden: width of the MLP's hidden layer.
+    """
+
+    latent_channels: int = 4
+    latent_size: int = 16
+    channels: tuple[int, ...] = (64, 128, 256)
+    hidden: int = 128
+
+    def __post_init__(self):
+        self.channels = tuple(int(c) for c in self.channels)
+        if not self.channels or any(c < 1 for c in self.channels):
+            raise ValueError(f"channels must be positive, got {self.channels}")
+        if self.latent_channels < 1 or self.hidden < 1:
+            raise ValueError(f"latent_channels and hidden must be >= 1, got {self.latent_channels}, {self.hidden}")
+        if self.latent_size < 2 ** (len(self.channels) - 1):
+            raise ValueError(f"latent_size must be >= {2 ** (len(self.channels) - 1)} for {len(self.channels)} "
+                             f"stages, got {self.latent_size}")
+
+
+class LatentEvidenceHead(nn.Module):
+    """(H_vis, sqrt(H_area)) [B, 2] from latents [B, C, h, w]; see the module docstring.
+
+    Args:
+        config: :class:`LatentHeadConfig`.
+    """
+
+    def __init__(self, config: LatentHeadConfig = LatentHeadConfig()):
+        super().__init__()
+        self.config = config
+        layers, previous = [], config.latent_channels
+        for i, c in enumerate(config.channels):
+            layers += [nn.Conv2d(previous, c, 3, stride=1 if i == 0 else 2, padding=1),
+                       nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
+            previous = c
+        self.features = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.mlp = nn.Sequential(nn.Linear(previous, config.hidden), nn.SiLU(), nn.Linear(config.hidden, 2))
+
+    def logits(self, latent: torch.Tensor) -> torch.Tensor:
+        """The two pre-sigmoid outputs [B, 2] (for training)."""
+        c, s = self.config.latent_channels, self.config.latent_size
+        if latent.ndim != 4 or tuple(latent.shape[1:]) != (c, s, s):
+            raise ValueError(f"latent must be [B, {c}, {s}, {s}], got {tuple(latent.shape)}")
+        if not latent.is_floating_point():
+            raise ValueError(f"latent must be floating point, got {latent.dtype}")
+        return self.mlp(self.features(latent.to(self.mlp[0].weight.device, torch.float32)))
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return self.logits(latent).sigmoid()
+
+    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
+        """Write ``model.safetensors`` and ``config.json`` (plus ``extra``) to ``path``."""
+        save_checkpoint(path, self, asdict(self.config), extra)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "LatentEvidenceHead":
+        """A head saved with :meth:`save` (safetensors: nothing is unpickled)."""
+        meta, state = read_checkpoint(path, cls.__name__, device)
+        head = cls(LatentHeadConfig(**meta["config"]))
+        head.load_state_dict(state)
+        return head.to(device).eval()

@@ -1,0 +1,54 @@
+"""The separately trained latent evidence head: shapes, errors, save/load, and a training run that must learn."""
+
+import pytest
+import torch
+
+from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+
+TINY = LatentHeadConfig(latent_channels=4, latent_size=8, channels=(8, 16, 16), hidden=16)
+
+
+def test_shapes_range_and_errors():
+    head = LatentEvidenceHead(TINY).eval()
+    reading = head(torch.randn(5, 4, 8, 8))
+    assert reading.shape == (5, 2) and (reading >= 0).all() and (reading <= 1).all()
+    with pytest.raises(ValueError, match=r"\[B, 4, 8, 8\]"):
+        head(torch.randn(5, 4, 16, 16))
+    with pytest.raises(ValueError, match="floating point"):
+        head(torch.zeros(5, 4, 8, 8, dtype=torch.long))
+    with pytest.raises(ValueError, match="latent_size"):
+        LatentHeadConfig(latent_size=2, channels=(8, 8, 8))
+
+
+def test_save_load_round_trip(tmp_path):
+    head = LatentEvidenceHead(TINY).eval()
+    head.save(tmp_path / "head", extra={"note": "test"})
+    loaded = LatentEvidenceHead.load(tmp_path / "head")
+    z = torch.randn(3, 4, 8, 8)
+    assert loaded.config == head.config and torch.equal(loaded(z), head(z))
+    with pytest.raises(ValueError, match="LatentEvidenceHead"):
+        from cstwm_torchrl.reactive import ReactivePolicy
+
+        ReactivePolicy.load(tmp_path / "head")
+
+
+def _synthetic(n, seed):
+    """Latents whose first channel's mean says whether the target is seen (H_vis 1, sqrt area 0.4) or not (0, 0)."""
+    g = torch.Generator().manual_seed(seed)
+    seen = torch.rand(n, generator=g) < 0.5
+    z = torch.randn(n, 4, 8, 8, generator=g)
+    z[seen, 0] += 3.0
+    target = torch.stack([seen.float(), 0.4 * seen.float()], dim=-1)
+    return z, target
+
+
+def test_training_learns_a_latent_signal(recipe):
+    z, y = _synthetic(512, 0)
+    vz, vy = _synthetic(256, 1)
+    head, history = recipe("train_latent_head").train(z, y, vz, vy, TINY, epochs=8, batch_size=32, lr=1e-2, seed=0,
+                                                      progress=False)
+    best = min(history, key=lambda h: h["loss"])
+    assert len(history) == 8 and best["auroc_visibility"] > 0.95 and best["mae_sqrt_area"] < 0.1, best
+    assert recipe("train_latent_head").evaluate(head, vz, vy) == {k: v for k, v in best.items() if k != "epoch"}
+    with pytest.raises(ValueError, match=r"\[N, 2\]"):
+        recipe("train_latent_head").train(z, y * 2, vz, vy, TINY, 1, 64, 1e-3, 0, progress=False)
