@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -45,3 +46,26 @@ def read_checkpoint(path: str | os.PathLike, class_name: str, device: str | torc
     if meta.get("class") != class_name:
         raise ValueError(f"{path} holds a {meta.get('class')!r}, not a {class_name}")
     return meta, load_file(path / "model.safetensors", device=str(device))
+
+
+class CheckpointMixin:
+    """``save`` / ``load`` for a module built as ``cls(config)`` from a dataclass ``config_class``.
+
+    Example:
+        >>> class Head(CheckpointMixin, nn.Module):
+        ...     config_class = HeadConfig
+    """
+
+    config_class: type
+
+    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
+        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` under "extra") to ``path``."""
+        save_checkpoint(path, self, asdict(self.config), extra)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu"):
+        """A module saved with :meth:`save`, in eval mode on ``device`` (safetensors: nothing is unpickled)."""
+        meta, state = read_checkpoint(path, cls.__name__, device)
+        module = cls(cls.config_class(**meta["config"]))
+        module.load_state_dict(state)
+        return module.to(device).eval()

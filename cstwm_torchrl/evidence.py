@@ -36,7 +36,7 @@ Example:
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +46,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from cstwm_envs.evidence import BOX_THRESHOLD, VISIBILITY_THRESHOLD, evidence_scalar
-from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
+from cstwm_torchrl.checkpoint import CheckpointMixin
 
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
@@ -238,7 +238,7 @@ def view_input(images: torch.Tensor, device: str | torch.device) -> torch.Tensor
     return images.to(device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
 
 
-class CNNEvidenceDetector(ImageEvidenceDetector):
+class CNNEvidenceDetector(CheckpointMixin, ImageEvidenceDetector):
     """A small CNN from the view to H and the box (the learned RGB evidence detector).
 
     Stride-2 3x3 conv stages (GroupNorm, SiLU), a fully connected layer and two heads: a
@@ -254,6 +254,8 @@ class CNNEvidenceDetector(ImageEvidenceDetector):
         >>> evidence.shape, box.shape
         (torch.Size([8, 2]), torch.Size([8, 4]))
     """
+
+    config_class = CNNDetectorConfig
 
     def __init__(self, config: CNNDetectorConfig = CNNDetectorConfig()):
         super().__init__()
@@ -276,17 +278,6 @@ class CNNEvidenceDetector(ImageEvidenceDetector):
         h_vis = logit.sigmoid()
         return _reading(h_vis, box, h_vis >= BOX_THRESHOLD)
 
-    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` under "extra") to ``path``."""
-        save_checkpoint(path, self, asdict(self.config), extra)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "CNNEvidenceDetector":
-        """A detector saved with :meth:`save` (safetensors: nothing is unpickled)."""
-        meta, state = read_checkpoint(path, cls.__name__, device)
-        detector = cls(CNNDetectorConfig(**meta["config"]))
-        detector.load_state_dict(state)
-        return detector.to(device).eval()
 
 
 class GroundingDinoDetector(ImageEvidenceDetector):

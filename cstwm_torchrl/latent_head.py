@@ -19,13 +19,12 @@ Example:
 
 from __future__ import annotations
 
-import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
+from cstwm_torchrl.checkpoint import CheckpointMixin
 
 
 @dataclass
@@ -55,12 +54,14 @@ class LatentHeadConfig:
                              f"stages, got {self.latent_size}")
 
 
-class LatentEvidenceHead(nn.Module):
+class LatentEvidenceHead(CheckpointMixin, nn.Module):
     """(H_vis, sqrt(H_area)) [B, 2] from latents [B, C, h, w]; see the module docstring.
 
     Args:
         config: :class:`LatentHeadConfig`.
     """
+
+    config_class = LatentHeadConfig
 
     def __init__(self, config: LatentHeadConfig = LatentHeadConfig()):
         super().__init__()
@@ -85,14 +86,3 @@ class LatentEvidenceHead(nn.Module):
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
         return self.logits(latent).sigmoid()
 
-    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra``) to ``path``."""
-        save_checkpoint(path, self, asdict(self.config), extra)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "LatentEvidenceHead":
-        """A head saved with :meth:`save` (safetensors: nothing is unpickled)."""
-        meta, state = read_checkpoint(path, cls.__name__, device)
-        head = cls(LatentHeadConfig(**meta["config"]))
-        head.load_state_dict(state)
-        return head.to(device).eval()

@@ -25,7 +25,7 @@ Example:
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.checkpoint import read_checkpoint, save_checkpoint
+from cstwm_torchrl.checkpoint import CheckpointMixin
 from cstwm_torchrl.evidence import CNNDetectorConfig, ImageEvidenceDetector, view_features, view_input
 
 __all__ = ["ACTION_NAMES", "ReactivePolicyConfig", "ReactivePolicy", "SHIPPED_POLICY", "evaluate_policy"]
@@ -78,7 +78,7 @@ class ReactivePolicyConfig:
         return CNNDetectorConfig(image_size=int(self.image_size), channels=self.channels, hidden=int(self.hidden))
 
 
-class ReactivePolicy(TensorDictModuleBase):
+class ReactivePolicy(CheckpointMixin, TensorDictModuleBase):
     """The reactive BC policy: (view, previous action) -> action within the platform's limits.
 
     The image encoder is the evidence detector's (:func:`~cstwm_torchrl.evidence.view_features`:
@@ -100,6 +100,8 @@ class ReactivePolicy(TensorDictModuleBase):
         >>> policy.actions(torch.zeros(8, 64, 64, 3, dtype=torch.uint8), torch.zeros(8, 3)).shape
         torch.Size([8, 3])
     """
+
+    config_class = ReactivePolicyConfig
 
     in_keys = ["rgb", "prev_action"]
     out_keys = ["action"]
@@ -172,17 +174,10 @@ class ReactivePolicy(TensorDictModuleBase):
         tensordict.set("action", action.reshape(*batch, 3))
         return tensordict
 
-    def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
-        """Write ``model.safetensors`` and ``config.json`` (plus ``extra`` under "extra") to ``path``."""
-        save_checkpoint(path, self, asdict(self.config), extra)
-
     @classmethod
     def load(cls, path: str | os.PathLike = SHIPPED_POLICY, device: str | torch.device = "cpu") -> "ReactivePolicy":
         """A policy saved with :meth:`save` (safetensors: nothing is unpickled); the shipped one by default."""
-        meta, state = read_checkpoint(path, cls.__name__, device)
-        policy = cls(ReactivePolicyConfig(**meta["config"]))
-        policy.load_state_dict(state)
-        return policy.to(device).eval()
+        return super().load(path, device)
 
 
 @torch.no_grad()
