@@ -93,6 +93,7 @@ def main(argv=None):
     for i, seed in enumerate(bar):
         video = args.out / "videos" / f"seed_{seed:04d}.mp4" if i < videos else None
         record = run_episode(env, policy, args.max_steps, video, caption=args.policy)
+        record.pop("states", None)  # a planner's per-step inputs: the benchmark keeps them, this table does not
         records.append(record)
         bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
     env.close()
