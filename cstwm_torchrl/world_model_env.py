@@ -137,6 +137,27 @@ class DecodedViewEvidence(nn.Module):
         return evidence.to(latent.device, latent.dtype).reshape(*batch, 2)
 
 
+class LatentHeadEvidence(nn.Module):
+    """Evidence read-out by a separately trained latent head on the imagined latent (the paper's
+    "separate latent head on Z^" read-out, tab:readout_closedloop).
+
+    Args:
+        head: a :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` (latents [B, C, h, w] ->
+            (H_vis, sqrt(H_area)) [B, 2]) trained on the codec's latents.
+
+    Input ``latent`` [..., C, h, w]; output H = (H_vis, H_area) [..., 2].
+    """
+
+    def __init__(self, head: nn.Module):
+        super().__init__()
+        self.head = head
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        batch = latent.shape[:-3]
+        reading = self.head(latent.reshape(-1, *latent.shape[-3:]))
+        return evidence_from_head(reading).to(latent.dtype).reshape(*batch, 2)
+
+
 class Kinematics(nn.Module):
     """x_{t+1} = f_x(x_t, a_t) (exact arc integration over dt) and the planar displacement |p_{t+1} - p_t|.
 

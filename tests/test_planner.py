@@ -236,3 +236,21 @@ def test_decode_and_detect_readout_swaps_in_for_the_head():
     latents = out["latent"].reshape(-1, 4, 16, 16)
     expected, _ = detector.detect(codec.decode(latents))
     torch.testing.assert_close(out["evidence"].reshape(-1, 2), expected)
+
+
+def test_latent_head_readout_swaps_in_for_the_head():
+    from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+    from cstwm_torchrl.world_model import evidence_from_head
+    from cstwm_torchrl.world_model_env import LatentHeadEvidence, imagine_candidates
+
+    torch.manual_seed(0)
+    config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
+    model = WorldModel(CausalTransition(config, ROBOT)).eval()
+    head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16, channels=(8, 16, 16), hidden=16)).eval()
+    readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
+    env = WorldModelEnv.from_world_model(model, sampling_steps=1, readout=readout)
+    state = start_state(torch.randn(1, 4, 16, 16), torch.tensor([[0.8, 0.03]]), torch.zeros(1, 3), torch.zeros(1, 3))
+    out = imagine_candidates(env.world_model, state, torch.rand(1, 3, 2, 3) * 0.4, keys=("latent", "evidence"))
+    # the evidence state is the latent head's reading of the imagined latents, in the detector's format
+    expected = evidence_from_head(head(out["latent"].reshape(-1, 4, 16, 16)))
+    torch.testing.assert_close(out["evidence"].reshape(-1, 2), expected)
