@@ -559,7 +559,7 @@ def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:
     labels, written = list(summary), []
     cells = sorted({c for s in summary.values() for c in s["cells"]})
     for metric in ("TR", "F", "CR_any", "Re-acq"):
-        fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cells) * len(labels) / 2), 3.5))
+        fig, ax = plt.subplots(figsize=(min(16.0, max(6.0, 0.25 * len(cells) * len(labels) + 2)), 3.5))
         width = 0.8 / len(labels)
         for i, label in enumerate(labels):
             aggs = [summary[label]["cells"].get(c, {}).get("metrics", {}).get(metric) for c in cells]
