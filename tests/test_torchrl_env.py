@@ -14,7 +14,8 @@ def test_make_env_passes_check_env_specs():
     try:
         assert env.batch_size == torch.Size([])
         check_env_specs(env, seed=0)
-        td = env.rollout(4)
+        torch.manual_seed(0)  # the random actions: independent of the tests that ran before
+        td = env.rollout(4, break_when_any_done=False)  # a random action may collide; the shapes hold anyway
         assert td["next", "rgb"].shape == (4, 64, 64, 3) and td["next", "rgb"].dtype == torch.uint8
         assert td["next", "pose"].shape == (4, 3)
         for key, (shape, dtype) in INFO_KEYS.items():
