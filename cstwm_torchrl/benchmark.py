@@ -270,7 +270,12 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
     seed = int(_item(td["episode_seed"]))
     if hasattr(policy, "reset"):
         policy.reset(seed)
-    writer, trail, callback = None, None, None
+    writer = trail = None
+
+    def callback(_env, _td):  # after each step: the next frame of the video (if one is written)
+        trail.append(task.world.robot_pose[:2].copy())
+        writer.write(frame(len(trail) - 1))
+
     if video_path is not None:
         from cstwm_envs.visualize import VideoWriter, frame_for_env
 
@@ -282,15 +287,11 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
             return frame_for_env(task, np.array(trail), caption=f"{caption} seed {seed} t={t}", show_plan=show_plan,
                                  plan_evidence=getattr(policy, "plan_evidence", None))
 
-        def callback(_env, _td):
-            trail.append(task.world.robot_pose[:2].copy())
-            writer.write(frame(len(trail) - 1))
-
         writer.write(frame(0))
     try:
         with torch.no_grad():
             rollout = env.rollout(max_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=True,
-                                  callback=callback)
+                                  callback=callback if writer is not None else None)
         if writer is not None and len(trail) <= rollout.shape[0]:  # rollout() skips its callback on the last step
             callback(env, None)
     finally:
