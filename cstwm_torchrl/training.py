@@ -1,4 +1,5 @@
-"""The supervised training loop shared by the small learned parts (detector, reactive baseline, latent head).
+"""The supervised training loop (and its command-line options) shared by the small learned parts
+(detector, reactive baseline, latent head).
 
 Example:
     >>> history = fit(model, len(rows), lambda index, g: loss_of(rows[index], g), lambda: (val_loss(), {}),
@@ -8,6 +9,7 @@ Example:
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -70,3 +72,22 @@ def fit(module: nn.Module, rows: int, batch_loss: Callable[[torch.Tensor, torch.
     if keep == "best" and best[1] is not None:
         module.load_state_dict(best[1])
     return history
+
+
+def add_training_arguments(parser, epochs: int, batch_size: int = 128, lr: float = 2e-3) -> None:
+    """The options every supervised recipe takes: ``--train``, ``--val`` (data set directories), ``--epochs``,
+    ``--batch-size``, ``--lr``, ``--seed`` and ``--out``; :func:`check_training_arguments` validates them."""
+    parser.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
+    parser.add_argument("--val", type=Path, nargs="+", required=True,
+                        help="validation data set directories (other scenes)")
+    parser.add_argument("--epochs", type=int, default=epochs)
+    parser.add_argument("--batch-size", type=int, default=batch_size)
+    parser.add_argument("--lr", type=float, default=lr)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+
+
+def check_training_arguments(parser, args) -> None:
+    """A clear command-line error for ``--epochs`` or ``--batch-size`` below 1."""
+    if args.epochs < 1 or args.batch_size < 1:
+        parser.error("--epochs and --batch-size must be >= 1")

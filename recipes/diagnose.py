@@ -88,9 +88,17 @@ def readout_starts(paths, latents: str, count: int, detector, seed: int) -> dict
     return {"latent": s["latent"], "evidence": evidence, "pose": s["pose"], "action": s["action"]}
 
 
+def structure_inputs(latent: torch.Tensor, evidence: torch.Tensor, generator: torch.Generator):
+    """Where the structure of E is taken at states (latent [B, C, h, w], evidence [B, 2]): the transition's
+    evidence input h [B], a random noisy next latent [B, C, h, w] and the middle diffusion step [B] (500)."""
+    h = evidence_scalar(evidence[:, 0], evidence[:, 1])
+    noisy = torch.randn(latent.shape, generator=generator)
+    return h, noisy, torch.full((len(latent),), 500, dtype=torch.long)
+
+
 @torch.no_grad()
 def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, args, starts=None, codec=None,
-                   detector=None) -> dict:
+                   detector=None, latent_head=None) -> dict:
     transition = load_transition(path).eval()
     model = WorldModel(transition)
     env = WorldModelEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
@@ -115,11 +123,7 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
         imagined["evidence"][..., 0].reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
         horizons=HORIZONS)
     views = diagnostics.view_sensitivity(imagined["latent"], bank["sim_latent"], horizons=HORIZONS)
-    # structure of E at the saved states: a random noisy latent at a middle diffusion step
-    g = torch.Generator().manual_seed(args.seed)
-    noisy = torch.randn(bank["latent"].shape, generator=g)
-    timestep = torch.full((k,), 500, dtype=torch.long)
-    h = evidence_scalar(bank["evidence"][:, 0], bank["evidence"][:, 1])
+    h, noisy, timestep = structure_inputs(bank["latent"], bank["evidence"], torch.Generator().manual_seed(args.seed))
     sensitivity = diagnostics.evidence_action_sensitivity(transition, bank["latent"], h, bank["pose"],
                                                           bank["actions"][:, 0, 0], noisy, timestep)
     swap_actions = torch.tensor([[vx, 0.0, w] for w in TURN_RATES for vx in FORWARD_SPEEDS])
@@ -128,7 +132,6 @@ def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, ar
     invariance = {key: value for key, value in invariance.items() if not key.startswith("per_state")}
     readout = None
     if starts is not None:
-        latent_head = None if args.latent_head is None else LatentEvidenceHead.load(args.latent_head)
         readout = diagnostics.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
                                                starts["action"], args.sampling_steps, codec, detector, args.seed,
                                                latent_head=latent_head)
@@ -147,12 +150,9 @@ def closed_loop_sensitivity(transition, pairs: list, seed: int) -> dict:
     g = torch.Generator().manual_seed(seed)
     per_episode, follow, track = [], [], []
     for record, states in pairs:
-        latent = states["latent"]
-        noisy = torch.randn(latent.shape, generator=g)  # as at the saved states: a middle diffusion step
-        timestep = torch.full((len(latent),), 500, dtype=torch.long)
-        h = evidence_scalar(states["evidence"][:, 0], states["evidence"][:, 1])
-        sensitivity = diagnostics.evidence_action_sensitivity(transition, latent, h, states["pose"], states["action"],
-                                                              noisy, timestep)
+        h, noisy, timestep = structure_inputs(states["latent"], states["evidence"], g)  # as at the saved states
+        sensitivity = diagnostics.evidence_action_sensitivity(transition, states["latent"], h, states["pose"],
+                                                              states["action"], noisy, timestep)
         per_episode.append(float(sensitivity.mean()))
         follow.append(record["metrics"]["F"])
         track.append(record["metrics"]["TR"])
@@ -312,6 +312,7 @@ def main(argv=None):
     if args.readout_data:
         starts = readout_starts(args.readout_data, args.latents, 8 if args.quick else args.readout_starts, detector,
                                 args.seed)
+    latent_head = None if args.latent_head is None else LatentEvidenceHead.load(args.latent_head)
     reward = TrackingReward(RewardConfig(target_scale=args.target_scale))
     (args.out / "models").mkdir(parents=True, exist_ok=True)
     results = []
@@ -324,7 +325,7 @@ def main(argv=None):
                 results.append(cached)
         if not results or results[-1]["model"] != name:
             started = time.time()
-            result = diagnose_model(name, path, bank, reward, args, starts, codec, detector)
+            result = diagnose_model(name, path, bank, reward, args, starts, codec, detector, latent_head)
             result["seconds"] = round(time.time() - started, 1)
             cache.write_text(json.dumps(result, indent=1))
             results.append(result)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -33,7 +32,7 @@ from tensordict import TensorDict
 
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.data import provenance, read_rows
-from cstwm_torchrl.training import fit
+from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
 from cstwm_torchrl.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 
 KEYS = ["rgb", "prev_action", "action"]
@@ -105,16 +104,9 @@ def train(rows: TensorDict, val_rows: TensorDict, config: ReactivePolicyConfig, 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
-    p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories (other scenes)")
-    p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
+    add_training_arguments(p, epochs=12)
     args = p.parse_args(argv)
-    if args.epochs < 1 or args.batch_size < 1:
-        p.error("--epochs and --batch-size must be >= 1")
+    check_training_arguments(p, args)
 
     # the logged action: the noisy expert's command, kept within the platform's limits (so the executed one)
     rows, train_manifests = read_rows(args.train, KEYS)

@@ -20,14 +20,13 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
-from cstwm_torchrl.training import fit
+from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
 
 
 def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
@@ -42,17 +41,10 @@ def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
-    p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories (other scenes)")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=2e-3)
+    add_training_arguments(p, epochs=20)
     p.add_argument("--box-weight", type=float, default=4.0, help="weight of the box L1 loss")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
-    if args.epochs < 1 or args.batch_size < 1:
-        p.error("--epochs and --batch-size must be >= 1")
+    check_training_arguments(p, args)
     torch.manual_seed(args.seed)
 
     # the "any humanoid" labels, as a "humanoid" prompt reads

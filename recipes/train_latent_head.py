@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -28,7 +27,7 @@ import torch.nn.functional as F
 from cstwm_torchrl.data import provenance, read_rows
 from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
-from cstwm_torchrl.training import fit
+from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
 from cstwm_torchrl.world_model import head_target
 
 
@@ -92,17 +91,10 @@ def train(latent: torch.Tensor, target: torch.Tensor, val_latent: torch.Tensor, 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
-    p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories (other scenes)")
+    add_training_arguments(p, epochs=10)
     p.add_argument("--latents", default="vae_cpu", help="the precomputed latents' name in the data sets")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
-    if args.epochs < 1 or args.batch_size < 1:
-        p.error("--epochs and --batch-size must be >= 1")
+    check_training_arguments(p, args)
 
     rows, train_manifests = read_rows(args.train, ["evidence_any"], latents=args.latents)
     val_rows, val_manifests = read_rows(args.val, ["evidence_any"], latents=args.latents)
