@@ -17,6 +17,7 @@ measure                               feeds
 :func:`jacobian_distribution`         tab:jacobian_distribution (all / in-view / out-of-view)
 :func:`pearson_correlation`           tab:jacobian_distribution (corr. with performance)
 :func:`action_swap_invariance`        tab:structural (action-swap rows), tab:interventional_invariance
+:func:`evidence_stability`            tab:structural (stability of E with the humanoid held still)
 :func:`turn_reversal_gap`             tab:evidence_readout (Delta_turn)
 :func:`evidence_readout`              tab:evidence_readout (read-outs of imagined views, logged rollouts)
 ====================================  ====================================================================
@@ -39,7 +40,8 @@ from cstwm_torchrl.evidence import auroc, is_visible
 from cstwm_torchrl.transition import CausalTransition
 from cstwm_torchrl.world_model import head_target
 
-__all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "jacobian_distribution",
+__all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
+           "jacobian_distribution",
            "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap", "view_sensitivity"]
 
 
@@ -190,6 +192,40 @@ def view_sensitivity(predicted_latents, simulated_latents, horizons=(1, 5, 10, 2
         keep = spread > 0
         result[int(h)] = _summary(1.0 - error[keep] / spread[keep])
     return {"horizons": result, "skipped": skipped}
+
+
+def evidence_stability(representations) -> dict | None:
+    """Stability of a target representation under robot motion alone: one minus its normalized variation.
+
+    ``representations`` holds E [K, M, L, F] along robot-motion-only runs, the humans held still: M runs
+    from each of K states, L steps each (:func:`cstwm_torchrl.interventions.collect_held_still`). With
+    E-bar_r the mean of run r over its steps and E-bar the mean over everything,
+
+        stability_r = 1 - mean_l ||E_{r,l} - E-bar_r||^2 / mean_{r',l} ||E_{r',l} - E-bar||^2,
+
+    the share of E's total variation (across states, runs and steps) that is *not* variation along one
+    run, where only the viewpoint changes (1: robot motion alone does not move E; 0: it moves E as much as
+    everything else together; < 0: more). The summary is over the K*M runs.
+
+    Args:
+        representations: [K, M, L, F] with L >= 2 (a [K, M, L] array is read as F = 1).
+
+    Returns:
+        ``stability``: summary (mean, 95% bootstrap interval, count) over runs; ``per_run`` [K*M]; or None
+        when E does not vary at all (nothing to normalize by).
+    """
+    e = _array(representations, "representations", np.ndim(representations))
+    if e.ndim == 3:
+        e = e[..., None]
+    if e.ndim != 4 or e.shape[2] < 2:
+        raise ValueError(f"representations must be [K, M, L, F] (or [K, M, L]) with L >= 2 steps, got {e.shape}")
+    runs = e.reshape(-1, e.shape[2], e.shape[3])
+    total = ((runs - runs.mean((0, 1))) ** 2).sum(-1).mean()
+    if total == 0:
+        return None
+    within = ((runs - runs.mean(1, keepdims=True)) ** 2).sum(-1).mean(1)
+    per_run = 1.0 - within / total
+    return {"stability": _summary(per_run), "per_run": per_run.tolist()}
 
 
 def _check_state(latent, evidence_input, pose, noisy, timestep) -> int:

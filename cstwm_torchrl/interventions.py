@@ -54,6 +54,9 @@ TURN_RATES = (-1.0, -0.5, 0.0, 0.5, 1.0)
 FORWARD_SPEEDS = (-0.3, 0.0, 0.4, 0.8)
 SIDEWAYS_SPEED = 0.5
 RANDOM_HOLD_STEPS = 5
+# robot-motion-only commands (vx, vy, omega) of collect_held_still: turning either way in place, forward, back, sideways
+HELD_STILL_COMMANDS = ((0.0, 0.0, -1.0), (0.0, 0.0, -0.5), (0.0, 0.0, 0.5), (0.0, 0.0, 1.0), (0.4, 0.0, 0.0),
+                       (-0.3, 0.0, 0.0), (0.0, -SIDEWAYS_SPEED, 0.0), (0.0, SIDEWAYS_SPEED, 0.0))
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,16 @@ class InterventionConfig:
         return asdict(self)
 
 
+def executable(robot: RobotConfig, prev_action: np.ndarray, commands: np.ndarray) -> np.ndarray:
+    """``commands`` [T, 3] as the platform executes them from ``prev_action`` [3]: each step through the
+    rate limiter from the step before (float64 [T, 3]), so the simulator runs exactly what a model is given."""
+    previous, executed = np.asarray(prev_action, dtype=np.float64), []
+    for a in commands:
+        previous = robot.saturate(a, previous)[0]
+        executed.append(previous)
+    return np.stack(executed)
+
+
 def candidate_actions(robot: RobotConfig, prev_action: np.ndarray, horizon: int, behaviour: np.ndarray,
                       rng: np.random.Generator) -> np.ndarray:
     """The 32 candidate sequences of one state (see the module docstring), executable from ``prev_action``.
@@ -119,13 +132,7 @@ def candidate_actions(robot: RobotConfig, prev_action: np.ndarray, horizon: int,
     while len(commands) < CANDIDATES - 1:
         holds = rng.uniform(-high, high, size=(-(-horizon // RANDOM_HOLD_STEPS), 3))
         commands.append(np.repeat(holds, RANDOM_HOLD_STEPS, axis=0)[:horizon])
-    sequences = [np.asarray(behaviour, dtype=np.float64)]
-    for command in commands:
-        previous, executed = np.asarray(prev_action, dtype=np.float64), []
-        for a in command:
-            previous = robot.saturate(a, previous)[0]
-            executed.append(previous)
-        sequences.append(np.stack(executed))
+    sequences = [np.asarray(behaviour, dtype=np.float64)] + [executable(robot, prev_action, c) for c in commands]
     return np.stack(sequences).astype(np.float32)
 
 
@@ -139,15 +146,17 @@ def _frame(obs) -> np.ndarray:
 
 
 def _run(env, actions: np.ndarray) -> dict[str, np.ndarray]:
-    """Execute ``actions`` [T, 3] from the env's current state: frames, labels, poses, contacts."""
-    frames, labels, poses, contacts = [], [], [], []
+    """Execute ``actions`` [T, 3] from the env's current state: frames, labels, poses, contacts, humans."""
+    frames, labels, poses, contacts, humans = [], [], [], [], []
     for a in actions:
         obs, _, _, _, info = env.step(a)
         frames.append(_frame(obs))
         labels.append(_numpy(info["evidence_any"]).reshape(2))
         poses.append(_numpy(obs["pose"]).reshape(3))
         contacts.append(bool(_numpy(info["contact"]).reshape(-1)[0]))
-    return {"rgb": np.stack(frames), "label": np.stack(labels), "pose": np.stack(poses), "contact": np.array(contacts)}
+        humans.append(env.unwrapped.human_positions())
+    return {"rgb": np.stack(frames), "label": np.stack(labels), "pose": np.stack(poses), "contact": np.array(contacts),
+            "humans": np.stack(humans)}
 
 
 @torch.no_grad()
@@ -158,6 +167,51 @@ def _encode(frames: np.ndarray, detector, codec, batch: int = 256) -> tuple[torc
         evidence.append(detector.detect(images[i:i + batch])[0])
         latents.append(codec.encode(images[i:i + batch]))
     return torch.cat(evidence).float(), torch.cat(latents).float()
+
+
+def _open_cache(out: str | os.PathLike, meta: dict) -> Path:
+    """``out`` as a cache directory for ``meta`` (written on first use; any other ``meta`` is refused)."""
+    out, meta = Path(out), json.loads(json.dumps(meta))  # compared as JSON reads it back (tuples as lists)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "config.json").exists():
+        saved = json.loads((out / "config.json").read_text())
+        if saved != meta:
+            raise ValueError(f"{out} holds a bank made with {saved}, not {meta}; use another directory")
+    else:
+        (out / "config.json").write_text(json.dumps(meta, indent=1))
+    return out
+
+
+def _saved_states(c: InterventionConfig, done, progress: bool, desc: str):
+    """Run the noise-free expert through the held-out episodes and yield ``(index, env, expert, obs, info)`` at each
+    saved step whose ``done(index)`` is False. State ``index`` is slot i of episode e, ``(e - seed_start) *
+    states_per_episode + i``, so an episode that ends early leaves a gap rather than renumbering the rest.
+    The consumer may step the env, but must restore the yielded state (``get_state_dict``) before it returns."""
+    import gymnasium as gym
+
+    from cstwm_envs.policies import make_policy
+
+    env = gym.make(cstwm_envs.ENV_ID, scene_family=c.family, split=c.split, protocol=c.protocol,
+                   image_size=c.image_size, num_distractors=c.num_distractors,
+                   max_episode_steps=c.max_episode_steps + c.horizon)
+    expert = make_policy("expert", env.unwrapped.robot_config)
+    saves = [c.first_step + i * c.stride for i in range(c.states_per_episode)]
+    try:
+        for e, episode in enumerate(tqdm(range(c.seed_start, c.seed_start + c.episodes), desc=desc, unit="ep",
+                                         disable=not progress)):
+            slots = [e * c.states_per_episode + i for i in range(len(saves))]
+            if all(done(i) for i in slots):
+                continue
+            obs, info = env.reset(seed=episode)
+            expert.reset(episode)
+            for step in range(saves[-1] + 1):
+                if step in saves and not done(slots[saves.index(step)]):
+                    yield slots[saves.index(step)], env, expert, obs, info
+                obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+                if bool(np.asarray(terminated).any()) or bool(np.asarray(truncated).any()):
+                    break
+    finally:
+        env.close()
 
 
 def collect_interventions(out: str | os.PathLike, config: InterventionConfig, detector, codec,
@@ -177,48 +231,14 @@ def collect_interventions(out: str | os.PathLike, config: InterventionConfig, de
     Raises:
         ValueError: when ``out`` holds a bank made with another configuration.
     """
-    import gymnasium as gym
+    out = _open_cache(out, {"config": config.to_dict(), "candidates": CANDIDATES})
 
-    from cstwm_envs.policies import make_policy
+    def file(index):
+        return out / f"state_{index:04d}.safetensors"
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {"config": config.to_dict(), "candidates": CANDIDATES}
-    if (out / "config.json").exists():
-        saved = json.loads((out / "config.json").read_text())
-        if saved != meta:
-            raise ValueError(f"{out} holds interventions made with {saved}, not {meta}; use another directory")
-    else:
-        (out / "config.json").write_text(json.dumps(meta, indent=1))
-    c = config
-    env = gym.make(cstwm_envs.ENV_ID, scene_family=c.family, split=c.split, protocol=c.protocol,
-                   image_size=c.image_size, num_distractors=c.num_distractors,
-                   max_episode_steps=c.max_episode_steps + c.horizon)
-    task = env.unwrapped
-    expert = make_policy("expert", task.robot_config)
-    index = 0
-    try:
-        for episode in tqdm(range(c.seed_start, c.seed_start + c.episodes), desc="interventions", unit="ep",
-                            disable=not progress):
-            saves = [c.first_step + i * c.stride for i in range(c.states_per_episode)]
-            files = [out / f"state_{index + i:04d}.safetensors" for i in range(len(saves))]
-            if all(f.exists() for f in files):
-                index += len(saves)
-                continue
-            obs, info = env.reset(seed=episode)
-            expert.reset(episode)
-            for step in range(saves[-1] + 1):
-                if step in saves:
-                    file = files[saves.index(step)]
-                    if not file.exists():
-                        rng = np.random.default_rng([c.seed, index])  # per state: a resumed bank is the same
-                        _save_state(file, env, obs, info, expert, c, rng, detector, codec)
-                    index += 1
-                obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
-                if bool(np.asarray(terminated).any()) or bool(np.asarray(truncated).any()):
-                    break
-    finally:
-        env.close()
+    for index, env, expert, obs, info in _saved_states(config, lambda i: file(i).exists(), progress, "interventions"):
+        rng = np.random.default_rng([config.seed, index])  # per state: a resumed bank is the same
+        _save_state(file(index), env, obs, info, expert, config, rng, detector, codec)
     return load_interventions(out)
 
 
@@ -256,9 +276,64 @@ def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, 
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(file))
 
 
-def load_interventions(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """The bank in ``path`` stacked over its states (safetensors only; nothing is unpickled)."""
-    files = sorted(Path(path).glob("state_*.safetensors"))
+def collect_held_still(out: str | os.PathLike, config: InterventionConfig, detector, codec, steps: int = 10,
+                       progress: bool = True) -> dict[str, torch.Tensor]:
+    """Robot-motion-only runs from the same saved states as :func:`collect_interventions`: every human held
+    still (:meth:`cstwm_envs.TrackingEnv.hold_humans`) while the robot executes each of the M =
+    ``len(HELD_STILL_COMMANDS)`` constant commands (turning either way in place, forward, back, sideways;
+    rate-limited from the state's previous action) for ``steps`` steps.
+
+    Per state (``held_XXXX.safetensors`` in ``out``, resumable), with index 0 the saved state itself and j
+    the state after j steps: ``actions`` [M, T, 3] (executed), ``latent`` [M, T+1, C, h, w] (the codec's),
+    ``evidence`` [M, T+1, 2] (the detector's reading), ``pose`` [M, T+1, 3], ``humans`` [M, T+1, N, 2]
+    (world positions, constant along each run).
+
+    Args:
+        out: cache directory.
+        config: where states come from (its ``horizon`` is not used).
+        detector, codec: as for :func:`collect_interventions`.
+        steps: T, steps per command.
+        progress: show a progress bar over episodes.
+
+    Returns:
+        The runs, every key with a leading state dimension K.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    out = _open_cache(out, {"config": config.to_dict(), "steps": steps, "commands": HELD_STILL_COMMANDS})
+
+    def file(index):
+        return out / f"held_{index:04d}.safetensors"
+
+    for index, env, _, obs, info in _saved_states(config, lambda i: file(i).exists(), progress, "held still"):
+        task = env.unwrapped
+        state = task.get_state_dict()
+        prev_action, pose = _numpy(obs["prev_action"]).reshape(3), _numpy(obs["pose"]).reshape(3)
+        actions = np.stack([executable(task.robot_config, prev_action, np.tile(c, (steps, 1)))
+                            for c in HELD_STILL_COMMANDS]).astype(np.float32)
+        task.hold_humans(True)
+        runs = []
+        for sequence in actions:
+            task.set_state_dict(state)
+            runs.append(_run(env, sequence))
+        task.hold_humans(False)
+        task.set_state_dict(state)
+        frames = np.concatenate([np.concatenate([_frame(obs)[None], r["rgb"]]) for r in runs])
+        evidence, latents = _encode(frames, detector, codec)
+        m = len(runs)
+        humans = np.stack([np.concatenate([task.human_positions()[None], r["humans"]]) for r in runs])
+        poses = np.stack([np.concatenate([pose[None], r["pose"]]) for r in runs])
+        tensors = {"actions": torch.as_tensor(actions), "latent": latents.reshape(m, steps + 1, *latents.shape[1:]),
+                   "evidence": evidence.reshape(m, steps + 1, 2), "pose": torch.as_tensor(poses, dtype=torch.float32),
+                   "humans": torch.as_tensor(humans, dtype=torch.float32)}
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(file(index)))
+    return load_interventions(out, "held")
+
+
+def load_interventions(path: str | os.PathLike, prefix: str = "state") -> dict[str, torch.Tensor]:
+    """The bank in ``path`` stacked over its states (``PREFIX_XXXX.safetensors``: ``state`` for
+    :func:`collect_interventions`, ``held`` for :func:`collect_held_still`; nothing is unpickled)."""
+    files = sorted(Path(path).glob(f"{prefix}_*.safetensors"))
     if not files:
         raise FileNotFoundError(f"{path} holds no saved states (run collect_interventions first)")
     states = [load_file(str(f)) for f in files]

@@ -246,6 +246,11 @@ class TrackingEnv(BaseEnv):
         """Current positions [N, 2] of the humans (target first)."""
         return self.world.human_positions()
 
+    def hold_humans(self, held: bool = True) -> None:
+        """Hold every human still (``held``) or let them walk on, until the next ``reset``, which
+        lets them walk. Not part of :meth:`get_state_dict`: restoring a state keeps the setting."""
+        self.world.humans_held = bool(held)
+
     def _place_actors(self):
         world = self.world
         for human, xy, yaw, s in zip(self.humans, world.human_positions(), world.human_yaw, world.human_progress):

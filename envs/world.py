@@ -64,6 +64,11 @@ class PlanarWorld:
         noise: optional exploration noise of the expert's command (advanced every step,
             part of the state).
 
+    ``humans_held`` (default False) is an experiment switch, not part of the state: while it is
+    True the humans stand where they are (their progress along the path, and so their gait
+    phase, stays put) and only the robot moves; the offline diagnostics use it for the
+    robot-motion-only measures (:func:`cstwm_torchrl.interventions.collect_held_still`).
+
     Example:
         >>> import numpy as np
         >>> from cstwm_envs.geometry import ObstacleMap
@@ -80,6 +85,7 @@ class PlanarWorld:
             raise ValueError(f"need one path, speed array and start yaw per human (target first), got "
                              f"{len(paths)}, {len(speeds)}, {len(start_yaw)}")
         self.robot, self.obstacles, self.noise = robot, obstacles, noise
+        self.humans_held = False
         self.robot_start = np.asarray(robot_start, dtype=np.float64).reshape(3)
         self.paths = [np.asarray(p, dtype=np.float64) for p in paths]
         self.speeds = [np.asarray(s, dtype=np.float64) for s in speeds]
@@ -199,7 +205,9 @@ class PlanarWorld:
         """Advance every human by its speed of step ``t``; one whose next position would come within
         ``HUMAN_YIELD`` of the robot, where it is or where it is heading at its last velocity (and
         closer than now), waits instead: people do not walk into a robot, so only the robot's own
-        motion can cause a robot-human contact."""
+        motion can cause a robot-human contact. Nobody moves while ``humans_held``."""
+        if self.humans_held:
+            return
         dt = self.robot.dt
         robot_xy = np.stack([self.robot_pose[:2], integrate_pose(self.robot_pose, self.prev_action, dt)[:2]])
         for i, (path, speeds, now) in enumerate(zip(self.paths, self.speeds, self.human_positions())):

@@ -19,11 +19,17 @@ Steps, top to bottom:
    Kendall; plus the simulator-score regret of the model's top candidate), rollout
    fidelity at horizons 1, 5, 10, 20, 40, and the structure of E (|dE/da| in and out of
    view, action-swap variance and W1);
-4. with ``--closed-loop DIR`` (a ``recipes/benchmark.py`` directory whose method labels
+4. the stability of E with the humanoid held still: from the same states, every human held
+   still and the robot running 8 constant commands for 10 steps
+   (:func:`~cstwm_torchrl.interventions.collect_held_still`, cached in ``OUT/held_still``),
+   E_{l+1} at every step's simulated (Z_l, H_l, x_l, a_l), one minus its normalized
+   variation along each run (:func:`~cstwm_torchrl.diagnostics.evidence_stability`); the
+   same measure of the detector's reading H_l itself is the reference;
+5. with ``--closed-loop DIR`` (a ``recipes/benchmark.py`` directory whose method labels
    are the model names here), |dE/da| at the states each model's planner saw in closed
    loop, averaged per episode, and its Pearson correlation across episodes with the
    episode's F and TR (tab:jacobian_distribution's "corr. with performance");
-5. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
+6. with ``--readout-data`` (logged val sets with precomputed latents), the evidence
    read-out of tab:evidence_readout on fixed 9-row logged slices: copying the start's
    reading, the head at u = 0 and at the first pass, decode-and-detect, after 1 and 8
    steps, and Delta_turn (every turn reversed, same noise), plus with ``--latent-head`` a
@@ -55,7 +61,8 @@ from cstwm_torchrl.benchmark import load_episode_states
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
-from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_interventions)
+from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_held_still,
+                                         collect_interventions)
 from cstwm_torchrl.latent_head import LatentEvidenceHead
 from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.transition import load_transition
@@ -163,6 +170,23 @@ def closed_loop_sensitivity(transition, pairs: list, seed: int) -> dict:
             "corr_TR": diagnostics.pearson_correlation(per_episode, track)}
 
 
+@torch.no_grad()
+def held_still_stability(transition, held: dict, seed: int, batch: int = 256) -> dict | None:
+    """:func:`diagnostics.evidence_stability` of E_{l+1} along the held-still runs ``held``
+    (:func:`collect_held_still`): E from each step's simulated state (Z_l, H_l, x_l) and executed a_l,
+    at the structure inputs of :func:`structure_inputs` (one noisy latent per run, the middle step)."""
+    k, m, t = held["actions"].shape[:3]
+    flat = {key: held[key][:, :, :t].reshape(k * m * t, *held[key].shape[3:]) for key in ("latent", "evidence", "pose")}
+    actions = held["actions"].reshape(k * m * t, 3)
+    h, noisy, timestep = structure_inputs(flat["latent"], flat["evidence"], torch.Generator().manual_seed(seed))
+    noisy = noisy.reshape(k * m, t, *noisy.shape[1:])[:, :1].expand(-1, t, *noisy.shape[1:]).reshape(noisy.shape)
+    e = torch.cat([transition.evidence_representation(transition(
+        noisy[i:i + batch], timestep[i:i + batch], flat["latent"][i:i + batch], h[i:i + batch], flat["pose"][i:i + batch],
+        actions[i:i + batch])) for i in range(0, len(actions), batch)])
+    result = diagnostics.evidence_stability(e.reshape(k, m, t, -1))
+    return None if result is None else result["stability"]
+
+
 def fmt(summary, digits: int = 3) -> str:
     if summary is None:
         return "n/a"
@@ -182,7 +206,7 @@ def copy_reference(bank: dict) -> dict:
                                         horizons=HORIZONS)
 
 
-def markdown(results: list[dict], settings: dict, states: int, reference: dict) -> str:
+def markdown(results: list[dict], settings: dict, states: int, reference: dict, held_reference: dict | None) -> str:
     names = [r["model"] for r in results]
     head = "| measure | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n"
     rows = [("Spearman rho (ranking of the 32 candidates)", lambda r: fmt(r["ranking"]["spearman"])),
@@ -191,13 +215,18 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict) 
             ("top candidate = simulator's top", lambda r: f"{r['model_top_is_simulator_top']:.2f}"),
             ("max abs dE/da, mean over states", lambda r: fmt(r["jacobian"]["all"]["mean"], 4)),
             ("E variance under action swap", lambda r: fmt(r["invariance"]["variance"], 4)),
-            ("E mean pairwise W1 under action swap", lambda r: fmt(r["invariance"]["pairwise_w1"], 4))]
+            ("E mean pairwise W1 under action swap", lambda r: fmt(r["invariance"]["pairwise_w1"], 4)),
+            ("stability of E, humanoid held still (1 = robot motion does not move E)",
+             lambda r: fmt(r.get("stability")))]
     text = [f"# Offline diagnostics ({settings['family']}/{settings['split']}/{settings['protocol']}, {states} states x "
             f"32 candidates)\n",
             "Planning-value consistency and structure (laid out like the paper's tab:structural; our numbers). "
             f"Scores: the objective over the first {settings['planning_horizon']} steps; mean [95% bootstrap CI] "
             "over states.\n", head + "".join(f"| {label} | " + " | ".join(f(r) for r in results) + " |\n"
-                                           for label, f in rows)]
+                                           for label, f in rows),
+            "\nStability: E along robot-motion-only runs (every human held still, 8 commands x 10 steps from each "
+            "state); the transition's evidence input h_l (the detector's reading) along the same steps scores "
+            f"{fmt(held_reference)} on the same measure.\n"]
     jac = "| model | group | mean | median | p95 | max | states |\n|---|---|---|---|---|---|---|\n"
     for r in results:
         for group in ("all", "in_view", "out_of_view"):
@@ -308,6 +337,10 @@ def main(argv=None):
     start = time.time()
     detector, codec = load_detector(args.detector), LatentCodec.load(args.codec)
     bank = collect_interventions(args.out / "interventions", config, detector, codec)
+    held = collect_held_still(args.out / "held_still", config, detector, codec, steps=3 if args.quick else 10)
+    # the transition's evidence input h_l along the same steps: how much robot motion alone moves the reading
+    held_reference = diagnostics.evidence_stability(evidence_scalar(*held["evidence"][:, :, :-1].unbind(-1)))
+    held_reference = None if held_reference is None else held_reference["stability"]
     starts = None
     if args.readout_data:
         starts = readout_starts(args.readout_data, args.latents, 8 if args.quick else args.readout_starts, detector,
@@ -329,19 +362,21 @@ def main(argv=None):
             result["seconds"] = round(time.time() - started, 1)
             cache.write_text(json.dumps(result, indent=1))
             results.append(result)
-        if args.closed_loop is not None:  # cheap, and the benchmark may have grown: never cached
+        # cheap, and the benchmark may have grown: never cached
+        transition = load_transition(path).eval()
+        results[-1]["stability"] = held_still_stability(transition, held, args.seed)
+        if args.closed_loop is not None:
             pairs = load_episode_states(args.closed_loop, name)
-            results[-1]["closed_loop"] = (closed_loop_sensitivity(load_transition(path).eval(), pairs, args.seed)
-                                          if pairs else None)
+            results[-1]["closed_loop"] = closed_loop_sensitivity(transition, pairs, args.seed) if pairs else None
     record = provenance("recipes/diagnose.py", argv, args)
     settings = record["settings"]
     reference = copy_reference(bank)
     report = {"settings": settings, "interventions": config.to_dict(), "states": int(bank["actions"].shape[0]),
-              "results": results, "copy_reference": {"fidelity": reference},
+              "results": results, "copy_reference": {"fidelity": reference}, "held_still_reference": held_reference,
               "visible_states": int(is_visible(bank["evidence"][:, 0]).sum()), "seconds": round(time.time() - start, 1)}
     (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
     (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
-    table = markdown(results, settings, report["states"], reference)
+    table = markdown(results, settings, report["states"], reference, held_reference)
     (args.out / "diagnostics.md").write_text(table)
     plot(results, args.out / "fidelity.png")
     print(table)

@@ -52,6 +52,12 @@ def test_diagnose_quick_end_to_end_with_resume(tmp_path, recipe, two_models):
     bank = load_interventions(out / "interventions")
     assert bank["sim_latent"].shape == (2, CANDIDATES, 5, 4, 16, 16) and bank["sim_evidence"].shape == (2, CANDIDATES, 5, 2)
     assert "Spearman" in (out / "diagnostics.md").read_text() and (out / "fidelity.png").stat().st_size > 0
+    held = load_interventions(out / "held_still", "held")   # robot-motion-only runs: 8 commands x 3 steps
+    assert held["latent"].shape == (2, 8, 4, 4, 16, 16) and held["evidence"].shape == (2, 8, 4, 2)
+    assert torch.equal(held["humans"], held["humans"][:, :, :1].expand_as(held["humans"]))   # nobody else moved
+    assert not torch.equal(held["pose"], held["pose"][:, :, :1].expand_as(held["pose"]))    # the robot did
+    for r in (full, leaky):
+        assert r["stability"]["count"] == 16 and r["stability"]["mean"] <= 1.0
     copy = report["copy_reference"]["fidelity"]["horizons"]
     assert set(copy) == {1, 5} and copy[1]["latent_mse"]["mean"] > 0   # the start is not the simulated next view
     # a rerun reuses the bank and the finished models

@@ -111,6 +111,22 @@ def test_view_sensitivity_on_hand_built_latents():
         diagnostics.view_sensitivity(simulated[0], simulated[0])
 
 
+def test_evidence_stability_on_hand_built_runs():
+    rng = np.random.default_rng(0)
+    # constant along every run, different between runs: robot motion does not move E
+    still = np.repeat(rng.normal(size=(4, 3, 1, 5)), 6, axis=2)
+    assert diagnostics.evidence_stability(still)["stability"]["mean"] == 1.0
+    # the same path along every run, whatever the state: all the variation is robot motion
+    moving = np.broadcast_to(rng.normal(size=(1, 1, 6, 5)), (4, 3, 6, 5))
+    assert diagnostics.evidence_stability(moving)["stability"]["mean"] == pytest.approx(0.0, abs=1e-12)
+    # by hand (F = 1): runs [0, 2] and [4, 4]: total variation 11/4, within 1 and 0 -> 1 - 4/11 and 1
+    out = diagnostics.evidence_stability(np.array([[[0.0, 2.0], [4.0, 4.0]]]))
+    assert out["per_run"] == pytest.approx([1 - 4 / 11, 1.0])
+    assert diagnostics.evidence_stability(np.ones((2, 2, 3, 4))) is None           # nothing varies: undefined
+    with pytest.raises(ValueError, match="L >= 2"):
+        diagnostics.evidence_stability(still[:, :, :1])
+
+
 def test_action_sensitivity_is_exactly_zero_only_under_the_mask():
     full = tiny_model("full")
     inputs, action = state(full)

@@ -67,6 +67,33 @@ def test_restore_and_replay_is_bit_exact(make_task, noise):
     assert_identical(frames_a, infos_a, frames_b, infos_b)
 
 
+def test_held_humans_stand_still_until_reset(make_task):
+    """With every human held, a robot that does not move sees identical frames; the hold survives a
+    restore (it is not state) and a reset lets the humans walk again."""
+    env = make_task(scene_family="hall", split="val")
+    env.reset(seed=2)
+    rollout(env, ACTIONS[:3])
+    task = env.unwrapped
+    state = task.get_state_dict()
+    task.hold_humans()
+    task.set_state_dict(state)
+    before = task.human_positions()
+    rollout(env, np.zeros((10, 3), dtype=np.float32))                 # the rate limiter brings the robot to rest
+    assert np.array_equal(task.human_positions(), before) and not task.world.prev_action.any()
+    frames, _ = rollout(env, np.zeros((3, 3), dtype=np.float32))
+    assert all(np.array_equal(frames[0], f) for f in frames[1:])
+    rollout(env, ACTIONS[:3])                                         # the robot moves, nobody else
+    assert np.array_equal(task.human_positions(), before)
+    task.hold_humans(False)
+    rollout(env, ACTIONS[:3])
+    assert not np.array_equal(task.human_positions(), before)
+    task.hold_humans()
+    env.reset(seed=2)
+    start = task.human_positions()
+    rollout(env, ACTIONS[:3])
+    assert not np.array_equal(task.human_positions(), start)
+
+
 def test_state_of_another_episode_is_refused(make_task):
     env = make_task(scene_family="hall", split="val")
     env.reset(seed=1)
