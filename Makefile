@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model reactive latent-head diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations reactive latent-head diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -66,6 +66,13 @@ STEPS ?= 6000
 world-model: latents
 	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) \
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
+
+# Every ablation of the benchmark tables, one after another at the no_mask budget (4000 steps each; a finished
+# one is skipped, a killed one resumes from its last checkpoint), then:
+#   make benchmark WM_METHODS="single_branch=runs/cpu_single_branch/best deterministic=runs/cpu_deterministic/best ..."
+ABLATIONS := no_mask single_branch deterministic no_distance_loss mask_partial shuffled
+ablations: latents
+	for v in $(ABLATIONS); do $(MAKE) world-model VARIANT=$$v STEPS=4000 || exit 1; done
 
 # The separately trained latent evidence head of the read-out table (about 3 minutes on one thread).
 latent-head: latents

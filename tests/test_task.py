@@ -135,18 +135,17 @@ def test_limits_and_odometry(make_task):
     task = env.unwrapped
     cfg = task.robot_config
     start = task.world.robot_pose.copy()
-    _, _, _, _, info = env.step(np.array([5.0, 0.0, 0.0], dtype=np.float32))
+    obs, _, _, _, info = env.step(np.array([5.0, 0.0, 0.0], dtype=np.float32))
     assert bool(info["action_limited"][0])  # beyond v_max and beyond delta_max from rest
-    pose = np.zeros(3)
-    obs, info = None, None
-    executed = []
+    pose = obs["pose"][0].numpy().astype(np.float64)
     for a in ACTIONS[:6]:
         obs, _, _, _, info = env.step(a)
-        executed.append(obs["prev_action"][0].numpy().astype(np.float64))
-        assert np.all(np.abs(executed[-1]) <= cfg.action_high + 1e-6)
+        executed = obs["prev_action"][0].numpy().astype(np.float64)
+        assert np.all(np.abs(executed) <= cfg.action_high + 1e-6) and not bool(info["contact"][0])
+        pose = integrate_pose(pose, executed, cfg.dt)
     # odometry = pose in the episode-start frame = integration of the executed actions
-    expected = relative_pose(start, task.world.robot_pose)
-    assert np.allclose(obs["pose"][0].numpy(), expected, atol=1e-5)
+    assert np.allclose(obs["pose"][0].numpy(), relative_pose(start, task.world.robot_pose), atol=1e-5)
+    assert np.allclose(obs["pose"][0].numpy(), pose, atol=1e-4)
 
 
 @pytest.mark.parametrize("family", ["apartment", "hall"])
