@@ -68,11 +68,11 @@ world-model: latents
 	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
 
 # Every ablation of the benchmark tables, one after another at the no_mask budget (4000 steps each; a finished
-# one is skipped, a killed one resumes from its last checkpoint), then:
+# one, with its provenance.json, is skipped, a killed one resumes from its last checkpoint), then:
 #   make benchmark WM_METHODS="single_branch=runs/cpu_single_branch/best deterministic=runs/cpu_deterministic/best ..."
 ABLATIONS := no_mask single_branch deterministic no_distance_loss mask_partial shuffled
 ablations: latents
-	for v in $(ABLATIONS); do $(MAKE) world-model VARIANT=$$v STEPS=4000 || exit 1; done
+	for v in $(ABLATIONS); do [ -f runs/cpu_$$v/provenance.json ] || $(MAKE) world-model VARIANT=$$v STEPS=4000 || exit 1; done
 
 # The separately trained latent evidence head of the read-out table (about 3 minutes on one thread).
 latent-head: latents
@@ -81,11 +81,11 @@ latent-head: latents
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
 # `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and
-# VARIANT=trackvla and `make latent-head`; with `make benchmark` run first, also |dE/da| on its closed-loop episodes.
+# VARIANT=trackvla, VARIANT=single_branch and `make latent-head`; with `make benchmark` run first, also |dE/da| on its closed-loop episodes.
 diagnostics: setup
 	$(PY) recipes/diagnose.py --models cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu no_mask=runs/cpu_no_mask/best \
-	  nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best --family apartment --split val \
-	  --readout-data data/apartment/val data/hall/val --latent-head runs/latent_head --closed-loop results/benchmark \
+	  nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best single_branch=runs/cpu_single_branch/best \
+	  --family apartment --split val --readout-data data/apartment/val data/hall/val --latent-head runs/latent_head --closed-loop results/benchmark \
 	  --out results/diagnostics_apartment
 
 clean:
