@@ -183,8 +183,8 @@ def _open_cache(out: str | os.PathLike, meta: dict) -> Path:
 
 
 def _saved_states(c: InterventionConfig, done, progress: bool, desc: str):
-    """Run the noise-free expert through the held-out episodes and yield ``(index, env, expert, obs, info)`` at each
-    saved step whose ``done(index)`` is False. State ``index`` is slot i of episode e, ``(e - seed_start) *
+    """Run the noise-free expert through the held-out episodes and yield ``(index, env, expert, obs, info)``
+    at each saved step whose ``done(index)`` is False. State ``index`` is slot i of episode e, ``(e - seed_start) *
     states_per_episode + i``, so an episode that ends early leaves a gap rather than renumbering the rest.
     The consumer may step the env, but must restore the yielded state (``get_state_dict``) before it returns."""
     import gymnasium as gym
@@ -312,12 +312,14 @@ def collect_held_still(out: str | os.PathLike, config: InterventionConfig, detec
         actions = np.stack([executable(task.robot_config, prev_action, np.tile(c, (steps, 1)))
                             for c in HELD_STILL_COMMANDS]).astype(np.float32)
         task.hold_humans(True)
-        runs = []
-        for sequence in actions:
+        try:
+            runs = []
+            for sequence in actions:
+                task.set_state_dict(state)
+                runs.append(_run(env, sequence))
+        finally:
+            task.hold_humans(False)
             task.set_state_dict(state)
-            runs.append(_run(env, sequence))
-        task.hold_humans(False)
-        task.set_state_dict(state)
         frames = np.concatenate([np.concatenate([_frame(obs)[None], r["rgb"]]) for r in runs])
         evidence, latents = _encode(frames, detector, codec)
         m = len(runs)

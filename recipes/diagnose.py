@@ -180,9 +180,9 @@ def held_still_stability(transition, held: dict, seed: int, batch: int = 256) ->
     actions = held["actions"].reshape(k * m * t, 3)
     h, noisy, timestep = structure_inputs(flat["latent"], flat["evidence"], torch.Generator().manual_seed(seed))
     noisy = noisy.reshape(k * m, t, *noisy.shape[1:])[:, :1].expand(-1, t, *noisy.shape[1:]).reshape(noisy.shape)
+    chunks = [slice(i, i + batch) for i in range(0, len(actions), batch)]
     e = torch.cat([transition.evidence_representation(transition(
-        noisy[i:i + batch], timestep[i:i + batch], flat["latent"][i:i + batch], h[i:i + batch], flat["pose"][i:i + batch],
-        actions[i:i + batch])) for i in range(0, len(actions), batch)])
+        noisy[c], timestep[c], flat["latent"][c], h[c], flat["pose"][c], actions[c])) for c in chunks])
     result = diagnostics.evidence_stability(e.reshape(k, m, t, -1))
     return None if result is None else result["stability"]
 
