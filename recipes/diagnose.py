@@ -104,9 +104,9 @@ def structure_inputs(latent: torch.Tensor, evidence: torch.Tensor, generator: to
 
 
 @torch.no_grad()
-def diagnose_model(name: str, path: Path, bank: dict, reward: TrackingReward, args, starts=None, codec=None,
-                   detector=None, latent_head=None) -> dict:
-    transition = load_transition(path).eval()
+def diagnose_model(name: str, path: Path, transition, bank: dict, reward: TrackingReward, args, starts=None,
+                   codec=None, detector=None, latent_head=None) -> dict:
+    """The cached measures of one model: ``transition`` is the eval-mode checkpoint loaded from ``path``."""
     model = WorldModel(transition)
     env = WorldModelEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
     k, n, t = bank["actions"].shape[:3]
@@ -350,6 +350,7 @@ def main(argv=None):
     (args.out / "models").mkdir(parents=True, exist_ok=True)
     results = []
     for name, path in models.items():
+        transition = load_transition(path).eval()
         cache = args.out / "models" / f"{name}.json"
         if cache.exists():
             cached = json.loads(cache.read_text())
@@ -358,12 +359,11 @@ def main(argv=None):
                 results.append(cached)
         if not results or results[-1]["model"] != name:
             started = time.time()
-            result = diagnose_model(name, path, bank, reward, args, starts, codec, detector, latent_head)
+            result = diagnose_model(name, path, transition, bank, reward, args, starts, codec, detector, latent_head)
             result["seconds"] = round(time.time() - started, 1)
             cache.write_text(json.dumps(result, indent=1))
             results.append(result)
         # cheap, and the benchmark may have grown: never cached
-        transition = load_transition(path).eval()
         results[-1]["stability"] = held_still_stability(transition, held, args.seed)
         if args.closed_loop is not None:
             pairs = load_episode_states(args.closed_loop, name)
