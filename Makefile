@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations reactive latent-head diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -61,11 +61,16 @@ latents: setup
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(TRAIN_SETS) $(VAL_SETS)
 
 # Train one transition variant at the cpu preset: make world-model VARIANT=no_mask STEPS=4000
+# FAMILIES picks the scene families of the training (and val) data, SEED the training seed, RUN the directory.
 VARIANT ?= full
 STEPS ?= 6000
+SEED ?= 0
+FAMILIES ?= apartment hall
+RUN ?= runs/cpu_$(VARIANT)
 world-model: latents
-	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) \
-	  --train $(TRAIN_SETS) --val $(VAL_SETS) --out runs/cpu_$(VARIANT)
+	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) --seed $(SEED) \
+	  --train $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(TRAIN_SETS)) \
+	  --val $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(VAL_SETS)) --out $(RUN)
 
 # Every ablation of the benchmark tables, one after another at the no_mask budget (4000 steps each; a finished
 # one, with its provenance.json, is skipped, a killed one resumes from its last checkpoint), then:
@@ -73,6 +78,19 @@ world-model: latents
 ABLATIONS := no_mask single_branch deterministic no_distance_loss mask_partial shuffled
 ablations: latents
 	for v in $(ABLATIONS); do [ -f runs/cpu_$$v/provenance.json ] || $(MAKE) world-model VARIANT=$$v STEPS=4000 || exit 1; done
+
+# Transfer (the paper's EVT-Bench -> Habitat column): the full model trained on the apartment family alone, at the
+# shipped model's budget, then planned on the hall test episodes; the report's transfer table sets it beside cst-wm.
+transfer: latents
+	[ -f runs/cpu_full_apartment/provenance.json ] || $(MAKE) world-model FAMILIES=apartment RUN=runs/cpu_full_apartment
+	$(PY) recipes/benchmark.py --preset full --methods transfer_apartment=runs/cpu_full_apartment/best --families hall \
+	  --out results/benchmark
+
+# Training seeds 1 and 2 of the full model (the report's spread over seeds, with the shipped seed 0), benchmarked.
+seeds: latents
+	for s in 1 2; do [ -f runs/cpu_full_seed$$s/provenance.json ] || $(MAKE) world-model SEED=$$s RUN=runs/cpu_full_seed$$s || exit 1; done
+	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best cst-wm.seed2=runs/cpu_full_seed2/best \
+	  --out results/benchmark
 
 # The separately trained latent evidence head of the read-out table (about 3 minutes on one thread).
 latent-head: latents

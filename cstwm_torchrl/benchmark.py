@@ -20,7 +20,10 @@ Methods (:class:`MethodSpec`, written ``name[=checkpoint][@budget]``):
 
 ``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
 ``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot. Labels
-``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread.
+``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread. Each record
+names the scene families its learned part was trained on (:func:`method_train_families`),
+so a checkpoint trained on one family and run on the other is reported as transfer (the
+paper's EVT-Bench -> Habitat column).
 
 Layout of a benchmark directory (resumable: an episode whose record exists is not rerun)::
 
@@ -114,7 +117,8 @@ class MethodSpec:
 
     @property
     def denoising_passes(self) -> int:
-        """Sequential denoising passes per planning step (M T S); 0 for a method that does not plan."""
+        """M T S of the budget; 0 for a method that does not plan (a deterministic checkpoint runs M T:
+        the records take :attr:`~cstwm_torchrl.planner.CEMPlanner.denoising_passes` of the built planner)."""
         from cstwm_torchrl.planner import PlannerBudget
 
         return PlannerBudget.preset(self.budget).denoising_passes if self.is_world_model else 0
@@ -237,6 +241,30 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
     return ActPolicyModule(make_policy(spec.name, robot, **kwargs))
 
 
+def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[str] | None:
+    """The scene families the learned part of a method was trained on (from its checkpoint's
+    provenance): the transition of a world-model method, the CNN of ``bc``, the detector of
+    ``pid``; None for the expert, random, and a detector without provenance.
+
+    The VAE and the detector that a world-model method reads through are the shipped ones, trained
+    on both families; they stand in for the paper's pretrained SD-VAE and GroundingDINO, which saw
+    neither benchmark, so only the transition and its evidence head are on one family in transfer.
+    """
+    from cstwm_torchrl.data import trained_families
+
+    if spec.is_world_model:
+        return trained_families(SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint)
+    if spec.name == "bc":
+        from cstwm_torchrl.reactive import SHIPPED_POLICY
+
+        return trained_families(SHIPPED_POLICY)
+    if spec.name == "pid" and detector != "segmentation" and not detector.startswith("grounding-dino:"):
+        from cstwm_torchrl.evidence import SHIPPED_DETECTOR
+
+        return trained_families(SHIPPED_DETECTOR if detector == "learned" else detector)
+    return None
+
+
 def _item(value) -> float | bool:
     return value.reshape(-1)[0].item()
 
@@ -347,6 +375,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
     skipped = len(config.methods) * len(config.families) * len(config.protocols) * config.episodes - total
     bar = tqdm(total=total, desc="benchmark", unit="ep", disable=not progress)
     start, policies = time.perf_counter(), {}
+    train_families = {m.label: method_train_families(m, config.detector) for m in config.methods}
     for (method, family, protocol), seeds in pending.items():
         env = make_env(family, config.split, protocol, image_size=config.image_size,
                        num_distractors=config.num_distractors, max_episode_steps=config.max_steps,
@@ -363,8 +392,9 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
             record = run_episode(env, policy, config.max_steps, video, caption=f"{method.label} {cell}")
             if record["seed"] != seed:
                 raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
+            passes = policy.planner.denoising_passes if method.is_world_model else 0  # M T (S): a deterministic model has S = 1
             record.update(method=str(method), label=method.label, family=family, split=config.split,
-                          denoising_passes=method.denoising_passes)
+                          denoising_passes=passes, train_families=train_families[method.label])
             path = episode_path(out, method.label, family, config.split, protocol, seed)
             states = record.pop("states", None)
             if states is not None:  # before the record: a record on disk means the episode is complete
@@ -424,9 +454,11 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     """Aggregate episode records per method and cell, and per method over the recovery protocols.
 
     Returns:
-        ``{label: {"method", "denoising_passes", "cells": {cell: {"episodes", "wall_s_per_step",
-        "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol episodes}}``;
-        aggregates are :func:`cstwm_envs.metrics.aggregate` (mean, 95% bootstrap interval, count).
+        ``{label: {"method", "denoising_passes", "train_families", "cells": {cell: {"episodes",
+        "wall_s_per_step", "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol
+        episodes, "recovery_by_family": {family: aggregate over its recovery-protocol episodes}}}``;
+        aggregates are :func:`cstwm_envs.metrics.aggregate` (mean, 95% bootstrap interval, count);
+        ``train_families`` is None where the records do not say (the expert, random, older records).
     """
     grouped: dict = {}
     for r in records:
@@ -434,16 +466,22 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     out = {}
     for label, cells in grouped.items():
         first = next(iter(cells.values()))[0]
-        entry = {"method": first["method"], "denoising_passes": first["denoising_passes"], "cells": {}}
-        recovery = []
+        entry = {"method": first["method"], "denoising_passes": first["denoising_passes"],
+                 "train_families": first.get("train_families"), "cells": {}}
+        recovery, by_family = [], {}
         for cell, rs in sorted(cells.items()):
             entry["cells"][cell] = {
                 "episodes": len(rs), "seeds": [r["seed"] for r in rs],
                 "wall_s_per_step": sum(r["wall_s"] for r in rs) / max(1, sum(r["steps"] for r in rs)),
                 "terminated_by": {k: sum(r["terminated_by"] == k for r in rs) for k in ("collision", "lost", "step_limit")},
                 "metrics": metrics.aggregate([r["metrics"] for r in rs], n_resamples=n_resamples)}
-            recovery += [r["metrics"] for r in rs if r["protocol"] in RECOVERY_PROTOCOLS]
+            for r in rs:
+                if r["protocol"] in RECOVERY_PROTOCOLS:
+                    recovery.append(r["metrics"])
+                    by_family.setdefault(r["family"], []).append(r["metrics"])
         entry["recovery"] = metrics.aggregate(recovery, n_resamples=n_resamples) if recovery else None
+        entry["recovery_by_family"] = {f: metrics.aggregate(ms, n_resamples=n_resamples)
+                                       for f, ms in sorted(by_family.items())}
         out[label] = entry
     return out
 
@@ -504,6 +542,7 @@ def report_markdown(summary: dict, config: dict) -> str:
                     + [_cell(summary[label]["recovery"], "Re-acq")])
     parts += ["F, DRS, CR_any: the mean of the per-cell means; Re-acq: over all recovery-protocol episodes.\n",
               _table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
+    parts += _transfer_section(summary, families, split)
     groups = seed_groups(labels)
     if groups:
         parts.append("## Spread over training seeds\n")
@@ -527,6 +566,38 @@ def report_markdown(summary: dict, config: dict) -> str:
                          f"{c['wall_s_per_step']:.3f}"])
     parts += [_table(["Method", "cell", "episodes", "collision", "lost", "step limit", "wall s/step"], rows), ""]
     return "\n".join(parts)
+
+
+TRANSFER_METRICS = ("TR", "F", "DRS", "CR_any", "ES")
+
+
+def _transfer_section(summary: dict, families: list[str], split: str) -> list[str]:
+    """The transfer table: for every family that some method was not trained on, the standard-protocol
+    metrics and the recovery Re-acq there of every method with known training families, in-family
+    and transfer side by side (empty if every method was trained on every family it ran on)."""
+    parts = []
+    for family in families:
+        cell = cell_name(family, split, "standard")
+        ran = {label: e for label, e in summary.items() if e["train_families"] is not None
+               and (cell in e["cells"] or family in e["recovery_by_family"])}
+        if not any(family not in e["train_families"] for e in ran.values()):
+            continue
+        if not parts:
+            parts = ["## Transfer to an unseen scene family (the transfer column of the paper's tab:main_quantitative)\n",
+                     "Trained on: the families of the learned part's training data (the transition for a planner; "
+                     "its VAE and detector are the shipped ones, trained on both families, standing in for the "
+                     "paper's pretrained SD-VAE and GroundingDINO). Metrics on the standard protocol; Re-acq over "
+                     "this family's recovery-protocol episodes.\n"]
+        rows = []
+        for label, e in ran.items():
+            c = e["cells"].get(cell, {})
+            rows.append([label, ", ".join(e["train_families"]),
+                         "in-family" if family in e["train_families"] else "transfer", str(c.get("episodes", 0))]
+                        + [_cell(c.get("metrics"), m) for m in TRANSFER_METRICS]
+                        + [_cell(e["recovery_by_family"].get(family), "Re-acq")])
+        parts += [f"### tested on {family}\n",
+                  _table(["Method", "trained on", "setting", "n", *TRANSFER_METRICS, "Re-acq"], rows), ""]
+    return parts
 
 
 def seed_groups(labels: list[str]) -> dict[str, list[str]]:

@@ -90,6 +90,19 @@ class CodecConfig:
         raise ValueError(f"codec preset must be one of {PRESETS}, got {name!r}")
 
 
+def codec_fingerprint(path: str | os.PathLike) -> str:
+    """A digest of a saved codec directory (:meth:`LatentCodec.save`: config, codec.json and weights),
+    recorded beside precomputed latents so that they are re-encoded only when the codec changed."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for file in sorted(p for p in Path(path).iterdir() if p.suffix in (".json", ".safetensors")):
+        if file.name != "provenance.json":  # describes how it was trained, not what it computes
+            digest.update(file.name.encode())
+            digest.update(file.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 class LatentCodec(nn.Module):
     """uint8 views <-> scaled latents through a diffusers ``AutoencoderKL``.
 

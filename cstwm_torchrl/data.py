@@ -163,6 +163,24 @@ def provenance(script: str, argv, args, **record) -> dict:
             "settings": settings, **record}
 
 
+def trained_families(checkpoint: str | os.PathLike) -> list[str] | None:
+    """The scene families a checkpoint was trained on, from the ``provenance.json`` beside it (in the
+    directory or, for a recipe's ``OUT/best``, in its parent); None if no provenance names its data.
+
+    Example:
+        >>> trained_families("cstwm_torchrl/checkpoints/cstwm_cpu")
+        ['apartment', 'hall']
+    """
+    directory = Path(checkpoint)
+    for file in (directory / "provenance.json", directory.parent / "provenance.json"):
+        if file.exists():
+            data = json.loads(file.read_text()).get("train_data")
+            if isinstance(data, list) and data:
+                return sorted({d["settings"]["family"] for d in data})
+            return None
+    return None
+
+
 def read_manifest(path: str | os.PathLike) -> dict | None:
     file = Path(path) / "manifest.json"
     return json.loads(file.read_text()) if file.exists() else None
@@ -363,13 +381,25 @@ def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list
     return torch.cat(parts), sources
 
 
-def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 256, progress: bool = True) -> dict:
+def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 256, progress: bool = True,
+                  fingerprint: str | None = None, force: bool = False) -> dict:
     """Encode every committed row's view once with ``codec`` (a :class:`~cstwm_torchrl.codec.LatentCodec`)
     into ``path/latents/NAME/`` (a TensorDict memmap with ``latent`` [N, C, h, w] float32) and
-    ``path/latents/NAME.json`` (rows, shape, the codec's config). Returns that JSON record."""
+    ``path/latents/NAME.json`` (rows, shape, the codec's config, ``fingerprint``). Returns that JSON record.
+
+    With ``fingerprint`` (a digest of the codec's weights and config, e.g.
+    :func:`~cstwm_torchrl.codec.codec_fingerprint`), latents already written under the same
+    fingerprint for every committed row are kept as they are (their record is returned, with
+    ``"skipped": True``) unless ``force``; new rows or another codec re-encode the whole data set.
+    """
     from tqdm import tqdm
 
     path = Path(path)
+    target, record_path = path / "latents" / name, path / "latents" / f"{name}.json"
+    if fingerprint is not None and not force and record_path.exists():
+        old, manifest = json.loads(record_path.read_text()), read_manifest(path)
+        if old.get("fingerprint") == fingerprint and manifest is not None and old["rows"] == manifest["rows"]:
+            return dict(old, skipped=True)
     buffer, manifest = open_dataset(path)
     rgb = buffer[:]["rgb"]
     chunks = []
@@ -377,14 +407,13 @@ def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 2
         for i in tqdm(range(0, len(rgb), batch_size), desc=f"latents {path}", disable=not progress, unit="batch"):
             chunks.append(codec.encode(rgb[i:i + batch_size]).float().cpu())
     latent = torch.cat(chunks)
-    target, record_path = path / "latents" / name, path / "latents" / f"{name}.json"
     # the JSON record is written last: latents without one are never read
     record_path.unlink(missing_ok=True)
     if target.exists():
         shutil.rmtree(target)
     TensorDict({"latent": latent}, batch_size=[len(latent)]).memmap(target)
     record = {"rows": int(len(latent)), "shape": list(latent.shape[1:]), "codec": asdict(codec.config),
-              "code_version": code_version()}
+              "fingerprint": fingerprint, "code_version": code_version()}
     record_path.write_text(json.dumps(record, indent=1))
     return record
 

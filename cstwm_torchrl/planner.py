@@ -170,6 +170,15 @@ class CEMPlanner(MPCPlannerBase):
         env = WorldModelEnv.from_world_model(world_model, budget.sampling_steps, use_cache, reward, readout, seed)
         return cls(env, budget, seed=seed, **kwargs)
 
+    @property
+    def denoising_passes(self) -> int:
+        """Sequential transition passes of one planning step: M T S, or M T for a deterministic
+        transition (one regression pass per imagined step)."""
+        step = getattr(self.env, "imagined_step", None)
+        if step is not None and step.world_model.config.deterministic:
+            return self.budget.iterations * self.budget.horizon
+        return self.budget.denoising_passes
+
     def reset(self, seed: int | None = None) -> None:
         """Forget the warm start (call at an episode start); optionally re-seed the generators."""
         self._previous_mean = None

@@ -7,7 +7,9 @@ Usage (from the repository root):
 
 Writes ``DATA/latents/NAME/`` (memory-mapped ``latent`` rows aligned with the data set's
 rows) and ``DATA/latents/NAME.json``; NAME defaults to the codec directory's name.
-Run it again after appending episodes to a data set.
+A data set whose latents were already written by the same codec (same weights and config:
+``codec_fingerprint``) for all its rows is skipped, so ``make world-model`` re-encodes only what
+changed; ``--force`` re-encodes everything.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cstwm_torchrl.codec import LatentCodec
+from cstwm_torchrl.codec import LatentCodec, codec_fingerprint
 from cstwm_torchrl.data import write_latents
 
 
@@ -25,13 +27,17 @@ def main(argv=None):
     p.add_argument("--codec", type=Path, required=True, help="a LatentCodec directory (LatentCodec.save)")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="data set directories")
     p.add_argument("--name", default=None, help="name of the latents (default: the codec directory's name)")
+    p.add_argument("--force", action="store_true", help="re-encode data sets whose latents are up to date")
     args = p.parse_args(argv)
     codec = LatentCodec.load(args.codec)
     name = args.name or args.codec.name
+    fingerprint = codec_fingerprint(args.codec)
     records = {}
     for path in args.data:
-        records[str(path)] = write_latents(path, codec, name)
-        print(f"[encode_latents] {path}: {records[str(path)]['rows']} rows -> {path / 'latents' / name}", flush=True)
+        records[str(path)] = write_latents(path, codec, name, fingerprint=fingerprint, force=args.force)
+        done = "up to date" if records[str(path)].get("skipped") else "encoded"
+        print(f"[encode_latents] {path}: {records[str(path)]['rows']} rows {done} -> {path / 'latents' / name}",
+              flush=True)
     print(json.dumps({k: {"rows": v["rows"], "shape": v["shape"]} for k, v in records.items()}, indent=1))
     return records
 

@@ -132,6 +132,46 @@ def test_spread_over_training_seeds_on_hand_made_records():
     assert "| m | m, m.seed1 | 0.40 ± 0.20 (2) | 1.00 ± 0.00 (2) | 0.00 ± 0.00 (2) | n/a |" in md
 
 
+def test_transfer_table_on_hand_made_records(tmp_path):
+    from cstwm_torchrl.benchmark import method_train_families
+    from cstwm_torchrl.data import trained_families
+
+    # a recipe's OUT/best reads OUT/provenance.json; the shipped checkpoints name both families
+    run = tmp_path / "run"
+    (run / "best").mkdir(parents=True)
+    (run / "provenance.json").write_text(json.dumps({"train_data": [
+        {"path": "data/apartment/train", "settings": {"family": "apartment"}},
+        {"path": "data/apartment_long_occlusion/train", "settings": {"family": "apartment"}}]}))
+    assert trained_families(run / "best") == ["apartment"] and trained_families(tmp_path) is None
+    assert method_train_families(MethodSpec.parse(f"t={run / 'best'}")) == ["apartment"]
+    for name in ("cst-wm", "bc", "pid"):
+        assert method_train_families(MethodSpec.parse(name)) == ["apartment", "hall"]
+    assert method_train_families(MethodSpec.parse("expert")) is None
+    assert method_train_families(MethodSpec.parse("pid"), detector="segmentation") is None
+
+    records = [dict(_record("cst-wm", "hall", "standard", s, passes=24, TR=0.5, F=0.5), train_families=["apartment", "hall"])
+               for s in range(2)]
+    records += [dict(_record("t", "hall", "standard", s, passes=24, TR=tr, F=tr), train_families=["apartment"])
+                for s, tr in enumerate([0.1, 0.3])]
+    records += [dict(_record("t", "hall", "long_occlusion", 0, passes=24, **{"Re-acq": 1.0}), train_families=["apartment"]),
+                dict(_record("t", "apartment", "long_occlusion", 0, passes=24, **{"Re-acq": 0.0}), train_families=["apartment"]),
+                _record("random", "hall", "standard", 0, TR=0.0)]  # no train_families: not in the table
+    summary = summarise(records, n_resamples=50)
+    assert summary["t"]["recovery_by_family"]["hall"]["Re-acq"]["mean"] == 1.0
+    assert summary["t"]["recovery"]["Re-acq"]["mean"] == 0.5
+    config = {"methods": ["cst-wm", "t", "random"], "families": ["apartment", "hall"],
+              "protocols": ["standard", "long_occlusion"], "split": "test", "seed_start": 0, "episodes": 2,
+              "max_steps": 10, "detector": "learned"}
+    md = report_markdown(summary, config)
+    transfer = md.split("## Transfer")[1].split("\n## ")[0]
+    assert "### tested on hall" in transfer and "### tested on apartment" not in transfer  # t was trained there
+    assert "| t | apartment | transfer | 2 | 0.20 [0.10, 0.30] | 0.20 [0.10, 0.30] |" in transfer
+    assert "| cst-wm | apartment, hall | in-family | 2 | 0.50 [0.50, 0.50] |" in transfer
+    assert "| random |" not in transfer and transfer.rstrip().endswith("| 1.00 [1.00, 1.00] |")
+    # every method trained on every family it ran on: no transfer section
+    assert "## Transfer" not in report_markdown(summarise(records[:2], n_resamples=50), config)
+
+
 def test_report_needs_records(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid"]).to_dict()))
     with pytest.raises(FileNotFoundError, match="no episode records"):

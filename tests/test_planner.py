@@ -208,6 +208,11 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
     assert PlannerBudget.preset("paper") == PlannerBudget(10, 128, 16, 4, 20)
     assert PlannerBudget.preset("robot") == PlannerBudget(4, 24, 8, 2, 10)
     assert PlannerBudget.preset("fast").denoising_passes == 120 and PlannerBudget.preset("paper").denoising_passes == 800
+    # the planner's count: M T S passes, or M T for a deterministic transition (one regression per step)
+    assert CEMPlanner.from_world_model(model, budget).denoising_passes == 12
+    deterministic = WorldModel(CausalTransition(TransitionConfig(
+        latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64).variant_of("deterministic"), ROBOT))
+    assert CEMPlanner.from_world_model(deterministic, budget).denoising_passes == 6
     with pytest.raises(ValueError, match="elites must lie"):
         PlannerBudget(candidates=8, elites=1)
     with pytest.raises(ValueError, match="unknown planner budget"):
