@@ -456,7 +456,8 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     Returns:
         ``{label: {"method", "denoising_passes", "train_families", "cells": {cell: {"episodes",
         "wall_s_per_step", "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol
-        episodes, "recovery_by_family": {family: aggregate over its recovery-protocol episodes}}}``;
+        episodes, "recovery_by_family": {family: aggregate over its recovery-protocol episodes},
+        "all": aggregate over all its episodes, "terminated_by": {ending: count}, "wall_s_per_step"}}``;
         aggregates are :func:`cstwm_envs.metrics.aggregate` (mean, 95% bootstrap interval, count);
         ``train_families`` is None where the records do not say (the expert, random, older records).
     """
@@ -479,6 +480,11 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
                 if r["protocol"] in RECOVERY_PROTOCOLS:
                     recovery.append(r["metrics"])
                     by_family.setdefault(r["family"], []).append(r["metrics"])
+        every = [r for rs in cells.values() for r in rs]
+        entry["all"] = metrics.aggregate([r["metrics"] for r in every], n_resamples=n_resamples)
+        entry["terminated_by"] = {k: sum(c["terminated_by"][k] for c in entry["cells"].values())
+                                  for k in ("collision", "lost", "step_limit")}
+        entry["wall_s_per_step"] = sum(r["wall_s"] for r in every) / max(1, sum(r["steps"] for r in every))
         entry["recovery"] = metrics.aggregate(recovery, n_resamples=n_resamples) if recovery else None
         entry["recovery_by_family"] = {f: metrics.aggregate(ms, n_resamples=n_resamples)
                                        for f, ms in sorted(by_family.items())}
@@ -509,6 +515,7 @@ def report_markdown(summary: dict, config: dict) -> str:
              f"{config['detector']} detector. Cells: mean [95% bootstrap interval over episodes]. "
              "CR_any: the episode came within 0.5 m of the target or a move was blocked. "
              "The paper's numbers are not reproduced here; the tables only mirror its layouts.\n"]
+    parts += _headline_section(summary, families, split)
     if "standard" in config["protocols"]:
         parts.append("## Standard tracking (layout of the paper's tab:main_quantitative)\n")
         for family in families:
@@ -569,6 +576,29 @@ def report_markdown(summary: dict, config: dict) -> str:
 
 
 TRANSFER_METRICS = ("TR", "F", "DRS", "CR_any", "ES")
+
+
+def _headline_section(summary: dict, families: list[str], split: str) -> list[str]:
+    """One row per method: TR on the standard protocol per family, F there (the mean of the family
+    means), CR_any over all its episodes, Re-acq over its recovery episodes, how its episodes ended
+    and the wall time per step (the README's table)."""
+    header = (["Method"] + [f"TR, {f} standard" for f in families]
+              + ["F, standard (mean of families)", "CR_any (episodes)", "Re-acq, recovery (n)",
+                 "endings: collision / lost / step limit", "wall s/step"])
+    rows = []
+    for label, e in summary.items():
+        standard = [e["cells"].get(cell_name(f, split, "standard"), {}).get("metrics") for f in families]
+        f_means = [m["F"]["mean"] for m in standard if m and m["F"]["count"] > 0]
+        rec = e["recovery"]
+        t = e["terminated_by"]
+        rows.append([label] + [_cell(m, "TR") for m in standard]
+                    + [f"{np.mean(f_means):.2f}" if f_means else "n/a",
+                       f"{e['all']['CR_any']['mean']:.2f} ({e['all']['CR_any']['count']})",
+                       f"{_cell(rec, 'Re-acq')} (n={rec['Re-acq']['count'] if rec else 0})",
+                       f"{t['collision']} / {t['lost']} / {t['step_limit']}", f"{e['wall_s_per_step']:.2f}"])
+    return ["## Headline per method\n", "TR: mean [95% bootstrap interval] over the standard-protocol episodes "
+            "of a family; Re-acq over the recovery-protocol episodes that had a loss event.\n",
+            _table(header, rows), ""]
 
 
 def _transfer_section(summary: dict, families: list[str], split: str) -> list[str]:

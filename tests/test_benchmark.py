@@ -117,6 +117,9 @@ def test_summary_and_tables_on_hand_made_records():
     # pooled row: F = mean of the cell means (0.4, 0.0); Re-acq over the recovery episodes with an event
     assert "| a | 24 | 0.20 | 0.50 | 0.50 | 0.50 [0.00, 1.00] |" in md
     assert "| a | 2 | 0.50 [0.00, 1.00] | 4.0 [4.0, 4.0] |" in md
+    # headline: TR on standard, F there, CR_any over all 6 episodes (3 of 6), Re-acq (2 with an event)
+    assert summary["a"]["terminated_by"] == {"collision": 0, "lost": 0, "step_limit": 6}
+    assert "| a | 0.40 [0.20, 0.60] | 0.40 | 0.50 (6) | 0.50 [0.00, 1.00] (n=2) | 0 / 0 / 6 | 0.20 |" in md
 
 
 def test_spread_over_training_seeds_on_hand_made_records():
