@@ -472,9 +472,7 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
         recovery, by_family = [], {}
         for cell, rs in sorted(cells.items()):
             entry["cells"][cell] = {
-                "episodes": len(rs), "seeds": [r["seed"] for r in rs],
-                "wall_s_per_step": sum(r["wall_s"] for r in rs) / max(1, sum(r["steps"] for r in rs)),
-                "terminated_by": {k: sum(r["terminated_by"] == k for r in rs) for k in ("collision", "lost", "step_limit")},
+                "episodes": len(rs), "seeds": [r["seed"] for r in rs], **_endings_and_wall_time(rs),
                 "metrics": metrics.aggregate([r["metrics"] for r in rs], n_resamples=n_resamples)}
             for r in rs:
                 if r["protocol"] in RECOVERY_PROTOCOLS:
@@ -482,14 +480,18 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
                     by_family.setdefault(r["family"], []).append(r["metrics"])
         every = [r for rs in cells.values() for r in rs]
         entry["all"] = metrics.aggregate([r["metrics"] for r in every], n_resamples=n_resamples)
-        entry["terminated_by"] = {k: sum(c["terminated_by"][k] for c in entry["cells"].values())
-                                  for k in ("collision", "lost", "step_limit")}
-        entry["wall_s_per_step"] = sum(r["wall_s"] for r in every) / max(1, sum(r["steps"] for r in every))
+        entry.update(_endings_and_wall_time(every))
         entry["recovery"] = metrics.aggregate(recovery, n_resamples=n_resamples) if recovery else None
         entry["recovery_by_family"] = {f: metrics.aggregate(ms, n_resamples=n_resamples)
                                        for f, ms in sorted(by_family.items())}
         out[label] = entry
     return out
+
+
+def _endings_and_wall_time(records: list[dict]) -> dict:
+    """How the episodes of ``records`` ended (counts) and their wall time per step (resets included)."""
+    return {"wall_s_per_step": sum(r["wall_s"] for r in records) / max(1, sum(r["steps"] for r in records)),
+            "terminated_by": {k: sum(r["terminated_by"] == k for r in records) for k in ("collision", "lost", "step_limit")}}
 
 
 def _cell(agg: dict | None, metric: str, precision: int = 2) -> str:

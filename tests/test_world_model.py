@@ -88,8 +88,8 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     recipe("train_vae").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"), "--steps", "2",
                               "--batch-size", "4", "--out", str(tmp_path / "vae_tiny")])
     encode = ["--codec", str(tmp_path / "vae_tiny"), "--data", str(tiny_data / "train"), str(tiny_data / "val")]
-    first = recipe("encode_latents").main(encode + ["--force"])
-    assert not any(r.get("skipped") for r in first.values())
+    encoded = recipe("encode_latents").main(encode + ["--force"])
+    assert not any(r.get("skipped") for r in encoded.values())
     # up to date (same codec, same rows): kept as they are; --force re-encodes
     assert all(r.get("skipped") for r in recipe("encode_latents").main(encode).values())
     assert not any(r.get("skipped") for r in recipe("encode_latents").main(encode[:4] + ["--force"]).values())
