@@ -7,16 +7,17 @@ use. A ``Collector`` is not used here: it keeps stepping into the next episode a
 ``done`` within its batch, and on the planner (about a second per step on 2 cores) those
 discarded frames cost more than the episodes kept.
 
-Methods (:class:`MethodSpec`, written ``name[=checkpoint][@budget]``):
+Methods (:class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]``):
 
-============  ===========================================================================
-``cst-wm``    CST-WM + CEM (:class:`~cstwm_torchrl.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
-``NAME=DIR``  the same planner on another transition checkpoint (NWM, an ablation, a seed)
-``pid``       the PID tracker on the learned detector (:class:`~cstwm_envs.policies.PIDPolicy`)
-``bc``        the behaviour-cloned reactive CNN (:mod:`cstwm_torchrl.reactive`)
-``expert``    the privileged expert (upper bound; reads the simulator state)
-``random``    uniform actions in the velocity box (lower bound)
-============  ===========================================================================
+==================  ===========================================================================
+``cst-wm``          CST-WM + CEM (:class:`~cstwm_torchrl.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
+``NAME=DIR``        the same planner on another transition checkpoint (NWM, an ablation, a seed)
+``NAME=DIR+HEAD``   the same, the imagined evidence read by a separately trained latent head
+``pid``             the PID tracker on the learned detector (:class:`~cstwm_envs.policies.PIDPolicy`)
+``bc``              the behaviour-cloned reactive CNN (:mod:`cstwm_torchrl.reactive`)
+``expert``          the privileged expert (upper bound; reads the simulator state)
+``random``          uniform actions in the velocity box (lower bound)
+==================  ===========================================================================
 
 ``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
 ``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot. Labels
@@ -69,26 +70,37 @@ SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (th
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """One method of the benchmark, parsed from ``name[=checkpoint][@budget]``.
+    """One method of the benchmark, parsed from ``name[=checkpoint[+latent_head]][@budget]``.
 
     Args:
         name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
             label of a world-model method (letters, digits, ``-``, ``_``, ``.``).
         checkpoint: a transition checkpoint directory (planned with CEM like ``cst-wm``).
         budget: the planner budget of a world-model method (``cpu``, ``robot``, ``fast``, ``paper``).
+        latent_head: a :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` directory: the planner
+            reads the evidence of the imagined futures with it from the imagined latents
+            (:class:`~cstwm_torchrl.world_model_env.LatentHeadEvidence`) instead of with the
+            transition's own head. Such a method needs a name of its own (not a built-in one),
+            so its records never mix with those of the same transition read by its head.
 
     Example:
         >>> MethodSpec.parse("nwm=runs/cpu_nwm/best@robot")
-        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot')
+        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None)
+        >>> MethodSpec.parse("cst-wm-lh=cstwm_torchrl/checkpoints/cstwm_cpu+runs/latent_head").latent_head
+        'runs/latent_head'
     """
 
     name: str
     checkpoint: str | None = None
     budget: str = "cpu"
+    latent_head: str | None = None
 
     def __post_init__(self):
         if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name):
             raise ValueError(f"method name {self.name!r}: use letters, digits, '-', '_' or '.'")
+        if self.latent_head is not None and (self.checkpoint is None or self.name in BUILTIN_METHODS):
+            raise ValueError(f"a latent-head read-out is written NAME=CHECKPOINT+HEAD with a name of its own "
+                             f"(not one of {list(BUILTIN_METHODS)}), got {str(self)!r}")
         if self.checkpoint is None and self.name not in BUILTIN_METHODS:
             raise ValueError(f"unknown method {self.name!r}: choose one of {list(BUILTIN_METHODS)} "
                              f"or give a world-model checkpoint as NAME=DIR")
@@ -103,8 +115,14 @@ class MethodSpec:
     @classmethod
     def parse(cls, text: str) -> "MethodSpec":
         rest, _, budget = text.partition("@")
-        name, _, checkpoint = rest.partition("=")
-        return cls(name, checkpoint or None, budget or "cpu")
+        name, equals, checkpoint = rest.partition("=")
+        if equals:
+            checkpoint, plus, latent_head = checkpoint.partition("+")
+        else:  # "name+head": no checkpoint, refused with its reason below
+            name, plus, latent_head = name.partition("+")
+        if plus and not latent_head:
+            raise ValueError(f"{text!r}: '+' must be followed by a latent-head directory")
+        return cls(name, checkpoint or None, budget or "cpu", latent_head or None)
 
     @property
     def is_world_model(self) -> bool:
@@ -125,6 +143,7 @@ class MethodSpec:
 
     def __str__(self) -> str:
         text = self.name if self.checkpoint is None else f"{self.name}={self.checkpoint}"
+        text += "" if self.latent_head is None else f"+{self.latent_head}"
         return text if self.budget == "cpu" else f"{text}@{self.budget}"
 
 
@@ -136,7 +155,7 @@ class BenchmarkConfig:
     :mod:`cstwm_envs.scenes`), so every method sees the same scenes, humanoid paths and events.
 
     Args:
-        methods: method specs (strings ``name[=checkpoint][@budget]`` or :class:`MethodSpec`).
+        methods: method specs (strings ``name[=checkpoint[+latent_head]][@budget]`` or :class:`MethodSpec`).
         protocols: of :data:`cstwm_envs.PROTOCOLS`.
         families: scene families (of :data:`cstwm_envs.FAMILIES`).
         split: the held-out split the episodes come from (``test`` for reported numbers).
@@ -221,7 +240,7 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
         checkpoint = SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint
         reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
         return MPCPolicy.from_checkpoint(checkpoint, spec.budget, detector, seed=planner_seed, reward=reward,
-                                         **planner_kwargs)
+                                         latent_head=spec.latent_head, **planner_kwargs)
     if planner_kwargs or target_scale is not None:
         given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
@@ -253,7 +272,11 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     from cstwm_torchrl.data import trained_families
 
     if spec.is_world_model:
-        return trained_families(SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint)
+        families = trained_families(SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint)
+        if spec.latent_head is None or families is None:
+            return families
+        head_families = trained_families(spec.latent_head)  # a read-out head is a learned part too
+        return None if head_families is None else sorted(set(families) | set(head_families))
     if spec.name == "bc":
         from cstwm_torchrl.reactive import SHIPPED_POLICY
 

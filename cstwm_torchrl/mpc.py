@@ -35,9 +35,11 @@ from torch import nn
 
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.evidence import EvidenceDetector, load_detector
+from cstwm_torchrl.latent_head import LatentEvidenceHead
 from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
 from cstwm_torchrl.reward import RewardConfig, TrackingReward
 from cstwm_torchrl.world_model import WorldModel
+from cstwm_torchrl.world_model_env import LatentHeadEvidence
 
 
 class ViewEncoder(nn.Module):
@@ -83,7 +85,7 @@ class MPCPolicy(TensorDictSequential):
     def from_checkpoint(cls, world_model: str | os.PathLike, budget: PlannerBudget | str = "cpu",
                         detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                         reward: RewardConfig = RewardConfig(), seed: int = 0, device: str | torch.device = "cpu",
-                        **planner_kwargs) -> "MPCPolicy":
+                        latent_head: str | os.PathLike | None = None, **planner_kwargs) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
@@ -93,14 +95,26 @@ class MPCPolicy(TensorDictSequential):
             codec: directory of the VAE (default: the shipped ``cpu`` codec).
             reward: the objective's weights (paper defaults).
             seed: seeds the planner and the imagined noise.
+            latent_head: directory of a :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` trained on
+                this codec's latents: it reads the evidence of every imagined future from the imagined
+                latent (:class:`~cstwm_torchrl.world_model_env.LatentHeadEvidence`); default (None): the
+                transition's own evidence head.
             **planner_kwargs: further :class:`CEMPlanner` options (``covariance=``, ``init_std=`` ...).
         """
         from cstwm_torchrl.transition import load_transition
 
         transition = load_transition(world_model).to(device).eval()
         model = WorldModel(transition)
+        readout = None
+        if latent_head is not None:
+            head = LatentEvidenceHead.load(latent_head).to(device).eval()
+            expected = (head.config.latent_channels, head.config.latent_size, head.config.latent_size)
+            if expected != tuple(transition.config.latent_shape):
+                raise ValueError(f"the latent head {latent_head} reads latents {expected} but the world model "
+                                 f"imagines {tuple(transition.config.latent_shape)}")
+            readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
         planner = CEMPlanner.from_world_model(model, budget, reward=TrackingReward(reward, transition.robot),
-                                              seed=seed, **planner_kwargs)
+                                              readout=readout, seed=seed, **planner_kwargs)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         return cls(detector, LatentCodec.load(codec, device).eval(), planner)
 

@@ -79,6 +79,14 @@ def test_method_specs_and_config_validate():
         MethodSpec.parse("pid@robot")
     with pytest.raises(ValueError, match="unknown planner budget"):
         MethodSpec.parse("cst-wm@huge")
+    with_head = MethodSpec.parse("lh=runs/cpu_full/best+runs/latent_head@robot")
+    assert with_head == MethodSpec("lh", "runs/cpu_full/best", "robot", "runs/latent_head")
+    assert str(with_head) == "lh=runs/cpu_full/best+runs/latent_head@robot" and with_head.label == "lh@robot"
+    for text in ("cst-wm=runs/cpu_full/best+runs/latent_head", "lh+runs/latent_head"):
+        with pytest.raises(ValueError, match="name of its own"):  # would mix with the head read-out's records
+            MethodSpec.parse(text)
+    with pytest.raises(ValueError, match="latent-head directory"):
+        MethodSpec.parse("lh=runs/cpu_full/best+")
     with pytest.raises(ValueError, match="distinct labels"):
         BenchmarkConfig(methods=["pid", "pid"])
     with pytest.raises(ValueError, match="protocols"):
@@ -149,6 +157,12 @@ def test_transfer_table_on_hand_made_records(tmp_path):
     assert method_train_families(MethodSpec.parse(f"t={run / 'best'}")) == ["apartment"]
     for name in ("cst-wm", "bc", "pid"):
         assert method_train_families(MethodSpec.parse(name)) == ["apartment", "hall"]
+    # a latent-head read-out is a learned part too: the method was trained on the union
+    head = tmp_path / "head"
+    head.mkdir()
+    (head / "provenance.json").write_text(json.dumps({"train_data": [{"settings": {"family": "hall"}}]}))
+    assert method_train_families(MethodSpec.parse(f"t={run / 'best'}+{head}")) == ["apartment", "hall"]
+    assert method_train_families(MethodSpec.parse(f"t={run / 'best'}+{tmp_path}")) is None  # no provenance
     assert method_train_families(MethodSpec.parse("expert")) is None
     assert method_train_families(MethodSpec.parse("pid"), detector="segmentation") is None
 
@@ -173,6 +187,38 @@ def test_transfer_table_on_hand_made_records(tmp_path):
     assert "| random |" not in transfer and transfer.rstrip().endswith("| 1.00 [1.00, 1.00] |")
     # every method trained on every family it ran on: no transfer section
     assert "## Transfer" not in report_markdown(summarise(records[:2], n_resamples=50), config)
+
+
+def test_a_latent_head_read_out_is_what_the_planner_scores(tmp_path):
+    """With ``+HEAD`` the planner's imagined evidence is the latent head's reading of the imagined latents:
+    a head whose output is a constant gives exactly that constant (in the detector's format) at every step."""
+    from tensordict import TensorDict
+
+    from cstwm_envs.robot import RobotConfig
+    from cstwm_torchrl.benchmark import build_method
+    from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+
+    head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16))
+    with torch.no_grad():
+        head.mlp[-1].weight.zero_()
+        head.mlp[-1].bias.copy_(torch.tensor([0.4, -1.0]))  # sigmoid: H_vis 0.599, sqrt(H_area) 0.269
+    head.save(tmp_path / "head")
+    spec = MethodSpec.parse(f"lh={SHIPPED_WORLD_MODEL}+{tmp_path / 'head'}")
+    policy = build_method(spec, RobotConfig(), detector="segmentation")
+    rgb = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    td = TensorDict(rgb=rgb, pose=torch.zeros(3), prev_action=torch.zeros(3), evidence_any=torch.tensor([1.0, 0.04]),
+                    box_any=torch.tensor([0.4, 0.3, 0.6, 0.7]), batch_size=[])
+    reading = torch.tensor([0.4, -1.0]).sigmoid()
+    expected = torch.stack([reading[0], reading[1] ** 2]).expand(4, 2)
+    torch.testing.assert_close(policy(td)["plan_evidence"], expected)
+    # the transition's own head reads something else from the same imagined futures
+    own = build_method(MethodSpec.parse("cst-wm"), RobotConfig(), detector="segmentation")
+    assert not torch.allclose(own(td.exclude("action", "plan_actions", "plan_evidence", "plan_return"))["plan_evidence"],
+                              expected)
+    bad = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=8))
+    bad.save(tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"reads latents \(4, 8, 8\) but the world model imagines \(4, 16, 16\)"):
+        build_method(MethodSpec.parse(f"lh={SHIPPED_WORLD_MODEL}+{tmp_path / 'bad'}"), RobotConfig())
 
 
 def test_report_needs_records(tmp_path):
