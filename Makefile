@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head benchmark-latent-head diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -92,10 +92,18 @@ seeds: latents
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best cst-wm.seed2=runs/cpu_full_seed2/best \
 	  --out results/benchmark
 
-# The separately trained latent evidence head of the read-out table (about 3 minutes on one thread).
+# Retrain the shipped latent evidence head (about 6 minutes on one thread): the read-out table of the
+# diagnostics, and the planner's read-out of `make benchmark-latent-head`.
 latent-head: latents
 	OMP_NUM_THREADS=1 $(PY) recipes/train_latent_head.py --latents vae_cpu --train $(TRAIN_SETS) --val $(VAL_SETS) \
-	  --out runs/latent_head
+	  --out cstwm_torchrl/checkpoints/latent_head_cpu
+
+# CST-WM planned with the shipped latent head reading the imagined latents instead of its own evidence head
+# (the same episodes as `make benchmark`, into the same results/benchmark).
+benchmark-latent-head: setup
+	$(PY) recipes/benchmark.py --preset full \
+	  --methods cst-wm-latent-head=cstwm_torchrl/checkpoints/cstwm_cpu+cstwm_torchrl/checkpoints/latent_head_cpu \
+	  --out results/benchmark
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
 # `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and
@@ -103,7 +111,7 @@ latent-head: latents
 diagnostics: setup
 	$(PY) recipes/diagnose.py --models cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu no_mask=runs/cpu_no_mask/best \
 	  nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best single_branch=runs/cpu_single_branch/best \
-	  --family apartment --split val --readout-data data/apartment/val data/hall/val --latent-head runs/latent_head --closed-loop results/benchmark \
+	  --family apartment --split val --readout-data data/apartment/val data/hall/val --latent-head cstwm_torchrl/checkpoints/latent_head_cpu --closed-loop results/benchmark \
 	  --out results/diagnostics_apartment
 
 clean:

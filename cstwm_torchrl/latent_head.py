@@ -20,11 +20,15 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
 
 from cstwm_torchrl.checkpoint import CheckpointMixin
+
+# the head on the shipped cpu VAE's latents (`make latent-head`); provenance.json beside it
+SHIPPED_LATENT_HEAD = Path(__file__).parent / "checkpoints" / "latent_head_cpu"
 
 
 @dataclass

@@ -20,6 +20,22 @@ def test_shapes_range_and_errors():
         LatentHeadConfig(latent_size=2, channels=(8, 8, 8))
 
 
+def test_the_shipped_head_reads_the_shipped_codec_latents():
+    import json
+
+    from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
+    from cstwm_torchrl.data import trained_families
+    from cstwm_torchrl.latent_head import SHIPPED_LATENT_HEAD
+
+    head = LatentEvidenceHead.load(SHIPPED_LATENT_HEAD).eval()
+    c, h, w = LatentCodec.load(SHIPPED_CODEC).config.latent_shape
+    assert (head.config.latent_channels, head.config.latent_size, head.config.latent_size) == (c, h, w)
+    assert head(torch.zeros(2, c, h, w)).shape == (2, 2)
+    provenance = json.loads((SHIPPED_LATENT_HEAD / "provenance.json").read_text())
+    assert provenance["val"]["auroc_visibility"] > 0.95 and "--latents vae_cpu" in provenance["command"]
+    assert trained_families(SHIPPED_LATENT_HEAD) == ["apartment", "hall"]
+
+
 def test_save_load_round_trip(tmp_path):
     head = LatentEvidenceHead(TINY).eval()
     head.save(tmp_path / "head", extra={"note": "test"})
