@@ -262,8 +262,9 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
 
 def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[str] | None:
     """The scene families the learned part of a method was trained on (from its checkpoint's
-    provenance): the transition of a world-model method, the CNN of ``bc``, the detector of
-    ``pid``; None for the expert, random, and a detector without provenance.
+    provenance): the transition of a world-model method (and its latent-head read-out, if any: the
+    union), the CNN of ``bc``, the detector of ``pid``; None for the expert, random, and a learned
+    part without provenance.
 
     The VAE and the detector that a world-model method reads through are the shipped ones, trained
     on both families; they stand in for the paper's pretrained SD-VAE and GroundingDINO, which saw
