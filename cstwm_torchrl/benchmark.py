@@ -43,6 +43,7 @@ Example:
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import re
@@ -369,9 +370,18 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
 
 def _write_json(path: Path, data) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: several may write one directory
     tmp.write_text(json.dumps(data, indent=1))
     os.replace(tmp, path)  # a killed run never leaves a half-written record that resume would trust
+
+
+def _update_config(out: Path, config: BenchmarkConfig) -> None:
+    """Merge ``config`` into ``out/config.json`` under an exclusive lock, so that processes started
+    together on other methods or families of one directory all land in it (no lost update)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".config.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        _write_json(out / "config.json", _merged_config(out, config))
 
 
 def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True) -> dict:
@@ -386,7 +396,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
     from cstwm_torchrl.envs import make_env
 
     out = Path(out)
-    _write_json(out / "config.json", _merged_config(out, config))
+    _update_config(out, config)
     pending = {}
     for method in config.methods:
         for family in config.families:

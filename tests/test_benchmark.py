@@ -221,6 +221,27 @@ def test_a_latent_head_read_out_is_what_the_planner_scores(tmp_path):
         build_method(MethodSpec.parse(f"lh={SHIPPED_WORLD_MODEL}+{tmp_path / 'bad'}"), RobotConfig())
 
 
+def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
+    """Processes started together on one directory merge their methods into config.json one at a time."""
+    import fcntl
+    import threading
+
+    from cstwm_torchrl.benchmark import _update_config
+
+    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]))
+    with open(tmp_path / ".config.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # another run is merging its config
+        writer = threading.Thread(target=_update_config, args=(tmp_path, BenchmarkConfig(methods=["random"])))
+        writer.start()
+        writer.join(timeout=1.0)
+        assert writer.is_alive(), "the update did not wait for the lock"
+        assert json.loads((tmp_path / "config.json").read_text())["methods"] == ["pid"]
+    writer.join(timeout=10)
+    merged = json.loads((tmp_path / "config.json").read_text())
+    assert merged["methods"] == ["pid", "random"] and merged["families"] == ["hall", "apartment"]
+    assert not list(tmp_path.glob("*.tmp"))
+
+
 def test_report_needs_records(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid"]).to_dict()))
     with pytest.raises(FileNotFoundError, match="no episode records"):
