@@ -57,6 +57,11 @@ class LatentHeadConfig:
             raise ValueError(f"latent_size must be >= {2 ** (len(self.channels) - 1)} for {len(self.channels)} "
                              f"stages, got {self.latent_size}")
 
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        """(C, h, w) of the latents it reads."""
+        return (self.latent_channels, self.latent_size, self.latent_size)
+
 
 class LatentEvidenceHead(CheckpointMixin, nn.Module):
     """(H_vis, sqrt(H_area)) [B, 2] from latents [B, C, h, w]; see the module docstring.

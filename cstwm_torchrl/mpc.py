@@ -108,9 +108,8 @@ class MPCPolicy(TensorDictSequential):
         readout = None
         if latent_head is not None:
             head = LatentEvidenceHead.load(latent_head).to(device).eval()
-            expected = (head.config.latent_channels, head.config.latent_size, head.config.latent_size)
-            if expected != tuple(transition.config.latent_shape):
-                raise ValueError(f"the latent head {latent_head} reads latents {expected} but the world model "
+            if head.config.latent_shape != tuple(transition.config.latent_shape):
+                raise ValueError(f"the latent head {latent_head} reads latents {head.config.latent_shape} but the world model "
                                  f"imagines {tuple(transition.config.latent_shape)}")
             readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
         planner = CEMPlanner.from_world_model(model, budget, reward=TrackingReward(reward, transition.robot),

@@ -29,7 +29,7 @@ def test_the_shipped_head_reads_the_shipped_codec_latents():
 
     head = LatentEvidenceHead.load(SHIPPED_LATENT_HEAD).eval()
     c, h, w = LatentCodec.load(SHIPPED_CODEC).config.latent_shape
-    assert (head.config.latent_channels, head.config.latent_size, head.config.latent_size) == (c, h, w)
+    assert head.config.latent_shape == (c, h, w)
     assert head(torch.zeros(2, c, h, w)).shape == (2, 2)
     provenance = json.loads((SHIPPED_LATENT_HEAD / "provenance.json").read_text())
     assert provenance["val"]["auroc_visibility"] > 0.95 and "--latents vae_cpu" in provenance["command"]
