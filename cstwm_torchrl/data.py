@@ -351,8 +351,12 @@ def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list
     """The committed rows of several data sets, concatenated, with only ``keys``; and per data set a
     short description (path, settings, rows, code versions) for provenance files.
 
-    ``segment_id`` and ``episode_id`` (when asked for) are offset per data set so that they stay
-    unique in the concatenation (a ``SliceSampler`` over it never joins two data sets).
+    Within each data set the rows come in episode-seed order (each episode's rows in step order):
+    a collection's workers commit episodes in the order they finish, which differs between runs,
+    so the storage order alone would make the same training seed draw other rows from the same
+    data. ``segment_id`` and ``episode_id`` (when asked for) are renumbered in that order and
+    offset per data set, so that they stay unique in the concatenation (a ``SliceSampler`` over it
+    never joins two data sets).
 
     Args:
         paths: data set directories.
@@ -367,14 +371,19 @@ def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list
     parts, sources, offsets = [], [], {"segment_id": 0, "episode_id": 0}
     for path in paths:
         buffer, manifest = open_dataset(path)
-        rows = buffer[:].select(*(k for k in keys if k != "latent"))
+        stored = buffer[:]
+        # stable sort: an episode's rows (and its segments) keep their stored step order
+        order = torch.argsort(stored["episode_seed"], stable=True)
+        rows = stored.select(*(k for k in keys if k != "latent"))[order]
         for key in offsets:
             if key in rows.keys():
-                rows[key] = rows[key] + offsets[key]
+                # consecutive ids in the new order: each id's rows are contiguous, so this keeps the grouping
+                renumbered = torch.unique_consecutive(rows[key], return_inverse=True)[1]
+                rows[key] = renumbered + offsets[key]
         offsets["segment_id"] += manifest["segments"]
         offsets["episode_id"] += len(manifest["episodes"])
         if latents is not None:
-            rows["latent"] = read_latents(path, latents, manifest["rows"])
+            rows["latent"] = read_latents(path, latents, manifest["rows"])[order]
         parts.append(rows)
         sources.append({"path": str(path), "settings": manifest["settings"], "rows": manifest["rows"],
                         "code_version": sorted({s["code_version"] for s in manifest["shards"]})})

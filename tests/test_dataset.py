@@ -112,3 +112,60 @@ def test_a_killed_collection_resumes_without_losing_or_duplicating_episodes(tmp_
         assert int(mine.sum()) == episode["rows"]
         assert torch.all(rows["episode_seed"][mine] == episode["episode_seed"])
         assert rows["step"][mine].tolist() == sorted(rows["step"][mine].tolist())
+
+
+def _write_fake_dataset(path, seeds, lengths):
+    """A data set of fake episodes committed in the order of ``seeds`` (as a collection's workers
+    do, in the order they finish), with a per-row latent that encodes (seed, step)."""
+    import json
+
+    from cstwm_torchrl.data import FORMAT, write_latents
+
+    config = CollectionConfig(**TINY, episodes=len(seeds))
+    parts, episodes, segments = [], [], 0
+    for episode_id, seed in enumerate(seeds):
+        episode = fake_episode(lengths[seed])
+        episode["episode_seed"].fill_(seed)
+        episode["rgb"][..., 0] = torch.arange(lengths[seed], dtype=torch.uint8).reshape(-1, 1, 1)   # step
+        episode["rgb"][..., 1] = seed
+        rows, dropped, n_segments = episode_rows(episode, config, episode_id, segments)
+        parts.append(rows)
+        episodes.append({"episode_id": episode_id, "episode_seed": seed, "rows": len(rows)})
+        segments += n_segments
+    rows = torch.cat(parts)
+    rows.memmap(path / "shards" / "run_000")
+    (path / "manifest.json").write_text(json.dumps({
+        "format": FORMAT, "settings": {}, "episodes": episodes, "rows": len(rows), "segments": segments,
+        "shards": [{"dir": "run_000", "rows": len(rows), "code_version": "test"}]}))
+
+    class Codec:   # the view's two marked channels as a [2, 1, 1] latent
+        config = CollectionConfig(**TINY)
+
+        def encode(self, rgb):
+            return rgb[..., :2].permute(0, 3, 1, 2)[:, :, :1, :1].float()
+
+    write_latents(path, Codec(), "fake", progress=False)
+
+
+def test_read_rows_orders_episodes_by_seed_whatever_order_they_were_committed_in(tmp_path):
+    from cstwm_torchrl.data import read_rows
+
+    lengths = {0: 6, 1: 4, 2: 5}
+    _write_fake_dataset(tmp_path / "a", [0, 1, 2], lengths)
+    _write_fake_dataset(tmp_path / "b", [2, 0, 1], lengths)      # the same episodes, finished in another order
+    keys = ["episode_seed", "episode_id", "segment_id", "step", "latent"]
+    a, _ = read_rows([tmp_path / "a"], keys, latents="fake")
+    b, _ = read_rows([tmp_path / "b"], keys, latents="fake")
+    assert (a == b).all()
+    # seed order, each episode in step order (fake_episode drops step 2, which splits it in two segments)
+    assert a["episode_seed"].tolist() == [0] * 5 + [1] * 3 + [2] * 4
+    assert a["step"].tolist() == [0, 1, 3, 4, 5, 0, 1, 3, 0, 1, 3, 4]
+    assert a["episode_id"].tolist() == [0] * 5 + [1] * 3 + [2] * 4
+    assert a["segment_id"].tolist() == [0, 0, 1, 1, 1, 2, 2, 3, 4, 4, 5, 5]
+    # the latents moved with their rows
+    assert torch.equal(a["latent"][:, 0, 0, 0].long(), a["step"])
+    assert torch.equal(a["latent"][:, 1, 0, 0].long(), a["episode_seed"])
+    # a second data set's ids continue after the first's
+    both, _ = read_rows([tmp_path / "a", tmp_path / "b"], keys, latents="fake")
+    assert both["segment_id"][12:].tolist() == [6 + s for s in a["segment_id"].tolist()]
+    assert both["episode_id"][12:].tolist() == [3 + e for e in a["episode_id"].tolist()]
