@@ -87,8 +87,10 @@ transfer: latents
 	  --out results/benchmark
 
 # Training seeds 1 and 2 of the full model (the report's spread over seeds, with the shipped seed 0), benchmarked.
+# 4000 steps: the learning rate is constant after a 500-step warm-up, so these are the first 4000 steps of the
+# shipped model's 6000-step recipe, and the shipped seed 0 kept its step-3500 checkpoint.
 seeds: latents
-	for s in 1 2; do [ -f runs/cpu_full_seed$$s/provenance.json ] || $(MAKE) world-model SEED=$$s RUN=runs/cpu_full_seed$$s || exit 1; done
+	for s in 1 2; do [ -f runs/cpu_full_seed$$s/provenance.json ] || $(MAKE) world-model SEED=$$s STEPS=4000 RUN=runs/cpu_full_seed$$s || exit 1; done
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best cst-wm.seed2=runs/cpu_full_seed2/best \
 	  --out results/benchmark
 

@@ -21,10 +21,10 @@ Methods (:class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]
 
 ``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
 ``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot. Labels
-``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread. Each record
-names the scene families its learned part was trained on (:func:`method_train_families`),
-so a checkpoint trained on one family and run on the other is reported as transfer (the
-paper's EVT-Bench -> Habitat column).
+``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread on the episodes
+every seed ran (:func:`seed_spread`). Each record names the scene families its learned part
+was trained on (:func:`method_train_families`), so a checkpoint trained on one family and
+run on the other is reported as transfer (the paper's EVT-Bench -> Habitat column).
 
 Layout of a benchmark directory (resumable: an episode whose record exists is not rerun)::
 
@@ -66,6 +66,7 @@ RECOVERY_PROTOCOLS = ("short_occlusion", "long_occlusion", "out_of_view", "distr
 MAIN_METRICS = ("SR", "TR", "CR_any", "F", "DRS", "ES")
 RECOVERY_METRICS = ("Re-acq", "TTR", "Post-F", "Rec-ES")
 ABLATION_METRICS = ("F", "DRS", "CR_any", "Re-acq")
+SPREAD_METRICS = ("TR", "F", "CR_any", "Re-acq")
 SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
@@ -540,8 +541,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def report_markdown(summary: dict, config: dict) -> str:
-    """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes)."""
+def report_markdown(summary: dict, config: dict, spread: dict | None = None) -> str:
+    """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes), with the spread
+    over training seeds of :func:`seed_spread` where given."""
     labels = list(summary)
     families = config["families"]
     split = config["split"]
@@ -586,20 +588,20 @@ def report_markdown(summary: dict, config: dict) -> str:
     parts += ["F, DRS, CR_any: the mean of the per-cell means; Re-acq: over all recovery-protocol episodes.\n",
               _table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
     parts += _transfer_section(summary, families, split)
-    groups = seed_groups(labels)
-    if groups:
+    if spread:
         parts.append("## Spread over training seeds\n")
         rows = []
-        for group, members in groups.items():
-            pooled = {label: _pooled_means(summary[label]) for label in members}
-            cells = []
-            for metric in ABLATION_METRICS:
-                values = [v[metric] for v in pooled.values() if not np.isnan(v[metric])]
-                cells.append(f"{np.mean(values):.2f} ± {np.std(values):.2f} ({len(values)})" if values else "n/a")
-            rows.append([group, ", ".join(members), *cells])
-        parts += [f"Methods named NAME{SEED_SUFFIX}K are training seeds of NAME. Each cell: mean ± standard deviation "
-                  "over the seeds (count) of the per-seed values of the pooled table above.\n",
-                  _table(["Method", "seeds", *ABLATION_METRICS], rows), ""]
+        for group, g in spread.items():
+            for label, values in g["per_seed"].items():
+                rows.append([label, str(g["episodes"])] + [_number(values[m]) for m in SPREAD_METRICS])
+            rows.append([f"**{group}: mean ± std over {len(g['per_seed'])} seeds**", str(g["episodes"])]
+                        + [f"{g['mean'][m]:.2f} ± {g['std'][m]:.2f}" if not np.isnan(g["mean"][m]) else "n/a"
+                           for m in SPREAD_METRICS])
+        parts += [f"Methods named NAME{SEED_SUFFIX}K are training seeds of NAME. Only the episodes that every seed "
+                  "of a group ran (the same cells and episode seeds; n) are compared. Per seed: TR, F and CR_any as the "
+                  "mean of the cell means, Re-acq over the recovery-protocol episodes with a loss event; then the "
+                  "mean ± population standard deviation over the seeds.\n",
+                  _table(["Method", "n", *SPREAD_METRICS], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -676,15 +678,52 @@ def seed_groups(labels: list[str]) -> dict[str, list[str]]:
     return {g: m for g, m in groups.items() if len(m) > 1}
 
 
-def _pooled_means(entry: dict) -> dict[str, float]:
-    """A method's pooled values: F, DRS, CR_any as the mean of its cell means, Re-acq over its recovery episodes."""
+def _pooled_means(entry: dict, names: tuple[str, ...] = ABLATION_METRICS) -> dict[str, float]:
+    """A method's pooled values: each metric but Re-acq as the mean of its cell means, Re-acq over its
+    recovery episodes."""
     out = {}
-    for metric in ABLATION_METRICS[:3]:
+    for metric in names:
+        if metric == "Re-acq":
+            rec = entry["recovery"]
+            out[metric] = rec[metric]["mean"] if rec and rec[metric]["count"] > 0 else float("nan")
+            continue
         means = [c["metrics"][metric]["mean"] for c in entry["cells"].values() if c["metrics"][metric]["count"] > 0]
         out[metric] = float(np.mean(means)) if means else float("nan")
-    rec = entry["recovery"]
-    out["Re-acq"] = rec["Re-acq"]["mean"] if rec and rec["Re-acq"]["count"] > 0 else float("nan")
     return out
+
+
+def seed_spread(records: list[dict]) -> dict:
+    """The spread over training seeds of every group of :func:`seed_groups`, on the episodes that all
+    of its seeds ran (the same cell and episode seed), so that a seed with fewer episodes does not
+    move the comparison.
+
+    Returns:
+        ``{group: {"members": [label], "episodes": n common, "per_seed": {label: {metric: value}},
+        "mean": {metric: value}, "std": {metric: value}}}`` over :data:`SPREAD_METRICS`; a
+        metric no seed defines is NaN, and a group with no common episode is left out.
+    """
+    by_label: dict[str, dict] = {}
+    for r in records:
+        by_label.setdefault(r["label"], {})[cell_name(r["family"], r["split"], r["protocol"]), r["seed"]] = r
+    out = {}
+    for group, members in seed_groups(list(by_label)).items():
+        common = sorted(set.intersection(*(set(by_label[m]) for m in members)))
+        if not common:
+            continue
+        per_seed = {m: _pooled_means(summarise([by_label[m][k] for k in common], n_resamples=1)[m], SPREAD_METRICS)
+                    for m in members}
+        stats = {}
+        for name, fn in (("mean", np.mean), ("std", np.std)):
+            stats[name] = {}
+            for metric in SPREAD_METRICS:
+                values = [v[metric] for v in per_seed.values() if not np.isnan(v[metric])]
+                stats[name][metric] = float(fn(values)) if values else float("nan")
+        out[group] = {"members": members, "episodes": len(common), "per_seed": per_seed, **stats}
+    return out
+
+
+def _number(value: float) -> str:
+    return "n/a" if np.isnan(value) else f"{value:.2f}"
 
 
 def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:
@@ -749,8 +788,9 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
     config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
-    _write_json(out / "report.json", {"config": config, "summary": summary})
-    (out / "report.md").write_text(report_markdown(summary, config))
+    spread = seed_spread(records)
+    _write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread})
+    (out / "report.md").write_text(report_markdown(summary, config, spread))
     if plots:
         plot_report(summary, config, out)
     return summary

@@ -131,16 +131,35 @@ def test_summary_and_tables_on_hand_made_records():
 
 
 def test_spread_over_training_seeds_on_hand_made_records():
-    from cstwm_torchrl.benchmark import seed_groups
+    from cstwm_torchrl.benchmark import seed_groups, seed_spread
 
     assert seed_groups(["cst-wm", "cst-wm.seed1", "cst-wm@robot", "pid", "nwm.seed2"]) == {"cst-wm": ["cst-wm", "cst-wm.seed1"]}
-    records = [_record(label, "hall", "standard", s, passes=24, F=f, DRS=1.0, CR_any=0.0)
+    records = [_record(label, "hall", "standard", s, passes=24, F=f, TR=f, CR_any=0.0)
                for label, f in (("m", 0.2), ("m.seed1", 0.6)) for s in range(2)]
-    config = {"methods": ["m", "m.seed1"], "families": ["hall"], "protocols": ["standard"], "split": "test",
-              "seed_start": 0, "episodes": 2, "max_steps": 10, "detector": "learned"}
-    md = report_markdown(summarise(records, n_resamples=50), config)
-    # F: per-seed values 0.2 and 0.6 -> mean 0.40, population std 0.20; Re-acq undefined for both
-    assert "| m | m, m.seed1 | 0.40 ± 0.20 (2) | 1.00 ± 0.00 (2) | 0.00 ± 0.00 (2) | n/a |" in md
+    records += [_record("m", "hall", "long_occlusion", 0, passes=24, TR=0.0, F=0.0, CR_any=1.0, **{"Re-acq": 1.0}),
+                _record("m.seed1", "hall", "long_occlusion", 0, passes=24, TR=0.0, F=0.0, CR_any=1.0, **{"Re-acq": 0.0})]
+    # episodes only seed 0 ran (another cell, another episode seed): left out of the comparison
+    records += [_record("m", "hall", "standard", 2, passes=24, F=1.0, TR=1.0, CR_any=1.0),
+                _record("m", "apartment", "standard", 0, passes=24, F=1.0, TR=1.0, CR_any=1.0),
+                _record("pid", "hall", "standard", 0, F=1.0, TR=1.0, CR_any=1.0)]
+    spread = seed_spread(records)
+    assert set(spread) == {"m"}
+    g = spread["m"]
+    assert g["members"] == ["m", "m.seed1"] and g["episodes"] == 3
+    # per seed, the mean of the cell means: m (0.2 + 0.0) / 2, m.seed1 (0.6 + 0.0) / 2
+    assert g["per_seed"]["m"]["TR"] == pytest.approx(0.1) and g["per_seed"]["m.seed1"]["F"] == pytest.approx(0.3)
+    assert g["per_seed"]["m"]["CR_any"] == pytest.approx(0.5)
+    assert g["mean"]["TR"] == pytest.approx(0.2) and g["std"]["TR"] == pytest.approx(0.1)   # population std
+    assert g["mean"]["Re-acq"] == pytest.approx(0.5) and g["std"]["Re-acq"] == pytest.approx(0.5)
+    config = {"methods": ["m", "m.seed1", "pid"], "families": ["apartment", "hall"],
+              "protocols": ["standard", "long_occlusion"], "split": "test",
+              "seed_start": 0, "episodes": 3, "max_steps": 10, "detector": "learned"}
+    md = report_markdown(summarise(records, n_resamples=50), config, spread)
+    section = md.split("## Spread over training seeds")[1].split("\n## ")[0]
+    assert "| m | 3 | 0.10 | 0.10 | 0.50 | 1.00 |" in section
+    assert "| m.seed1 | 3 | 0.30 | 0.30 | 0.50 | 0.00 |" in section
+    assert "| **m: mean ± std over 2 seeds** | 3 | 0.20 ± 0.10 | 0.20 ± 0.10 | 0.50 ± 0.00 | 0.50 ± 0.50 |" in section
+    assert "## Spread over training seeds" not in report_markdown(summarise(records, n_resamples=50), config)
 
 
 def test_transfer_table_on_hand_made_records(tmp_path):
