@@ -593,7 +593,8 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None) -> 
         rows = []
         for group, g in spread.items():
             for label, values in g["per_seed"].items():
-                rows.append([label, str(g["episodes"])] + [_number(values[m]) for m in SPREAD_METRICS])
+                rows.append([label, str(g["episodes"])] + [_number(values[m]) for m in SPREAD_METRICS[:-1]]
+                            + [f"{_number(values['Re-acq'])} (n={g['loss_episodes'][label]})"])
             rows.append([f"**{group}: mean ± std over {len(g['per_seed'])} seeds**", str(g["episodes"])]
                         + [f"{g['mean'][m]:.2f} ± {g['std'][m]:.2f}" if not np.isnan(g["mean"][m]) else "n/a"
                            for m in SPREAD_METRICS])
@@ -699,7 +700,8 @@ def seed_spread(records: list[dict]) -> dict:
 
     Returns:
         ``{group: {"members": [label], "episodes": n common, "per_seed": {label: {metric: value}},
-        "mean": {metric: value}, "std": {metric: value}}}`` over :data:`SPREAD_METRICS`; a
+        "loss_episodes": {label: episodes with a loss event (Re-acq's n)}, "mean": {metric: value},
+        "std": {metric: value}}}`` over :data:`SPREAD_METRICS`; a
         metric no seed defines is NaN, and a group with no common episode is left out.
     """
     by_label: dict[str, dict] = {}
@@ -710,15 +712,19 @@ def seed_spread(records: list[dict]) -> dict:
         common = sorted(set.intersection(*(set(by_label[m]) for m in members)))
         if not common:
             continue
-        per_seed = {m: _pooled_means(summarise([by_label[m][k] for k in common], n_resamples=1)[m], SPREAD_METRICS)
-                    for m in members}
+        per_seed, loss_episodes = {}, {}
+        for m in members:
+            entry = summarise([by_label[m][k] for k in common], n_resamples=1)[m]
+            per_seed[m] = _pooled_means(entry, SPREAD_METRICS)
+            loss_episodes[m] = entry["recovery"]["Re-acq"]["count"] if entry["recovery"] else 0
         stats = {}
         for name, fn in (("mean", np.mean), ("std", np.std)):
             stats[name] = {}
             for metric in SPREAD_METRICS:
                 values = [v[metric] for v in per_seed.values() if not np.isnan(v[metric])]
                 stats[name][metric] = float(fn(values)) if values else float("nan")
-        out[group] = {"members": members, "episodes": len(common), "per_seed": per_seed, **stats}
+        out[group] = {"members": members, "episodes": len(common), "per_seed": per_seed,
+                      "loss_episodes": loss_episodes, **stats}
     return out
 
 

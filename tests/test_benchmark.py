@@ -145,7 +145,7 @@ def test_spread_over_training_seeds_on_hand_made_records():
     spread = seed_spread(records)
     assert set(spread) == {"m"}
     g = spread["m"]
-    assert g["members"] == ["m", "m.seed1"] and g["episodes"] == 3
+    assert g["members"] == ["m", "m.seed1"] and g["episodes"] == 3 and g["loss_episodes"] == {"m": 1, "m.seed1": 1}
     # per seed, the mean of the cell means: m (0.2 + 0.0) / 2, m.seed1 (0.6 + 0.0) / 2
     assert g["per_seed"]["m"]["TR"] == pytest.approx(0.1) and g["per_seed"]["m.seed1"]["F"] == pytest.approx(0.3)
     assert g["per_seed"]["m"]["CR_any"] == pytest.approx(0.5)
@@ -156,8 +156,8 @@ def test_spread_over_training_seeds_on_hand_made_records():
               "seed_start": 0, "episodes": 3, "max_steps": 10, "detector": "learned"}
     md = report_markdown(summarise(records, n_resamples=50), config, spread)
     section = md.split("## Spread over training seeds")[1].split("\n## ")[0]
-    assert "| m | 3 | 0.10 | 0.10 | 0.50 | 1.00 |" in section
-    assert "| m.seed1 | 3 | 0.30 | 0.30 | 0.50 | 0.00 |" in section
+    assert "| m | 3 | 0.10 | 0.10 | 0.50 | 1.00 (n=1) |" in section
+    assert "| m.seed1 | 3 | 0.30 | 0.30 | 0.50 | 0.00 (n=1) |" in section
     assert "| **m: mean ± std over 2 seeds** | 3 | 0.20 ± 0.10 | 0.20 ± 0.10 | 0.50 ± 0.00 | 0.50 ± 0.50 |" in section
     assert "## Spread over training seeds" not in report_markdown(summarise(records, n_resamples=50), config)
 
