@@ -102,6 +102,9 @@ def main(argv=None):
     p.add_argument("--val-starts", type=int, default=128, help="9-row val slices for the 1- and 8-step evidence")
     p.add_argument("--sampling-steps", type=int, default=10, help="DDIM steps per imagined step in validation")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-seed", type=int, default=1,
+                   help="seed of the fixed validation material, independent of --seed so that every training seed "
+                        "is scored on the same val pairs and slices")
     p.add_argument("--out", type=Path, default=None, help="run directory (required unless --evaluate)")
     p.add_argument("--evaluate", type=Path, default=None, metavar="CHECKPOINT",
                    help="only validate a saved transition (e.g. OUT/best) on the same fixed val material")
@@ -128,8 +131,8 @@ def main(argv=None):
         raise ValueError(f"latents {args.latents!r} are {tuple(rows['latent'].shape[1:])}, the {args.preset} preset "
                          f"needs {(config.latent_channels, config.latent_size, config.latent_size)}")
     train = slice_buffer(rows, 2, args.batch_size)
-    # fixed validation material: drawn once with a fixed seed
-    torch.manual_seed(args.seed + 1)
+    # fixed validation material: drawn once, with its own seed (1 was seed + 1 for the shipped seed 0)
+    torch.manual_seed(args.val_seed)
     val_pairs = [pairs(slice_buffer(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
     starts = slice_buffer(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
     torch.manual_seed(args.seed)

@@ -112,6 +112,11 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     recorded = min(second["history"], key=lambda h: h["evidence_mae_8"])
     assert round(figures["evidence_mae_8"], 5) == recorded["evidence_mae_8"]
     assert "copy_evidence_mae_8" in figures
+    # the val material does not depend on the training seed: every seed is scored on the same slices
+    scored = lambda *extra: json.dumps(recipe("train_world_model").main(  # noqa: E731  (json: NaN == NaN)
+        common + [*extra, "--evaluate", str(tmp_path / "wm" / "best")]), sort_keys=True)
+    assert scored("--seed", "7") == json.dumps(figures, sort_keys=True)
+    assert scored("--val-seed", "2") != json.dumps(figures, sort_keys=True)
 
 
 @pytest.mark.parametrize("variant", ["no_mask", "mask_partial", "single_branch", "shuffled", "no_distance_loss",
