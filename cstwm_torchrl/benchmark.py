@@ -26,9 +26,13 @@ every seed ran (:func:`seed_spread`). Each record names the scene families its l
 was trained on (:func:`method_train_families`), so a checkpoint trained on one family and
 run on the other is reported as transfer (the paper's EVT-Bench -> Habitat column).
 
+Each record also names the weights it came from (:func:`method_weights`: a digest per checkpoint
+the method loads), and ``config.json`` keeps them per label: a checkpoint retrained at the same path
+is refused under a label that has episodes of the old weights, instead of pooling with them.
+
 Layout of a benchmark directory (resumable: an episode whose record exists is not rerun)::
 
-    OUT/config.json                                      the BenchmarkConfig
+    OUT/config.json                                      the BenchmarkConfig, the weights of each label
     OUT/episodes/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0003.json   one record per episode
     OUT/episodes/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0003.states.safetensors   a planner's inputs per step
     OUT/videos/METHOD/FAMILY-SPLIT-PROTOCOL/seed_0000.mp4      the first ``videos`` of a cell
@@ -262,6 +266,37 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
     return ActPolicyModule(make_policy(spec.name, robot, **kwargs))
 
 
+def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
+    """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector`` and
+    ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``; none
+    for the expert, random and the privileged ``segmentation`` detector."""
+    from cstwm_torchrl.codec import SHIPPED_CODEC
+    from cstwm_torchrl.evidence import SHIPPED_DETECTOR
+
+    detector_path = (None if detector == "segmentation" else
+                     Path(detector.split(":", 1)[1]) if detector.startswith("grounding-dino:") else
+                     SHIPPED_DETECTOR if detector == "learned" else Path(detector))
+    parts: dict[str, Path | None] = {}
+    if spec.is_world_model:
+        parts = {"transition": SHIPPED_WORLD_MODEL if spec.checkpoint is None else Path(spec.checkpoint),
+                 "codec": SHIPPED_CODEC, "detector": detector_path,
+                 "latent_head": None if spec.latent_head is None else Path(spec.latent_head)}
+    elif spec.name == "bc":
+        from cstwm_torchrl.reactive import SHIPPED_POLICY
+
+        parts = {"policy": SHIPPED_POLICY}
+    elif spec.name == "pid":
+        parts = {"detector": detector_path}
+    return {role: path for role, path in parts.items() if path is not None}
+
+
+def method_weights(spec: MethodSpec, detector: str = "learned") -> dict[str, str]:
+    """``{role: checkpoint_digest}`` of :func:`method_checkpoints`: which weights a record came from."""
+    from cstwm_torchrl.checkpoint import checkpoint_digest
+
+    return {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
+
+
 def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[str] | None:
     """The scene families the learned part of a method was trained on (from its checkpoint's
     provenance): the transition of a world-model method (and its latent-head read-out, if any: the
@@ -274,21 +309,18 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     """
     from cstwm_torchrl.data import trained_families
 
-    if spec.is_world_model:
-        families = trained_families(SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint)
-        if spec.latent_head is None or families is None:
-            return families
-        head_families = trained_families(spec.latent_head)  # a read-out head is a learned part too
-        return None if head_families is None else sorted(set(families) | set(head_families))
-    if spec.name == "bc":
-        from cstwm_torchrl.reactive import SHIPPED_POLICY
-
-        return trained_families(SHIPPED_POLICY)
-    if spec.name == "pid" and detector != "segmentation" and not detector.startswith("grounding-dino:"):
-        from cstwm_torchrl.evidence import SHIPPED_DETECTOR
-
-        return trained_families(SHIPPED_DETECTOR if detector == "learned" else detector)
-    return None
+    parts = method_checkpoints(spec, detector)
+    if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
+        parts.pop("detector", None)
+    roles = ("transition", "latent_head") if spec.is_world_model else ("policy", "detector")
+    families: set[str] = set()
+    for role in roles:
+        if role in parts:
+            found = trained_families(parts[role])
+            if found is None:
+                return None
+            families |= set(found)
+    return sorted(families) if families else None
 
 
 def _item(value) -> float | bool:
@@ -376,13 +408,13 @@ def _write_json(path: Path, data) -> None:
     os.replace(tmp, path)  # a killed run never leaves a half-written record that resume would trust
 
 
-def _update_config(out: Path, config: BenchmarkConfig) -> None:
-    """Merge ``config`` into ``out/config.json`` under an exclusive lock, so that processes started
-    together on other methods or families of one directory all land in it (no lost update)."""
+def _update_config(out: Path, config: BenchmarkConfig, weights: dict[str, dict[str, str]]) -> None:
+    """Merge ``config`` and the methods' ``weights`` into ``out/config.json`` under an exclusive lock, so
+    that processes started together on other methods or families of one directory all land in it."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / ".config.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
-        _write_json(out / "config.json", _merged_config(out, config))
+        _write_json(out / "config.json", _merged_config(out, config, weights))
 
 
 def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True) -> dict:
@@ -390,6 +422,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
 
     A directory holds one benchmark: rerunning with another config raises unless only
     ``methods``, ``protocols``, ``families`` or ``episodes`` grew (then the new episodes run).
+    It also raises if a method label was run before with other weights (:func:`method_weights`:
+    a retrained checkpoint at the same path), since its new episodes would pool with the old.
 
     Returns:
         ``{"ran": n, "skipped": n, "seconds": s}``.
@@ -397,7 +431,6 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
     from cstwm_torchrl.envs import make_env
 
     out = Path(out)
-    _update_config(out, config)
     pending = {}
     for method in config.methods:
         for family in config.families:
@@ -406,6 +439,9 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                          if not episode_path(out, method.label, family, config.split, protocol, s).exists()]
                 if seeds:
                     pending[method, family, protocol] = seeds
+    # Only a method with episodes to run needs its checkpoints (a finished one may be reported without them).
+    weights = {m.label: method_weights(m, config.detector) for m in config.methods if any(k[0] == m for k in pending)}
+    _update_config(out, config, weights)
     total = sum(map(len, pending.values()))
     skipped = len(config.methods) * len(config.families) * len(config.protocols) * config.episodes - total
     bar = tqdm(total=total, desc="benchmark", unit="ep", disable=not progress)
@@ -429,7 +465,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                 raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
             passes = policy.planner.denoising_passes if method.is_world_model else 0  # M T (S): a deterministic model has S = 1
             record.update(method=str(method), label=method.label, family=family, split=config.split,
-                          denoising_passes=passes, train_families=train_families[method.label])
+                          denoising_passes=passes, train_families=train_families[method.label],
+                          weights=weights[method.label])
             path = episode_path(out, method.label, family, config.split, protocol, seed)
             states = record.pop("states", None)
             if states is not None:  # before the record: a record on disk means the episode is complete
@@ -443,14 +480,15 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
     return {"ran": total, "skipped": skipped, "seconds": time.perf_counter() - start}
 
 
-def _merged_config(out: Path, config: BenchmarkConfig) -> dict:
+def _merged_config(out: Path, config: BenchmarkConfig, weights: dict[str, dict[str, str]]) -> dict:
     """The directory's config after this run: the union of the methods, protocols and families run
-    so far, the most episodes; raises if a fixed setting differs or a label names another checkpoint."""
-    path, new = out / "config.json", config.to_dict()
+    so far, the most episodes, and ``weights`` (``{label: method_weights}``) of every label run;
+    raises if a fixed setting differs, or a label names another checkpoint or other weights."""
+    path, new = out / "config.json", dict(config.to_dict(), weights=weights)
     if not path.exists():
         return new
     old = json.loads(path.read_text())
-    fixed = [k for k in new if k not in ("methods", "protocols", "families", "episodes", "videos")]
+    fixed = [k for k in new if k not in ("methods", "protocols", "families", "episodes", "videos", "weights")]
     changed = [k for k in fixed if old.get(k) != new[k]]
     if changed:
         raise ValueError(f"{out} holds a benchmark with other settings "
@@ -461,15 +499,45 @@ def _merged_config(out: Path, config: BenchmarkConfig) -> dict:
     if clash:
         raise ValueError(f"{out}: method label(s) {clash} were run as {[theirs[c] for c in clash]}, "
                          "another checkpoint or budget; give the new one another name")
-    merged = dict(new, episodes=max(old["episodes"], new["episodes"]))
+    _check_weights(out, old.get("weights", {}), weights)
+    unchecked = [label for label in weights if label not in old.get("weights", {})
+                 and any((out / "episodes" / label).glob("*/seed_*.json"))]
+    if unchecked:  # records written before digests were kept: new episodes could pool with other weights
+        raise ValueError(f"{out}: the records of {unchecked} name no weights, so new episodes cannot be checked "
+                         "against them; delete episodes/LABEL to rerun it, or give the method another label")
+    merged = dict(new, episodes=max(old["episodes"], new["episodes"]), weights={**old.get("weights", {}), **weights})
     for key in ("methods", "protocols", "families"):
         merged[key] = old[key] + [v for v in new[key] if v not in old[key]]
     return merged
 
 
+def _check_weights(where, old: dict[str, dict[str, str]], new: dict[str, dict[str, str]]) -> None:
+    """Raise if a label of both ``{label: method_weights}`` maps names other weights in ``new``."""
+    for label in sorted(set(old) & set(new)):
+        changed = [f"{role} {old[label].get(role)} -> {new[label].get(role)}"
+                   for role in sorted(set(old[label]) | set(new[label])) if old[label].get(role) != new[label].get(role)]
+        if changed:
+            raise ValueError(f"{where}: method {label!r} was run with other weights ({', '.join(changed)}); "
+                             f"give the new weights another label, or delete episodes/{label} to rerun it")
+
+
 def load_records(out: str | os.PathLike) -> list[dict]:
-    """Every episode record under ``out/episodes`` (sorted by method, cell, seed)."""
-    return [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
+    """Every episode record under ``out/episodes`` (sorted by method, cell, seed).
+
+    Raises:
+        ValueError: two records of one label name other weights (their ``weights``, see
+            :func:`method_weights`; records written before digests were kept have none, and pass).
+    """
+    records = [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
+    first: dict[str, dict] = {}
+    for r in records:
+        if "weights" in r:
+            seen = first.setdefault(r["label"], r)
+            if r["weights"] != seen["weights"]:
+                where = [f"{cell_name(x['family'], x['split'], x['protocol'])} seed {x['seed']}" for x in (seen, r)]
+                raise ValueError(f"{out}: the records of {r['label']!r} come from other weights ({where[0]}: "
+                                 f"{seen['weights']}, {where[1]}: {r['weights']}); delete the stale ones and rerun")
+    return records
 
 
 def load_episode_states(out: str | os.PathLike, label: str) -> list[tuple[dict, dict[str, torch.Tensor]]]:

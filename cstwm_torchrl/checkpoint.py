@@ -12,6 +12,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict
@@ -46,6 +47,32 @@ def read_checkpoint(path: str | os.PathLike, class_name: str, device: str | torc
     if meta.get("class") != class_name:
         raise ValueError(f"{path} holds a {meta.get('class')!r}, not a {class_name}")
     return meta, load_file(path / "model.safetensors", device=str(device))
+
+
+def checkpoint_digest(path: str | os.PathLike) -> str:
+    """A short sha256 (16 hex digits) of what a checkpoint loads: every file of the directory
+    ``path`` but ``provenance.json`` (names and bytes, in name order), or the file ``path``.
+
+    Two checkpoints with the same digest rebuild the same module with the same weights; a benchmark
+    record carries the digests of the checkpoints its method loaded, so records of other weights
+    under one label are refused rather than pooled.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    files = [path] if path.is_file() else sorted(
+        f for f in path.rglob("*") if f.is_file() and f.name != "provenance.json")
+    digest = hashlib.sha256()
+    for f in files:
+        if f != path:  # a directory: each file's name and size delimit its bytes in the hash
+            digest.update(f"{f.relative_to(path).as_posix()}\0{f.stat().st_size}\0".encode())
+        with open(f, "rb") as stream:
+            for chunk in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()[:16]
 
 
 class CheckpointMixin:

@@ -58,6 +58,7 @@ from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl import diagnostics
 from cstwm_torchrl.benchmark import load_episode_states
+from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data import provenance, read_rows, slice_buffer
 from cstwm_torchrl.evidence import is_visible, load_detector
@@ -367,6 +368,10 @@ def main(argv=None):
         results[-1]["stability"] = held_still_stability(transition, held, args.seed)
         if args.closed_loop is not None:
             pairs = load_episode_states(args.closed_loop, name)
+            planned_with = {r["weights"]["transition"] for r, _ in pairs if "weights" in r} - {checkpoint_digest(path)}
+            if planned_with:  # the label's episodes were planned by other weights than the model measured here
+                raise SystemExit(f"--closed-loop {args.closed_loop}: the episodes of {name!r} were planned with transition "
+                                 f"weights {sorted(planned_with)}, not those of {path} ({checkpoint_digest(path)})")
             results[-1]["closed_loop"] = closed_loop_sensitivity(transition, pairs, args.seed) if pairs else None
     record = provenance("recipes/diagnose.py", argv, args)
     settings = record["settings"]

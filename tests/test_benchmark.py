@@ -30,6 +30,13 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     record = json.loads(records[0].read_text())
     assert record["steps"] == 4 and len(record["log"]["distance"]) == 4 and record["denoising_passes"] == 24
     assert record["seed"] == 0 and record["protocol"] == "long_occlusion"
+    # each record names the weights it came from, as config.json does for its label
+    from cstwm_torchrl.checkpoint import checkpoint_digest
+
+    assert record["weights"]["transition"] == checkpoint_digest(SHIPPED_WORLD_MODEL)
+    assert set(record["weights"]) == {"transition", "codec", "detector"}
+    assert json.loads(records[2].read_text())["weights"] == {"detector": record["weights"]["detector"]}
+    assert json.loads((out / "config.json").read_text())["weights"]["cst-wm"] == record["weights"]
     # a planner's per-step inputs are saved beside its records (the diagnostics' closed-loop input)
     pairs = load_episode_states(out, "cst-wm")
     assert len(pairs) == 2 and not list((out / "episodes" / "pid").glob("*/*.safetensors"))
@@ -247,10 +254,11 @@ def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
 
     from cstwm_torchrl.benchmark import _update_config
 
-    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]))
+    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {"pid": {}})
     with open(tmp_path / ".config.lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX)  # another run is merging its config
-        writer = threading.Thread(target=_update_config, args=(tmp_path, BenchmarkConfig(methods=["random"])))
+        writer = threading.Thread(target=_update_config,
+                                  args=(tmp_path, BenchmarkConfig(methods=["random"]), {"random": {}}))
         writer.start()
         writer.join(timeout=1.0)
         assert writer.is_alive(), "the update did not wait for the lock"
@@ -259,6 +267,60 @@ def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
     merged = json.loads((tmp_path / "config.json").read_text())
     assert merged["methods"] == ["pid", "random"] and merged["families"] == ["hall", "apartment"]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
+    """A checkpoint retrained at the same path (same label, same spec) must not pool its episodes
+    with the old ones: the weights digest of config.json and of each record tells them apart."""
+    from cstwm_torchrl.benchmark import _update_config, method_weights
+    from cstwm_torchrl.checkpoint import checkpoint_digest, save_checkpoint
+
+    run = tmp_path / "run"
+    save_checkpoint(run, torch.nn.Linear(2, 2), {"in": 2})
+    (run / "provenance.json").write_text("{}")
+    spec = MethodSpec.parse(f"t={run}")
+    config = BenchmarkConfig(methods=[spec], families=["hall"])
+    weights = {"t": method_weights(spec)}
+    assert set(weights["t"]) == {"transition", "codec", "detector"}
+    assert method_weights(MethodSpec.parse("pid"), detector="segmentation") == {}  # privileged: no weights
+    out = tmp_path / "bench"
+    _update_config(out, config, weights)
+    _update_config(out, config, weights)  # the same weights: fine
+    (run / "provenance.json").write_text('{"note": "rewritten"}')  # not weights: same digest
+    assert method_weights(spec) == weights["t"]
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for f in run.iterdir():
+        (copy / f.name).write_bytes(f.read_bytes())
+    assert checkpoint_digest(copy) == checkpoint_digest(run)  # the bytes, not the path
+    save_checkpoint(run, torch.nn.Linear(2, 2), {"in": 2})  # retrained: other random weights
+    retrained = {"t": method_weights(spec)}
+    assert retrained["t"]["transition"] != weights["t"]["transition"]
+    assert retrained["t"]["codec"] == weights["t"]["codec"]
+    with pytest.raises(ValueError, match=r"'t' was run with other weights \(transition [0-9a-f]{16} -> [0-9a-f]{16}\)"):
+        _update_config(out, config, retrained)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        checkpoint_digest(tmp_path / "missing")
+
+    # records of one label from two weights are refused when read; records without digests pass
+    episodes = out / "episodes" / "t" / "hall-test-standard"
+    episodes.mkdir(parents=True)
+    for seed, w in enumerate([weights["t"], weights["t"], None]):
+        record = _record("t", "hall", "standard", seed, TR=0.5)
+        if w is not None:
+            record["weights"] = w
+        (episodes / f"seed_{seed:04d}.json").write_text(json.dumps(record))
+    assert len(write_report(out, plots=False)) == 1
+    (episodes / "seed_0003.json").write_text(json.dumps(dict(_record("t", "hall", "standard", 3, TR=0.5),
+                                                             weights=retrained["t"])))
+    with pytest.raises(ValueError, match="the records of 't' come from other weights"):
+        write_report(out, plots=False)
+    # a label whose records predate the digests cannot be checked: more episodes of it are refused
+    old = out / "episodes" / "u" / "hall-test-standard"
+    old.mkdir(parents=True)
+    (old / "seed_0000.json").write_text(json.dumps(_record("u", "hall", "standard", 0, TR=0.5)))
+    with pytest.raises(ValueError, match=r"the records of \['u'\] name no weights"):
+        _update_config(out, BenchmarkConfig(methods=[f"u={run}"], families=["hall"]), {"u": retrained["t"]})
 
 
 def test_report_needs_records(tmp_path):

@@ -67,8 +67,9 @@ def test_diagnose_quick_end_to_end_with_resume(tmp_path, recipe, two_models):
     assert again["results"][0]["seconds"] == -1.0
 
 
-def _closed_loop_dir(root, labels, episodes=3, steps=4):
-    """A benchmark directory by hand: per label, episodes with saved planner states and known F / TR."""
+def _closed_loop_dir(root, labels, episodes=3, steps=4, weights=None):
+    """A benchmark directory by hand: per label, episodes with saved planner states and known F / TR
+    (and, for the labels of ``weights``, the transition digest the records name)."""
     from safetensors.torch import save_file
 
     g = torch.Generator().manual_seed(0)
@@ -79,15 +80,21 @@ def _closed_loop_dir(root, labels, episodes=3, steps=4):
             save_file({"latent": torch.randn(steps, 4, 16, 16, generator=g), "evidence": torch.rand(steps, 2, generator=g),
                        "pose": torch.randn(steps, 3, generator=g), "prev_action": torch.zeros(steps, 3),
                        "action": torch.rand(steps, 3, generator=g) - 0.5}, path.with_suffix(".states.safetensors"))
-            path.write_text(json.dumps({"seed": seed, "steps": steps, "metrics": {"F": 0.1 * seed, "TR": 0.2 * seed}}))
+            record = {"seed": seed, "steps": steps, "metrics": {"F": 0.1 * seed, "TR": 0.2 * seed}}
+            if label in (weights or {}):
+                record["weights"] = {"transition": weights[label]}
+            path.write_text(json.dumps(record))
     return root
 
 
 def test_diagnose_correlates_closed_loop_sensitivity_with_performance(tmp_path, recipe, two_models):
-    loops = _closed_loop_dir(tmp_path / "bench", ["full", "no_mask"])
+    from cstwm_torchrl.checkpoint import checkpoint_digest
+
+    loops = _closed_loop_dir(tmp_path / "bench", ["full", "no_mask"], weights={"full": checkpoint_digest(two_models["full"])})
     out = tmp_path / "diag"
-    report = recipe("diagnose").main(["--models", f"full={two_models['full']}", f"no_mask={two_models['no_mask']}",
-                                      "--family", "hall", "--quick", "--closed-loop", str(loops), "--out", str(out)])
+    argv = ["--models", f"full={two_models['full']}", f"no_mask={two_models['no_mask']}",
+            "--family", "hall", "--quick", "--closed-loop", str(loops), "--out", str(out)]
+    report = recipe("diagnose").main(argv)
     full, leaky = (r["closed_loop"] for r in report["results"])
     # the mask: exactly zero |dE/da| in every episode, so no correlation is defined; the leaky model has one
     assert full["episodes"] == 3 and full["sensitivity"]["mean"] == 0.0 and full["corr_F"] is None
@@ -95,3 +102,7 @@ def test_diagnose_correlates_closed_loop_sensitivity_with_performance(tmp_path, 
     # F and TR are proportional here, so their correlations with the same sensitivities agree
     assert leaky["corr_F"]["r"] == pytest.approx(leaky["corr_TR"]["r"])
     assert "corr. with performance" in (out / "diagnostics.md").read_text()
+    # episodes planned by other weights than the model measured (a retrained checkpoint) are refused
+    _closed_loop_dir(tmp_path / "bench", ["no_mask"], weights={"no_mask": checkpoint_digest(two_models["full"])})
+    with pytest.raises(SystemExit, match="the episodes of 'no_mask' were planned with transition weights"):
+        recipe("diagnose").main(argv)
