@@ -20,7 +20,8 @@ Methods (:class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]
 ==================  ===========================================================================
 
 ``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
-``cst-wm@robot``; the budgets give the re-acquisition-against-compute plot. Labels
+``cst-wm@robot``; the budgets of one transition give the re-acquisition-against-compute curve,
+compared on the recovery episodes every budget ran (:func:`compute_curves`). Labels
 ``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread on the episodes
 every seed ran (:func:`seed_spread`). Each record names the scene families its learned part
 was trained on (:func:`method_train_families`), so a checkpoint trained on one family and
@@ -609,9 +610,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def report_markdown(summary: dict, config: dict, spread: dict | None = None) -> str:
+def report_markdown(summary: dict, config: dict, spread: dict | None = None, curves: dict | None = None) -> str:
     """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes), with the spread
-    over training seeds of :func:`seed_spread` where given."""
+    over training seeds of :func:`seed_spread` and the budgets of :func:`compute_curves` where given."""
     labels = list(summary)
     families = config["families"]
     split = config["split"]
@@ -671,6 +672,14 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None) -> 
                   "mean of the cell means, Re-acq over the recovery-protocol episodes with a loss event; then the "
                   "mean ± population standard deviation over the seeds.\n",
                   _table(["Method", "n", *SPREAD_METRICS], rows), ""]
+    if curves:
+        parts.append("## Re-acquisition against planning compute (the data of the paper's fig:runtime_pareto)\n")
+        rows = [[q["label"], str(q["denoising_passes"]), f"{q['wall_s_per_step']:.3f}", str(c["episodes"]),
+                 f"{_cell(q, 'Re-acq')} (n={q['Re-acq']['count']})"] for c in curves.values() for q in c["points"]]
+        parts += ["One transition planned with other budgets (NAME@BUDGET), compared on the recovery-protocol "
+                  "episodes that every budget of it ran (n episodes; Re-acq's n: those with a loss event). Wall time "
+                  "per step as measured, on a shared machine.\n",
+                  _table(["Method", "passes/step", "wall s/step", "episodes", "Re-acq"], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -737,14 +746,39 @@ def _transfer_section(summary: dict, families: list[str], split: str) -> list[st
     return parts
 
 
+def _groups_of(labels: list[str], key) -> dict[str, list[str]]:
+    """``labels`` grouped by ``key(label)``, only the groups of two or more."""
+    groups: dict[str, list[str]] = {}
+    for label in labels:
+        groups.setdefault(key(label), []).append(label)
+    return {g: m for g, m in groups.items() if len(m) > 1}
+
+
 def seed_groups(labels: list[str]) -> dict[str, list[str]]:
     """Labels that are training seeds of one method: ``NAME`` and ``NAME.seedK`` form group ``NAME``
     (only groups of two or more are returned)."""
-    groups: dict[str, list[str]] = {}
-    for label in labels:
+    def key(label):
         name, at, budget = label.partition("@")
-        groups.setdefault(name.split(SEED_SUFFIX)[0] + at + budget, []).append(label)
-    return {g: m for g, m in groups.items() if len(m) > 1}
+        return name.split(SEED_SUFFIX)[0] + at + budget
+
+    return _groups_of(labels, key)
+
+
+def budget_groups(labels: list[str]) -> dict[str, list[str]]:
+    """Labels that plan one transition with other budgets: ``NAME`` and ``NAME@BUDGET`` form group
+    ``NAME`` (only groups of two or more are returned)."""
+    return _groups_of(labels, lambda label: label.partition("@")[0])
+
+
+def _common_episodes(records: list[dict], members: list[str]) -> list[list[dict]]:
+    """Per label of ``members``, its records of the episodes (cell, episode seed) that every member ran,
+    in one order; empty lists if there is none."""
+    by_label: dict[str, dict] = {m: {} for m in members}
+    for r in records:
+        if r["label"] in by_label:
+            by_label[r["label"]][cell_name(r["family"], r["split"], r["protocol"]), r["seed"]] = r
+    common = sorted(set.intersection(*(set(episodes) for episodes in by_label.values())))
+    return [[by_label[m][k] for k in common] for m in members]
 
 
 def _pooled_means(entry: dict, names: tuple[str, ...] = ABLATION_METRICS) -> dict[str, float]:
@@ -772,17 +806,14 @@ def seed_spread(records: list[dict]) -> dict:
         "std": {metric: value}}}`` over :data:`SPREAD_METRICS`; a
         metric no seed defines is NaN, and a group with no common episode is left out.
     """
-    by_label: dict[str, dict] = {}
-    for r in records:
-        by_label.setdefault(r["label"], {})[cell_name(r["family"], r["split"], r["protocol"]), r["seed"]] = r
     out = {}
-    for group, members in seed_groups(list(by_label)).items():
-        common = sorted(set.intersection(*(set(by_label[m]) for m in members)))
-        if not common:
+    for group, members in seed_groups(sorted({r["label"] for r in records})).items():
+        common = _common_episodes(records, members)
+        if not common[0]:
             continue
         per_seed, loss_episodes = {}, {}
-        for m in members:
-            entry = summarise([by_label[m][k] for k in common], n_resamples=1)[m]
+        for m, rs in zip(members, common):
+            entry = summarise(rs, n_resamples=1)[m]
             per_seed[m] = _pooled_means(entry, SPREAD_METRICS)
             loss_episodes[m] = entry["recovery"]["Re-acq"]["count"] if entry["recovery"] else 0
         stats = {}
@@ -791,8 +822,33 @@ def seed_spread(records: list[dict]) -> dict:
             for metric in SPREAD_METRICS:
                 values = [v[metric] for v in per_seed.values() if not np.isnan(v[metric])]
                 stats[name][metric] = float(fn(values)) if values else float("nan")
-        out[group] = {"members": members, "episodes": len(common), "per_seed": per_seed,
+        out[group] = {"members": members, "episodes": len(common[0]), "per_seed": per_seed,
                       "loss_episodes": loss_episodes, **stats}
+    return out
+
+
+def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
+    """Re-acquisition against planning compute (the paper's fig:runtime_pareto): for every group of
+    :func:`budget_groups`, Re-acq of each budget on the recovery-protocol episodes that every budget
+    of the group ran, so that the budgets are compared on the same episodes.
+
+    Returns:
+        ``{group: {"episodes": n common recovery episodes, "points": [{"label", "denoising_passes",
+        "wall_s_per_step", "Re-acq": aggregate (its count: episodes with a loss event)}] in order of
+        denoising passes}}``; a group with no common recovery episode is left out.
+    """
+    recovery = [r for r in records if r["protocol"] in RECOVERY_PROTOCOLS]
+    out = {}
+    for group, members in budget_groups(sorted({r["label"] for r in recovery})).items():
+        common = _common_episodes(recovery, members)
+        if not common[0]:
+            continue
+        points = []
+        for m, rs in zip(members, common):
+            entry = summarise(rs, n_resamples=n_resamples)[m]
+            points.append({"label": m, "denoising_passes": entry["denoising_passes"],
+                           "wall_s_per_step": entry["wall_s_per_step"], "Re-acq": entry["recovery"]["Re-acq"]})
+        out[group] = {"episodes": len(common[0]), "points": sorted(points, key=lambda q: q["denoising_passes"])}
     return out
 
 
@@ -800,8 +856,10 @@ def _number(value: float) -> str:
     return "n/a" if np.isnan(value) else f"{value:.2f}"
 
 
-def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:
-    """Metric bars with 95% intervals per cell, and Re-acq against denoising passes per planning step."""
+def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = None) -> list[Path]:
+    """Metric bars with 95% intervals per cell, and Re-acq against denoising passes per planning step:
+    a line per group of :func:`compute_curves` (its budgets on their common episodes), a point for
+    every other planner (on all its recovery episodes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -828,10 +886,18 @@ def plot_report(summary: dict, config: dict, out: Path) -> list[Path]:
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
+    curves = curves or {}
+    on_curves = {q["label"] for c in curves.values() for q in c["points"]}
     planners = [label for label in labels if summary[label]["denoising_passes"] > 0 and summary[label]["recovery"]
-                and summary[label]["recovery"]["Re-acq"]["count"] > 0]
-    if planners:
+                and summary[label]["recovery"]["Re-acq"]["count"] > 0 and label not in on_curves]
+    if planners or curves:
         fig, ax = plt.subplots(figsize=(5, 3.5))
+        for group, c in curves.items():
+            points = [q for q in c["points"] if q["Re-acq"]["count"] > 0]
+            mean = np.array([q["Re-acq"]["mean"] for q in points])
+            errors = np.stack([mean - [q["Re-acq"]["lo"] for q in points], [q["Re-acq"]["hi"] for q in points] - mean])
+            ax.errorbar([q["denoising_passes"] for q in points], mean, yerr=errors, fmt="o-", capsize=3,
+                        label=f"{group} budgets ({c['episodes']} common episodes)")
         for label in planners:
             s = summary[label]
             a = s["recovery"]["Re-acq"]
@@ -862,9 +928,10 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
     config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
-    spread = seed_spread(records)
-    _write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread})
-    (out / "report.md").write_text(report_markdown(summary, config, spread))
+    spread, curves = seed_spread(records), compute_curves(records)
+    _write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread,
+                                      "compute_curves": curves})
+    (out / "report.md").write_text(report_markdown(summary, config, spread, curves))
     if plots:
-        plot_report(summary, config, out)
+        plot_report(summary, config, out, curves)
     return summary

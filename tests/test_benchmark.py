@@ -169,6 +169,34 @@ def test_spread_over_training_seeds_on_hand_made_records():
     assert "## Spread over training seeds" not in report_markdown(summarise(records, n_resamples=50), config)
 
 
+def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
+    from cstwm_torchrl.benchmark import budget_groups, compute_curves
+
+    assert budget_groups(["cst-wm", "cst-wm@robot", "cst-wm.seed1", "nwm@fast", "pid"]) == {
+        "cst-wm": ["cst-wm", "cst-wm@robot"]}
+    records = [_record("m", "hall", "long_occlusion", s, passes=24, **{"Re-acq": v})
+               for s, v in enumerate([1.0, 0.0, 1.0, math.nan])]  # seed 3: no loss event
+    records += [_record("m@robot", "hall", "long_occlusion", s, passes=80, **{"Re-acq": 1.0}) for s in (0, 1, 3)]
+    records += [_record("m", "hall", "standard", 0, passes=24, **{"Re-acq": 0.0}),  # not a recovery protocol
+                _record("m@robot", "hall", "standard", 0, passes=80, **{"Re-acq": 1.0}),
+                _record("n", "hall", "long_occlusion", 0, passes=24, **{"Re-acq": 0.0})]  # one budget: no curve
+    curves = compute_curves(records, n_resamples=50)
+    assert set(curves) == {"m"} and curves["m"]["episodes"] == 3  # seeds 0, 1, 3 of long_occlusion
+    low, high = curves["m"]["points"]
+    assert (low["label"], low["denoising_passes"], high["label"], high["denoising_passes"]) == ("m", 24, "m@robot", 80)
+    assert low["Re-acq"]["mean"] == pytest.approx(0.5) and low["Re-acq"]["count"] == 2  # seed 2 left out
+    assert high["Re-acq"]["mean"] == 1.0 and high["Re-acq"]["count"] == 3
+    config = {"methods": ["m", "m@robot", "n"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
+              "split": "test", "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
+    summary = summarise(records, n_resamples=50)
+    section = report_markdown(summary, config, curves=curves).split("## Re-acquisition against planning compute")[1]
+    assert "| m | 24 | 0.200 | 3 | 0.50 [" in section and "| m@robot | 80 | 0.200 | 3 | 1.00 [1.00, 1.00] (n=3) |" in section
+    assert "## Re-acquisition against planning compute" not in report_markdown(summary, config)
+    from cstwm_torchrl.benchmark import plot_report
+
+    assert tmp_path / "reacq_vs_compute.png" in plot_report(summary, config, tmp_path, curves)
+
+
 def test_transfer_table_on_hand_made_records(tmp_path):
     from cstwm_torchrl.benchmark import method_train_families
     from cstwm_torchrl.data import trained_families
