@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head benchmark-latent-head diagnostics clean
+.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head benchmark-latent-head benchmark-compute diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -106,6 +106,12 @@ benchmark-latent-head: setup
 	$(PY) recipes/benchmark.py --preset full \
 	  --methods cst-wm-latent-head=cstwm_torchrl/checkpoints/cstwm_cpu+cstwm_torchrl/checkpoints/latent_head_cpu \
 	  --out results/benchmark
+
+# The shipped CST-WM planned with the `robot` budget (80 denoising passes per step against the cpu
+# budget's 24) on the recovery protocols: the report's re-acquisition against planning compute.
+benchmark-compute: setup
+	$(PY) recipes/benchmark.py --preset full --methods cst-wm@robot \
+	  --protocols short_occlusion long_occlusion out_of_view distractor_crossing --out results/benchmark
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
 # `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and
