@@ -894,6 +894,8 @@ def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = No
         fig, ax = plt.subplots(figsize=(5, 3.5))
         for group, c in curves.items():
             points = [q for q in c["points"] if q["Re-acq"]["count"] > 0]
+            if not points:  # no budget lost the target on the common episodes
+                continue
             mean = np.array([q["Re-acq"]["mean"] for q in points])
             errors = np.stack([mean - [q["Re-acq"]["lo"] for q in points], [q["Re-acq"]["hi"] for q in points] - mean])
             ax.errorbar([q["denoising_passes"] for q in points], mean, yerr=errors, fmt="o-", capsize=3,
