@@ -674,12 +674,14 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                   _table(["Method", "n", *SPREAD_METRICS], rows), ""]
     if curves:
         parts.append("## Re-acquisition against planning compute (the data of the paper's fig:runtime_pareto)\n")
-        rows = [[q["label"], str(q["denoising_passes"]), f"{q['wall_s_per_step']:.3f}", str(c["episodes"]),
+        rows = [[q["label"], str(q["denoising_passes"]), str(q["sample_passes"]), f"{q['wall_s_per_step']:.3f}",
+                 str(c["episodes"]),
                  f"{_cell(q, 'Re-acq')} (n={q['Re-acq']['count']})"] for c in curves.values() for q in c["points"]]
         parts += ["One transition planned with other budgets (NAME@BUDGET), compared on the recovery-protocol "
                   "episodes that every budget of it ran (n episodes; Re-acq's n: those with a loss event). Wall time "
                   "per step as measured, on a shared machine.\n",
-                  _table(["Method", "passes/step", "wall s/step", "episodes", "Re-acq"], rows), ""]
+                  _table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
+                          "Re-acq"], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -827,6 +829,14 @@ def seed_spread(records: list[dict]) -> dict:
     return out
 
 
+def sample_passes(label: str, denoising_passes: int) -> int:
+    """Denoising passes per planning step times the candidates of the label's budget (M T S N): the
+    paper's compute axis in units of one candidate's pass (``NAME@BUDGET``; ``cpu`` without one)."""
+    from cstwm_torchrl.planner import PlannerBudget
+
+    return denoising_passes * PlannerBudget.preset(label.partition("@")[2] or "cpu").candidates
+
+
 def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
     """Re-acquisition against planning compute (the paper's fig:runtime_pareto): for every group of
     :func:`budget_groups`, Re-acq of each budget on the recovery-protocol episodes that every budget
@@ -834,8 +844,9 @@ def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
 
     Returns:
         ``{group: {"episodes": n common recovery episodes, "points": [{"label", "denoising_passes",
-        "wall_s_per_step", "Re-acq": aggregate (its count: episodes with a loss event)}] in order of
-        denoising passes}}``; a group with no common recovery episode is left out.
+        "sample_passes" (:func:`sample_passes`), "wall_s_per_step", "Re-acq": aggregate (its count:
+        episodes with a loss event)}] in order of sample passes}}``; a group with no common recovery
+        episode is left out.
     """
     recovery = [r for r in records if r["protocol"] in RECOVERY_PROTOCOLS]
     out = {}
@@ -847,8 +858,9 @@ def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
         for m, rs in zip(members, common):
             entry = summarise(rs, n_resamples=n_resamples)[m]
             points.append({"label": m, "denoising_passes": entry["denoising_passes"],
+                           "sample_passes": sample_passes(m, entry["denoising_passes"]),
                            "wall_s_per_step": entry["wall_s_per_step"], "Re-acq": entry["recovery"]["Re-acq"]})
-        out[group] = {"episodes": len(common[0]), "points": sorted(points, key=lambda q: q["denoising_passes"])}
+        out[group] = {"episodes": len(common[0]), "points": sorted(points, key=lambda q: q["sample_passes"])}
     return out
 
 
@@ -857,7 +869,8 @@ def _number(value: float) -> str:
 
 
 def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = None) -> list[Path]:
-    """Metric bars with 95% intervals per cell, and Re-acq against denoising passes per planning step:
+    """Metric bars with 95% intervals per cell, and Re-acq against candidate passes per planning step
+    (M T S N, :func:`sample_passes`):
     a line per group of :func:`compute_curves` (its budgets on their common episodes), a point for
     every other planner (on all its recovery episodes)."""
     import matplotlib
@@ -891,24 +904,25 @@ def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = No
     planners = [label for label in labels if summary[label]["denoising_passes"] > 0 and summary[label]["recovery"]
                 and summary[label]["recovery"]["Re-acq"]["count"] > 0 and label not in on_curves]
     if planners or curves:
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+        fig, ax = plt.subplots(figsize=(7.5, 3.5))
         for group, c in curves.items():
             points = [q for q in c["points"] if q["Re-acq"]["count"] > 0]
             if not points:  # no budget lost the target on the common episodes
                 continue
             mean = np.array([q["Re-acq"]["mean"] for q in points])
             errors = np.stack([mean - [q["Re-acq"]["lo"] for q in points], [q["Re-acq"]["hi"] for q in points] - mean])
-            ax.errorbar([q["denoising_passes"] for q in points], mean, yerr=errors, fmt="o-", capsize=3,
+            ax.errorbar([q["sample_passes"] for q in points], mean, yerr=errors, fmt="o-", capsize=3,
                         label=f"{group} budgets ({c['episodes']} common episodes)")
         for label in planners:
             s = summary[label]
             a = s["recovery"]["Re-acq"]
-            ax.errorbar([s["denoising_passes"]], [a["mean"]], yerr=[[a["mean"] - a["lo"]], [a["hi"] - a["mean"]]],
+            ax.errorbar([sample_passes(label, s["denoising_passes"])], [a["mean"]],
+                        yerr=[[a["mean"] - a["lo"]], [a["hi"] - a["mean"]]],
                         fmt="o", capsize=3, label=label)
-        ax.set_xlabel("denoising passes per planning step (M T S)")
+        ax.set_xlabel("candidate denoising passes per planning step (M T S N)")
         ax.set_ylabel("Re-acq (recovery protocols)")
         ax.set_title("Re-acquisition against planning compute")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # beside the axes: points overlap
         fig.tight_layout()
         path = out / "reacq_vs_compute.png"
         fig.savefig(path, dpi=120)

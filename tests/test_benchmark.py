@@ -184,13 +184,15 @@ def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
     assert set(curves) == {"m"} and curves["m"]["episodes"] == 3  # seeds 0, 1, 3 of long_occlusion
     low, high = curves["m"]["points"]
     assert (low["label"], low["denoising_passes"], high["label"], high["denoising_passes"]) == ("m", 24, "m@robot", 80)
+    assert (low["sample_passes"], high["sample_passes"]) == (24 * 32, 80 * 24)  # x the budgets' candidates N
     assert low["Re-acq"]["mean"] == pytest.approx(0.5) and low["Re-acq"]["count"] == 2  # seed 2 left out
     assert high["Re-acq"]["mean"] == 1.0 and high["Re-acq"]["count"] == 3
     config = {"methods": ["m", "m@robot", "n"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
               "split": "test", "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
     summary = summarise(records, n_resamples=50)
     section = report_markdown(summary, config, curves=curves).split("## Re-acquisition against planning compute")[1]
-    assert "| m | 24 | 0.200 | 3 | 0.50 [" in section and "| m@robot | 80 | 0.200 | 3 | 1.00 [1.00, 1.00] (n=3) |" in section
+    assert "| m | 24 | 768 | 0.200 | 3 | 0.50 [" in section
+    assert "| m@robot | 80 | 1920 | 0.200 | 3 | 1.00 [1.00, 1.00] (n=3) |" in section
     assert "## Re-acquisition against planning compute" not in report_markdown(summary, config)
     from cstwm_torchrl.benchmark import plot_report
 
