@@ -136,6 +136,13 @@ class MethodSpec:
         return self.checkpoint is not None or self.name == "cst-wm"
 
     @property
+    def transition(self) -> Path | None:
+        """The transition checkpoint a world-model method plans with (``cst-wm``: the shipped one)."""
+        if not self.is_world_model:
+            return None
+        return SHIPPED_WORLD_MODEL if self.checkpoint is None else Path(self.checkpoint)
+
+    @property
     def label(self) -> str:
         """The directory and table name: ``name``, plus ``@budget`` for a non-default budget."""
         return self.name if self.budget == "cpu" else f"{self.name}@{self.budget}"
@@ -244,9 +251,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
         from cstwm_torchrl.mpc import MPCPolicy
         from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig
 
-        checkpoint = SHIPPED_WORLD_MODEL if spec.checkpoint is None else spec.checkpoint
         reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
-        return MPCPolicy.from_checkpoint(checkpoint, spec.budget, detector, seed=planner_seed, reward=reward,
+        return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
                                          latent_head=spec.latent_head, **planner_kwargs)
     if planner_kwargs or target_scale is not None:
         given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
@@ -272,14 +278,12 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
     ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``; none
     for the expert, random and the privileged ``segmentation`` detector."""
     from cstwm_torchrl.codec import SHIPPED_CODEC
-    from cstwm_torchrl.evidence import SHIPPED_DETECTOR
+    from cstwm_torchrl.evidence import detector_checkpoint
 
-    detector_path = (None if detector == "segmentation" else
-                     Path(detector.split(":", 1)[1]) if detector.startswith("grounding-dino:") else
-                     SHIPPED_DETECTOR if detector == "learned" else Path(detector))
+    detector_path = detector_checkpoint(detector)
     parts: dict[str, Path | None] = {}
     if spec.is_world_model:
-        parts = {"transition": SHIPPED_WORLD_MODEL if spec.checkpoint is None else Path(spec.checkpoint),
+        parts = {"transition": spec.transition,
                  "codec": SHIPPED_CODEC, "detector": detector_path,
                  "latent_head": None if spec.latent_head is None else Path(spec.latent_head)}
     elif spec.name == "bc":

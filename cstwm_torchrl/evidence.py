@@ -51,7 +51,7 @@ from cstwm_torchrl.checkpoint import CheckpointMixin
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
     "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
-    "is_visible", "load_detector", "SHIPPED_DETECTOR", "view_features", "view_input",
+    "detector_checkpoint", "is_visible", "load_detector", "SHIPPED_DETECTOR", "view_features", "view_input",
 ]
 
 SHIPPED_DETECTOR = Path(__file__).parent / "checkpoints" / "evidence_cnn"
@@ -349,9 +349,20 @@ def load_detector(name_or_path: str | os.PathLike = "learned", device: str | tor
     if name == "segmentation":
         return SegmentationEvidence("any")
     if name.startswith("grounding-dino:"):
-        return GroundingDinoDetector(name.split(":", 1)[1], device=device)
-    path = SHIPPED_DETECTOR if name == "learned" else Path(name)
-    return CNNEvidenceDetector.load(path, device)
+        return GroundingDinoDetector(detector_checkpoint(name), device=device)
+    return CNNEvidenceDetector.load(detector_checkpoint(name), device)
+
+
+def detector_checkpoint(name_or_path: str | os.PathLike) -> Path | None:
+    """The checkpoint :func:`load_detector` reads for a detector name: the shipped CNN for
+    ``"learned"``, ``PATH`` of ``"grounding-dino:PATH"``, the directory itself, or None for the
+    privileged ``"segmentation"`` reference (no weights)."""
+    name = str(name_or_path)
+    if name == "segmentation":
+        return None
+    if name.startswith("grounding-dino:"):
+        return Path(name.split(":", 1)[1])
+    return SHIPPED_DETECTOR if name == "learned" else Path(name)
 
 
 @torch.no_grad()
