@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo benchmark test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head benchmark-latent-head benchmark-compute diagnostics clean
+.PHONY: setup demo benchmark benchmark-projected test test-slow bench data detector vae latents world-model ablations transfer seeds reactive latent-head benchmark-latent-head benchmark-compute diagnostics clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -17,9 +17,25 @@ demo: setup
 
 # The full closed-loop benchmark at the cpu preset (resumable; hours on 2 cores). WM_METHODS adds trained
 # transitions planned the same way, e.g. WM_METHODS="nwm=runs/cpu_nwm/best no_mask=runs/cpu_no_mask/best".
+# results/benchmark holds the planners as first measured, with the paper's A_valid penalty on samples that
+# break the rate limit (PAPER_PLANNER); every target that adds to it keeps that setting.
 WM_METHODS ?=
+PAPER_PLANNER := --rate-limit penalise
 benchmark: setup
-	$(PY) recipes/benchmark.py --preset full --methods pid bc expert random cst-wm $(WM_METHODS) --out results/benchmark
+	$(PY) recipes/benchmark.py --preset full --methods pid bc expert random cst-wm $(WM_METHODS) $(PAPER_PLANNER) \
+	  --out results/benchmark
+
+# The default planner (samples through the platform's rate limiter) in results/benchmark_projected: CEM on the
+# simulator itself (sim-cem, the ceiling of this objective and budget), the shipped CST-WM, PID for reference
+# (it does not plan), CST-WM on the recovery protocols, and training seeds 1 and 2 (after `make seeds`); and
+# sim-cem with the paper's penalty on the standard episodes of results/benchmark. Hours on 2 cores.
+benchmark-projected: setup
+	$(PY) recipes/benchmark.py --preset full --methods sim-cem cst-wm pid --protocols standard --out results/benchmark_projected
+	$(PY) recipes/benchmark.py --preset full --methods cst-wm pid \
+	  --protocols short_occlusion long_occlusion out_of_view distractor_crossing --out results/benchmark_projected
+	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best \
+	  cst-wm.seed2=runs/cpu_full_seed2/best --protocols standard --out results/benchmark_projected
+	$(PY) recipes/benchmark.py --preset full --methods sim-cem --protocols standard $(PAPER_PLANNER) --out results/benchmark
 
 test: setup
 	$(PY) -m pytest -q
@@ -84,7 +100,7 @@ ablations: latents
 transfer: latents
 	[ -f runs/cpu_full_apartment/provenance.json ] || $(MAKE) world-model FAMILIES=apartment RUN=runs/cpu_full_apartment
 	$(PY) recipes/benchmark.py --preset full --methods transfer_apartment=runs/cpu_full_apartment/best --families hall \
-	  --out results/benchmark
+	  $(PAPER_PLANNER) --out results/benchmark
 
 # Training seeds 1 and 2 of the full model (the report's spread over seeds, with the shipped seed 0), benchmarked.
 # 4000 steps: the learning rate is constant after a 500-step warm-up, so these are the first 4000 steps of the
@@ -92,7 +108,7 @@ transfer: latents
 seeds: latents
 	for s in 1 2; do [ -f runs/cpu_full_seed$$s/provenance.json ] || $(MAKE) world-model SEED=$$s STEPS=4000 RUN=runs/cpu_full_seed$$s || exit 1; done
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best cst-wm.seed2=runs/cpu_full_seed2/best \
-	  --out results/benchmark
+	  $(PAPER_PLANNER) --out results/benchmark
 
 # Retrain the shipped latent evidence head (about 6 minutes on one thread): the read-out table of the
 # diagnostics, and the planner's read-out of `make benchmark-latent-head`.
@@ -105,13 +121,13 @@ latent-head: latents
 benchmark-latent-head: setup
 	$(PY) recipes/benchmark.py --preset full \
 	  --methods cst-wm-latent-head=cstwm_torchrl/checkpoints/cstwm_cpu+cstwm_torchrl/checkpoints/latent_head_cpu \
-	  --out results/benchmark
+	  $(PAPER_PLANNER) --out results/benchmark
 
 # The shipped CST-WM planned with the `robot` budget (80 denoising passes per step against the cpu
 # budget's 24) on the recovery protocols: the report's re-acquisition against planning compute.
 benchmark-compute: setup
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm@robot \
-	  --protocols short_occlusion long_occlusion out_of_view distractor_crossing --out results/benchmark
+	  --protocols short_occlusion long_occlusion out_of_view distractor_crossing $(PAPER_PLANNER) --out results/benchmark
 
 # Offline diagnostics of the trained cpu models on paired interventions (recipes/diagnose.py), after
 # `make world-model` (the shipped cst-wm), `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm and

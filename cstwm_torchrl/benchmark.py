@@ -13,13 +13,15 @@ Methods (:class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]
 ``cst-wm``          CST-WM + CEM (:class:`~cstwm_torchrl.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
 ``NAME=DIR``        the same planner on another transition checkpoint (NWM, an ablation, a seed)
 ``NAME=DIR+HEAD``   the same, the imagined evidence read by a separately trained latent head
+``sim-cem``         the same CEM and objective on the simulator itself (privileged: the planners' ceiling,
+                    :mod:`~cstwm_torchrl.simulator_planner`)
 ``pid``             the PID tracker on the learned detector (:class:`~cstwm_envs.policies.PIDPolicy`)
 ``bc``              the behaviour-cloned reactive CNN (:mod:`cstwm_torchrl.reactive`)
 ``expert``          the privileged expert (upper bound; reads the simulator state)
 ``random``          uniform actions in the velocity box (lower bound)
 ==================  ===========================================================================
 
-``@budget`` picks the planner budget of a world-model method (default ``cpu``), e.g.
+``@budget`` picks the planner budget of a planner (default ``cpu``), e.g.
 ``cst-wm@robot``; the budgets of one transition give the re-acquisition-against-compute curve,
 compared on the recovery episodes every budget ran (:func:`compute_curves`). Labels
 ``NAME.seedK`` are training seeds of ``NAME``: the report adds their spread on the episodes
@@ -65,13 +67,17 @@ import cstwm_envs
 from cstwm_envs import metrics
 
 SHIPPED_WORLD_MODEL = Path(__file__).parent / "checkpoints" / "cstwm_cpu"
-BUILTIN_METHODS = ("cst-wm", "pid", "bc", "expert", "random")
+BUILTIN_METHODS = ("cst-wm", "sim-cem", "pid", "bc", "expert", "random")
 RECOVERY_PROTOCOLS = ("short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")
 # Columns of the tables; which paper table each one mirrors is said in the report.
 MAIN_METRICS = ("SR", "TR", "CR_any", "F", "DRS", "ES")
 RECOVERY_METRICS = ("Re-acq", "TTR", "Post-F", "Rec-ES")
 ABLATION_METRICS = ("F", "DRS", "CR_any", "Re-acq")
 SPREAD_METRICS = ("TR", "F", "CR_any", "Re-acq")
+# settings added to BenchmarkConfig after directories were written without them: what those directories ran
+SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise"}
+RATE_LIMIT_WORDS = {"project": "through the platform's rate limiter before scoring",
+                    "penalise": "scored as drawn, with the A_valid penalty for breaking the rate limit"}
 SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
@@ -113,8 +119,8 @@ class MethodSpec:
                              f"or give a world-model checkpoint as NAME=DIR")
         if self.checkpoint is not None and self.name in BUILTIN_METHODS and self.name != "cst-wm":
             raise ValueError(f"{self.name!r} is a built-in method without a checkpoint; name the world model otherwise")
-        if self.budget != "cpu" and not self.is_world_model:
-            raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to world-model methods only")
+        if self.budget != "cpu" and not self.plans:
+            raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to planners only")
         from cstwm_torchrl.planner import PlannerBudget
 
         PlannerBudget.preset(self.budget)  # an unknown budget fails here, before any episode runs
@@ -134,6 +140,11 @@ class MethodSpec:
     @property
     def is_world_model(self) -> bool:
         return self.checkpoint is not None or self.name == "cst-wm"
+
+    @property
+    def plans(self) -> bool:
+        """A CEM planner: a world-model method, or ``sim-cem`` (the same planner on the simulator)."""
+        return self.is_world_model or self.name == "sim-cem"
 
     @property
     def transition(self) -> Path | None:
@@ -180,6 +191,10 @@ class BenchmarkConfig:
         detector: the evidence detector of the PID tracker and the planners (``learned``:
             the shipped RGB CNN; ``segmentation``: the privileged reference).
         planner_seed: seeds the planner and the imagined noise of world-model methods.
+        rate_limit: how every planner treats the smoothness limit delta_max of its samples
+            (:class:`~cstwm_torchrl.planner.CEMPlanner`): ``project`` (default: samples pass through
+            the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
+            A_valid penalty charges them; the setting of ``results/benchmark``).
         image_size, num_distractors: task options.
     """
 
@@ -193,6 +208,7 @@ class BenchmarkConfig:
     videos: int = 1
     detector: str = "learned"
     planner_seed: int = 0
+    rate_limit: str = "project"
     image_size: int = 64
     num_distractors: int = 2
 
@@ -211,6 +227,8 @@ class BenchmarkConfig:
         for name in ("episodes", "max_steps"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.rate_limit not in ("penalise", "project"):
+            raise ValueError(f"rate_limit must be 'penalise' or 'project', got {self.rate_limit!r}")
         if self.seed_start < 0 or self.videos < 0:
             raise ValueError(f"seed_start and videos must be >= 0, got {self.seed_start}, {self.videos}")
 
@@ -254,6 +272,13 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
         reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
         return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
                                          latent_head=spec.latent_head, **planner_kwargs)
+    if spec.name == "sim-cem":
+        from cstwm_torchrl.mpc import MPCPolicy
+
+        if robot is None:
+            raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
+        return MPCPolicy.on_simulator(robot, spec.budget, detector, seed=planner_seed, target_scale=target_scale,
+                                      **planner_kwargs)
     if planner_kwargs or target_scale is not None:
         given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
@@ -275,7 +300,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
 
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector`` and
-    ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``; none
+    ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
+    and ``detector`` of ``sim-cem``; none
     for the expert, random and the privileged ``segmentation`` detector."""
     from cstwm_torchrl.codec import SHIPPED_CODEC
     from cstwm_torchrl.evidence import detector_checkpoint
@@ -292,6 +318,8 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
         parts = {"policy": SHIPPED_POLICY}
     elif spec.name == "pid":
         parts = {"detector": detector_path}
+    elif spec.name == "sim-cem":
+        parts = {"codec": SHIPPED_CODEC, "detector": detector_path}
     return {role: path for role, path in parts.items() if path is not None}
 
 
@@ -343,7 +371,8 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
         env: a :func:`~cstwm_torchrl.make_env` env (``batch_size=()``); its next reset
             (``episode_seeds``) decides the episode.
         policy: a TensorDict module writing ``action``; ``reset(seed)`` is called first if it
-            has one. A ``plan_evidence`` attribute (the planner's) is drawn in the video.
+            has one. A ``plan_evidence`` attribute (the planner's) is drawn in the video. A
+            ``planner`` with ``attach(task)`` (``sim-cem``'s) is handed the episode's task after the reset.
         max_steps: step limit of the rollout (the task truncates at its own limit first).
         video_path: an mp4 of view | top-down map | evidence (| plan) if given.
         caption: prefix of the video caption.
@@ -358,6 +387,9 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
     task = env._env.task  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
     start = time.perf_counter()
     td = env.reset()
+    planner = getattr(policy, "planner", None)
+    if hasattr(planner, "attach"):  # sim-cem plans on this episode's simulator
+        planner.attach(task)
     seed = int(_item(td["episode_seed"]))
     if hasattr(policy, "reset"):
         policy.reset(seed)
@@ -457,8 +489,9 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                        num_distractors=config.num_distractors, max_episode_steps=config.max_steps,
                        episode_seeds=seeds)
         if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
+            options = {"rate_limit": config.rate_limit} if method.plans else {}
             policies = {method.label: build_method(method, env._env.task.robot_config, config.detector,
-                                                   config.planner_seed)}
+                                                   config.planner_seed, **options)}
         policy = policies[method.label]
         cell = cell_name(family, config.split, protocol)
         for seed in seeds:
@@ -494,10 +527,12 @@ def _merged_config(out: Path, config: BenchmarkConfig, weights: dict[str, dict[s
         return new
     old = json.loads(path.read_text())
     fixed = [k for k in new if k not in ("methods", "protocols", "families", "episodes", "videos", "weights")]
+    old = {**SETTINGS_BEFORE_THEY_WERE_KEPT, **old}
     changed = [k for k in fixed if old.get(k) != new[k]]
     if changed:
         raise ValueError(f"{out} holds a benchmark with other settings "
-                         f"({', '.join(f'{k}: {old.get(k)!r} -> {new[k]!r}' for k in changed)}); use another directory")
+                         f"({', '.join(f'{k}: {old.get(k)!r} -> {new[k]!r}' for k in changed)}); "
+                         "use another directory")
     ours = {MethodSpec.parse(m).label: m for m in new["methods"]}
     theirs = {MethodSpec.parse(m).label: m for m in old["methods"]}
     clash = [label for label in ours if label in theirs and ours[label] != theirs[label]]
@@ -620,10 +655,12 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
     labels = list(summary)
     families = config["families"]
     split = config["split"]
+    rate_limit = {**SETTINGS_BEFORE_THEY_WERE_KEPT, **config}["rate_limit"]
     parts = [f"# Closed-loop benchmark ({split} split)\n",
              f"Methods: {', '.join(config['methods'])}. Episode seeds {config['seed_start']}.."
              f"{config['seed_start'] + config['episodes'] - 1} per cell, max {config['max_steps']} steps, "
-             f"{config['detector']} detector. Cells: mean [95% bootstrap interval over episodes]. "
+             f"{config['detector']} detector, planners' samples {RATE_LIMIT_WORDS[rate_limit]}. "
+             "Cells: mean [95% bootstrap interval over episodes]. "
              "CR_any: the episode came within 0.5 m of the target or a move was blocked. "
              "The paper's numbers are not reproduced here; the tables only mirror its layouts.\n"]
     parts += _headline_section(summary, families, split)

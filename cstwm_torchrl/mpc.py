@@ -117,6 +117,34 @@ class MPCPolicy(TensorDictSequential):
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         return cls(detector, LatentCodec.load(codec, device).eval(), planner)
 
+    @classmethod
+    def on_simulator(cls, robot, budget: PlannerBudget | str = "cpu", detector: str | EvidenceDetector = "learned",
+                     codec: str | os.PathLike = SHIPPED_CODEC, target_scale: float | None = None, seed: int = 0,
+                     device: str | torch.device = "cpu", **planner_kwargs) -> "MPCPolicy":
+        """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
+
+        The planner is a :class:`~cstwm_torchrl.simulator_planner.SimulatorCEMPlanner`: it executes its
+        candidates in the live task (``policy.planner.attach(task)`` before an episode; the benchmark's
+        ``run_episode`` does it) and reads their simulated views with the same detector as H_0.
+
+        Args:
+            robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
+            budget, detector, codec, seed, device, **planner_kwargs: as :meth:`from_checkpoint`.
+            target_scale: the objective's alpha (default: the task's,
+                :data:`~cstwm_torchrl.reward.TASK_TARGET_SCALE`).
+        """
+        from cstwm_torchrl.reward import TASK_TARGET_SCALE
+        from cstwm_torchrl.simulator_planner import SimulatorCEMPlanner
+
+        detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
+        codec = LatentCodec.load(codec, device).eval()
+        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
+        planner = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), budget,
+                                      latent_shape=codec.config.latent_shape, seed=seed, **planner_kwargs)
+        policy = cls(detector, codec, planner)
+        policy.name = "sim-cem"
+        return policy
+
     def reset(self, seed: int | None = None) -> None:
         """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given)."""
         self.planner.reset(seed)

@@ -8,15 +8,15 @@ One call:
    episode start) and the initial standard deviation;
 2. for M iterations: sample N sequences a_{0:T-1} ~ N(mu, Sigma) (diagonal Sigma by
    default, the full [3T, 3T] covariance of App. A as an option), clamp them to the
-   action bounds, roll all N out as one batch through the env's world model, sum the
-   per-step rewards, refit mu and Sigma to the top K (biased estimates, as App. A writes
+   action bounds and (by default) pass them through the platform's rate limiter, roll all
+   N out as one batch through the env's world model, sum the per-step rewards, refit mu and Sigma to the top K (biased estimates, as App. A writes
    them), keep the standard deviation above ``min_std``;
 3. return the first action of the best sequence seen in any iteration (Algorithm 2,
    step 6; TorchRL's ``CEMPlanner`` returns the elite mean instead), with that sequence,
    its imagined evidence and its return.
 
 How it differs from TorchRL's ``CEMPlanner`` (which runs on the same env, unchanged):
-warm start, best sequence, full-covariance option, a seeded generator, and the rollout
+warm start, best sequence, full-covariance option, rate-limited samples, a seeded generator, and the rollout
 calls the env's world model (the same ``TensorDictSequential``, so a swapped reward or
 read-out is used) in a plain loop over the horizon instead of ``env.rollout``: imagined
 episodes never end, so there is nothing for the rollout machinery (done checks, spec
@@ -119,6 +119,15 @@ class CEMPlanner(MPCPlannerBase):
         warm_start: start from the previous plan shifted by one step.
         seed: seed of the planner's generator (candidate sampling).
         evidence_key: the state key whose per-step values are returned as ``plan_evidence``.
+        rate_limit: ``"project"`` (default): each sampled sequence is passed through the platform's
+            rate limiter from a_{-1} (a_t <- a_{t-1} + clip(a_t - a_{t-1}, +-delta_max)), what the
+            platform would execute anyway, as the samples are clamped to the velocity box; every
+            candidate is then in A_valid and the elites are ranked by the evidence terms.
+            ``"penalise"``: sequences are scored as drawn and the objective's A_valid term charges
+            every step that changes by more than delta_max (the paper states only the penalty). With
+            independent per-step samples most candidates break the limit a few times, so the
+            penalty count, not the evidence, decides the ranking: on this task even the simulator
+            as world model then lets the target walk away (README, Planning).
 
     Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
     [B]) and, if present, ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
@@ -134,8 +143,11 @@ class CEMPlanner(MPCPlannerBase):
 
     def __init__(self, env: WorldModelEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.25,
                  min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
-                 evidence_key: str = "evidence"):
+                 evidence_key: str = "evidence", rate_limit: str = "project"):
         super().__init__(env=env, action_key="action")
+        if rate_limit not in ("penalise", "project"):
+            raise ValueError(f"rate_limit must be 'penalise' or 'project', got {rate_limit!r}")
+        self.rate_limit = rate_limit
         self.budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
         if covariance not in ("diagonal", "full"):
             raise ValueError(f"covariance must be 'diagonal' or 'full', got {covariance!r}")
@@ -208,6 +220,17 @@ class CEMPlanner(MPCPlannerBase):
                 mean = torch.where(is_init.reshape(batch, 1, 1), torch.zeros_like(mean), mean)
         return mean
 
+    def rate_limited(self, actions: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """Sequences [B, N, T, 3] through the platform's rate limiter from a_{-1} = ``prev_action`` [B, 3]:
+        a_t <- a_{t-1} + clip(a_t - a_{t-1}, -delta_max, delta_max) (box-bounded input stays in the box)."""
+        delta = self.env.robot.delta_max
+        previous = prev_action[:, None].to(actions).expand_as(actions[:, :, 0])
+        steps = []
+        for t in range(actions.shape[2]):
+            previous = previous + (actions[:, :, t] - previous).clamp(-delta, delta)
+            steps.append(previous)
+        return torch.stack(steps, 2)
+
     @torch.no_grad()
     def rollout_returns(self, state: TensorDictBase, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Imagine every candidate and sum its rewards.
@@ -254,6 +277,8 @@ class CEMPlanner(MPCPlannerBase):
                 chol = torch.linalg.cholesky(cov)
                 actions = mean[:, None] + (chol[:, None] @ noise.reshape(b, n, 3 * t, 1)).reshape(b, n, t, 3)
             actions = torch.maximum(torch.minimum(actions, high), -high)
+            if self.rate_limit == "project":
+                actions = self.rate_limited(actions, state.get("prev_action"))
             returns, evidence = self.rollout_returns(state, actions)
             if best_evidence is None:
                 best_evidence = evidence.new_zeros(b, *evidence.shape[2:])

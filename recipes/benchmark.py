@@ -60,6 +60,9 @@ def main(argv=None):
     p.add_argument("--videos", type=int, help="mp4s for the first K episodes of each cell")
     p.add_argument("--detector", help="evidence detector of PID and the planners (learned, segmentation, DIR)")
     p.add_argument("--planner-seed", type=int)
+    p.add_argument("--rate-limit", choices=["penalise", "project"],
+                   help="planners: project samples through the platform's rate limiter before scoring "
+                        "(default) or penalise those that break delta_max (the paper's A_valid term)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the report of OUT")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--out", type=Path, required=True)
@@ -67,7 +70,7 @@ def main(argv=None):
     if not args.report_only:
         settings = dict(PRESETS[args.preset])
         for key in ("methods", "protocols", "families", "split", "episodes", "seed_start", "max_steps", "videos",
-                    "detector", "planner_seed"):
+                    "detector", "planner_seed", "rate_limit"):
             if getattr(args, key) is not None:
                 settings[key] = getattr(args, key)
         try:

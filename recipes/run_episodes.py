@@ -22,6 +22,12 @@ CEM planner on the world model) on the shipped ``cpu`` checkpoint or on ``--worl
     python recipes/run_episodes.py --policy mpc --world-model runs/cpu_full/best --budget cpu \
         --family apartment --split val --protocol long_occlusion --episodes 5 --out results/mpc_val
 
+``--policy sim-cem`` is the same planner with the simulator as its world model (privileged,
+:mod:`cstwm_torchrl.simulator_planner`): the ceiling of planning on this objective.
+A planner's samples pass through the platform's rate limiter before they are scored
+(``--rate-limit project``, the default); ``--rate-limit penalise`` scores them as drawn, with
+the paper's A_valid penalty.
+
 Its videos show the imagined evidence of the chosen sequence beside the view. The
 objective's reference scale alpha defaults to the task's (``--target-scale``, see
 :data:`cstwm_torchrl.reward.TASK_TARGET_SCALE`), not the paper's 0.5.
@@ -46,7 +52,7 @@ TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TT
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random", "bc", "mpc"])
+    p.add_argument("--policy", default="expert", choices=["expert", "pid", "random", "bc", "mpc", "sim-cem"])
     p.add_argument("--family", default="apartment", choices=list(cstwm_envs.FAMILIES))
     p.add_argument("--split", default="val", choices=list(cstwm_envs.SPLITS))
     p.add_argument("--protocol", default="standard", choices=list(cstwm_envs.PROTOCOLS))
@@ -63,17 +69,24 @@ def main(argv=None):
                         "(privileged labels), a CNN checkpoint directory or 'grounding-dino:PATH'")
     p.add_argument("--world-model", type=Path,
                    help="mpc only: transition checkpoint directory (default: the shipped cpu CST-WM)")
-    p.add_argument("--budget", default="cpu", help="mpc only: planner budget (paper, fast, robot, cpu)")
+    p.add_argument("--budget", default="cpu", help="mpc and sim-cem: planner budget (paper, fast, robot, cpu)")
     p.add_argument("--target-scale", type=float, default=None,
                    help="mpc only: alpha, the reference sqrt(H_area) of the objective (default: the task's)")
-    p.add_argument("--covariance", default="diagonal", choices=["diagonal", "full"], help="mpc only: CEM covariance")
-    p.add_argument("--seed", type=int, default=0, help="mpc only: planner and imagination seed")
+    p.add_argument("--covariance", default="diagonal", choices=["diagonal", "full"],
+                   help="mpc and sim-cem: CEM covariance")
+    p.add_argument("--rate-limit", default="project", choices=["project", "penalise"],
+                   help="mpc and sim-cem: project samples through the platform's rate limiter before scoring "
+                        "(default) or penalise those that break delta_max (the paper's A_valid term)")
+    p.add_argument("--seed", type=int, default=0, help="mpc and sim-cem: planner and imagination seed")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
-    if args.policy != "mpc" and (args.world_model is not None or args.budget != "cpu"):
-        p.error("--world-model and --budget apply to --policy mpc only")
+    if args.policy != "mpc" and args.world_model is not None:
+        p.error("--world-model applies to --policy mpc only")
+    plans = args.policy in ("mpc", "sim-cem")
+    if not plans and (args.budget != "cpu" or args.rate_limit != "project"):
+        p.error("--budget and --rate-limit apply to the planners (mpc, sim-cem) only")
 
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     env = make_env(args.family, args.split, args.protocol, image_size=args.image_size,
@@ -83,7 +96,11 @@ def main(argv=None):
         spec = MethodSpec("cst-wm" if args.world_model is None else args.world_model.name.replace(" ", "_"),
                           None if args.world_model is None else str(args.world_model), args.budget)
         policy = build_method(spec, None, args.detector, args.seed, target_scale=args.target_scale,
-                              covariance=args.covariance)
+                              covariance=args.covariance, rate_limit=args.rate_limit)
+    elif args.policy == "sim-cem":
+        policy = build_method(MethodSpec("sim-cem", budget=args.budget), env._env.task.robot_config, args.detector,
+                              args.seed, target_scale=args.target_scale, covariance=args.covariance,
+                              rate_limit=args.rate_limit)
     else:
         policy = build_method(MethodSpec(args.policy), env._env.task.robot_config, args.detector)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
@@ -100,7 +117,9 @@ def main(argv=None):
     summary = metrics.aggregate([r["metrics"] for r in records])
     method = f"{args.policy} [{args.detector} detector]" if args.policy in ("pid", "mpc") else args.policy
     if args.policy == "mpc":
-        method = f"CST-WM {spec.name} [{args.budget} budget, {args.detector} detector]"
+        method = f"CST-WM {spec.name} [{args.budget} budget, {args.rate_limit} rate limit, {args.detector} detector]"
+    elif args.policy == "sim-cem":
+        method = f"CEM on the simulator [{args.budget} budget, {args.rate_limit} rate limit, {args.detector} detector]"
     name = f"{method} ({args.family}/{args.split}/{args.protocol})"
     table = metrics.markdown_table({name: summary}, TABLE_METRICS)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

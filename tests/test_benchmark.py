@@ -135,6 +135,9 @@ def test_summary_and_tables_on_hand_made_records():
     # headline: TR on standard, F there, CR_any over all 6 episodes (3 of 6), Re-acq (2 with an event)
     assert summary["a"]["terminated_by"] == {"collision": 0, "lost": 0, "step_limit": 6}
     assert "| a | 0.40 [0.20, 0.60] | 0.40 | 0.50 (6) | 0.50 [0.00, 1.00] (n=2) | 0 / 0 / 6 | 0.20 |" in md
+    # the planners' rate-limit setting is stated; a config from before it was kept ran the penalty
+    assert "scored as drawn, with the A_valid penalty" in md
+    assert "through the platform's rate limiter" in report_markdown(summary, dict(config, rate_limit="project"))
 
 
 def test_spread_over_training_seeds_on_hand_made_records():
@@ -297,6 +300,19 @@ def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
     merged = json.loads((tmp_path / "config.json").read_text())
     assert merged["methods"] == ["pid", "random"] and merged["families"] == ["hall", "apartment"]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_directory_from_before_the_rate_limit_setting_ran_the_penalty(tmp_path):
+    from cstwm_torchrl.benchmark import _update_config
+
+    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"], rate_limit="penalise"), {"pid": {}})
+    path = tmp_path / "config.json"
+    old = json.loads(path.read_text())
+    assert old.pop("rate_limit") == "penalise"
+    path.write_text(json.dumps(old))  # as written before the setting existed
+    _update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"], rate_limit="penalise"), {"random": {}})
+    with pytest.raises(ValueError, match="rate_limit: 'penalise' -> 'project'"):
+        _update_config(tmp_path, BenchmarkConfig(methods=["sim-cem"], families=["hall"], rate_limit="project"), {})
 
 
 def test_a_label_rerun_with_other_weights_is_refused(tmp_path):

@@ -146,6 +146,30 @@ def test_each_penalty_is_counted_on_hand_made_sequences():
         reward(torch.zeros(6, 3), ACTIONS, PREVIOUS, displacement)
 
 
+def test_projected_samples_are_what_the_platform_executes_and_all_valid():
+    env = stub_env(PeakedReward(TARGET), ["latent", "action"])  # TARGET jumps by up to 1.9 between steps
+    budget = PlannerBudget(horizon=3, candidates=256, elites=16, iterations=6, sampling_steps=1)
+    projected = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3, rate_limit="project")
+    g = torch.Generator().manual_seed(0)
+    actions = (torch.rand(2, 5, 3, 3, generator=g) * 2 - 1) * 1.2
+    previous = (torch.rand(2, 3, generator=g) * 2 - 1) * 1.2
+    limited = projected.rate_limited(actions, previous)
+    for b in range(2):  # the platform's own limiter, applied step by step, executes exactly these
+        for n in range(5):
+            executed = previous[b].double().numpy()
+            for t in range(3):
+                executed, _ = ROBOT.saturate(actions[b, n, t].double().numpy(), executed)
+                torch.testing.assert_close(limited[b, n, t], torch.as_tensor(executed, dtype=torch.float32))
+    # the paper's penalty leaves an unreachable optimum to the penalty; projection returns a valid plan
+    penalised = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3)(stub_state())["plan_actions"]
+    plan = projected(stub_state())["plan_actions"]
+    first = torch.zeros(1, 3)
+    assert invalid_actions(penalised, torch.cat([first, penalised[:-1]]), ROBOT).any()
+    assert not invalid_actions(plan, torch.cat([first, plan[:-1]]), ROBOT).any()
+    with pytest.raises(ValueError, match="rate_limit"):
+        CEMPlanner(env, budget, rate_limit="clip")
+
+
 # ------------------------------------------------------------------------------------------ real model
 def tiny_world_model():
     torch.manual_seed(0)

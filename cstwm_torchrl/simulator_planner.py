@@ -1,0 +1,187 @@
+"""CEM with the simulator as its world model: the ceiling of planning on this objective.
+
+:class:`SimulatorCEMPlanner` is :class:`~cstwm_torchrl.planner.CEMPlanner` (the same
+sampling, elites, warm start, budget and best-sequence rule) whose candidates are not
+imagined but executed: :class:`SimulatorRollout` restores the live simulator to the
+current state before each candidate (:meth:`cstwm_envs.TrackingEnv.set_state_dict`,
+bit-exact), steps it through the candidate's T actions, reads the evidence of every
+simulated view with the planner's detector and restores the state again. The objective
+is the same :class:`~cstwm_torchrl.reward.TrackingReward`, fed the simulated evidence and
+the simulated displacement instead of the imagined ones.
+
+So it answers one question for any learned transition: how well would this planner, budget
+and objective track if the world model imagined exactly what the simulator renders? The
+gap between it and a world-model planner is what the transition costs; what it still
+misses is the objective's (it has no obstacle term, as in the paper) or the budget's.
+
+It is privileged (it reads and rewinds the simulator) and slow (N M T simulator steps per
+planning step: 256 at the ``cpu`` budget), a reference, not a deployable method. The
+benchmark runs it as ``sim-cem`` (:mod:`cstwm_torchrl.benchmark`): ``run_episode`` hands
+the policy the episode's task with :meth:`SimulatorCEMPlanner.attach`.
+
+Decisions: candidate actions reach the simulator as sampled (inside the velocity box); the
+platform rate-limits them as it does every command, and the objective's A_valid penalty is
+taken on the sampled action, as for the imagined candidates. Near the episode's step limit
+only the steps that remain are simulated and scored (the rest would be equal for every
+candidate); their evidence repeats the last simulated step's.
+
+Example:
+    >>> planner = SimulatorCEMPlanner(load_detector("learned"), TrackingReward(RewardConfig(), robot), budget="cpu")
+    >>> planner.attach(env._env.task)          # the live ManiSkill task of a make_env env
+    >>> out = planner(start_state(z0, h0, x0, a_prev))
+    >>> out["action"].shape, out["plan_evidence"].shape
+    (torch.Size([3]), torch.Size([4, 2]))
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from cstwm_torchrl.evidence import EvidenceDetector
+from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
+from cstwm_torchrl.reward import TrackingReward
+from cstwm_torchrl.world_model_env import Kinematics, WorldModelEnv
+
+
+class SimulatorRollout:
+    """Executes candidate action sequences in a live task from its current state, then restores it.
+
+    Args:
+        detector: reads the evidence of the simulated views (``rgb``, or the segmentation
+            labels ``evidence_any`` / ``box_any`` for the privileged reference).
+
+    Call :meth:`attach` with the task (``make_env(...)._env.task``) before the first rollout.
+
+    Example:
+        >>> rollout = SimulatorRollout(load_detector("learned"))
+        >>> rollout.attach(env._env.task)
+        >>> out = rollout(torch.zeros(8, 4, 3))
+        >>> out["evidence"].shape, out["pose"].shape, out["steps"]
+        (torch.Size([8, 4, 2]), torch.Size([8, 4, 3]), 4)
+    """
+
+    INFO_KEYS = ("evidence_any", "box_any", "evidence_target", "box_target")
+
+    def __init__(self, detector: EvidenceDetector):
+        self.detector = detector
+        self.task = None
+
+    def attach(self, task) -> None:
+        """The task (a :class:`cstwm_envs.TrackingEnv`) whose current state the next rollouts start from."""
+        for method in ("get_state_dict", "set_state_dict", "step"):
+            if not callable(getattr(task, method, None)):
+                raise TypeError(f"the simulator rollout needs a task with {method}(), got {type(task).__name__}")
+        self.task = task
+
+    @torch.no_grad()
+    def __call__(self, actions: torch.Tensor) -> dict:
+        """Simulate every candidate from the task's current state.
+
+        Args:
+            actions: [N, T, 3] commands (vx, vy, omega).
+
+        Returns:
+            ``evidence`` [N, T, 2] (the detector's reading of each simulated view), ``pose`` [N, T, 3]
+            (odometry after each step), ``contact`` [N, T] bool, and ``steps``: how many of the T steps
+            were simulated (fewer near the episode's step limit; later entries repeat the last one).
+        """
+        if self.task is None:
+            raise RuntimeError("attach(task) the simulator before planning on it")
+        if actions.ndim != 3 or actions.shape[-1] != 3:
+            raise ValueError(f"actions must be [N, T, 3], got {tuple(actions.shape)}")
+        task = self.task
+        n, t = actions.shape[:2]
+        steps = min(t, task.max_episode_steps - task.world.step_count)
+        if steps < 1:
+            raise RuntimeError("the episode is over: nothing left to simulate")
+        commands = actions.detach().cpu().numpy().astype(np.float32)
+        state = task.get_state_dict()
+        frames, poses, contacts, labels = [], [], [], {k: [] for k in self.INFO_KEYS}
+        try:
+            for sequence in commands:
+                task.set_state_dict(state)
+                for action in sequence[:steps]:
+                    obs, _, _, _, info = task.step(action)
+                    frames.append(obs["rgb"][0].cpu())
+                    poses.append(obs["pose"][0].cpu())
+                    contacts.append(bool(info["contact"].reshape(-1)[0]))
+                    for key in self.INFO_KEYS:
+                        labels[key].append(info[key].reshape(-1).cpu())
+        finally:
+            task.set_state_dict(state)
+        views = TensorDict({"rgb": torch.stack(frames), **{k: torch.stack(v) for k, v in labels.items()}},
+                           batch_size=[n * steps])
+        evidence, _ = self.detector.read(views)
+        out = {"evidence": evidence.reshape(n, steps, 2).float(), "pose": torch.stack(poses).reshape(n, steps, 3),
+               "contact": torch.tensor(contacts).reshape(n, steps)}
+        if steps < t:  # past the step limit: repeat the last simulated step
+            out = {k: torch.cat([v, v[:, -1:].expand(n, t - steps, *v.shape[2:])], 1) for k, v in out.items()}
+        out["steps"] = steps
+        return out
+
+
+class SimulatorCEMPlanner(CEMPlanner):
+    """:class:`~cstwm_torchrl.planner.CEMPlanner` whose candidates run in the simulator (module docstring).
+
+    Args:
+        detector: reads the simulated views' evidence (usually the detector the policy reads H_0 with).
+        reward: the objective, a :class:`~cstwm_torchrl.reward.TrackingReward` (its robot is the task's).
+        budget: a :class:`~cstwm_torchrl.planner.PlannerBudget` or preset name; its S is unused.
+        latent_shape: (C, h, w) of the start state's ``latent`` (read, unused: the policy chain is the
+            world-model planners' one, detector -> encoder -> planner).
+        **kwargs: further :class:`~cstwm_torchrl.planner.CEMPlanner` options (``seed=``, ``init_std=`` ...).
+
+    Plans one start state at a time (batch () or [1]): there is one simulator.
+    """
+
+    def __init__(self, detector: EvidenceDetector, reward: TrackingReward, budget: PlannerBudget | str = "cpu",
+                 latent_shape=(4, 16, 16), **kwargs):
+        robot = reward.robot
+        # the env gives the planner its action spec; its world model is the objective's part of
+        # WorldModelEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
+        env = WorldModelEnv(TensorDictSequential(
+            TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"]),
+            TensorDictModule(reward, in_keys=["evidence", "action", "prev_action", "displacement"], out_keys=["reward"]),
+            TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["prev_action"]),
+        ), latent_shape, robot)
+        super().__init__(env, budget, **kwargs)
+        self.reward = reward
+        self.simulator = SimulatorRollout(detector)
+
+    def attach(self, task) -> None:
+        """The live task to plan on (the benchmark's ``run_episode`` calls this before each episode)."""
+        self.simulator.attach(task)
+
+    @property
+    def denoising_passes(self) -> int:
+        """0: nothing is denoised (a planning step runs N M T simulator steps instead)."""
+        return 0
+
+    @torch.no_grad()
+    def rollout_returns(self, state: TensorDictBase, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Simulate every candidate and sum the objective over its simulated steps.
+
+        Args:
+            state: the start state, batch [1] (``pose`` [1, 3] and ``prev_action`` [1, 3] are read).
+            actions: [1, N, T, 3].
+
+        Returns:
+            (returns [1, N], simulated evidence [1, N, T, 2]).
+        """
+        if actions.ndim != 4 or actions.shape[0] != 1 or state.shape[0] != 1:
+            raise ValueError(f"the simulator plans one start state at a time: actions [1, N, T, 3] from a state of "
+                             f"batch [1], got actions {tuple(actions.shape)} and state {tuple(state.shape)}")
+        candidates = actions[0]
+        n, t = candidates.shape[:2]
+        sim = self.simulator(candidates)
+        start_pose = state.get("pose")[0].to(sim["pose"]).expand(n, 1, 3)
+        poses = torch.cat([start_pose, sim["pose"]], 1)
+        displacement = (poses[:, 1:, :2] - poses[:, :-1, :2]).norm(dim=-1)
+        previous = torch.cat([state.get("prev_action")[0].to(candidates).expand(n, 1, 3), candidates[:, :-1]], 1)
+        reward = self.reward(sim["evidence"], candidates, previous, displacement)[..., 0]  # [N, T]
+        reward[:, sim["steps"]:] = 0.0  # unsimulated steps past the episode's limit score alike
+        return reward.sum(1)[None], sim["evidence"][None]

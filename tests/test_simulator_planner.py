@@ -1,0 +1,117 @@
+"""CEM on the simulator (``sim-cem``): rollouts leave the episode untouched, and the returned plan
+scores in the real episode exactly what the planner computed for it."""
+
+import numpy as np
+import pytest
+import torch
+
+from cstwm_torchrl.benchmark import BenchmarkConfig, MethodSpec, build_method, run_episode
+from cstwm_torchrl.envs import make_env
+from cstwm_torchrl.evidence import load_detector
+from cstwm_torchrl.planner import PlannerBudget
+from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
+from cstwm_torchrl.simulator_planner import SimulatorCEMPlanner, SimulatorRollout
+from cstwm_torchrl.world_model_env import start_state
+
+SIZE = 32  # small views: these tests step the simulator a few hundred times
+
+
+def episode(steps=12):
+    env = make_env("hall", "val", image_size=SIZE, num_distractors=1, max_episode_steps=steps, episode_seeds=[0])
+    return env, env.reset()
+
+
+def step(env, td, action):
+    return env.step(td.set("action", torch.as_tensor(action, dtype=torch.float32)))["next"]
+
+
+def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
+    actions = torch.tensor([[0.4, 0.0, 0.5], [0.8, 0.3, -0.5], [0.0, 0.0, 0.0]]).expand(2, 3, 3).clone()
+    actions[1] *= -1
+    env, td = episode()
+    td = step(env, td, [0.3, 0.0, 0.0])
+    rollout = SimulatorRollout(load_detector("segmentation"))
+    with pytest.raises(RuntimeError, match="attach"):
+        rollout(actions)
+    rollout.attach(env._env.task)
+    out = rollout(actions)
+    assert out["evidence"].shape == (2, 3, 2) and out["pose"].shape == (2, 3, 3) and out["steps"] == 3
+    after_rollout = step(env, td, [0.5, 0.0, 0.2])
+
+    # a second copy of the episode, never rewound: the same step gives the identical frame
+    twin, twin_td = episode()
+    twin_td = step(twin, twin_td, [0.3, 0.0, 0.0])
+    twin_task = twin._env.task
+    state = twin_task.get_state_dict()
+    untouched = step(twin, twin_td.clone(), [0.5, 0.0, 0.2])
+    assert torch.equal(after_rollout["rgb"], untouched["rgb"]) and torch.equal(after_rollout["pose"], untouched["pose"])
+    # and stepping a candidate for real reads exactly what the rollout read for it (no state leaks between candidates)
+    for index in (1, 0):
+        twin_task.set_state_dict(state)
+        seen = twin_td
+        for t in range(3):
+            seen = step(twin, seen, actions[index, t])
+            torch.testing.assert_close(out["evidence"][index, t], seen["evidence_any"], rtol=0, atol=0)
+            torch.testing.assert_close(out["pose"][index, t], seen["pose"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"\[N, T, 3\]"):
+        rollout(actions[0])
+
+
+def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
+    robot = make_env("hall", "val", image_size=SIZE, max_episode_steps=2)._env.task.robot_config
+    reward = TrackingReward(RewardConfig(target_scale=TASK_TARGET_SCALE), robot)
+    budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
+    planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
+    assert planner.denoising_passes == 0
+    env, td = episode()
+    td = step(env, td, [0.2, 0.0, 0.1])
+    planner.attach(env._env.task)
+    state = start_state(torch.zeros(4, 16, 16), td["evidence_any"], td["pose"], td["prev_action"])
+    out = planner(state)
+    plan = out["plan_actions"]
+    assert plan.shape == (3, 3) and out["plan_evidence"].shape == (3, 2)
+
+    # execute the plan in the (restored) episode and score it with the same objective by hand
+    evidence, poses, seen = [], [td["pose"]], td
+    for t in range(3):
+        seen = step(env, seen, plan[t])
+        evidence.append(seen["evidence_any"])
+        poses.append(seen["pose"])
+    poses = torch.stack(poses)
+    displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
+    previous = torch.cat([td["prev_action"][None], plan[:-1]])
+    expected = reward(torch.stack(evidence), plan, previous, displacement).sum()
+    torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)
+    torch.testing.assert_close(out["plan_evidence"], torch.stack(evidence), rtol=0, atol=0)
+    # projected samples are executed as planned: no step of the plan breaks the rate limit
+    assert (plan - previous).abs().max() <= robot.delta_max + 1e-5
+    with pytest.raises(ValueError, match="one start state"):
+        planner.rollout_returns(state.unsqueeze(0).expand(2).clone(), torch.zeros(2, 6, 3, 3))
+
+
+def test_near_the_step_limit_only_the_remaining_steps_are_simulated_and_scored():
+    env, _ = episode()
+    task = env._env.task
+    for _ in range(task.max_episode_steps - 1):  # the task's own limit (make_env's is a TimeLimit above it)
+        task.step(np.zeros(3, dtype=np.float32))
+    rollout = SimulatorRollout(load_detector("segmentation"))
+    rollout.attach(env._env.task)
+    out = rollout(torch.zeros(2, 4, 3))
+    assert out["steps"] == 1 and out["evidence"].shape == (2, 4, 2)
+    assert torch.equal(out["evidence"][:, 1:], out["evidence"][:, :1].expand(2, 3, 2))
+
+
+def test_sim_cem_runs_as_a_benchmark_method():
+    spec = MethodSpec.parse("sim-cem@robot")
+    assert spec.plans and not spec.is_world_model and spec.label == "sim-cem@robot" and spec.denoising_passes == 0
+    with pytest.raises(ValueError, match="built-in method without a checkpoint"):
+        MethodSpec.parse("sim-cem=runs/x")
+    with pytest.raises(ValueError, match="rate_limit"):
+        BenchmarkConfig(methods=["sim-cem"], rate_limit="clip")
+    env = make_env("hall", "val", image_size=64, max_episode_steps=2, episode_seeds=[0])
+    policy = build_method(MethodSpec.parse("sim-cem"), env._env.task.robot_config, "segmentation",
+                          rate_limit="project")
+    record = run_episode(env, policy, 2)
+    assert record["steps"] == 2 and record["states"]["action"].shape == (2, 3)
+    assert policy.planner.simulator.task is env._env.task
+    assert np.isfinite(record["metrics"]["F"])
