@@ -69,14 +69,16 @@ def test_planner_finds_the_known_optimum_of_a_peaked_reward(covariance, horizon)
     target = TARGET[:horizon]
     env = stub_env(PeakedReward(target), ["latent", "action"])
     budget = PlannerBudget(horizon=horizon, candidates=256, elites=16, iterations=10, sampling_steps=1)
-    planner = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False, seed=3)
+    # the stub rewards have no A_valid term: "penalise" leaves samples as drawn, so CEM optimises the reward alone
+    planner = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
+                         rate_limit="penalise")
     out = planner(stub_state())
     torch.testing.assert_close(out["plan_actions"], target, atol=0.05, rtol=0)
     torch.testing.assert_close(out["action"], target[0], atol=0.05, rtol=0)
     assert out["plan_return"].shape == (1,) and out["plan_return"].item() > -horizon * 3 * 0.05 ** 2
     # a batch of start states plans each element
     batched = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False,
-                         seed=3)(stub_state((2,)))
+                         seed=3, rate_limit="penalise")(stub_state((2,)))
     assert batched["action"].shape == (2, 3) and batched["plan_evidence"].shape == (2, horizon, 2)
     torch.testing.assert_close(batched["plan_actions"], target.expand(2, horizon, 3), atol=0.05, rtol=0)
 
@@ -86,7 +88,7 @@ def test_best_sequence_is_returned_not_the_elite_mean():
 
     env = stub_env(TwoPeakReward(), ["action"])
     budget = PlannerBudget(horizon=1, candidates=512, elites=64, iterations=1, sampling_steps=1)
-    ours = CEMPlanner(env, budget, init_std=1.0, warm_start=False, seed=0)
+    ours = CEMPlanner(env, budget, init_std=1.0, warm_start=False, seed=0, rate_limit="penalise")
     out = ours.plan(stub_state((1,)))
     reward = TwoPeakReward()
     # the returned action is the best sample, and its return is the reward of the returned sequence
@@ -161,11 +163,13 @@ def test_projected_samples_are_what_the_platform_executes_and_all_valid():
                 executed, _ = ROBOT.saturate(actions[b, n, t].double().numpy(), executed)
                 torch.testing.assert_close(limited[b, n, t], torch.as_tensor(executed, dtype=torch.float32))
     # the paper's penalty leaves an unreachable optimum to the penalty; projection returns a valid plan
-    penalised = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3)(stub_state())["plan_actions"]
+    penalised = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
+                           rate_limit="penalise")(stub_state())["plan_actions"]
     plan = projected(stub_state())["plan_actions"]
     first = torch.zeros(1, 3)
     assert invalid_actions(penalised, torch.cat([first, penalised[:-1]]), ROBOT).any()
     assert not invalid_actions(plan, torch.cat([first, plan[:-1]]), ROBOT).any()
+    assert CEMPlanner(env, budget).rate_limit == "project"  # the default
     with pytest.raises(ValueError, match="rate_limit"):
         CEMPlanner(env, budget, rate_limit="clip")
 
