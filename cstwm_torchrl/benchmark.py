@@ -649,9 +649,11 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def report_markdown(summary: dict, config: dict, spread: dict | None = None, curves: dict | None = None) -> str:
+def report_markdown(summary: dict, config: dict, spread: dict | None = None, curves: dict | None = None,
+                    paired: dict | None = None) -> str:
     """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes), with the spread
-    over training seeds of :func:`seed_spread` and the budgets of :func:`compute_curves` where given."""
+    over training seeds of :func:`seed_spread`, the budgets of :func:`compute_curves` and the
+    differences of :func:`paired_with_reference` where given."""
     labels = list(summary)
     families = config["families"]
     split = config["split"]
@@ -723,6 +725,17 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                   "per step as measured, on a shared machine.\n",
                   _table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
                           "Re-acq"], rows), ""]
+    if paired:
+        parts.append(f"## Paired with {PAIRED_REFERENCE} on the same episodes\n")
+        rows = []
+        for label, p in paired.items():
+            rows.append([label, str(p["episodes"])] + [
+                f"{_cell(p['metrics'], m)} (n={p['metrics'][m]['count']}; {p['better'][m]} / {p['worse'][m]})"
+                if p["metrics"] else "n/a" for m in PAIRED_METRICS])
+        parts += [f"Per-episode difference method minus {PAIRED_REFERENCE} on the episodes both ran, mean [95% "
+                  "bootstrap interval]; n = episodes where the metric is defined for both (Re-acq: a loss event "
+                  "in both), then how many of them the method scored higher / lower.\n",
+                  _table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -822,6 +835,55 @@ def _common_episodes(records: list[dict], members: list[str]) -> list[list[dict]
             by_label[r["label"]][cell_name(r["family"], r["split"], r["protocol"]), r["seed"]] = r
     common = sorted(set.intersection(*(set(episodes) for episodes in by_label.values())))
     return [[by_label[m][k] for k in common] for m in members]
+
+
+PAIRED_METRICS = ("TR", "F", "Re-acq")
+PAIRED_REFERENCE = "pid"  # the report pairs every other method with the deployable non-learned tracker
+
+
+def paired_differences(records: list[dict], reference: list[dict], names: tuple[str, ...] = PAIRED_METRICS,
+                       n_resamples: int = 1000) -> dict:
+    """One method minus another on the episodes both ran: the sensitive comparison on identical episodes.
+
+    Args:
+        records: the records of one method (any directories; only cell and episode seed are matched).
+        reference: the records of the method it is compared with.
+        names: the metrics to difference.
+        n_resamples: bootstrap resamples of the interval.
+
+    Returns:
+        ``{"episodes": n common episodes, "metrics": {name: {"mean", "lo", "hi", "count"}} of the
+        per-episode differences (:func:`cstwm_envs.metrics.aggregate`: a metric undefined in either
+        episode, Re-acq without a loss event, is left out, so ``count`` may be below ``episodes``),
+        "better": {name: episodes where the method scored higher}, "worse": {name: ... lower}}``.
+
+    Example:
+        >>> records = load_records("results/benchmark_projected")
+        >>> mine = [r for r in records if r["label"] == "cst-wm"]
+        >>> old = [r for r in load_records("results/benchmark") if r["label"] == "cst-wm"]
+        >>> paired_differences(mine, old)["metrics"]["TR"]      # the mean difference and its interval
+    """
+    def by_episode(rs):
+        return {(cell_name(r["family"], r["split"], r["protocol"]), r["seed"]): r["metrics"] for r in rs}
+
+    ours, theirs = by_episode(records), by_episode(reference)
+    common = sorted(set(ours) & set(theirs))
+    differences = [{m: ours[k][m] - theirs[k][m] for m in names} for k in common]
+    return {"episodes": len(common),
+            "metrics": metrics.aggregate(differences, n_resamples=n_resamples) if common else {},
+            "better": {m: sum(d[m] > 0 for d in differences) for m in names},
+            "worse": {m: sum(d[m] < 0 for d in differences) for m in names}}
+
+
+def paired_with_reference(records: list[dict], reference: str = PAIRED_REFERENCE) -> dict:
+    """:func:`paired_differences` of every label of ``records`` against the label ``reference``
+    (``{label: ...}``; empty if the reference has no records)."""
+    labels = list(dict.fromkeys(r["label"] for r in records))
+    if reference not in labels:
+        return {}
+    theirs = [r for r in records if r["label"] == reference]
+    return {label: paired_differences([r for r in records if r["label"] == label], theirs)
+            for label in labels if label != reference}
 
 
 def _pooled_means(entry: dict, names: tuple[str, ...] = ABLATION_METRICS) -> dict[str, float]:
@@ -985,10 +1047,10 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
     config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
-    spread, curves = seed_spread(records), compute_curves(records)
+    spread, curves, paired = seed_spread(records), compute_curves(records), paired_with_reference(records)
     _write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread,
-                                      "compute_curves": curves})
-    (out / "report.md").write_text(report_markdown(summary, config, spread, curves))
+                                      "compute_curves": curves, "paired_with_reference": paired})
+    (out / "report.md").write_text(report_markdown(summary, config, spread, curves, paired))
     if plots:
         plot_report(summary, config, out, curves)
     return summary

@@ -140,6 +140,30 @@ def test_summary_and_tables_on_hand_made_records():
     assert "through the platform's rate limiter" in report_markdown(summary, dict(config, rate_limit="project"))
 
 
+def test_paired_differences_on_hand_made_records():
+    from cstwm_torchrl.benchmark import paired_differences, paired_with_reference
+
+    ours = [_record("a", "hall", "standard", s, TR=tr, F=0.5, **{"Re-acq": ra})
+            for s, tr, ra in [(0, 0.3, 1.0), (1, 0.2, math.nan), (2, 0.4, 0.0), (3, 0.9, 1.0)]]
+    theirs = [_record("pid", "hall", "standard", s, TR=tr, F=0.5, **{"Re-acq": ra})
+              for s, tr, ra in [(0, 0.1, 0.0), (1, 0.3, 1.0), (2, 0.1, 0.0)]]  # no seed 3: not paired
+    theirs.append(_record("pid", "apartment", "standard", 3, TR=0.0, F=0.0))  # another cell: not paired either
+    p = paired_differences(ours, theirs, n_resamples=200)
+    assert p["episodes"] == 3
+    assert p["metrics"]["TR"]["mean"] == pytest.approx((0.2 - 0.1 + 0.3) / 3) and p["metrics"]["TR"]["count"] == 3
+    assert p["better"]["TR"] == 2 and p["worse"]["TR"] == 1
+    assert p["metrics"]["F"]["mean"] == 0.0 and p["better"]["F"] == p["worse"]["F"] == 0
+    # Re-acq is paired only where both had a loss event (seed 1: none in ours)
+    assert p["metrics"]["Re-acq"]["count"] == 2 and p["metrics"]["Re-acq"]["mean"] == pytest.approx(0.5)
+    both = paired_with_reference(ours + theirs)
+    assert list(both) == ["a"] and both["a"]["episodes"] == 3
+    assert paired_with_reference(ours) == {}
+    config = {"methods": ["a", "pid"], "families": ["hall"], "protocols": ["standard"], "split": "test",
+              "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
+    md = report_markdown(summarise(ours + theirs, n_resamples=50), config, paired=both)
+    assert "## Paired with pid on the same episodes" in md and "| a | 3 | 0.13 [" in md and "(n=3; 2 / 1)" in md
+
+
 def test_spread_over_training_seeds_on_hand_made_records():
     from cstwm_torchrl.benchmark import seed_groups, seed_spread
 
