@@ -9,18 +9,19 @@ One call:
 2. for M iterations: sample N sequences a_{0:T-1} ~ N(mu, Sigma) (diagonal Sigma by
    default, the full [3T, 3T] covariance of App. A as an option), clamp them to the
    action bounds and (by default) pass them through the platform's rate limiter, roll all
-   N out as one batch through the env's world model, sum the per-step rewards, refit mu and Sigma to the top K (biased estimates, as App. A writes
-   them), keep the standard deviation above ``min_std``;
+   N out as one batch through the env's world model, sum the per-step rewards, refit mu
+   and Sigma to the top K (biased estimates, as App. A writes them), keep the standard
+   deviation above ``min_std``;
 3. return the first action of the best sequence seen in any iteration (Algorithm 2,
    step 6; TorchRL's ``CEMPlanner`` returns the elite mean instead), with that sequence,
    its imagined evidence and its return.
 
 How it differs from TorchRL's ``CEMPlanner`` (which runs on the same env, unchanged):
-warm start, best sequence, full-covariance option, rate-limited samples, a seeded generator, and the rollout
-calls the env's world model (the same ``TensorDictSequential``, so a swapped reward or
-read-out is used) in a plain loop over the horizon instead of ``env.rollout``: imagined
-episodes never end, so there is nothing for the rollout machinery (done checks, spec
-checks, ``step_mdp``, stacking) to do.
+warm start, best sequence, full-covariance option, rate-limited samples, a seeded
+generator, and the rollout calls the env's world model (the same ``TensorDictSequential``,
+so a swapped reward or read-out is used) in a plain loop over the horizon instead of
+``env.rollout``: imagined episodes never end, so there is nothing for the rollout
+machinery (done checks, spec checks, ``step_mdp``, stacking) to do.
 
 Named budgets (:class:`PlannerBudget`): ``paper`` (T=10, N=128, K=16, M=4, S=20),
 ``fast`` (6, 64, 8, 2, 10), ``robot`` (4, 24, 8, 2, 10) and ``cpu`` (4, 32, 8, 2, 3),
