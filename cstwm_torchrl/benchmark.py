@@ -863,6 +863,11 @@ def paired_differences(records: list[dict], reference: list[dict], names: tuple[
         >>> old = [r for r in load_records("results/benchmark") if r["label"] == "cst-wm"]
         >>> paired_differences(mine, old)["metrics"]["TR"]      # the mean difference and its interval
     """
+    for name, rs in (("records", records), ("reference", reference)):
+        labels = sorted({r["label"] for r in rs})
+        if len(labels) > 1:  # two methods' records of one episode would overwrite each other
+            raise ValueError(f"{name} must hold the records of one method, got labels {labels}")
+
     def by_episode(rs):
         return {(cell_name(r["family"], r["split"], r["protocol"]), r["seed"]): r["metrics"] for r in rs}
 

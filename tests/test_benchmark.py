@@ -158,6 +158,8 @@ def test_paired_differences_on_hand_made_records():
     both = paired_with_reference(ours + theirs)
     assert list(both) == ["a"] and both["a"]["episodes"] == 3
     assert paired_with_reference(ours) == {}
+    with pytest.raises(ValueError, match="one method"):
+        paired_differences(ours + theirs, theirs)
     config = {"methods": ["a", "pid"], "families": ["hall"], "protocols": ["standard"], "split": "test",
               "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
     md = report_markdown(summarise(ours + theirs, n_resamples=50), config, paired=both)
