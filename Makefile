@@ -27,16 +27,16 @@ benchmark: setup
 
 # The default planner (samples through the platform's rate limiter) in results/benchmark_projected: CEM on the
 # simulator itself (sim-cem, the ceiling of this objective and budget; standard and long occlusion), the shipped
-# CST-WM and PID (for reference; it does not plan) on every protocol, and training seeds 1 and 2 (after
-# `make seeds`); and sim-cem with the paper's penalty on the standard episodes of results/benchmark. Hours.
+# CST-WM and PID (for reference; it does not plan) on every protocol; sim-cem with the paper's penalty on the
+# standard episodes of results/benchmark; and training seeds 1 and 2 (last: they need `make seeds`). Hours.
 benchmark-projected: setup
 	$(PY) recipes/benchmark.py --preset full --methods sim-cem cst-wm pid --protocols standard --out results/benchmark_projected
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm pid \
 	  --protocols short_occlusion long_occlusion out_of_view distractor_crossing --out results/benchmark_projected
 	$(PY) recipes/benchmark.py --preset full --methods sim-cem --protocols long_occlusion --out results/benchmark_projected
+	$(PY) recipes/benchmark.py --preset full --methods sim-cem --protocols standard $(PAPER_PLANNER) --out results/benchmark
 	$(PY) recipes/benchmark.py --preset full --methods cst-wm.seed1=runs/cpu_full_seed1/best \
 	  cst-wm.seed2=runs/cpu_full_seed2/best --protocols standard --out results/benchmark_projected
-	$(PY) recipes/benchmark.py --preset full --methods sim-cem --protocols standard $(PAPER_PLANNER) --out results/benchmark
 
 test: setup
 	$(PY) -m pytest -q
