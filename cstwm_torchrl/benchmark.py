@@ -227,8 +227,10 @@ class BenchmarkConfig:
         for name in ("episodes", "max_steps"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        if self.rate_limit not in ("penalise", "project"):
-            raise ValueError(f"rate_limit must be 'penalise' or 'project', got {self.rate_limit!r}")
+        from cstwm_torchrl.planner import RATE_LIMITS
+
+        if self.rate_limit not in RATE_LIMITS:
+            raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {self.rate_limit!r}")
         if self.seed_start < 0 or self.videos < 0:
             raise ValueError(f"seed_start and videos must be >= 0, got {self.seed_start}, {self.videos}")
 
@@ -265,20 +267,17 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_see
     """
     from cstwm_torchrl.policies import ActPolicyModule, ExpertActor
 
-    if spec.is_world_model:
+    if spec.plans:
         from cstwm_torchrl.mpc import MPCPolicy
         from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig
 
         reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
-        return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
-                                         latent_head=spec.latent_head, **planner_kwargs)
-    if spec.name == "sim-cem":
-        from cstwm_torchrl.mpc import MPCPolicy
-
+        if spec.is_world_model:
+            return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
+                                             latent_head=spec.latent_head, **planner_kwargs)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
-        return MPCPolicy.on_simulator(robot, spec.budget, detector, seed=planner_seed, target_scale=target_scale,
-                                      **planner_kwargs)
+        return MPCPolicy.on_simulator(robot, spec.budget, detector, seed=planner_seed, reward=reward, **planner_kwargs)
     if planner_kwargs or target_scale is not None:
         given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")

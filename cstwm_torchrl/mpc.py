@@ -119,7 +119,7 @@ class MPCPolicy(TensorDictSequential):
 
     @classmethod
     def on_simulator(cls, robot, budget: PlannerBudget | str = "cpu", detector: str | EvidenceDetector = "learned",
-                     codec: str | os.PathLike = SHIPPED_CODEC, target_scale: float | None = None, seed: int = 0,
+                     codec: str | os.PathLike = SHIPPED_CODEC, reward: RewardConfig = RewardConfig(), seed: int = 0,
                      device: str | torch.device = "cpu", **planner_kwargs) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
@@ -129,16 +129,12 @@ class MPCPolicy(TensorDictSequential):
 
         Args:
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
-            budget, detector, codec, seed, device, **planner_kwargs: as :meth:`from_checkpoint`.
-            target_scale: the objective's alpha (default: the task's,
-                :data:`~cstwm_torchrl.reward.TASK_TARGET_SCALE`).
+            budget, detector, codec, reward, seed, device, **planner_kwargs: as :meth:`from_checkpoint`.
         """
-        from cstwm_torchrl.reward import TASK_TARGET_SCALE
         from cstwm_torchrl.simulator_planner import SimulatorCEMPlanner
 
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         codec = LatentCodec.load(codec, device).eval()
-        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
         planner = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), budget,
                                       latent_shape=codec.config.latent_shape, seed=seed, **planner_kwargs)
         policy = cls(detector, codec, planner)

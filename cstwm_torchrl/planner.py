@@ -46,6 +46,8 @@ from torchrl.modules.planners.common import MPCPlannerBase
 
 from cstwm_torchrl.world_model_env import STATE_KEYS, WorldModelEnv, imagine_candidates
 
+RATE_LIMITS = ("project", "penalise")  # CEMPlanner's rate_limit modes, the default first
+
 
 @dataclass(frozen=True)
 class PlannerBudget:
@@ -146,8 +148,8 @@ class CEMPlanner(MPCPlannerBase):
                  min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
                  evidence_key: str = "evidence", rate_limit: str = "project"):
         super().__init__(env=env, action_key="action")
-        if rate_limit not in ("penalise", "project"):
-            raise ValueError(f"rate_limit must be 'penalise' or 'project', got {rate_limit!r}")
+        if rate_limit not in RATE_LIMITS:
+            raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {rate_limit!r}")
         self.rate_limit = rate_limit
         self.budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
         if covariance not in ("diagonal", "full"):

@@ -38,13 +38,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
+from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.evidence import EvidenceDetector
 from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
 from cstwm_torchrl.reward import TrackingReward
-from cstwm_torchrl.world_model_env import Kinematics, WorldModelEnv
+from cstwm_torchrl.world_model_env import WorldModelEnv, objective_modules
 
 
 class SimulatorRollout:
@@ -140,14 +139,9 @@ class SimulatorCEMPlanner(CEMPlanner):
 
     def __init__(self, detector: EvidenceDetector, reward: TrackingReward, budget: PlannerBudget | str = "cpu",
                  latent_shape=(4, 16, 16), **kwargs):
-        robot = reward.robot
         # the env gives the planner its action spec; its world model is the objective's part of
         # WorldModelEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
-        env = WorldModelEnv(TensorDictSequential(
-            TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"]),
-            TensorDictModule(reward, in_keys=["evidence", "action", "prev_action", "displacement"], out_keys=["reward"]),
-            TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["prev_action"]),
-        ), latent_shape, robot)
+        env = WorldModelEnv(TensorDictSequential(*objective_modules(reward.robot, reward)), latent_shape, reward.robot)
         super().__init__(env, budget, **kwargs)
         self.reward = reward
         self.simulator = SimulatorRollout(detector)

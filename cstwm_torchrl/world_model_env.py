@@ -195,11 +195,19 @@ def world_model_modules(world_model: WorldModel, sampling_steps: int = 10, use_c
                          in_keys=["latent", "evidence", "pose", "action"], out_keys=["latent", "head_evidence"]),
         readout if readout is not None else
         TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"]),
+        *objective_modules(robot, reward),
+    )
+
+
+def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> list[TensorDictModule]:
+    """Steps 3-5 of the module docstring, after the evidence of the next view is known: kinematics,
+    reward (default :class:`TrackingReward` with the paper's weights) and ``action -> prev_action``."""
+    return [
         TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"]),
         TensorDictModule(reward if reward is not None else TrackingReward(RewardConfig(), robot),
                          in_keys=["evidence", "action", "prev_action", "displacement"], out_keys=["reward"]),
         TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["prev_action"]),
-    )
+    ]
 
 
 class WorldModelEnv(ModelBasedEnvBase):

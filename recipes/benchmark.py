@@ -36,6 +36,7 @@ from pathlib import Path
 
 import cstwm_envs
 from cstwm_torchrl.benchmark import BenchmarkConfig, run_benchmark, write_report
+from cstwm_torchrl.planner import RATE_LIMITS
 
 PRESETS = {
     "quick": dict(methods=["cst-wm", "pid"], protocols=["standard", "long_occlusion"], families=["hall"],
@@ -60,7 +61,7 @@ def main(argv=None):
     p.add_argument("--videos", type=int, help="mp4s for the first K episodes of each cell")
     p.add_argument("--detector", help="evidence detector of PID and the planners (learned, segmentation, DIR)")
     p.add_argument("--planner-seed", type=int)
-    p.add_argument("--rate-limit", choices=["penalise", "project"],
+    p.add_argument("--rate-limit", choices=list(RATE_LIMITS),
                    help="planners: project samples through the platform's rate limiter before scoring "
                         "(default) or penalise those that break delta_max (the paper's A_valid term)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the report of OUT")

@@ -46,6 +46,7 @@ import cstwm_envs
 from cstwm_envs import metrics
 from cstwm_torchrl.benchmark import MethodSpec, build_method, run_episode
 from cstwm_torchrl.envs import make_env
+from cstwm_torchrl.planner import RATE_LIMITS
 
 TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
 
@@ -74,7 +75,7 @@ def main(argv=None):
                    help="mpc only: alpha, the reference sqrt(H_area) of the objective (default: the task's)")
     p.add_argument("--covariance", default="diagonal", choices=["diagonal", "full"],
                    help="mpc and sim-cem: CEM covariance")
-    p.add_argument("--rate-limit", default="project", choices=["project", "penalise"],
+    p.add_argument("--rate-limit", default=RATE_LIMITS[0], choices=list(RATE_LIMITS),
                    help="mpc and sim-cem: project samples through the platform's rate limiter before scoring "
                         "(default) or penalise those that break delta_max (the paper's A_valid term)")
     p.add_argument("--seed", type=int, default=0, help="mpc and sim-cem: planner and imagination seed")
@@ -85,22 +86,19 @@ def main(argv=None):
     if args.policy != "mpc" and args.world_model is not None:
         p.error("--world-model applies to --policy mpc only")
     plans = args.policy in ("mpc", "sim-cem")
-    if not plans and (args.budget != "cpu" or args.rate_limit != "project"):
+    if not plans and (args.budget != "cpu" or args.rate_limit != RATE_LIMITS[0]):
         p.error("--budget and --rate-limit apply to the planners (mpc, sim-cem) only")
 
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     env = make_env(args.family, args.split, args.protocol, image_size=args.image_size,
                    num_distractors=args.num_distractors, max_episode_steps=args.max_steps, episode_seeds=seeds,
                    expert_noise_std=args.noise_std, expert_burst_prob=args.burst_prob)
-    if args.policy == "mpc":
-        spec = MethodSpec("cst-wm" if args.world_model is None else args.world_model.name.replace(" ", "_"),
-                          None if args.world_model is None else str(args.world_model), args.budget)
-        policy = build_method(spec, None, args.detector, args.seed, target_scale=args.target_scale,
-                              covariance=args.covariance, rate_limit=args.rate_limit)
-    elif args.policy == "sim-cem":
-        policy = build_method(MethodSpec("sim-cem", budget=args.budget), env._env.task.robot_config, args.detector,
-                              args.seed, target_scale=args.target_scale, covariance=args.covariance,
-                              rate_limit=args.rate_limit)
+    if plans:
+        spec = (MethodSpec("sim-cem", budget=args.budget) if args.policy == "sim-cem" else
+                MethodSpec("cst-wm" if args.world_model is None else args.world_model.name.replace(" ", "_"),
+                           None if args.world_model is None else str(args.world_model), args.budget))
+        policy = build_method(spec, env._env.task.robot_config, args.detector, args.seed,
+                              target_scale=args.target_scale, covariance=args.covariance, rate_limit=args.rate_limit)
     else:
         policy = build_method(MethodSpec(args.policy), env._env.task.robot_config, args.detector)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
