@@ -3,7 +3,7 @@
 
 Each setting collects the same planned episodes (expert with the default logging noise,
 ``apartment`` / ``train``, 2 distractors) into a fresh data set directory with
-:func:`cstwm_torchrl.data.collect`; the time covers the whole call (worker start-up
+:func:`cstwm_torchrl.data.datasets.collect`; the time covers the whole call (worker start-up
 included, which is why the ``--quick`` size understates the steady rate). Bytes per
 transition = size of the committed rows' memmap files / rows (a shard is allocated for
 the planned episodes; the figure counts what the rows need, not the preallocation).
@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
-from cstwm_torchrl.data import CollectionConfig, collect, open_dataset  # noqa: E402
+from cstwm_torchrl.data.datasets import CollectionConfig, collect, open_dataset  # noqa: E402
 
 
 def run(workers: int, episodes: int, steps: int) -> dict:

@@ -1,12 +1,18 @@
 """cstwm_torchrl: CST-WM (a causally structured diffusion world model for embodied visual
 tracking, planned with CEM) as a TorchRL extension.
 
-The simulator side: :func:`make_env` (the ManiSkill tracking benchmark as a TorchRL env),
-:class:`ExpertActor` (the logging expert as a policy module), :mod:`cstwm_torchrl.data`
-(logged data sets in replay-buffer storage) and :mod:`cstwm_torchrl.evidence` (the
-target-evidence detectors, :func:`load_detector`).
+Sub-packages, in the order of the data's path (the paper's Figure 2); lower ones never import
+higher ones:
 
-The model and planning side (imported on first use): :class:`LatentCodec` (the VAE),
+- :mod:`cstwm_torchrl.data`: the simulator as a TorchRL env, the logging expert, data sets, detectors;
+- :mod:`cstwm_torchrl.world_model`: the codec, the causal transition and its variants, diffusion;
+- :mod:`cstwm_torchrl.planning`: the objective, the world-model env, CEM, the MPC policy;
+- :mod:`cstwm_torchrl.baselines`: the reactive CNN and the task's reference policies;
+- :mod:`cstwm_torchrl.diagnostics`: paired interventions and the offline measures;
+- :mod:`cstwm_torchrl.evaluation`: the closed-loop benchmark (methods, runner, records, report).
+
+The most used names are exported here: the simulator side (:func:`make_env`, :class:`ExpertActor`,
+:func:`load_detector`) and, imported on first use, the model and planning side: :class:`LatentCodec` (the VAE),
 :class:`CausalTransition` / :class:`TransitionConfig` (the transition and its variants),
 :class:`WorldModel` (diffusion training and imagination), :class:`WorldModelEnv` (the world
 model as a TorchRL ``ModelBasedEnvBase``), :class:`TrackingReward` / :class:`RewardConfig`
@@ -17,14 +23,12 @@ module for collectors).
 
 from importlib import import_module
 
-from cstwm_torchrl.envs import INFO_KEYS, UnbatchedTrackingEnv, make_env
-from cstwm_torchrl.evidence import load_detector
-from cstwm_torchrl.policies import ExpertActor
+from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, load_detector, make_env
 
-_LAZY = {  # name: module (these pull in diffusers and the model code, so they load on first use)
-    "LatentCodec": "codec", "CausalTransition": "transition", "TransitionConfig": "transition",
-    "WorldModel": "world_model", "WorldModelEnv": "world_model_env", "TrackingReward": "reward",
-    "RewardConfig": "reward", "CEMPlanner": "planner", "PlannerBudget": "planner", "MPCPolicy": "mpc",
+_LAZY = {  # name: sub-package (these pull in diffusers and the model code, so they load on first use)
+    "LatentCodec": "world_model", "CausalTransition": "world_model", "TransitionConfig": "world_model",
+    "WorldModel": "world_model", "WorldModelEnv": "planning", "TrackingReward": "planning",
+    "RewardConfig": "planning", "CEMPlanner": "planning", "PlannerBudget": "planning", "MPCPolicy": "planning",
 }
 
 __all__ = ["INFO_KEYS", "ExpertActor", "UnbatchedTrackingEnv", "load_detector", "make_env", *_LAZY]

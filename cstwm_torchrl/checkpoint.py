@@ -22,6 +22,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+# The checkpoints shipped in the package (each rebuilt by its own `make` target; provenance.json beside it).
+SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
+
 
 def save_checkpoint(path: str | os.PathLike, module: nn.Module, config: dict, extra: dict | None = None,
                     **fields) -> None:

@@ -5,7 +5,7 @@
     cstwm model-info --preset cpu --variant no_mask --json
 
 ``model-info`` prints the card of a transition configuration
-(:func:`cstwm_torchrl.transition.model_card`): parameters, evidence-head parameters,
+(:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
 GFLOPs per sample per denoising pass (and with the step context reused), and the
 measured max |dE/da| and max |dE/dO . v| on a random input.
 """
@@ -21,7 +21,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="cstwm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     info = commands.add_parser("model-info", help="parameters, FLOPs and structure Jacobians of a transition")
-    from cstwm_torchrl.transition import VARIANTS
+    from cstwm_torchrl.world_model.transition import VARIANTS
 
     info.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
     info.add_argument("--variant", default="full", choices=list(VARIANTS))
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
 
-    from cstwm_torchrl.transition import TransitionConfig, format_card, model_card
+    from cstwm_torchrl.world_model.transition import TransitionConfig, format_card, model_card
 
     card = model_card(TransitionConfig.preset(args.preset, args.variant), jacobians=not args.no_jacobians)
     card["preset"] = args.preset

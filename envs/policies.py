@@ -23,7 +23,7 @@ All take ``act(obs, info) -> action [3]`` on the raw (batch-1) gymnasium outputs
 - ``pid`` (reactive, reads only the current frame's evidence box, no privileged state):
   EVT-Bench GT-box / OA-VAT style PID. The box comes from ``detector`` (a callable from the
   view ``obs["rgb"]`` to (evidence [2], box [4]), e.g. the learned RGB detector's
-  ``read_frame`` in :mod:`cstwm_torchrl.evidence`, the default of the episode recipe) or,
+  ``read_frame`` in :mod:`cstwm_torchrl.data.detectors`, the default of the episode recipe) or,
   without one, from the segmentation labels ``info["evidence_any"]`` / ``info["box_any"]``
   (the privileged GT-box reference). Yaw
   rate from the box centre error (0.5 - cx), forward speed from the error of the square

@@ -67,7 +67,7 @@ class PlanarWorld:
     ``humans_held`` (default False) is an experiment switch, not part of the state: while it is
     True the humans stand where they are (their progress along the path, and so their gait
     phase, stays put) and only the robot moves; the offline diagnostics use it for the
-    robot-motion-only measures (:func:`cstwm_torchrl.interventions.collect_held_still`).
+    robot-motion-only measures (:func:`cstwm_torchrl.diagnostics.interventions.collect_held_still`).
 
     Example:
         >>> import numpy as np

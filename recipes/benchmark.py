@@ -18,7 +18,7 @@ preset     methods               protocols                split  families    eps
            expert, random
 =========  ====================  =======================  =====  ==========  =====  =========
 
-Methods are written ``name[=checkpoint][@budget]`` (see :mod:`cstwm_torchrl.benchmark`):
+Methods are written ``name[=checkpoint][@budget]`` (see :mod:`cstwm_torchrl.evaluation`):
 ``cst-wm`` is the shipped cpu checkpoint, ``NAME=DIR`` any other transition checkpoint planned
 the same way, ``@robot`` another planner budget. A directory is resumable: rerun the same
 command and only the missing episodes run; ``--report-only`` rewrites the report.
@@ -35,8 +35,8 @@ import argparse
 from pathlib import Path
 
 import cstwm_envs
-from cstwm_torchrl.benchmark import BenchmarkConfig, run_benchmark, write_report
-from cstwm_torchrl.planner import RATE_LIMITS
+from cstwm_torchrl.evaluation import BenchmarkConfig, run_benchmark, write_report
+from cstwm_torchrl.planning.cem import RATE_LIMITS
 
 PRESETS = {
     "quick": dict(methods=["cst-wm", "pid"], protocols=["standard", "long_occlusion"], families=["hall"],

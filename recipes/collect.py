@@ -6,7 +6,7 @@ Usage (from the repository root):
         --train-episodes 40 --val-episodes 8 --test-episodes 8 --workers 2
 
 Writes ``OUT/train``, ``OUT/val`` and ``OUT/test``, each a data set directory of
-:mod:`cstwm_torchrl.data` (manifest + memory-mapped shards), and prints each one's
+:mod:`cstwm_torchrl.data.datasets` (manifest + memory-mapped shards), and prints each one's
 summary (rows, visible fraction, action histograms). Run the same command again after
 an interruption: committed episodes are kept and only the missing ones are collected.
 Splits are scene-disjoint by construction (fixed scene seed ranges per split).
@@ -19,7 +19,7 @@ import json
 from pathlib import Path
 
 import cstwm_envs
-from cstwm_torchrl.data import CollectionConfig, collect, summarise
+from cstwm_torchrl.data.datasets import CollectionConfig, collect, summarise
 
 
 def main(argv=None):

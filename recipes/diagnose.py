@@ -7,13 +7,13 @@ Usage (from the repository root):
 
 Steps, top to bottom:
 
-1. the bank of paired interventions (:mod:`cstwm_torchrl.interventions`): states saved from
+1. the bank of paired interventions (:mod:`cstwm_torchrl.diagnostics.interventions`): states saved from
    held-out episodes, 32 candidates executed from each in the simulator, cached in
    ``OUT/interventions`` (made once; every model is compared on the same bank);
 2. every model imagines every candidate from every state with the planner's own modules
-   (:func:`~cstwm_torchrl.world_model_env.imagine_candidates`: S DDIM steps, the head's
+   (:func:`~cstwm_torchrl.planning.world_model_env.imagine_candidates`: S DDIM steps, the head's
    reading fed back, the candidates of a state sharing their noise);
-3. the measures of :mod:`cstwm_torchrl.diagnostics`: planning-value consistency (the
+3. the measures of :mod:`cstwm_torchrl.diagnostics.measures`: planning-value consistency (the
    paper's objective on the first ``--planning-horizon`` imagined steps against the same
    objective on the simulated outcomes, read by the same detector, ranked by Spearman and
    Kendall; plus the simulator-score regret of the model's top candidate), rollout
@@ -21,9 +21,9 @@ Steps, top to bottom:
    view, action-swap variance and W1);
 4. the stability of E with the humanoid held still: from the same states, every human held
    still and the robot running 8 constant commands for 10 steps
-   (:func:`~cstwm_torchrl.interventions.collect_held_still`, cached in ``OUT/held_still``),
+   (:func:`~cstwm_torchrl.diagnostics.interventions.collect_held_still`, cached in ``OUT/held_still``),
    E_{l+1} at every step's simulated (Z_l, H_l, x_l, a_l), one minus its normalized
-   variation along each run (:func:`~cstwm_torchrl.diagnostics.evidence_stability`); the
+   variation along each run (:func:`~cstwm_torchrl.diagnostics.measures.evidence_stability`); the
    same measure of the detector's reading H_l itself is the reference;
 5. with ``--closed-loop DIR`` (a ``recipes/benchmark.py`` directory whose method labels
    are the model names here), |dE/da| at the states each model's planner saw in closed
@@ -57,18 +57,18 @@ import torch
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl import diagnostics
-from cstwm_torchrl.benchmark import load_episode_states
+from cstwm_torchrl.evaluation import load_episode_states
 from cstwm_torchrl.checkpoint import checkpoint_digest
-from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
-from cstwm_torchrl.data import provenance, read_rows, slice_buffer
-from cstwm_torchrl.evidence import is_visible, load_detector
-from cstwm_torchrl.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_held_still,
+from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
+from cstwm_torchrl.data.detectors import is_visible, load_detector
+from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_held_still,
                                          collect_interventions)
-from cstwm_torchrl.latent_head import LatentEvidenceHead
-from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
-from cstwm_torchrl.transition import load_transition
-from cstwm_torchrl.world_model import WorldModel
-from cstwm_torchrl.world_model_env import WorldModelEnv, imagine_candidates, start_state
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
+from cstwm_torchrl.world_model.transition import load_transition
+from cstwm_torchrl.world_model.diffusion import WorldModel
+from cstwm_torchrl.planning.world_model_env import WorldModelEnv, imagine_candidates, start_state
 
 HORIZONS = (1, 5, 10, 20, 40)
 RESULT_KEYS = {"ranking", "regret", "fidelity", "view_sensitivity", "jacobian", "invariance", "readout"}

@@ -7,7 +7,7 @@ Usage (from the repository root):
 
 ``--detector`` is ``learned`` (the shipped CNN), a CNN checkpoint directory, or
 ``grounding-dino:PATH`` (a local GroundingDINO checkpoint). Prints a markdown table, one
-row per data set and one for all of them together (:func:`cstwm_torchrl.evidence.evaluate_detector`:
+row per data set and one for all of them together (:func:`cstwm_torchrl.data.detectors.evaluate_detector`:
 MAE of H_vis, sqrt(H_area) and the scalar input, visibility AUROC and accuracy at 0.35,
 box-centre error), and writes it as JSON with ``--out``.
 """
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import torch
 
-from cstwm_torchrl.data import read_rows
-from cstwm_torchrl.evidence import ImageEvidenceDetector, evaluate_detector, load_detector
+from cstwm_torchrl.data.datasets import read_rows
+from cstwm_torchrl.data.detectors import ImageEvidenceDetector, evaluate_detector, load_detector
 
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
            "centre_error")

@@ -6,8 +6,8 @@ Usage (from the repository root):
         --protocol standard --episodes 10 --out results/expert_val
 
 One policy on one cell; ``recipes/benchmark.py`` runs many methods and cells with the same
-episode loop (:func:`cstwm_torchrl.benchmark.run_episode`) and policies
-(:func:`cstwm_torchrl.benchmark.build_method`). Writes ``OUT/episodes.json`` (per-episode
+episode loop (:func:`cstwm_torchrl.evaluation.run_episode`) and policies
+(:func:`cstwm_torchrl.evaluation.build_method`). Writes ``OUT/episodes.json`` (per-episode
 metrics and settings), ``OUT/summary.json`` (means with 95% bootstrap intervals), ``OUT/summary.md`` (the table) and
 ``OUT/videos/seed_XXXX.mp4`` (egocentric view | top-down map | evidence).
 Episode seeds are ``--seed-start .. --seed-start + episodes - 1``; with the default
@@ -16,21 +16,21 @@ The PID tracker and the MPC planner read the learned RGB detector by default
 (``--detector``), so nothing privileged is read at test time; ``--detector segmentation``
 gives the GT-box reference.
 
-CST-WM (``--policy mpc``): the MPC policy of :mod:`cstwm_torchrl.mpc` (detector, VAE,
+CST-WM (``--policy mpc``): the MPC policy of :mod:`cstwm_torchrl.planning.mpc` (detector, VAE,
 CEM planner on the world model) on the shipped ``cpu`` checkpoint or on ``--world-model``, e.g.
 
     python recipes/run_episodes.py --policy mpc --world-model runs/cpu_full/best --budget cpu \
         --family apartment --split val --protocol long_occlusion --episodes 5 --out results/mpc_val
 
 ``--policy sim-cem`` is the same planner with the simulator as its world model (privileged,
-:mod:`cstwm_torchrl.simulator_planner`): the ceiling of planning on this objective.
+:mod:`cstwm_torchrl.planning.simulator_cem`): the ceiling of planning on this objective.
 A planner's samples pass through the platform's rate limiter before they are scored
 (``--rate-limit project``, the default); ``--rate-limit penalise`` scores them as drawn, with
 the paper's A_valid penalty.
 
 Its videos show the imagined evidence of the chosen sequence beside the view. The
 objective's reference scale alpha defaults to the task's (``--target-scale``, see
-:data:`cstwm_torchrl.reward.TASK_TARGET_SCALE`), not the paper's 0.5.
+:data:`cstwm_torchrl.planning.objective.TASK_TARGET_SCALE`), not the paper's 0.5.
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ from tqdm import tqdm
 
 import cstwm_envs
 from cstwm_envs import metrics
-from cstwm_torchrl.benchmark import MethodSpec, build_method, run_episode
-from cstwm_torchrl.envs import make_env
-from cstwm_torchrl.planner import RATE_LIMITS
+from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
+from cstwm_torchrl.data.tracking_env import make_env
+from cstwm_torchrl.planning.cem import RATE_LIMITS
 
 TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
 

@@ -5,7 +5,7 @@ Usage (from the repository root; data sets from ``recipes/collect.py``):
     OMP_NUM_THREADS=1 python recipes/train_bc.py --train data/apartment/train data/hall/train \
         --val data/apartment/val data/hall/val --out cstwm_torchrl/checkpoints/bc_cpu
 
-The policy (:class:`cstwm_torchrl.reactive.ReactivePolicy`) reads the view and the previous
+The policy (:class:`cstwm_torchrl.baselines.reactive.ReactivePolicy`) reads the view and the previous
 executed action ``prev_action`` and learns the logging expert's logged ``action`` (the
 noisy expert's command, kept valid, so the executed one): an MSE loss on the command over
 ``action_high`` (each component in units of its bound). Augmentation: horizontal flips, which
@@ -13,7 +13,7 @@ mirror the scene about the robot's forward axis and so negate vy and omega (of t
 action and of ``prev_action``; (vx, vy, omega) is the robot frame, y to the left, omega
 counter-clockwise), and a brightness scale. Writes ``OUT/model.safetensors``,
 ``OUT/config.json`` and ``OUT/provenance.json`` (command, data manifests, seed, code version,
-training time and the val figures of :func:`cstwm_torchrl.reactive.evaluate_policy`), and
+training time and the val figures of :func:`cstwm_torchrl.baselines.reactive.evaluate_policy`), and
 prints the val MSE per action component beside those of the trivial baselines "repeat
 prev_action" and "predict the train mean". The weights of the epoch with the lowest val MSE are
 kept (early stopping). The defaults (12 epochs) train in about 2.5 minutes on one CPU thread
@@ -31,9 +31,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.data import provenance, read_rows
+from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
-from cstwm_torchrl.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
+from cstwm_torchrl.baselines.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 
 KEYS = ["rgb", "prev_action", "action"]
 MIRROR = torch.tensor([1.0, -1.0, -1.0])  # a horizontal image flip negates vy and omega

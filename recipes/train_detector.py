@@ -5,13 +5,13 @@ Usage (from the repository root; data sets from ``recipes/collect.py``):
     python recipes/train_detector.py --train data/apartment/train data/hall/train \
         --val data/apartment/val data/hall/val --out checkpoints/evidence_cnn
 
-The detector (:class:`cstwm_torchrl.evidence.CNNEvidenceDetector`) reads the view only and
+The detector (:class:`cstwm_torchrl.data.detectors.CNNEvidenceDetector`) reads the view only and
 learns the "any humanoid" label (``evidence_any``, ``box_any``): the visibility logit
 with binary cross-entropy against the label's confidence H_vis, the box with an L1 loss
 on views that have a labelled box. Augmentation: horizontal flips (box mirrored) and a
 brightness scale. Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
 ``OUT/provenance.json`` (command, data manifests, seed, code version, training time and
-the val figures of :func:`cstwm_torchrl.evidence.evaluate_detector`), and prints the
+the val figures of :func:`cstwm_torchrl.data.detectors.evaluate_detector`), and prints the
 val figures (MAE of H_vis, sqrt(H_area) and the scalar input; visibility AUROC).
 """
 
@@ -24,8 +24,8 @@ import time
 import torch
 import torch.nn.functional as F
 
-from cstwm_torchrl.data import provenance, read_rows
-from cstwm_torchrl.evidence import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
+from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.data.detectors import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
 from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
 
 

@@ -5,9 +5,9 @@ Usage (from the repository root; data sets with precomputed latents, ``make late
     OMP_NUM_THREADS=1 python recipes/train_latent_head.py --latents vae_cpu \
         --train data/apartment/train data/hall/train --val data/apartment/val data/hall/val --out runs/latent_head
 
-The head (:class:`cstwm_torchrl.latent_head.LatentEvidenceHead`) reads the encoder latent of a
+The head (:class:`cstwm_torchrl.world_model.latent_head.LatentEvidenceHead`) reads the encoder latent of a
 logged frame and learns the label the world model's evidence head learns (``evidence_any``, as
-(H_vis, sqrt(H_area)), :func:`cstwm_torchrl.world_model.head_target`), with binary cross-entropy
+(H_vis, sqrt(H_area)), :func:`cstwm_torchrl.world_model.diffusion.head_target`), with binary cross-entropy
 on both soft targets. Augmentation as in App. D: additive latent noise, a 3x3 blur, shifts of one
 latent pixel and horizontal flips. The epoch with the lowest val loss is kept. Writes
 ``OUT/model.safetensors``, ``OUT/config.json`` and ``OUT/provenance.json`` (command, data
@@ -24,11 +24,11 @@ import time
 import torch
 import torch.nn.functional as F
 
-from cstwm_torchrl.data import provenance, read_rows
-from cstwm_torchrl.evidence import auroc, is_visible
-from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
-from cstwm_torchrl.world_model import head_target
+from cstwm_torchrl.world_model.diffusion import head_target
 
 
 def augment(latent: torch.Tensor, generator: torch.Generator, noise: float = 0.1) -> torch.Tensor:

@@ -16,7 +16,7 @@ What it does, top to bottom:
 1. Rows (with their latents) go into a ``TensorDictReplayBuffer`` whose ``SliceSampler``
    draws pairs of consecutive rows of one segment: (Z_l, H_l, x_l, a_l) -> (Z_{l+1}, H_{l+1},
    in-range label). Evidence labels are the segmentation "any humanoid" readings.
-2. Loss L = L_diff + 1.0 L_ev + 0.2 L_dist (:meth:`cstwm_torchrl.world_model.WorldModel.loss`),
+2. Loss L = L_diff + 1.0 L_ev + 0.2 L_dist (:meth:`cstwm_torchrl.world_model.diffusion.WorldModel.loss`),
    diffusion only for the first ``--warmup-steps`` (the paper's 12k-step warm start,
    scaled); AdamW without weight decay, gradient-norm clip 10, an EMA of the weights
    (diffusers' ``EMAModel``), bf16 autocast on CUDA.
@@ -44,10 +44,10 @@ from safetensors.torch import load_file, save_file
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
-from cstwm_torchrl.data import provenance, read_rows, slice_buffer
-from cstwm_torchrl.evidence import auroc, is_visible
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig, load_transition, save_transition
-from cstwm_torchrl.world_model import WorldModel, head_target
+from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
+from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
+from cstwm_torchrl.world_model.diffusion import WorldModel, head_target
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
 

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from cstwm_envs.metrics import METRIC_NAMES
-from cstwm_torchrl.benchmark import (SHIPPED_WORLD_MODEL, BenchmarkConfig, MethodSpec, load_episode_states,
-                                     report_markdown, run_benchmark, summarise, write_report)
+from cstwm_torchrl.evaluation import (BenchmarkConfig, MethodSpec, load_episode_states, report_markdown, run_benchmark,
+                                      summarise, write_report)
+from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
 
@@ -141,7 +142,7 @@ def test_summary_and_tables_on_hand_made_records():
 
 
 def test_paired_differences_on_hand_made_records():
-    from cstwm_torchrl.benchmark import paired_differences, paired_with_reference
+    from cstwm_torchrl.evaluation import paired_differences, paired_with_reference
 
     ours = [_record("a", "hall", "standard", s, TR=tr, F=0.5, **{"Re-acq": ra})
             for s, tr, ra in [(0, 0.3, 1.0), (1, 0.2, math.nan), (2, 0.4, 0.0), (3, 0.9, 1.0)]]
@@ -167,7 +168,7 @@ def test_paired_differences_on_hand_made_records():
 
 
 def test_spread_over_training_seeds_on_hand_made_records():
-    from cstwm_torchrl.benchmark import seed_groups, seed_spread
+    from cstwm_torchrl.evaluation.stats import seed_groups, seed_spread
 
     assert seed_groups(["cst-wm", "cst-wm.seed1", "cst-wm@robot", "pid", "nwm.seed2"]) == {"cst-wm": ["cst-wm", "cst-wm.seed1"]}
     records = [_record(label, "hall", "standard", s, passes=24, F=f, TR=f, CR_any=0.0)
@@ -199,7 +200,7 @@ def test_spread_over_training_seeds_on_hand_made_records():
 
 
 def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
-    from cstwm_torchrl.benchmark import budget_groups, compute_curves
+    from cstwm_torchrl.evaluation.stats import budget_groups, compute_curves
 
     assert budget_groups(["cst-wm", "cst-wm@robot", "cst-wm.seed1", "nwm@fast", "pid"]) == {
         "cst-wm": ["cst-wm", "cst-wm@robot"]}
@@ -223,14 +224,14 @@ def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
     assert "| m | 24 | 768 | 0.200 | 3 | 0.50 [" in section
     assert "| m@robot | 80 | 1920 | 0.200 | 3 | 1.00 [1.00, 1.00] (n=3) |" in section
     assert "## Re-acquisition against planning compute" not in report_markdown(summary, config)
-    from cstwm_torchrl.benchmark import plot_report
+    from cstwm_torchrl.evaluation.plots import plot_report
 
     assert tmp_path / "reacq_vs_compute.png" in plot_report(summary, config, tmp_path, curves)
 
 
 def test_transfer_table_on_hand_made_records(tmp_path):
-    from cstwm_torchrl.benchmark import method_train_families
-    from cstwm_torchrl.data import trained_families
+    from cstwm_torchrl.evaluation.methods import method_train_families
+    from cstwm_torchrl.data.datasets import trained_families
 
     # a recipe's OUT/best reads OUT/provenance.json; the shipped checkpoints name both families
     run = tmp_path / "run"
@@ -280,8 +281,8 @@ def test_a_latent_head_read_out_is_what_the_planner_scores(tmp_path):
     from tensordict import TensorDict
 
     from cstwm_envs.robot import RobotConfig
-    from cstwm_torchrl.benchmark import build_method
-    from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+    from cstwm_torchrl.evaluation import build_method
+    from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 
     head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16))
     with torch.no_grad():
@@ -311,12 +312,12 @@ def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
     import fcntl
     import threading
 
-    from cstwm_torchrl.benchmark import _update_config
+    from cstwm_torchrl.evaluation.records import update_config
 
-    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {"pid": {}})
+    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {"pid": {}})
     with open(tmp_path / ".config.lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX)  # another run is merging its config
-        writer = threading.Thread(target=_update_config,
+        writer = threading.Thread(target=update_config,
                                   args=(tmp_path, BenchmarkConfig(methods=["random"]), {"random": {}}))
         writer.start()
         writer.join(timeout=1.0)
@@ -329,22 +330,23 @@ def test_config_updates_of_concurrent_runs_wait_for_each_other(tmp_path):
 
 
 def test_a_directory_from_before_the_rate_limit_setting_ran_the_penalty(tmp_path):
-    from cstwm_torchrl.benchmark import _update_config
+    from cstwm_torchrl.evaluation.records import update_config
 
-    _update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"], rate_limit="penalise"), {"pid": {}})
+    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"], rate_limit="penalise"), {"pid": {}})
     path = tmp_path / "config.json"
     old = json.loads(path.read_text())
     assert old.pop("rate_limit") == "penalise"
     path.write_text(json.dumps(old))  # as written before the setting existed
-    _update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"], rate_limit="penalise"), {"random": {}})
+    update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"], rate_limit="penalise"), {"random": {}})
     with pytest.raises(ValueError, match="rate_limit: 'penalise' -> 'project'"):
-        _update_config(tmp_path, BenchmarkConfig(methods=["sim-cem"], families=["hall"], rate_limit="project"), {})
+        update_config(tmp_path, BenchmarkConfig(methods=["sim-cem"], families=["hall"], rate_limit="project"), {})
 
 
 def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
     """A checkpoint retrained at the same path (same label, same spec) must not pool its episodes
     with the old ones: the weights digest of config.json and of each record tells them apart."""
-    from cstwm_torchrl.benchmark import _update_config, method_weights
+    from cstwm_torchrl.evaluation import method_weights
+    from cstwm_torchrl.evaluation.records import update_config
     from cstwm_torchrl.checkpoint import checkpoint_digest, save_checkpoint
 
     run = tmp_path / "run"
@@ -356,8 +358,8 @@ def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
     assert set(weights["t"]) == {"transition", "codec", "detector"}
     assert method_weights(MethodSpec.parse("pid"), detector="segmentation") == {}  # privileged: no weights
     out = tmp_path / "bench"
-    _update_config(out, config, weights)
-    _update_config(out, config, weights)  # the same weights: fine
+    update_config(out, config, weights)
+    update_config(out, config, weights)  # the same weights: fine
     (run / "provenance.json").write_text('{"note": "rewritten"}')  # not weights: same digest
     assert method_weights(spec) == weights["t"]
     copy = tmp_path / "copy"
@@ -370,7 +372,7 @@ def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
     assert retrained["t"]["transition"] != weights["t"]["transition"]
     assert retrained["t"]["codec"] == weights["t"]["codec"]
     with pytest.raises(ValueError, match=r"'t' was run with other weights \(transition [0-9a-f]{16} -> [0-9a-f]{16}\)"):
-        _update_config(out, config, retrained)
+        update_config(out, config, retrained)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         checkpoint_digest(tmp_path / "missing")
 
@@ -392,7 +394,7 @@ def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
     old.mkdir(parents=True)
     (old / "seed_0000.json").write_text(json.dumps(_record("u", "hall", "standard", 0, TR=0.5)))
     with pytest.raises(ValueError, match=r"the records of \['u'\] name no weights"):
-        _update_config(out, BenchmarkConfig(methods=[f"u={run}"], families=["hall"]), {"u": retrained["t"]})
+        update_config(out, BenchmarkConfig(methods=[f"u={run}"], families=["hall"]), {"u": retrained["t"]})
 
 
 def test_report_needs_records(tmp_path):
@@ -402,7 +404,7 @@ def test_report_needs_records(tmp_path):
 
 
 def test_shipped_world_model_loads_and_plans_within_the_limits():
-    from cstwm_torchrl.mpc import MPCPolicy
+    from cstwm_torchrl.planning.mpc import MPCPolicy
     from tensordict import TensorDict
 
     provenance = json.loads((SHIPPED_WORLD_MODEL / "provenance.json").read_text())

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from cstwm_torchrl.benchmark import MethodSpec, build_method, run_episode
-from cstwm_torchrl.envs import make_env
+from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
+from cstwm_torchrl.data.tracking_env import make_env
 
 pytestmark = pytest.mark.slow
 

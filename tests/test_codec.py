@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from cstwm_torchrl.codec import CodecConfig, LatentCodec
+from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 
 
 def test_cpu_codec_shapes_round_trip_and_errors(tmp_path):

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from cstwm_torchrl.data import CollectionConfig, collect, episode_rows, open_dataset
+from cstwm_torchrl.data.datasets import CollectionConfig, collect, episode_rows, open_dataset
 
 TINY = dict(family="hall", split="val", max_episode_steps=12, image_size=32, num_distractors=0)
 
@@ -119,7 +119,7 @@ def _write_fake_dataset(path, seeds, lengths):
     do, in the order they finish), with a per-row latent that encodes (seed, step)."""
     import json
 
-    from cstwm_torchrl.data import FORMAT, write_latents
+    from cstwm_torchrl.data.datasets import FORMAT, write_latents
 
     config = CollectionConfig(**TINY, episodes=len(seeds))
     parts, episodes, segments = [], [], 0
@@ -148,7 +148,7 @@ def _write_fake_dataset(path, seeds, lengths):
 
 
 def test_read_rows_orders_episodes_by_seed_whatever_order_they_were_committed_in(tmp_path):
-    from cstwm_torchrl.data import read_rows
+    from cstwm_torchrl.data.datasets import read_rows
 
     lengths = {0: 6, 1: 4, 2: 5}
     _write_fake_dataset(tmp_path / "a", [0, 1, 2], lengths)

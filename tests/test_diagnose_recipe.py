@@ -5,8 +5,8 @@ import json
 import pytest
 import torch
 
-from cstwm_torchrl.interventions import CANDIDATES, candidate_actions, load_interventions
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig, save_transition
+from cstwm_torchrl.diagnostics.interventions import CANDIDATES, candidate_actions, load_interventions
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, save_transition
 
 
 def test_candidates_are_executable_and_cover_turning_both_ways():

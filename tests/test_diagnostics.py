@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from cstwm_torchrl import diagnostics
-from cstwm_torchrl.diagnostics import (
+from cstwm_torchrl.diagnostics.measures import (
     action_swap_invariance, evidence_action_sensitivity, jacobian_distribution,
     pearson_correlation, ranking_agreement, rollout_fidelity, turn_reversal_gap,
 )
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig, random_inputs
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, random_inputs
 
 
 # --------------------------------------------------------------------------- ranking
@@ -190,9 +190,9 @@ def test_turn_reversal_gap_on_hand_made_readings():
 
 
 def test_evidence_readout_on_logged_style_rollouts():
-    from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
-    from cstwm_torchrl.evidence import load_detector
-    from cstwm_torchrl.world_model import WorldModel
+    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+    from cstwm_torchrl.data.detectors import load_detector
+    from cstwm_torchrl.world_model.diffusion import WorldModel
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from cstwm_envs.policies import ExpertPolicy, PIDPolicy
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.evidence import (
+from cstwm_torchrl.data.detectors import (
     BOX_THRESHOLD, VISIBILITY_THRESHOLD, CNNDetectorConfig, CNNEvidenceDetector, ImageEvidenceDetector,
     SegmentationEvidence, auroc, evaluate_detector, evidence_scalar, is_visible, load_detector,
 )
@@ -149,7 +149,7 @@ def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tm
     assert json.loads((out / "provenance.json").read_text()) == provenance
     assert provenance["train_rows"] == provenance["train_data"][0]["rows"] and len(provenance["history"]) == 2
     # the recorded val figures are those of the saved weights
-    from cstwm_torchrl.data import open_dataset
+    from cstwm_torchrl.data.datasets import open_dataset
 
     rows = open_dataset(tiny_data / "val")[0][:]
     again = evaluate_detector(load_detector(out), rows["rgb"], rows["evidence_any"], rows["box_any"])

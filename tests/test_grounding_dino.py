@@ -8,7 +8,7 @@ import torch
 
 transformers = pytest.importorskip("transformers")
 
-from cstwm_torchrl.evidence import GroundingDinoDetector, load_detector  # noqa: E402
+from cstwm_torchrl.data.detectors import GroundingDinoDetector, load_detector  # noqa: E402
 
 VOCAB = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "humanoid", "person"]
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cstwm_torchrl.latent_head import LatentEvidenceHead, LatentHeadConfig
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 
 TINY = LatentHeadConfig(latent_channels=4, latent_size=8, channels=(8, 16, 16), hidden=16)
 
@@ -23,9 +23,9 @@ def test_shapes_range_and_errors():
 def test_the_shipped_head_reads_the_shipped_codec_latents():
     import json
 
-    from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
-    from cstwm_torchrl.data import trained_families
-    from cstwm_torchrl.latent_head import SHIPPED_LATENT_HEAD
+    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+    from cstwm_torchrl.data.datasets import trained_families
+    from cstwm_torchrl.world_model.latent_head import SHIPPED_LATENT_HEAD
 
     head = LatentEvidenceHead.load(SHIPPED_LATENT_HEAD).eval()
     c, h, w = LatentCodec.load(SHIPPED_CODEC).config.latent_shape
@@ -43,7 +43,7 @@ def test_save_load_round_trip(tmp_path):
     z = torch.randn(3, 4, 8, 8)
     assert loaded.config == head.config and torch.equal(loaded(z), head(z))
     with pytest.raises(ValueError, match="LatentEvidenceHead"):
-        from cstwm_torchrl.reactive import ReactivePolicy
+        from cstwm_torchrl.baselines.reactive import ReactivePolicy
 
         ReactivePolicy.load(tmp_path / "head")
 

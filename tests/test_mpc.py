@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from cstwm_envs.visualize import draw_plan_panel
-from cstwm_torchrl.planner import PlannerBudget
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig, save_transition
+from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, save_transition
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "run_episodes.py"
 TINY_BUDGET = PlannerBudget(horizon=2, candidates=4, elites=2, iterations=1, sampling_steps=1)
@@ -32,7 +32,7 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
     from torchrl.envs import InitTracker, TransformedEnv
 
     from cstwm_torchrl import make_env
-    from cstwm_torchrl.mpc import MPCPolicy
+    from cstwm_torchrl.planning.mpc import MPCPolicy
 
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET)
     env = TransformedEnv(make_env("hall", "val", episode_seeds=[0, 1], max_episode_steps=3), InitTracker())

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.reactive import SHIPPED_POLICY, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
+from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 
 TINY = ReactivePolicyConfig(image_size=16, channels=(8, 16), hidden=32)
 

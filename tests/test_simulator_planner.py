@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from cstwm_torchrl.benchmark import BenchmarkConfig, MethodSpec, build_method, run_episode
-from cstwm_torchrl.envs import make_env
-from cstwm_torchrl.evidence import load_detector
-from cstwm_torchrl.planner import PlannerBudget
-from cstwm_torchrl.reward import TASK_TARGET_SCALE, RewardConfig, TrackingReward
-from cstwm_torchrl.simulator_planner import SimulatorCEMPlanner, SimulatorRollout
-from cstwm_torchrl.world_model_env import start_state
+from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
+from cstwm_torchrl.data.tracking_env import make_env
+from cstwm_torchrl.data.detectors import load_detector
+from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
+from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner, SimulatorRollout
+from cstwm_torchrl.planning.world_model_env import start_state
 
 SIZE = 32  # small views: these tests step the simulator a few hundred times
 

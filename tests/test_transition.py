@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from cstwm_torchrl.transition import (
+from cstwm_torchrl.world_model.transition import (
     FULL_READS, VARIANTS, CausalTransition, TransitionConfig, flops_per_pass, load_transition, model_card,
     random_inputs, save_transition, structure_jacobians,
 )

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from cstwm_torchrl.transition import CausalTransition, TransitionConfig
-from cstwm_torchrl.world_model import WorldModel, scalar_from_head
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
+from cstwm_torchrl.world_model.diffusion import WorldModel, scalar_from_head
 
 
 def tiny(variant="full"):
@@ -102,7 +102,7 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     second = recipe("train_world_model").main(common + ["--steps", "4"])
     assert [h["step"] for h in second["history"]] == [2, 4]             # resumed: step 2 was not redone
     assert set(second["history"][-1]) >= {"val_diffusion", "evidence_mae_1", "evidence_mae_8", "visibility_auroc_8"}
-    from cstwm_torchrl.transition import load_transition
+    from cstwm_torchrl.world_model.transition import load_transition
 
     best = load_transition(tmp_path / "wm" / "best")
     assert best.config.hidden == 32 and json.loads((tmp_path / "wm" / "best" / "config.json").read_text())["extra"]["ema"]

@@ -6,7 +6,7 @@ the previous executed action, because the platform rate-limits the change of the
 (``delta_max`` per step): the right command depends on where the platform is now. It is
 trained (``recipes/train_bc.py``) on the same logged data as the world models, against the
 noisy logging expert's logged ``action`` (which the logging pipeline keeps within the
-platform's limits, so it is what the platform executed, :mod:`cstwm_torchrl.policies`).
+platform's limits, so it is what the platform executed, :mod:`cstwm_torchrl.data.expert`).
 
 :class:`ReactivePolicy` is a TensorDict module: it reads ``rgb`` [*B, S, S, 3] uint8 and
 ``prev_action`` [*B, 3] float32 and writes ``action`` [*B, 3] float32, any batch shape
@@ -15,7 +15,7 @@ platform's limits, so it is what the platform executed, :mod:`cstwm_torchrl.poli
 "repeat prev_action" and "predict the train mean".
 
 Example:
-    >>> from cstwm_torchrl.reactive import ReactivePolicy
+    >>> from cstwm_torchrl.baselines.reactive import ReactivePolicy
     >>> policy = ReactivePolicy.load()  # the shipped checkpoint, checkpoints/bc_cpu
     >>> td = policy(make_env("hall", "val").reset())
     >>> td["action"].shape
@@ -35,12 +35,12 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.checkpoint import CheckpointMixin
-from cstwm_torchrl.evidence import CNNDetectorConfig, ImageEvidenceDetector, view_features, view_input
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
+from cstwm_torchrl.data.detectors import CNNDetectorConfig, ImageEvidenceDetector, view_features, view_input
 
 __all__ = ["ACTION_NAMES", "ReactivePolicyConfig", "ReactivePolicy", "SHIPPED_POLICY", "evaluate_policy"]
 
-SHIPPED_POLICY = Path(__file__).parent / "checkpoints" / "bc_cpu"
+SHIPPED_POLICY = SHIPPED_CHECKPOINTS / "bc_cpu"
 ACTION_NAMES = ("vx", "vy", "omega")
 
 
@@ -74,14 +74,14 @@ class ReactivePolicyConfig:
         self.channels = self.backbone().channels
 
     def backbone(self) -> CNNDetectorConfig:
-        """The :class:`~cstwm_torchrl.evidence.CNNDetectorConfig` of the image encoder."""
+        """The :class:`~cstwm_torchrl.data.detectors.CNNDetectorConfig` of the image encoder."""
         return CNNDetectorConfig(image_size=int(self.image_size), channels=self.channels, hidden=int(self.hidden))
 
 
 class ReactivePolicy(CheckpointMixin, TensorDictModuleBase):
     """The reactive BC policy: (view, previous action) -> action within the platform's limits.
 
-    The image encoder is the evidence detector's (:func:`~cstwm_torchrl.evidence.view_features`:
+    The image encoder is the evidence detector's (:func:`~cstwm_torchrl.data.detectors.view_features`:
     stride-2 3x3 conv stages with GroupNorm and SiLU, then a fully connected layer to
     ``hidden``). The feature and
     ``prev_action / action_high`` go through an MLP to three outputs ``u``; the command is

@@ -221,8 +221,8 @@ def collect_interventions(out: str | os.PathLike, config: InterventionConfig, de
     Args:
         out: cache directory (``config.json`` + one ``state_XXXX.safetensors`` per state).
         config: where states come from and the horizon.
-        detector: an :class:`~cstwm_torchrl.evidence.ImageEvidenceDetector` (H_0 and the simulated readings).
-        codec: the :class:`~cstwm_torchrl.codec.LatentCodec` of the models under test.
+        detector: an :class:`~cstwm_torchrl.data.detectors.ImageEvidenceDetector` (H_0 and the simulated readings).
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` of the models under test.
         progress: show a progress bar over episodes.
 
     Returns:

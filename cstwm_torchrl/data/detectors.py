@@ -26,7 +26,7 @@ in [0, 1] image coordinates, so a TorchRL policy can put one in front of a plann
   local directory (prompt "humanoid.", box and text thresholds 0.20, 800x800 input).
 
 Example:
-    >>> from cstwm_torchrl.evidence import load_detector
+    >>> from cstwm_torchrl.data.detectors import load_detector
     >>> detector = load_detector()  # the shipped CNN
     >>> td = detector(make_env("hall", "val").reset())
     >>> td["evidence"].shape, td["evidence_box"].shape
@@ -46,7 +46,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from cstwm_envs.evidence import BOX_THRESHOLD, VISIBILITY_THRESHOLD, evidence_scalar
-from cstwm_torchrl.checkpoint import CheckpointMixin
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
@@ -54,7 +54,7 @@ __all__ = [
     "detector_checkpoint", "is_visible", "load_detector", "SHIPPED_DETECTOR", "view_features", "view_input",
 ]
 
-SHIPPED_DETECTOR = Path(__file__).parent / "checkpoints" / "evidence_cnn"
+SHIPPED_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn"
 NO_BOX = (-1.0, -1.0, -1.0, -1.0)
 
 

@@ -33,8 +33,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS
+
 PRESETS = ("cpu", "paper")
-SHIPPED_CODEC = Path(__file__).parent / "checkpoints" / "vae_cpu"  # the cpu preset's VAE (recipes/train_vae.py)
+SHIPPED_CODEC = SHIPPED_CHECKPOINTS / "vae_cpu"  # the cpu preset's VAE (recipes/train_vae.py)
 
 
 @dataclass

@@ -2,7 +2,7 @@
 "Structural and Invariance Analysis", App. C "Metrics", App. D).
 
 Pure functions of what a diagnostics recipe has gathered (scores, latents, readings) or of a
-:class:`~cstwm_torchrl.transition.CausalTransition` at given inputs; saving simulator states and
+:class:`~cstwm_torchrl.world_model.transition.CausalTransition` at given inputs; saving simulator states and
 executing candidates happen elsewhere. Means come with a 95% percentile-bootstrap interval
 (:func:`cstwm_envs.metrics.mean_interval`, the same as the episode tables) as
 ``{"mean", "lo", "hi", "count"}``.
@@ -36,9 +36,9 @@ import scipy.stats
 import torch
 
 from cstwm_envs.metrics import mean_interval
-from cstwm_torchrl.evidence import auroc, is_visible
-from cstwm_torchrl.transition import CausalTransition
-from cstwm_torchrl.world_model import head_target
+from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.world_model.transition import CausalTransition
+from cstwm_torchrl.world_model.diffusion import head_target
 
 __all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
            "jacobian_distribution",
@@ -198,7 +198,7 @@ def evidence_stability(representations) -> dict | None:
     """Stability of a target representation under robot motion alone: one minus its normalized variation.
 
     ``representations`` holds E [K, M, L, F] along robot-motion-only runs, the humans held still: M runs
-    from each of K states, L steps each (:func:`cstwm_torchrl.interventions.collect_held_still`). With
+    from each of K states, L steps each (:func:`cstwm_torchrl.diagnostics.interventions.collect_held_still`). With
     E-bar_r the mean of run r over its steps and E-bar the mean over everything,
 
         stability_r = 1 - mean_l ||E_{r,l} - E-bar_r||^2 / mean_{r',l} ||E_{r',l} - E-bar||^2,
@@ -409,18 +409,18 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
     views predicts the detector's reading of the real future frames.
 
     From K logged starts, the model is rolled out under the logged actions (the head's reading fed back,
-    :meth:`~cstwm_torchrl.world_model.WorldModel.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
+    :meth:`~cstwm_torchrl.world_model.diffusion.WorldModel.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
     (the start's reading held, no model), ``head`` (the evidence head at the final pass, u = 0, as the
     planner reads it), ``head_first_pass`` (at the first sampling pass), with a codec and a detector
     ``decode_and_detect`` (the detector on the decoded imagined view) and, with ``latent_head``,
-    ``latent_head`` (a separately trained :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` on the
+    ``latent_head`` (a separately trained :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` on the
     imagined latents). All read the same imagined latents. Per read-out and horizon h: the
     visibility AUROC of its H_vis against the label's visibility at step h, and after one step the mean
     absolute error of (H_vis, sqrt(H_area)) against the label's. ``delta_turn``
     (:func:`turn_reversal_gap`) repeats the rollout with every omega negated and the same noise.
 
     Args:
-        world_model: a :class:`~cstwm_torchrl.world_model.WorldModel`.
+        world_model: a :class:`~cstwm_torchrl.world_model.diffusion.WorldModel`.
         latent: [K, L + 1, C, h, w] logged latents (index 0 = the start).
         evidence: [K, L + 1, 2] the detector's readings (H_vis, H_area) of the logged frames (labels).
         pose: [K, L + 1, 3]; actions: [K, L + 1, 3] (the first L are executed).

@@ -1,7 +1,7 @@
 """The CEM planner of CST-WM (paper Sec. 3.3, App. A "CEM update", Algorithm 2) as a TorchRL planner.
 
 :class:`CEMPlanner` subclasses ``torchrl.modules.MPCPlannerBase`` and plans on any env
-that accepts batched start states, usually the :class:`~cstwm_torchrl.world_model_env.WorldModelEnv`.
+that accepts batched start states, usually the :class:`~cstwm_torchrl.planning.world_model_env.WorldModelEnv`.
 One call:
 
 1. start from the previous plan's mean shifted by one step (warm start; zeros at an
@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
-from cstwm_torchrl.world_model_env import STATE_KEYS, WorldModelEnv, imagine_candidates
+from cstwm_torchrl.planning.world_model_env import STATE_KEYS, WorldModelEnv, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # CEMPlanner's rate_limit modes, the default first
 
@@ -110,7 +110,7 @@ class CEMPlanner(MPCPlannerBase):
         env: an env with ``batch_size=()`` that accepts batched start states; its
             ``world_model`` (a ``TensorDictSequential``) maps a state with ``action`` to the
             next state with ``reward`` [..., 1] (a :class:`WorldModelEnv`). If the env has an
-            :class:`~cstwm_torchrl.world_model_env.ImaginedStep`, its sampling steps must equal
+            :class:`~cstwm_torchrl.planning.world_model_env.ImaginedStep`, its sampling steps must equal
             the budget's S.
         budget: a :class:`PlannerBudget` or a preset name.
         init_std: initial standard deviation, as a fraction of each action bound (the paper does
@@ -175,7 +175,7 @@ class CEMPlanner(MPCPlannerBase):
         """The planner on a :class:`WorldModelEnv` built for the budget's sampling steps.
 
         Args:
-            world_model: a trained :class:`~cstwm_torchrl.world_model.WorldModel`.
+            world_model: a trained :class:`~cstwm_torchrl.world_model.diffusion.WorldModel`.
             budget: a :class:`PlannerBudget` or preset name.
             reward, readout, use_cache: passed to :meth:`WorldModelEnv.from_world_model`.
             seed: seeds the planner's generator and the env's noise.
@@ -241,7 +241,7 @@ class CEMPlanner(MPCPlannerBase):
         Args:
             state: start states, batch [B].
             actions: [B, N, T, 3]; the world model sees batches [B, N] (with the env's default
-                :class:`~cstwm_torchrl.world_model_env.ImaginedStep`, the N candidates of a start
+                :class:`~cstwm_torchrl.planning.world_model_env.ImaginedStep`, the N candidates of a start
                 state share their sampling noise).
 
         Returns:

@@ -6,7 +6,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 1. an evidence detector (default: the shipped RGB CNN) reads ``rgb`` and writes
    ``evidence`` (H_0 = (H_vis, H_area)) and ``evidence_box``;
 2. :class:`ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
-3. the :class:`~cstwm_torchrl.planner.CEMPlanner` reads ``latent``, ``evidence``, ``pose``
+3. the :class:`~cstwm_torchrl.planning.cem.CEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
    and ``plan_return`` [*B, 1].
@@ -14,7 +14,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 Nothing privileged is read (unless the segmentation reference detector is chosen).
 The planner warm-starts from its previous plan; call :meth:`MPCPolicy.reset` at an
 episode start, or add TorchRL's ``InitTracker`` to the env (``is_init`` drops it).
-The benchmark runner (:mod:`cstwm_torchrl.benchmark`) runs it like every other method.
+The benchmark runner (:mod:`cstwm_torchrl.evaluation`) runs it like every other method.
 
 Example:
     >>> policy = MPCPolicy.from_checkpoint("runs/cpu_full/best", budget="cpu")
@@ -33,20 +33,20 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from cstwm_torchrl.codec import SHIPPED_CODEC, LatentCodec
-from cstwm_torchrl.evidence import EvidenceDetector, load_detector
-from cstwm_torchrl.latent_head import LatentEvidenceHead
-from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
-from cstwm_torchrl.reward import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model import WorldModel
-from cstwm_torchrl.world_model_env import LatentHeadEvidence
+from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
+from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
+from cstwm_torchrl.world_model.diffusion import WorldModel
+from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence
 
 
 class ViewEncoder(nn.Module):
     """Z = E(O): uint8 views [*B, S, S, 3] -> scaled latents [*B, C, h, w] (posterior mean).
 
     Args:
-        codec: the :class:`~cstwm_torchrl.codec.LatentCodec` the world model was trained on.
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` the world model was trained on.
     """
 
     def __init__(self, codec: LatentCodec):
@@ -66,9 +66,9 @@ class MPCPolicy(TensorDictSequential):
     """Detector, encoder and planner as one TorchRL policy module (see the module docstring).
 
     Args:
-        detector: an :class:`~cstwm_torchrl.evidence.EvidenceDetector` writing ``evidence``.
+        detector: an :class:`~cstwm_torchrl.data.detectors.EvidenceDetector` writing ``evidence``.
         codec: the VAE of the world model's latents.
-        planner: the :class:`~cstwm_torchrl.planner.CEMPlanner` (on the world model's env).
+        planner: the :class:`~cstwm_torchrl.planning.cem.CEMPlanner` (on the world model's env).
     """
 
     name = "cst-wm"
@@ -91,17 +91,17 @@ class MPCPolicy(TensorDictSequential):
         Args:
             world_model: checkpoint directory of the transition.
             budget: planner budget (a :class:`PlannerBudget` or preset name).
-            detector: a detector or a :func:`~cstwm_torchrl.evidence.load_detector` name.
+            detector: a detector or a :func:`~cstwm_torchrl.data.detectors.load_detector` name.
             codec: directory of the VAE (default: the shipped ``cpu`` codec).
             reward: the objective's weights (paper defaults).
             seed: seeds the planner and the imagined noise.
-            latent_head: directory of a :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` trained on
+            latent_head: directory of a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` trained on
                 this codec's latents: it reads the evidence of every imagined future from the imagined
-                latent (:class:`~cstwm_torchrl.world_model_env.LatentHeadEvidence`); default (None): the
+                latent (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`); default (None): the
                 transition's own evidence head.
             **planner_kwargs: further :class:`CEMPlanner` options (``covariance=``, ``init_std=`` ...).
         """
-        from cstwm_torchrl.transition import load_transition
+        from cstwm_torchrl.world_model.transition import load_transition
 
         transition = load_transition(world_model).to(device).eval()
         model = WorldModel(transition)
@@ -123,7 +123,7 @@ class MPCPolicy(TensorDictSequential):
                      device: str | torch.device = "cpu", **planner_kwargs) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
-        The planner is a :class:`~cstwm_torchrl.simulator_planner.SimulatorCEMPlanner`: it executes its
+        The planner is a :class:`~cstwm_torchrl.planning.simulator_cem.SimulatorCEMPlanner`: it executes its
         candidates in the live task (``policy.planner.attach(task)`` before an episode; the benchmark's
         ``run_episode`` does it) and reads their simulated views with the same detector as H_0.
 
@@ -131,7 +131,7 @@ class MPCPolicy(TensorDictSequential):
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
             budget, detector, codec, reward, seed, device, **planner_kwargs: as :meth:`from_checkpoint`.
         """
-        from cstwm_torchrl.simulator_planner import SimulatorCEMPlanner
+        from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
 
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         codec = LatentCodec.load(codec, device).eval()

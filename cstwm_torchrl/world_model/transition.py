@@ -75,6 +75,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig, integrate_pose
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, read_checkpoint, save_checkpoint
+
+SHIPPED_WORLD_MODEL = SHIPPED_CHECKPOINTS / "cstwm_cpu"  # the cpu preset's full model (`make world-model`)
 
 GROUPS = ("E", "P", "C", "Rx", "Ra", "O")
 UPDATED = ("E", "Rx", "Ra", "O")
@@ -538,8 +541,6 @@ class CausalTransition(nn.Module):
 
 def save_transition(model: CausalTransition, path, extra: dict | None = None) -> None:
     """Write ``model.safetensors`` and ``config.json`` (the :class:`TransitionConfig`, the robot and ``extra``)."""
-    from cstwm_torchrl.checkpoint import save_checkpoint
-
     save_checkpoint(path, model, model.config.to_dict(), extra, robot=model.robot.to_dict())
 
 
@@ -552,8 +553,6 @@ def load_transition(path, expected: TransitionConfig | None = None, device: str 
         expected: if given, the configuration the caller needs; a checkpoint of another configuration or
             variant fails with an error naming the fields that differ.
     """
-    from cstwm_torchrl.checkpoint import read_checkpoint
-
     meta, state = read_checkpoint(path, "CausalTransition", device)
     config = TransitionConfig.from_dict(meta["config"])
     if expected is not None and config != expected:

@@ -5,11 +5,11 @@ also shapes the dynamics. The paper's tab:evidence_readout compares it with a he
 on its own on encoder latents of the training frames, with the same labels, then applied
 to the imagined latents: :class:`LatentEvidenceHead` (a three-stage convolutional network,
 global average pooling and a two-layer MLP), trained by ``recipes/train_latent_head.py``
-and read by :func:`cstwm_torchrl.diagnostics.evidence_readout` (``latent_head=``).
+and read by :func:`cstwm_torchrl.diagnostics.measures.evidence_readout` (``latent_head=``).
 
-It reads ``latent`` [B, C, h, w] (scaled VAE latents, :class:`~cstwm_torchrl.codec.LatentCodec`)
+It reads ``latent`` [B, C, h, w] (scaled VAE latents, :class:`~cstwm_torchrl.world_model.codec.LatentCodec`)
 and returns a reading in the evidence head's format [B, 2] = (H_vis, sqrt(H_area))
-(:func:`~cstwm_torchrl.world_model.head_target`), both in [0, 1].
+(:func:`~cstwm_torchrl.world_model.diffusion.head_target`), both in [0, 1].
 
 Example:
     >>> head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16))
@@ -25,10 +25,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from cstwm_torchrl.checkpoint import CheckpointMixin
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 
 # the head on the shipped cpu VAE's latents (`make latent-head`); provenance.json beside it
-SHIPPED_LATENT_HEAD = Path(__file__).parent / "checkpoints" / "latent_head_cpu"
+SHIPPED_LATENT_HEAD = SHIPPED_CHECKPOINTS / "latent_head_cpu"
 
 
 @dataclass

@@ -14,7 +14,7 @@ key                shape                 meaning
 ``pose``           [*N, 3] float         x_t, odometry (x, y, yaw)
 ``prev_action``    [*N, 3] float         a_{t-1}, the previous (for t = 0: last executed) action
 ``action``         [*N, 3] float         a_t = (vx, vy, omega), bounded by the robot's box
-``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.reward`
+``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
 =================  ====================  ===============================================
 
 Its world model is a ``TensorDictSequential`` of separate ``TensorDictModule`` s, any of
@@ -26,7 +26,7 @@ which a user can swap (:func:`world_model_modules` builds the default):
    (H_vis, sqrt(H_area)) back in detector format; :class:`DecodedViewEvidence` instead
    decodes the latent and runs a detector on the view (App. D "decode and detect");
 3. kinematics (:class:`Kinematics`): ``pose, action -> pose, displacement``, x_{t+1} = f_x(x_t, a_t);
-4. reward (:class:`~cstwm_torchrl.reward.TrackingReward`): ``evidence, action, prev_action,
+4. reward (:class:`~cstwm_torchrl.planning.objective.TrackingReward`): ``evidence, action, prev_action,
    displacement -> reward``;
 5. ``action -> prev_action`` (the smoothness limit of the next step compares with it).
 
@@ -49,8 +49,8 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
-from cstwm_torchrl.reward import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model import WorldModel, evidence_from_head
+from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
+from cstwm_torchrl.world_model.diffusion import WorldModel, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 
@@ -119,8 +119,8 @@ class DecodedViewEvidence(nn.Module):
     """Evidence read-out by decoding the imagined latent and running a detector on the view.
 
     Args:
-        codec: the :class:`~cstwm_torchrl.codec.LatentCodec` whose latents the model imagines.
-        detector: an :class:`~cstwm_torchrl.evidence.ImageEvidenceDetector` (``detect(rgb)``
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` whose latents the model imagines.
+        detector: an :class:`~cstwm_torchrl.data.detectors.ImageEvidenceDetector` (``detect(rgb)``
             on uint8 frames [B, S, S, 3] -> (evidence [B, 2], box [B, 4])).
 
     Input ``latent`` [..., C, h, w]; output H = (H_vis, H_area) [..., 2].
@@ -142,7 +142,7 @@ class LatentHeadEvidence(nn.Module):
     "separate latent head on Z^" read-out, tab:readout_closedloop).
 
     Args:
-        head: a :class:`~cstwm_torchrl.latent_head.LatentEvidenceHead` (latents [B, C, h, w] ->
+        head: a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` (latents [B, C, h, w] ->
             (H_vis, sqrt(H_area)) [B, 2]) trained on the codec's latents.
 
     Input ``latent`` [..., C, h, w]; output H = (H_vis, H_area) [..., 2].
@@ -254,7 +254,7 @@ class WorldModelEnv(ModelBasedEnvBase):
                          reward: nn.Module | None = None, readout: TensorDictModule | None = None,
                          seed: int = 0, common_noise: bool = True,
                          device: str | torch.device | None = None) -> "WorldModelEnv":
-        """The env over a trained :class:`~cstwm_torchrl.world_model.WorldModel` (see :func:`world_model_modules`)."""
+        """The env over a trained :class:`~cstwm_torchrl.world_model.diffusion.WorldModel` (see :func:`world_model_modules`)."""
         device = device if device is not None else next(world_model.parameters()).device
         modules = world_model_modules(world_model, sampling_steps, use_cache, reward, readout, seed, common_noise)
         return cls(modules, world_model.config.latent_shape, world_model.transition.robot, device)

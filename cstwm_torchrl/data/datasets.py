@@ -73,8 +73,8 @@ from torchrl.envs import StepCounter, TransformedEnv
 
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.envs import make_env
-from cstwm_torchrl.policies import ExpertActor
+from cstwm_torchrl.data.tracking_env import make_env
+from cstwm_torchrl.data.expert import ExpertActor
 
 FORMAT = 1
 SPLIT_NAMES = tuple(sorted(SPLITS))
@@ -253,7 +253,7 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     settings = asdict(config)
-    manifest = read_manifest(path) or {"format": FORMAT, "what": "CST-WM logged tracking data (cstwm_torchrl.data)",
+    manifest = read_manifest(path) or {"format": FORMAT, "what": "CST-WM logged tracking data (cstwm_torchrl.data.datasets)",
                                        "settings": settings, "planned_seeds": config.seeds, "shards": [],
                                        "episodes": [], "rows": 0, "segments": 0,
                                        "dropped": {"action_limited": 0, "unplanned_episodes": 0}}
@@ -392,12 +392,12 @@ def read_rows(paths, keys, latents: str | None = None) -> tuple[TensorDict, list
 
 def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 256, progress: bool = True,
                   fingerprint: str | None = None, force: bool = False) -> dict:
-    """Encode every committed row's view once with ``codec`` (a :class:`~cstwm_torchrl.codec.LatentCodec`)
+    """Encode every committed row's view once with ``codec`` (a :class:`~cstwm_torchrl.world_model.codec.LatentCodec`)
     into ``path/latents/NAME/`` (a TensorDict memmap with ``latent`` [N, C, h, w] float32) and
     ``path/latents/NAME.json`` (rows, shape, the codec's config, ``fingerprint``). Returns that JSON record.
 
     With ``fingerprint`` (a digest of the codec's weights and config, e.g.
-    :func:`~cstwm_torchrl.codec.codec_fingerprint`), latents already written under the same
+    :func:`~cstwm_torchrl.world_model.codec.codec_fingerprint`), latents already written under the same
     fingerprint for every committed row are kept as they are (their record is returned, with
     ``"skipped": True``) unless ``force``; new rows or another codec re-encode the whole data set.
     """

@@ -1,12 +1,12 @@
 """CEM with the simulator as its world model: the ceiling of planning on this objective.
 
-:class:`SimulatorCEMPlanner` is :class:`~cstwm_torchrl.planner.CEMPlanner` (the same
+:class:`SimulatorCEMPlanner` is :class:`~cstwm_torchrl.planning.cem.CEMPlanner` (the same
 sampling, elites, warm start, budget and best-sequence rule) whose candidates are not
 imagined but executed: :class:`SimulatorRollout` restores the live simulator to the
 current state before each candidate (:meth:`cstwm_envs.TrackingEnv.set_state_dict`,
 bit-exact), steps it through the candidate's T actions, reads the evidence of every
 simulated view with the planner's detector and restores the state again. The objective
-is the same :class:`~cstwm_torchrl.reward.TrackingReward`, fed the simulated evidence and
+is the same :class:`~cstwm_torchrl.planning.objective.TrackingReward`, fed the simulated evidence and
 the simulated displacement instead of the imagined ones.
 
 So it answers one question for any learned transition: how well would this planner, budget
@@ -16,7 +16,7 @@ misses is the objective's (it has no obstacle term, as in the paper) or the budg
 
 It is privileged (it reads and rewinds the simulator) and slow (N M T simulator steps per
 planning step: 256 at the ``cpu`` budget), a reference, not a deployable method. The
-benchmark runs it as ``sim-cem`` (:mod:`cstwm_torchrl.benchmark`): ``run_episode`` hands
+benchmark runs it as ``sim-cem`` (:mod:`cstwm_torchrl.evaluation`): ``run_episode`` hands
 the policy the episode's task with :meth:`SimulatorCEMPlanner.attach`.
 
 Decisions: candidate actions reach the simulator as sampled (inside the velocity box); the
@@ -40,10 +40,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
-from cstwm_torchrl.evidence import EvidenceDetector
-from cstwm_torchrl.planner import CEMPlanner, PlannerBudget
-from cstwm_torchrl.reward import TrackingReward
-from cstwm_torchrl.world_model_env import WorldModelEnv, objective_modules
+from cstwm_torchrl.data.detectors import EvidenceDetector
+from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
+from cstwm_torchrl.planning.objective import TrackingReward
+from cstwm_torchrl.planning.world_model_env import WorldModelEnv, objective_modules
 
 
 class SimulatorRollout:
@@ -124,15 +124,15 @@ class SimulatorRollout:
 
 
 class SimulatorCEMPlanner(CEMPlanner):
-    """:class:`~cstwm_torchrl.planner.CEMPlanner` whose candidates run in the simulator (module docstring).
+    """:class:`~cstwm_torchrl.planning.cem.CEMPlanner` whose candidates run in the simulator (module docstring).
 
     Args:
         detector: reads the simulated views' evidence (usually the detector the policy reads H_0 with).
-        reward: the objective, a :class:`~cstwm_torchrl.reward.TrackingReward` (its robot is the task's).
-        budget: a :class:`~cstwm_torchrl.planner.PlannerBudget` or preset name; its S is unused.
+        reward: the objective, a :class:`~cstwm_torchrl.planning.objective.TrackingReward` (its robot is the task's).
+        budget: a :class:`~cstwm_torchrl.planning.cem.PlannerBudget` or preset name; its S is unused.
         latent_shape: (C, h, w) of the start state's ``latent`` (read, unused: the policy chain is the
             world-model planners' one, detector -> encoder -> planner).
-        **kwargs: further :class:`~cstwm_torchrl.planner.CEMPlanner` options (``seed=``, ``init_std=`` ...).
+        **kwargs: further :class:`~cstwm_torchrl.planning.cem.CEMPlanner` options (``seed=``, ``init_std=`` ...).
 
     Plans one start state at a time (batch () or [1]): there is one simulator.
     """

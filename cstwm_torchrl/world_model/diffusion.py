@@ -30,7 +30,7 @@ from torch import nn
 
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import integrate_pose
-from cstwm_torchrl.transition import CausalTransition
+from cstwm_torchrl.world_model.transition import CausalTransition
 
 EVIDENCE_LOSS_THRESHOLD = 0.05  # smooth-L1 beta of L_ev (paper App. A)
 
@@ -53,7 +53,7 @@ def scalar_from_head(reading: torch.Tensor) -> torch.Tensor:
 
 
 class WorldModel(nn.Module):
-    """A :class:`~cstwm_torchrl.transition.CausalTransition` with its diffusion schedules.
+    """A :class:`~cstwm_torchrl.world_model.transition.CausalTransition` with its diffusion schedules.
 
     Args:
         transition: the transition (any variant).

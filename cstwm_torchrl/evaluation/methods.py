@@ -1,0 +1,214 @@
+"""The methods of the closed-loop benchmark, and how each is built as a TorchRL policy module.
+
+A method is a :class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]``:
+
+==================  ===========================================================================
+``cst-wm``          CST-WM + CEM (:class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
+``NAME=DIR``        the same planner on another transition checkpoint (NWM, an ablation, a seed)
+``NAME=DIR+HEAD``   the same, the imagined evidence read by a separately trained latent head
+``sim-cem``         the same CEM and objective on the simulator itself (privileged: the planners' ceiling,
+                    :mod:`~cstwm_torchrl.planning.simulator_cem`)
+``pid``             the PID tracker on the learned detector (:class:`~cstwm_envs.policies.PIDPolicy`)
+``bc``              the behaviour-cloned reactive CNN (:mod:`cstwm_torchrl.baselines.reactive`)
+``expert``          the privileged expert (upper bound; reads the simulator state)
+``random``          uniform actions in the velocity box (lower bound)
+==================  ===========================================================================
+
+``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``. Labels
+``NAME.seedK`` are training seeds of ``NAME`` (the report's spread over seeds). Each record names the
+scene families its learned part was trained on (:func:`method_train_families`) and the weights it came
+from (:func:`method_weights`: a digest per checkpoint the method loads).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
+from cstwm_torchrl.baselines.reference import ActPolicyModule
+from cstwm_torchrl.checkpoint import checkpoint_digest
+from cstwm_torchrl.data.datasets import trained_families
+from cstwm_torchrl.data.detectors import detector_checkpoint, load_detector
+from cstwm_torchrl.data.expert import ExpertActor
+from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.planning.mpc import MPCPolicy
+from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig
+from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
+from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
+from cstwm_envs.policies import make_policy
+
+
+BUILTIN_METHODS = ("cst-wm", "sim-cem", "pid", "bc", "expert", "random")
+SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method of the benchmark, parsed from ``name[=checkpoint[+latent_head]][@budget]``.
+
+    Args:
+        name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
+            label of a world-model method (letters, digits, ``-``, ``_``, ``.``).
+        checkpoint: a transition checkpoint directory (planned with CEM like ``cst-wm``).
+        budget: the planner budget of a world-model method (``cpu``, ``robot``, ``fast``, ``paper``).
+        latent_head: a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` directory: the planner
+            reads the evidence of the imagined futures with it from the imagined latents
+            (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`) instead of with the
+            transition's own head. Such a method needs a name of its own (not a built-in one),
+            so its records never mix with those of the same transition read by its head.
+
+    Example:
+        >>> MethodSpec.parse("nwm=runs/cpu_nwm/best@robot")
+        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None)
+        >>> MethodSpec.parse("cst-wm-lh=cstwm_torchrl/checkpoints/cstwm_cpu+runs/latent_head").latent_head
+        'runs/latent_head'
+    """
+
+    name: str
+    checkpoint: str | None = None
+    budget: str = "cpu"
+    latent_head: str | None = None
+
+    def __post_init__(self):
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name):
+            raise ValueError(f"method name {self.name!r}: use letters, digits, '-', '_' or '.'")
+        if self.latent_head is not None and (self.checkpoint is None or self.name in BUILTIN_METHODS):
+            raise ValueError(f"a latent-head read-out is written NAME=CHECKPOINT+HEAD with a name of its own "
+                             f"(not one of {list(BUILTIN_METHODS)}), got {str(self)!r}")
+        if self.checkpoint is None and self.name not in BUILTIN_METHODS:
+            raise ValueError(f"unknown method {self.name!r}: choose one of {list(BUILTIN_METHODS)} "
+                             f"or give a world-model checkpoint as NAME=DIR")
+        if self.checkpoint is not None and self.name in BUILTIN_METHODS and self.name != "cst-wm":
+            raise ValueError(f"{self.name!r} is a built-in method without a checkpoint; name the world model otherwise")
+        if self.budget != "cpu" and not self.plans:
+            raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to planners only")
+        PlannerBudget.preset(self.budget)  # an unknown budget fails here, before any episode runs
+
+    @classmethod
+    def parse(cls, text: str) -> "MethodSpec":
+        rest, _, budget = text.partition("@")
+        name, equals, checkpoint = rest.partition("=")
+        if equals:
+            checkpoint, plus, latent_head = checkpoint.partition("+")
+        else:  # "name+head": no checkpoint, refused with its reason below
+            name, plus, latent_head = name.partition("+")
+        if plus and not latent_head:
+            raise ValueError(f"{text!r}: '+' must be followed by a latent-head directory")
+        return cls(name, checkpoint or None, budget or "cpu", latent_head or None)
+
+    @property
+    def is_world_model(self) -> bool:
+        return self.checkpoint is not None or self.name == "cst-wm"
+
+    @property
+    def plans(self) -> bool:
+        """A CEM planner: a world-model method, or ``sim-cem`` (the same planner on the simulator)."""
+        return self.is_world_model or self.name == "sim-cem"
+
+    @property
+    def transition(self) -> Path | None:
+        """The transition checkpoint a world-model method plans with (``cst-wm``: the shipped one)."""
+        if not self.is_world_model:
+            return None
+        return SHIPPED_WORLD_MODEL if self.checkpoint is None else Path(self.checkpoint)
+
+    @property
+    def label(self) -> str:
+        """The directory and table name: ``name``, plus ``@budget`` for a non-default budget."""
+        return self.name if self.budget == "cpu" else f"{self.name}@{self.budget}"
+
+    @property
+    def denoising_passes(self) -> int:
+        """M T S of the budget; 0 for a method that does not plan (a deterministic checkpoint runs M T:
+        the records take :attr:`~cstwm_torchrl.planning.cem.CEMPlanner.denoising_passes` of the built planner)."""
+        return PlannerBudget.preset(self.budget).denoising_passes if self.is_world_model else 0
+
+    def __str__(self) -> str:
+        text = self.name if self.checkpoint is None else f"{self.name}={self.checkpoint}"
+        text += "" if self.latent_head is None else f"+{self.latent_head}"
+        return text if self.budget == "cpu" else f"{text}@{self.budget}"
+
+
+def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_seed: int = 0,
+                 target_scale: float | None = None, **planner_kwargs):
+    """The TorchRL policy module of a method (each but the expert has ``reset(seed)``).
+
+    Args:
+        spec: the method.
+        robot: the platform (:class:`~cstwm_envs.robot.RobotConfig` of the env).
+        detector: evidence detector of the PID tracker and of the planners.
+        planner_seed: seeds a planner's candidates and imagined noise.
+        target_scale: a planner's alpha (default: the task's,
+            :data:`~cstwm_torchrl.planning.objective.TASK_TARGET_SCALE`).
+        **planner_kwargs: further :class:`~cstwm_torchrl.planning.cem.CEMPlanner` options (``covariance=``).
+    """
+    if spec.plans:
+        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
+        if spec.is_world_model:
+            return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
+                                             latent_head=spec.latent_head, **planner_kwargs)
+        if robot is None:
+            raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
+        return MPCPolicy.on_simulator(robot, spec.budget, detector, seed=planner_seed, reward=reward, **planner_kwargs)
+    if planner_kwargs or target_scale is not None:
+        given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
+        raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
+    if spec.name == "expert":
+        return ExpertActor(robot)
+    if spec.name == "bc":
+        return ReactivePolicy.load()  # the shipped checkpoint
+    kwargs = {}
+    if spec.name == "pid" and detector != "segmentation":
+        kwargs["detector"] = load_detector(detector).read_frame
+    return ActPolicyModule(make_policy(spec.name, robot, **kwargs))
+
+
+def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
+    """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector`` and
+    ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
+    and ``detector`` of ``sim-cem``; none
+    for the expert, random and the privileged ``segmentation`` detector."""
+    detector_path = detector_checkpoint(detector)
+    parts: dict[str, Path | None] = {}
+    if spec.is_world_model:
+        parts = {"transition": spec.transition,
+                 "codec": SHIPPED_CODEC, "detector": detector_path,
+                 "latent_head": None if spec.latent_head is None else Path(spec.latent_head)}
+    elif spec.name == "bc":
+        parts = {"policy": SHIPPED_POLICY}
+    elif spec.name == "pid":
+        parts = {"detector": detector_path}
+    elif spec.name == "sim-cem":
+        parts = {"codec": SHIPPED_CODEC, "detector": detector_path}
+    return {role: path for role, path in parts.items() if path is not None}
+
+
+def method_weights(spec: MethodSpec, detector: str = "learned") -> dict[str, str]:
+    """``{role: checkpoint_digest}`` of :func:`method_checkpoints`: which weights a record came from."""
+    return {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
+
+
+def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[str] | None:
+    """The scene families the learned part of a method was trained on (from its checkpoint's
+    provenance): the transition of a world-model method (and its latent-head read-out, if any: the
+    union), the CNN of ``bc``, the detector of ``pid``; None for the expert, random, and a learned
+    part without provenance.
+
+    The VAE and the detector that a world-model method reads through are the shipped ones, trained
+    on both families; they stand in for the paper's pretrained SD-VAE and GroundingDINO, which saw
+    neither benchmark, so only the transition and its evidence head are on one family in transfer.
+    """
+    parts = method_checkpoints(spec, detector)
+    if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
+        parts.pop("detector", None)
+    roles = ("transition", "latent_head") if spec.is_world_model else ("policy", "detector")
+    families: set[str] = set()
+    for role in roles:
+        if role in parts:
+            found = trained_families(parts[role])
+            if found is None:
+                return None
+            families |= set(found)
+    return sorted(families) if families else None
