@@ -11,8 +11,9 @@ higher ones:
 - :mod:`cstwm_torchrl.diagnostics`: paired interventions and the offline measures;
 - :mod:`cstwm_torchrl.evaluation`: the closed-loop benchmark (methods, runner, records, report).
 
-The most used names are exported here: the simulator side (:func:`make_env`, :class:`ExpertActor`,
-:func:`load_detector`) and, imported on first use, the model and planning side: :class:`LatentCodec` (the VAE),
+The most used names are exported here: the simulator side (:func:`make_env`, :func:`task_of`,
+:class:`ExpertActor`, :func:`load_detector`) and, imported on first use, the model and planning
+side: :class:`LatentCodec` (the VAE),
 :class:`CausalTransition` / :class:`TransitionConfig` (the transition and its variants),
 :class:`WorldModel` (diffusion training and imagination), :class:`WorldModelEnv` (the world
 model as a TorchRL ``ModelBasedEnvBase``), :class:`TrackingReward` / :class:`RewardConfig`
@@ -23,7 +24,7 @@ module for collectors).
 
 from importlib import import_module
 
-from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, load_detector, make_env
+from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, load_detector, make_env, task_of
 
 _LAZY = {  # name: sub-package (these pull in diffusers and the model code, so they load on first use)
     "LatentCodec": "world_model", "CausalTransition": "world_model", "TransitionConfig": "world_model",
@@ -31,7 +32,7 @@ _LAZY = {  # name: sub-package (these pull in diffusers and the model code, so t
     "RewardConfig": "planning", "CEMPlanner": "planning", "PlannerBudget": "planning", "MPCPolicy": "planning",
 }
 
-__all__ = ["INFO_KEYS", "ExpertActor", "UnbatchedTrackingEnv", "load_detector", "make_env", *_LAZY]
+__all__ = ["INFO_KEYS", "ExpertActor", "UnbatchedTrackingEnv", "load_detector", "make_env", "task_of", *_LAZY]
 
 
 def __getattr__(name):

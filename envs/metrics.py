@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+from scipy import stats
 
 __all__ = [
     "METRIC_NAMES",
@@ -65,6 +66,7 @@ __all__ = [
     "episode_metrics",
     "aggregate",
     "markdown_table",
+    "table",
 ]
 
 TERMINATIONS = ("collision", "lost", "step_limit")
@@ -664,9 +666,10 @@ def aggregate(
 def mean_interval(values, n_resamples: int = 1000, seed: int = 0, confidence: float = 0.95) -> dict[str, float]:
     """Mean, percentile-bootstrap interval and count of ``values`` [N] (NaN values dropped first).
 
-    The interval resamples the ``count`` remaining values with replacement ``n_resamples`` times
-    (``np.random.default_rng(seed)``) and takes the ``(1-confidence)/2`` and ``(1+confidence)/2``
-    percentiles of the resampled means. Constant data gives ``[mean, mean]``; no values give NaN.
+    The interval is scipy's percentile bootstrap (:func:`scipy.stats.bootstrap`, ``method="percentile"``):
+    the ``count`` remaining values resampled with replacement ``n_resamples`` times
+    (``np.random.default_rng(seed)``), the ``(1-confidence)/2`` and ``(1+confidence)/2`` percentiles
+    of the resampled means. Constant data gives ``[mean, mean]``; no values give NaN.
 
     Returns:
         ``{"mean", "lo", "hi", "count"}``.
@@ -677,13 +680,23 @@ def mean_interval(values, n_resamples: int = 1000, seed: int = 0, confidence: fl
     if n == 0:
         return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "count": 0}
     mean = float(values.mean())
-    if np.all(values == values[0]):
-        lo = hi = mean
-    else:
-        alpha = 100.0 * (1.0 - confidence) / 2.0
-        idx = np.random.default_rng(seed).integers(0, n, size=(n_resamples, n))
-        lo, hi = (float(x) for x in np.percentile(values[idx].mean(axis=1), [alpha, 100.0 - alpha]))
-    return {"mean": mean, "lo": lo, "hi": hi, "count": n}
+    if np.all(values == values[0]):  # scipy warns on a degenerate distribution; its interval is [mean, mean]
+        return {"mean": mean, "lo": mean, "hi": mean, "count": n}
+    interval = stats.bootstrap((values,), np.mean, n_resamples=n_resamples, confidence_level=confidence,
+                               method="percentile", rng=np.random.default_rng(seed)).confidence_interval
+    return {"mean": mean, "lo": float(interval.low), "hi": float(interval.high), "count": n}
+
+
+def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    """A markdown table of ``header`` and ``rows`` (cells already formatted; one line per row, no
+    trailing newline). The one table writer of the project's reports."""
+    header = list(header)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for i, row in enumerate(rows):
+        if len(row) != len(header):
+            raise ValueError(f"row {i} has {len(row)} cells, the header {len(header)}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
 
 
 def markdown_table(
@@ -701,10 +714,7 @@ def markdown_table(
     metrics = list(metrics)
     if not metrics:
         raise ValueError("metrics must name at least one metric")
-    lines = [
-        "| method | " + " | ".join(metrics) + " |",
-        "|---|" + "---|" * len(metrics),
-    ]
+    rows = []
     for run, agg in aggregates.items():
         cells = []
         for m in metrics:
@@ -715,5 +725,5 @@ def markdown_table(
                 cells.append("n/a")
             else:
                 cells.append(f"{s['mean']:.{precision}f} [{s['lo']:.{precision}f}, {s['hi']:.{precision}f}]")
-        lines.append(f"| {run} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append([run, *cells])
+    return table(["method", *metrics], rows) + "\n"

@@ -55,8 +55,8 @@ from pathlib import Path
 import torch
 
 from cstwm_envs.evidence import evidence_scalar
-from cstwm_envs.metrics import mean_interval
-from cstwm_torchrl import diagnostics
+from cstwm_envs.metrics import mean_interval, table
+from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.evaluation import load_episode_states
 from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
@@ -122,25 +122,25 @@ def diagnose_model(name: str, path: Path, transition, bank: dict, reward: Tracki
     steps = min(args.planning_horizon, t)
     model_scores = imagined["reward"][:, :, :steps].sum((2, 3))
     sim_scores = simulated_scores(bank, reward, steps)
-    ranking = diagnostics.ranking_agreement(model_scores, sim_scores)
+    ranking = measures.ranking_agreement(model_scores, sim_scores)
     chosen = model_scores.argmax(1)
     regret = sim_scores.max(1).values - sim_scores.gather(1, chosen[:, None])[:, 0]
-    fidelity = diagnostics.rollout_fidelity(
+    fidelity = measures.rollout_fidelity(
         imagined["latent"].reshape(k * n, t, *imagined["latent"].shape[3:]),
         bank["sim_latent"].reshape(k * n, t, *bank["sim_latent"].shape[3:]),
         imagined["evidence"][..., 0].reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
         horizons=HORIZONS)
-    views = diagnostics.view_sensitivity(imagined["latent"], bank["sim_latent"], horizons=HORIZONS)
+    views = measures.view_sensitivity(imagined["latent"], bank["sim_latent"], horizons=HORIZONS)
     h, noisy, timestep = structure_inputs(bank["latent"], bank["evidence"], torch.Generator().manual_seed(args.seed))
-    sensitivity = diagnostics.evidence_action_sensitivity(transition, bank["latent"], h, bank["pose"],
+    sensitivity = measures.evidence_action_sensitivity(transition, bank["latent"], h, bank["pose"],
                                                           bank["actions"][:, 0, 0], noisy, timestep)
     swap_actions = torch.tensor([[vx, 0.0, w] for w in TURN_RATES for vx in FORWARD_SPEEDS])
-    invariance = diagnostics.action_swap_invariance(transition, bank["latent"], h, bank["pose"], noisy, timestep,
+    invariance = measures.action_swap_invariance(transition, bank["latent"], h, bank["pose"], noisy, timestep,
                                                     swap_actions)
     invariance = {key: value for key, value in invariance.items() if not key.startswith("per_state")}
     readout = None
     if starts is not None:
-        readout = diagnostics.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
+        readout = measures.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
                                                starts["action"], args.sampling_steps, codec, detector, args.seed,
                                                latent_head=latent_head)
     return {"readout": readout, "model": name, "checkpoint": str(path), "variant": transition.config.variant,
@@ -148,7 +148,7 @@ def diagnose_model(name: str, path: Path, transition, bank: dict, reward: Tracki
             "regret": mean_interval(regret.numpy()),
             "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),
             "fidelity": fidelity, "view_sensitivity": views,
-            "jacobian": diagnostics.jacobian_distribution(sensitivity, is_visible(bank["evidence"][:, 0])),
+            "jacobian": measures.jacobian_distribution(sensitivity, is_visible(bank["evidence"][:, 0])),
             "invariance": invariance}
 
 
@@ -159,7 +159,7 @@ def closed_loop_sensitivity(transition, pairs: list, seed: int) -> dict:
     per_episode, follow, track = [], [], []
     for record, states in pairs:
         h, noisy, timestep = structure_inputs(states["latent"], states["evidence"], g)  # as at the saved states
-        sensitivity = diagnostics.evidence_action_sensitivity(transition, states["latent"], h, states["pose"],
+        sensitivity = measures.evidence_action_sensitivity(transition, states["latent"], h, states["pose"],
                                                               states["action"], noisy, timestep)
         per_episode.append(float(sensitivity.mean()))
         follow.append(record["metrics"]["F"])
@@ -167,13 +167,13 @@ def closed_loop_sensitivity(transition, pairs: list, seed: int) -> dict:
     if len(pairs) < 2:
         return {"episodes": len(pairs), "sensitivity": None, "corr_F": None, "corr_TR": None}
     return {"episodes": len(pairs), "sensitivity": mean_interval(per_episode),
-            "corr_F": diagnostics.pearson_correlation(per_episode, follow),
-            "corr_TR": diagnostics.pearson_correlation(per_episode, track)}
+            "corr_F": measures.pearson_correlation(per_episode, follow),
+            "corr_TR": measures.pearson_correlation(per_episode, track)}
 
 
 @torch.no_grad()
 def held_still_stability(transition, held: dict, seed: int, batch: int = 256) -> dict | None:
-    """:func:`diagnostics.evidence_stability` of E_{l+1} along the held-still runs ``held``
+    """:func:`measures.evidence_stability` of E_{l+1} along the held-still runs ``held``
     (:func:`collect_held_still`): E from each step's simulated state (Z_l, H_l, x_l) and executed a_l,
     at the structure inputs of :func:`structure_inputs` (one noisy latent per run, the middle step)."""
     k, m, t = held["actions"].shape[:3]
@@ -184,7 +184,7 @@ def held_still_stability(transition, held: dict, seed: int, batch: int = 256) ->
     chunks = [slice(i, i + batch) for i in range(0, len(actions), batch)]
     e = torch.cat([transition.evidence_representation(transition(
         noisy[c], timestep[c], flat["latent"][c], h[c], flat["pose"][c], actions[c])) for c in chunks])
-    result = diagnostics.evidence_stability(e.reshape(k, m, t, -1))
+    result = measures.evidence_stability(e.reshape(k, m, t, -1))
     return None if result is None else result["stability"]
 
 
@@ -201,7 +201,7 @@ def copy_reference(bank: dict) -> dict:
     k, n, t = bank["actions"].shape[:3]
     latent = bank["latent"][:, None, None].expand(k, n, t, *bank["latent"].shape[1:])
     vis = bank["evidence"][:, None, None, 0].expand(k, n, t)
-    return diagnostics.rollout_fidelity(latent.reshape(k * n, t, *latent.shape[3:]),
+    return measures.rollout_fidelity(latent.reshape(k * n, t, *latent.shape[3:]),
                                         bank["sim_latent"].reshape(k * n, t, *bank["sim_latent"].shape[3:]),
                                         vis.reshape(k * n, t), bank["sim_evidence"][..., 0].reshape(k * n, t),
                                         horizons=HORIZONS)
@@ -209,7 +209,6 @@ def copy_reference(bank: dict) -> dict:
 
 def markdown(results: list[dict], settings: dict, states: int, reference: dict, held_reference: dict | None) -> str:
     names = [r["model"] for r in results]
-    head = "| measure | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n"
     rows = [("Spearman rho (ranking of the 32 candidates)", lambda r: fmt(r["ranking"]["spearman"])),
             ("Kendall tau", lambda r: fmt(r["ranking"]["kendall"])),
             ("regret of the top candidate (simulator objective)", lambda r: fmt(r["regret"])),
@@ -223,47 +222,42 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict, 
             f"32 candidates)\n",
             "Planning-value consistency and structure (laid out like the paper's tab:structural; our numbers). "
             f"Scores: the objective over the first {settings['planning_horizon']} steps; mean [95% bootstrap CI] "
-            "over states.\n", head + "".join(f"| {label} | " + " | ".join(f(r) for r in results) + " |\n"
-                                           for label, f in rows),
+            "over states.\n", table(["measure", *names], [[label, *(f(r) for r in results)] for label, f in rows]) + "\n",
             "\nStability: E along robot-motion-only runs (every human held still, 8 commands x 10 steps from each "
             "state); the transition's evidence input h_l (the detector's reading) along the same steps scores "
             f"{fmt(held_reference)} on the same measure.\n"]
-    jac = "| model | group | mean | median | p95 | max | states |\n|---|---|---|---|---|---|---|\n"
-    for r in results:
-        for group in ("all", "in_view", "out_of_view"):
-            s = r["jacobian"][group]
-            jac += (f"| {r['model']} | {group} | " + " | ".join("n/a" if s[k] is None else f"{s[k]:.4g}"
-                                                             for k in ("mean", "median", "p95", "max")) +
-                    f" | {s['count']} |\n")
-    text += ["\nmax |dE/da| at the saved states (like tab:jacobian_distribution):\n", jac]
+    jac = [[r["model"], group, *("n/a" if r["jacobian"][group][k] is None else f"{r['jacobian'][group][k]:.4g}"
+                                 for k in ("mean", "median", "p95", "max")), str(r["jacobian"][group]["count"])]
+           for r in results for group in ("all", "in_view", "out_of_view")]
+    text += ["\nmax |dE/da| at the saved states (like tab:jacobian_distribution):\n",
+             table(["model", "group", "mean", "median", "p95", "max", "states"], jac) + "\n"]
     loops = [r for r in results if r.get("closed_loop")]
     if loops:
         def corr(c):
             return "n/a (constant)" if c is None else (f"{c['r']:.2f}" + ("" if c["lo"] is None else
                                                                           f" [{c['lo']:.2f}, {c['hi']:.2f}]"))
-        tab = "| model | episodes | mean max abs dE/da per episode | r with F | r with TR |\n|---|---|---|---|---|\n"
-        for r in loops:
-            c = r["closed_loop"]
-            tab += (f"| {r['model']} | {c['episodes']} | {fmt(c['sensitivity'], 4)} | {corr(c['corr_F'])} | "
-                    f"{corr(c['corr_TR'])} |\n")
+        tab = table(["model", "episodes", "mean max abs dE/da per episode", "r with F", "r with TR"],
+                    [[r["model"], str(r["closed_loop"]["episodes"]), fmt(r["closed_loop"]["sensitivity"], 4),
+                      corr(r["closed_loop"]["corr_F"]), corr(r["closed_loop"]["corr_TR"])] for r in loops]) + "\n"
         text += ["\nmax |dE/da| at the states of the closed-loop benchmark episodes, per episode, and its Pearson r "
                  "across episodes with the episode's F and TR (tab:jacobian_distribution, corr. with performance):\n",
                  tab]
-    fid = "| model | horizon | latent MSE | visibility AUROC |\n|---|---|---|---|\n"
-    for name, fidelity in [(r["model"], r["fidelity"]) for r in results] + [("copy the start (no model)", reference)]:
-        for h, s in fidelity["horizons"].items():
-            fid += f"| {name} | {h} | {fmt(s['latent_mse'], 4)} | {fmt(s['visibility_auroc'])} |\n"
-    text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n", fid]
-    views = "| model | " + " | ".join(f"h = {h}" for h in HORIZONS) + " |\n|---|" + "---|" * len(HORIZONS) + "\n"
-    for r in results:
-        hs = r["view_sensitivity"]["horizons"]
-        views += f"| {r['model']} | " + " | ".join(fmt(hs.get(h, hs.get(str(h)))) for h in HORIZONS) + " |\n"
+    fidelities = [(r["model"], r["fidelity"]) for r in results] + [("copy the start (no model)", reference)]
+    fid = [[name, str(h), fmt(s["latent_mse"], 4), fmt(s["visibility_auroc"])]
+           for name, fidelity in fidelities for h, s in fidelity["horizons"].items()]
+    text += ["\nRollout fidelity under the 32 candidates (fig:offline_rollout_vis as a table):\n",
+             table(["model", "horizon", "latent MSE", "visibility AUROC"], fid) + "\n"]
+    def by_horizon(horizons: dict, h: int):  # keys are ints when computed, strings when read from the cache
+        return horizons.get(h, horizons.get(str(h)))
+
+    views = table(["model", *(f"h = {h}" for h in HORIZONS)],
+                  [[r["model"], *(fmt(by_horizon(r["view_sensitivity"]["horizons"], h)) for h in HORIZONS)]
+                   for r in results]) + "\n"
     text += ["\nView sensitivity (tab:structural): the fraction of the simulated frames' across-candidate latent "
              "variation the imagined latents reproduce (1 = all; 0 = none, as the same latent for every "
              "candidate):\n", views]
     readouts = [r for r in results if r.get("readout")]
     if readouts:
-        tab = ("| read-out | AUROC after 1 step | AUROC after 8 steps | MAE after 1 step |\n|---|---|---|---|\n")
         copy = readouts[0]["readout"]["copy"]
         rows = [("copy the current evidence (no model)", copy)]
         for r in readouts:
@@ -271,10 +265,9 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict, 
                      (("decode_and_detect", "detect on the decoded view"),
                       ("latent_head", "separately trained latent head on the imagined latent"),
                       ("head_first_pass", "head at the first pass"), ("head", "head at u = 0")) if key in r["readout"]]
-        for label, row in rows:
-            auc = row["auroc"]
-            tab += (f"| {label} | {fmt(auc.get(1, auc.get('1')))} | {fmt(auc.get(8, auc.get('8')))} | "
-                    f"{row['mae_1']:.3f} |\n")
+        tab = table(["read-out", "AUROC after 1 step", "AUROC after 8 steps", "MAE after 1 step"],
+                    [[label, fmt(by_horizon(row["auroc"], 1)), fmt(by_horizon(row["auroc"], 8)), f"{row['mae_1']:.3f}"]
+                     for label, row in rows]) + "\n"
         turns = ", ".join(f"{r['model']} {fmt(r['readout']['delta_turn'])}" for r in readouts)
         text += ["\nEvidence read-out on logged 8-step val rollouts (like tab:evidence_readout):\n", tab,
                  f"\nDelta_turn (change of the head's H_vis after 8 steps with every turn reversed, same noise): "
@@ -340,7 +333,7 @@ def main(argv=None):
     bank = collect_interventions(args.out / "interventions", config, detector, codec)
     held = collect_held_still(args.out / "held_still", config, detector, codec, steps=3 if args.quick else 10)
     # the transition's evidence input h_l along the same steps: how much robot motion alone moves the reading
-    held_reference = diagnostics.evidence_stability(evidence_scalar(*held["evidence"][:, :, :-1].unbind(-1)))
+    held_reference = measures.evidence_stability(evidence_scalar(*held["evidence"][:, :, :-1].unbind(-1)))
     held_reference = None if held_reference is None else held_reference["stability"]
     starts = None
     if args.readout_data:
@@ -381,10 +374,10 @@ def main(argv=None):
               "visible_states": int(is_visible(bank["evidence"][:, 0]).sum()), "seconds": round(time.time() - start, 1)}
     (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
     (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
-    table = markdown(results, settings, report["states"], reference, held_reference)
-    (args.out / "diagnostics.md").write_text(table)
+    text = markdown(results, settings, report["states"], reference, held_reference)
+    (args.out / "diagnostics.md").write_text(text)
     plot(results, args.out / "fidelity.png")
-    print(table)
+    print(text)
     return report
 
 

@@ -44,8 +44,8 @@ from tqdm import tqdm
 
 import cstwm_envs
 from cstwm_envs import metrics
+from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
-from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.planning.cem import RATE_LIMITS
 
 TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
@@ -97,10 +97,10 @@ def main(argv=None):
         spec = (MethodSpec("sim-cem", budget=args.budget) if args.policy == "sim-cem" else
                 MethodSpec("cst-wm" if args.world_model is None else args.world_model.name.replace(" ", "_"),
                            None if args.world_model is None else str(args.world_model), args.budget))
-        policy = build_method(spec, env._env.task.robot_config, args.detector, args.seed,
+        policy = build_method(spec, task_of(env).robot_config, args.detector, args.seed,
                               target_scale=args.target_scale, covariance=args.covariance, rate_limit=args.rate_limit)
     else:
-        policy = build_method(MethodSpec(args.policy), env._env.task.robot_config, args.detector)
+        policy = build_method(MethodSpec(args.policy), task_of(env).robot_config, args.detector)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos
     records, start = [], time.time()

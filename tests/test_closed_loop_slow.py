@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
-from cstwm_torchrl.data.tracking_env import make_env
 
 pytestmark = pytest.mark.slow
 
@@ -12,7 +12,7 @@ pytestmark = pytest.mark.slow
 def mean_metric(policy_name, protocol, family, episodes, key):
     env = make_env(family, "val", protocol, max_episode_steps=200, episode_seeds=range(episodes))
     # the PID tracker reads the shipped RGB detector, as in the benchmark
-    policy = build_method(MethodSpec(policy_name), env._env.task.robot_config)
+    policy = build_method(MethodSpec(policy_name), task_of(env).robot_config)
     values = [run_episode(env, policy, 200)["metrics"][key] for _ in range(episodes)]
     env.close()
     return float(np.nanmean(values))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cstwm_torchrl import diagnostics
+from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.measures import (
     action_swap_invariance, evidence_action_sensitivity, jacobian_distribution,
     pearson_correlation, ranking_agreement, rollout_fidelity, turn_reversal_gap,
@@ -92,39 +92,39 @@ def test_view_sensitivity_on_hand_built_latents():
     rng = np.random.default_rng(0)
     simulated = rng.normal(size=(3, 4, 2, 1, 2, 2))
     # exact imagined views: 1; one latent for every candidate (the mean, or any constant): 0
-    exact = diagnostics.view_sensitivity(simulated, simulated, horizons=(1, 2, 5))
+    exact = measures.view_sensitivity(simulated, simulated, horizons=(1, 2, 5))
     assert exact["skipped"] == [5] and exact["horizons"][1]["mean"] == pytest.approx(1.0)
     same = np.broadcast_to(simulated.mean(1, keepdims=True) + 3.0, simulated.shape)
-    assert diagnostics.view_sensitivity(same, simulated, horizons=(1,))["horizons"][1]["mean"] == pytest.approx(0.0)
+    assert measures.view_sensitivity(same, simulated, horizons=(1,))["horizons"][1]["mean"] == pytest.approx(0.0)
     # a constant offset does not count (only the across-candidate variation does); half the deviation: 1 - 1/4
     half = simulated.mean(1, keepdims=True) + 0.5 * (simulated - simulated.mean(1, keepdims=True)) + 7.0
-    assert diagnostics.view_sensitivity(half, simulated, horizons=(2,))["horizons"][2]["mean"] == pytest.approx(0.75)
+    assert measures.view_sensitivity(half, simulated, horizons=(2,))["horizons"][2]["mean"] == pytest.approx(0.75)
     # reversed deviations: 1 - 4 = -3; a state whose simulated latents do not vary is excluded
     mirrored = 2 * simulated.mean(1, keepdims=True) - simulated
     flat = simulated.copy()
     flat[0] = flat[0, :1]
-    out = diagnostics.view_sensitivity(mirrored, flat, horizons=(1,))["horizons"][1]
+    out = measures.view_sensitivity(mirrored, flat, horizons=(1,))["horizons"][1]
     assert out["count"] == 2 and out["mean"] == pytest.approx(-3.0)
     with pytest.raises(ValueError, match="N >= 2"):
-        diagnostics.view_sensitivity(simulated[:, :1], simulated[:, :1])
+        measures.view_sensitivity(simulated[:, :1], simulated[:, :1])
     with pytest.raises(ValueError, match="6 dimensions"):
-        diagnostics.view_sensitivity(simulated[0], simulated[0])
+        measures.view_sensitivity(simulated[0], simulated[0])
 
 
 def test_evidence_stability_on_hand_built_runs():
     rng = np.random.default_rng(0)
     # constant along every run, different between runs: robot motion does not move E
     still = np.repeat(rng.normal(size=(4, 3, 1, 5)), 6, axis=2)
-    assert diagnostics.evidence_stability(still)["stability"]["mean"] == 1.0
+    assert measures.evidence_stability(still)["stability"]["mean"] == 1.0
     # the same path along every run, whatever the state: all the variation is robot motion
     moving = np.broadcast_to(rng.normal(size=(1, 1, 6, 5)), (4, 3, 6, 5))
-    assert diagnostics.evidence_stability(moving)["stability"]["mean"] == pytest.approx(0.0, abs=1e-12)
+    assert measures.evidence_stability(moving)["stability"]["mean"] == pytest.approx(0.0, abs=1e-12)
     # by hand (F = 1): runs [0, 2] and [4, 4]: total variation 11/4, within 1 and 0 -> 1 - 4/11 and 1
-    out = diagnostics.evidence_stability(np.array([[[0.0, 2.0], [4.0, 4.0]]]))
+    out = measures.evidence_stability(np.array([[[0.0, 2.0], [4.0, 4.0]]]))
     assert out["per_run"] == pytest.approx([1 - 4 / 11, 1.0])
-    assert diagnostics.evidence_stability(np.ones((2, 2, 3, 4))) is None           # nothing varies: undefined
+    assert measures.evidence_stability(np.ones((2, 2, 3, 4))) is None           # nothing varies: undefined
     with pytest.raises(ValueError, match="L >= 2"):
-        diagnostics.evidence_stability(still[:, :, :1])
+        measures.evidence_stability(still[:, :, :1])
 
 
 def test_action_sensitivity_is_exactly_zero_only_under_the_mask():
@@ -203,7 +203,7 @@ def test_evidence_readout_on_logged_style_rollouts():
     evidence = torch.stack([torch.tensor([0.9, 0.04]), torch.tensor([0.1, 0.0])] * 3)[:, None].expand(k, 9, 2).clone()
     pose, actions = torch.zeros(k, 9, 3), torch.rand(k, 9, 3, generator=g) * 0.4
     actions[..., 2] = 0.0  # no turns: reversing every turn changes nothing (same noise)
-    out = diagnostics.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
+    out = measures.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
                                        codec=LatentCodec.load(SHIPPED_CODEC), detector=load_detector("learned"))
     assert set(out) == {"copy", "head", "head_first_pass", "decode_and_detect", "delta_turn"}
     # copying the start's reading is exact here: every start's future keeps its start's label
@@ -211,7 +211,7 @@ def test_evidence_readout_on_logged_style_rollouts():
     assert out["delta_turn"]["mean"] == 0.0
     assert all(0 <= out[r]["auroc"][8] <= 1 for r in ("head", "head_first_pass", "decode_and_detect"))
     with pytest.raises(ValueError, match="horizons"):
-        diagnostics.evidence_readout(model, latent[:, :5], evidence[:, :5], pose[:, :5], actions[:, :5])
+        measures.evidence_readout(model, latent[:, :5], evidence[:, :5], pose[:, :5], actions[:, :5])
 
     # a separate latent head reads the same imagined latents: a constant one has AUROC 0.5 (all ties) and a
     # known MAE against the labels (0.9, sqrt 0.04) and (0.1, 0): mean(|0.5-0.9|, 0, |0.5-0.1|, 0.2) = 0.25
@@ -221,7 +221,7 @@ def test_evidence_readout_on_logged_style_rollouts():
         seen.append(tuple(z.shape))
         return torch.tensor([0.5, 0.2]).expand(len(z), 2)
 
-    out = diagnostics.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
+    out = measures.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
                                        latent_head=constant_head)
     assert seen == [(k * 8, 4, 16, 16)] and out["latent_head"]["auroc"] == {1: 0.5, 8: 0.5}
     assert out["latent_head"]["mae_1"] == pytest.approx(0.25)

@@ -31,7 +31,7 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
     from torchrl.collectors import Collector
     from torchrl.envs import InitTracker, TransformedEnv
 
-    from cstwm_torchrl import make_env
+    from cstwm_torchrl import make_env, task_of
     from cstwm_torchrl.planning.mpc import MPCPolicy
 
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET)
@@ -42,7 +42,7 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
     assert batch["action"].shape == (4, 3) and batch["plan_actions"].shape == (4, 2, 3)
     assert batch["plan_evidence"].shape == (4, 2, 2) and batch["plan_return"].shape == (4, 1)
     assert batch["latent"].shape == (4, 4, 16, 16) and batch["evidence"].shape == (4, 2)
-    high = torch.as_tensor(env.base_env._env.task.robot_config.action_high)
+    high = torch.as_tensor(task_of(env).robot_config.action_high)
     assert torch.all(batch["action"].abs() <= high + 1e-6)
     # the first action is the first step of the chosen sequence; episodes restart after 3 steps
     torch.testing.assert_close(batch["action"], batch["plan_actions"][:, 0])

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
-from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.data.detectors import load_detector
+from cstwm_torchrl.data.tracking_env import make_env, task_of
+from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
 from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner, SimulatorRollout
@@ -33,7 +33,7 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
     rollout = SimulatorRollout(load_detector("segmentation"))
     with pytest.raises(RuntimeError, match="attach"):
         rollout(actions)
-    rollout.attach(env._env.task)
+    rollout.attach(task_of(env))
     out = rollout(actions)
     assert out["evidence"].shape == (2, 3, 2) and out["pose"].shape == (2, 3, 3) and out["steps"] == 3
     after_rollout = step(env, td, [0.5, 0.0, 0.2])
@@ -41,7 +41,7 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
     # a second copy of the episode, never rewound: the same step gives the identical frame
     twin, twin_td = episode()
     twin_td = step(twin, twin_td, [0.3, 0.0, 0.0])
-    twin_task = twin._env.task
+    twin_task = task_of(twin)
     state = twin_task.get_state_dict()
     untouched = step(twin, twin_td.clone(), [0.5, 0.0, 0.2])
     assert torch.equal(after_rollout["rgb"], untouched["rgb"]) and torch.equal(after_rollout["pose"], untouched["pose"])
@@ -58,14 +58,14 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
 
 
 def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
-    robot = make_env("hall", "val", image_size=SIZE, max_episode_steps=2)._env.task.robot_config
+    robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=2)).robot_config
     reward = TrackingReward(RewardConfig(target_scale=TASK_TARGET_SCALE), robot)
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
     assert planner.denoising_passes == 0
     env, td = episode()
     td = step(env, td, [0.2, 0.0, 0.1])
-    planner.attach(env._env.task)
+    planner.attach(task_of(env))
     state = start_state(torch.zeros(4, 16, 16), td["evidence_any"], td["pose"], td["prev_action"])
     out = planner(state)
     plan = out["plan_actions"]
@@ -91,11 +91,11 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
 
 def test_near_the_step_limit_only_the_remaining_steps_are_simulated_and_scored():
     env, _ = episode()
-    task = env._env.task
+    task = task_of(env)
     for _ in range(task.max_episode_steps - 1):  # the task's own limit (make_env's is a TimeLimit above it)
         task.step(np.zeros(3, dtype=np.float32))
     rollout = SimulatorRollout(load_detector("segmentation"))
-    rollout.attach(env._env.task)
+    rollout.attach(task_of(env))
     out = rollout(torch.zeros(2, 4, 3))
     assert out["steps"] == 1 and out["evidence"].shape == (2, 4, 2)
     assert torch.equal(out["evidence"][:, 1:], out["evidence"][:, :1].expand(2, 3, 2))
@@ -109,9 +109,9 @@ def test_sim_cem_runs_as_a_benchmark_method():
     with pytest.raises(ValueError, match="rate_limit"):
         BenchmarkConfig(methods=["sim-cem"], rate_limit="clip")
     env = make_env("hall", "val", image_size=64, max_episode_steps=2, episode_seeds=[0])
-    policy = build_method(MethodSpec.parse("sim-cem"), env._env.task.robot_config, "segmentation",
+    policy = build_method(MethodSpec.parse("sim-cem"), task_of(env).robot_config, "segmentation",
                           rate_limit="project")
     record = run_episode(env, policy, 2)
     assert record["steps"] == 2 and record["states"]["action"].shape == (2, 3)
-    assert policy.planner.simulator.task is env._env.task
+    assert policy.planner.simulator.task is task_of(env)
     assert np.isfinite(record["metrics"]["F"])

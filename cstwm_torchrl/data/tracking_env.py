@@ -172,3 +172,23 @@ def make_env(scene_family: str = "apartment", split: str = "train", protocol: st
                           Bounded(0, 1, shape, dtype=torch.bool)) for k, (shape, dt) in INFO_KEYS.items()})
     env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=spec))
     return env
+
+
+def task_of(env) -> "cstwm_envs.TrackingEnv":
+    """The live ManiSkill task of a :func:`make_env` env (also under TorchRL transforms).
+
+    Its state is the episode's (``world.robot_pose``, ``spec_episode``, ``get_state_dict``), its
+    ``robot_config`` the platform's limits. Privileged: a policy under evaluation reads only the
+    observation keys; this accessor is for metrics, videos and the simulator planner.
+
+    Example:
+        >>> env = make_env("hall", "val", episode_seeds=[0])
+        >>> task_of(env).robot_config.dt
+        0.2
+    """
+    base = getattr(env, "base_env", env)  # a TransformedEnv keeps the GymWrapper as base_env
+    adapter = getattr(base, "_env", None)
+    if not isinstance(adapter, UnbatchedTrackingEnv):
+        raise TypeError(f"expected an env built by make_env (a GymWrapper over UnbatchedTrackingEnv), "
+                        f"got {type(env).__name__}")
+    return adapter.task

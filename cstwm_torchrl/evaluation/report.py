@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 import cstwm_envs
+from cstwm_envs.metrics import table
 from cstwm_torchrl.evaluation.methods import SEED_SUFFIX, MethodSpec
 from cstwm_torchrl.evaluation.plots import plot_report
-from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, write_json, cell_name, load_records
+from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, load_records, write_json
 from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCE, RECOVERY_PROTOCOLS,
                                             SPREAD_METRICS, _pooled_means, compute_curves, paired_with_reference,
                                             seed_spread, summarise)
@@ -30,11 +31,6 @@ def _cell(agg: dict | None, metric: str, precision: int = 2) -> str:
         return "n/a"
     a = agg[metric]
     return f"{a['mean']:.{precision}f} [{a['lo']:.{precision}f}, {a['hi']:.{precision}f}]"
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 def _number(value: float) -> str:
@@ -65,7 +61,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
             rows = [[label, str(summary[label]["cells"].get(cell, {}).get("episodes", 0))]
                     + [_cell(summary[label]["cells"].get(cell, {}).get("metrics"), m) for m in MAIN_METRICS]
                     for label in labels]
-            parts += [f"### {family}\n", _table(["Method", "n", *MAIN_METRICS], rows), ""]
+            parts += [f"### {family}\n", table(["Method", "n", *MAIN_METRICS], rows), ""]
     recovery = [p for p in config["protocols"] if p in RECOVERY_PROTOCOLS]
     if recovery:
         parts.append("## Recovery after target loss (layout of the paper's tab:reacquisition)\n")
@@ -81,7 +77,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                 rows2.append([label] + [_cell(c.get("metrics"), m) for c in cells for m in second])
             header2 = ["Method"] + [f"{p} {m}" for p in recovery for m in second]
             parts += [f"### {family}\n", "n = episodes with a loss event (Re-acq is defined only there).\n",
-                      _table(header, rows), "", _table(header2, rows2), ""]
+                      table(header, rows), "", table(header2, rows2), ""]
     parts.append("## All protocols pooled per method (layout of the paper's tab:extra_ablation_breakdown)\n")
     rows = []
     for label in labels:
@@ -90,7 +86,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                     + ["n/a" if np.isnan(pooled[m]) else f"{pooled[m]:.2f}" for m in ABLATION_METRICS[:3]]
                     + [_cell(summary[label]["recovery"], "Re-acq")])
     parts += ["F, DRS, CR_any: the mean of the per-cell means; Re-acq: over all recovery-protocol episodes.\n",
-              _table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
+              table(["Method", "passes/step", *ABLATION_METRICS], rows), ""]
     parts += _transfer_section(summary, families, split)
     if spread:
         parts.append("## Spread over training seeds\n")
@@ -106,7 +102,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                   "of a group ran (the same cells and episode seeds; n) are compared. Per seed: TR, F and CR_any as the "
                   "mean of the cell means, Re-acq over the recovery-protocol episodes with a loss event; then the "
                   "mean ± population standard deviation over the seeds.\n",
-                  _table(["Method", "n", *SPREAD_METRICS], rows), ""]
+                  table(["Method", "n", *SPREAD_METRICS], rows), ""]
     if curves:
         parts.append("## Re-acquisition against planning compute (the data of the paper's fig:runtime_pareto)\n")
         rows = [[q["label"], str(q["denoising_passes"]), str(q["sample_passes"]), f"{q['wall_s_per_step']:.3f}",
@@ -115,7 +111,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
         parts += ["One transition planned with other budgets (NAME@BUDGET), compared on the recovery-protocol "
                   "episodes that every budget of it ran (n episodes; Re-acq's n: those with a loss event). Wall time "
                   "per step as measured, on a shared machine.\n",
-                  _table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
+                  table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
                           "Re-acq"], rows), ""]
     if paired:
         parts.append(f"## Paired with {PAIRED_REFERENCE} on the same episodes\n")
@@ -127,7 +123,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
         parts += [f"Per-episode difference method minus {PAIRED_REFERENCE} on the episodes both ran, mean [95% "
                   "bootstrap interval]; n = episodes where the metric is defined for both (Re-acq: a loss event "
                   "in both), then how many of them the method scored higher / lower.\n",
-                  _table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows), ""]
+                  table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -135,7 +131,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
             t = c["terminated_by"]
             rows.append([label, cell, str(c["episodes"]), str(t["collision"]), str(t["lost"]), str(t["step_limit"]),
                          f"{c['wall_s_per_step']:.3f}"])
-    parts += [_table(["Method", "cell", "episodes", "collision", "lost", "step limit", "wall s/step"], rows), ""]
+    parts += [table(["Method", "cell", "episodes", "collision", "lost", "step limit", "wall s/step"], rows), ""]
     return "\n".join(parts)
 
 
@@ -159,7 +155,7 @@ def _headline_section(summary: dict, families: list[str], split: str) -> list[st
                        f"{t['collision']} / {t['lost']} / {t['step_limit']}", f"{e['wall_s_per_step']:.2f}"])
     return ["## Headline per method\n", "TR: mean [95% bootstrap interval] over the standard-protocol episodes "
             "of a family; Re-acq over the recovery-protocol episodes that had a loss event.\n",
-            _table(header, rows), ""]
+            table(header, rows), ""]
 
 
 def _transfer_section(summary: dict, families: list[str], split: str) -> list[str]:
@@ -187,7 +183,7 @@ def _transfer_section(summary: dict, families: list[str], split: str) -> list[st
                         + [_cell(c.get("metrics"), m) for m in TRANSFER_METRICS]
                         + [_cell(e["recovery_by_family"].get(family), "Re-acq")])
         parts += [f"### tested on {family}\n",
-                  _table(["Method", "trained on", "setting", "n", *TRANSFER_METRICS, "Re-acq"], rows), ""]
+                  table(["Method", "trained on", "setting", "n", *TRANSFER_METRICS, "Re-acq"], rows), ""]
     return parts
 
 

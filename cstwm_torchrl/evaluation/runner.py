@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from cstwm_envs import metrics
 from cstwm_envs.visualize import VideoWriter, frame_for_env
-from cstwm_torchrl.data.tracking_env import make_env
+from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
 from cstwm_torchrl.evaluation.methods import build_method, method_train_families, method_weights
 from cstwm_torchrl.evaluation.records import update_config, write_json, cell_name, episode_path
@@ -55,7 +55,7 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
         start state Z, H, x, a_prev and the chosen action of every step (the closed-loop input
         of the diagnostics' per-episode |dE/da|).
     """
-    task = env._env.task  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
+    task = task_of(env)  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
     start = time.perf_counter()
     td = env.reset()
     planner = getattr(policy, "planner", None)
@@ -141,7 +141,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                        episode_seeds=seeds)
         if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
             options = {"rate_limit": config.rate_limit} if method.plans else {}
-            policies = {method.label: build_method(method, env._env.task.robot_config, config.detector,
+            policies = {method.label: build_method(method, task_of(env).robot_config, config.detector,
                                                    config.planner_seed, **options)}
         policy = policies[method.label]
         cell = cell_name(family, config.split, protocol)

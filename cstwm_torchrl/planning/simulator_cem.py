@@ -27,7 +27,7 @@ candidate); their evidence repeats the last simulated step's.
 
 Example:
     >>> planner = SimulatorCEMPlanner(load_detector("learned"), TrackingReward(RewardConfig(), robot), budget="cpu")
-    >>> planner.attach(env._env.task)          # the live ManiSkill task of a make_env env
+    >>> planner.attach(task_of(env))          # the live ManiSkill task of a make_env env
     >>> out = planner(start_state(z0, h0, x0, a_prev))
     >>> out["action"].shape, out["plan_evidence"].shape
     (torch.Size([3]), torch.Size([4, 2]))
@@ -53,11 +53,11 @@ class SimulatorRollout:
         detector: reads the evidence of the simulated views (``rgb``, or the segmentation
             labels ``evidence_any`` / ``box_any`` for the privileged reference).
 
-    Call :meth:`attach` with the task (``make_env(...)._env.task``) before the first rollout.
+    Call :meth:`attach` with the task (``task_of(make_env(...))``) before the first rollout.
 
     Example:
         >>> rollout = SimulatorRollout(load_detector("learned"))
-        >>> rollout.attach(env._env.task)
+        >>> rollout.attach(task_of(env))
         >>> out = rollout(torch.zeros(8, 4, 3))
         >>> out["evidence"].shape, out["pose"].shape, out["steps"]
         (torch.Size([8, 4, 2]), torch.Size([8, 4, 3]), 4)
