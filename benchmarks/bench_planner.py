@@ -11,7 +11,7 @@ For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one ru
   ``contexts_s``: its M T step-context computations (``CausalTransition.context``);
   ``step_over_passes`` = step_s / passes_s (goal <= 1.10) and
   ``step_over_passes_and_contexts`` (the overhead beyond the model's own compute);
-* ``torchrl_cem_s``: TorchRL's ``CEMPlanner`` on the same :class:`WorldModelEnv`, same
+* ``torchrl_cem_s``: TorchRL's ``CEMPlanner`` on the same :class:`ImaginedTrackingEnv`, same
   T, N, K, M and S (the same number of model evaluations; it calls ``env.rollout`` per
   iteration), and ``speedup_over_torchrl`` = torchrl_cem_s / step_s (goal >= 2);
 * ``no_cache_s``: our planner on an env built with ``use_cache=False`` (every pass
@@ -50,8 +50,8 @@ from bench_env import machine_info  # noqa: E402
 
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget  # noqa: E402
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
-from cstwm_torchrl.world_model.diffusion import WorldModel  # noqa: E402
-from cstwm_torchrl.planning.world_model_env import WorldModelEnv, start_state  # noqa: E402
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
 
 
 def interleaved_medians(fns: dict, repeats: int, device) -> dict:
@@ -70,7 +70,7 @@ def interleaved_medians(fns: dict, repeats: int, device) -> dict:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def bench_budget(model: WorldModel, budget: PlannerBudget, repeats: int, device, autocast: bool) -> dict:
+def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int, device, autocast: bool) -> dict:
     from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
     c = model.config
@@ -83,7 +83,7 @@ def bench_budget(model: WorldModel, budget: PlannerBudget, repeats: int, device,
 
     ours = CEMPlanner.from_world_model(model, budget)
     no_cache = CEMPlanner.from_world_model(model, budget, use_cache=False)
-    env = WorldModelEnv.from_world_model(model, budget.sampling_steps)
+    env = ImaginedTrackingEnv.from_world_model(model, budget.sampling_steps)
     theirs = TorchRLCEMPlanner(env, budget.horizon, budget.iterations, n, budget.elites)
 
     transition = model.transition
@@ -130,16 +130,16 @@ def main(argv=None):
     torch.manual_seed(0)
     transition = (load_transition(args.world_model) if args.world_model else
                   CausalTransition(TransitionConfig.preset("cpu")))
-    model = WorldModel(transition.to(device).eval())
+    model = DiffusionTransition(transition.to(device).eval())
     results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False) for b in budgets]}
     # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
     tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
-    results["tiny"] = [bench_budget(WorldModel(CausalTransition(tiny).eval()), PlannerBudget.preset("cpu"), repeats,
+    results["tiny"] = [bench_budget(DiffusionTransition(CausalTransition(tiny).eval()), PlannerBudget.preset("cpu"), repeats,
                                     device, False)]
     if args.paper:
         if torch.cuda.is_available():
             cuda = torch.device("cuda")
-            paper = WorldModel(CausalTransition(TransitionConfig.preset("paper")).to(cuda).eval())
+            paper = DiffusionTransition(CausalTransition(TransitionConfig.preset("paper")).to(cuda).eval())
             results["paper_bf16"] = [bench_budget(paper, PlannerBudget.preset(b), repeats, cuda, True)
                                      for b in ("robot", "fast")]
         else:

@@ -15,7 +15,7 @@ The most used names are exported here: the simulator side (:func:`make_env`, :fu
 :class:`ExpertActor`, :func:`load_detector`) and, imported on first use, the model and planning
 side: :class:`LatentCodec` (the VAE),
 :class:`CausalTransition` / :class:`TransitionConfig` (the transition and its variants),
-:class:`WorldModel` (diffusion training and imagination), :class:`WorldModelEnv` (the world
+:class:`DiffusionTransition` (diffusion training and imagination), :class:`ImaginedTrackingEnv` (the world
 model as a TorchRL ``ModelBasedEnvBase``), :class:`TrackingReward` / :class:`RewardConfig`
 (the paper's objective), :class:`CEMPlanner` / :class:`PlannerBudget` (the paper's CEM as
 an ``MPCPlannerBase``) and :class:`MPCPolicy` (detector, encoder and planner as one policy
@@ -28,7 +28,7 @@ from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, loa
 
 _LAZY = {  # name: sub-package (these pull in diffusers and the model code, so they load on first use)
     "LatentCodec": "world_model", "CausalTransition": "world_model", "TransitionConfig": "world_model",
-    "WorldModel": "world_model", "WorldModelEnv": "planning", "TrackingReward": "planning",
+    "DiffusionTransition": "world_model", "ImaginedTrackingEnv": "planning", "TrackingReward": "planning",
     "RewardConfig": "planning", "CEMPlanner": "planning", "PlannerBudget": "planning", "MPCPolicy": "planning",
 }
 

@@ -67,8 +67,8 @@ from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, TURN_RATES,
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.transition import load_transition
-from cstwm_torchrl.world_model.diffusion import WorldModel
-from cstwm_torchrl.planning.world_model_env import WorldModelEnv, imagine_candidates, start_state
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
 
 HORIZONS = (1, 5, 10, 20, 40)
 RESULT_KEYS = {"ranking", "regret", "fidelity", "view_sensitivity", "jacobian", "invariance", "readout"}
@@ -108,8 +108,8 @@ def structure_inputs(latent: torch.Tensor, evidence: torch.Tensor, generator: to
 def diagnose_model(name: str, path: Path, transition, bank: dict, reward: TrackingReward, args, starts=None,
                    codec=None, detector=None, latent_head=None) -> dict:
     """The cached measures of one model: ``transition`` is the eval-mode checkpoint loaded from ``path``."""
-    model = WorldModel(transition)
-    env = WorldModelEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
+    model = DiffusionTransition(transition)
+    env = ImaginedTrackingEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
     k, n, t = bank["actions"].shape[:3]
     imagined = {key: [] for key in ("latent", "evidence", "reward")}
     for i in range(k):  # one state at a time: [1, 32] candidates per call

@@ -16,7 +16,7 @@ What it does, top to bottom:
 1. Rows (with their latents) go into a ``TensorDictReplayBuffer`` whose ``SliceSampler``
    draws pairs of consecutive rows of one segment: (Z_l, H_l, x_l, a_l) -> (Z_{l+1}, H_{l+1},
    in-range label). Evidence labels are the segmentation "any humanoid" readings.
-2. Loss L = L_diff + 1.0 L_ev + 0.2 L_dist (:meth:`cstwm_torchrl.world_model.diffusion.WorldModel.loss`),
+2. Loss L = L_diff + 1.0 L_ev + 0.2 L_dist (:meth:`cstwm_torchrl.world_model.diffusion.DiffusionTransition.loss`),
    diffusion only for the first ``--warmup-steps`` (the paper's 12k-step warm start,
    scaled); AdamW without weight decay, gradient-norm clip 10, an EMA of the weights
    (diffusers' ``EMAModel``), bf16 autocast on CUDA.
@@ -47,7 +47,7 @@ from tqdm import tqdm
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
-from cstwm_torchrl.world_model.diffusion import WorldModel, head_target
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
 
@@ -61,7 +61,7 @@ def pairs(sample, batch_size: int) -> dict:
 
 
 @torch.no_grad()
-def validate(model: WorldModel, val_pairs: list[dict], starts, sampling_steps: int) -> dict[str, float]:
+def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling_steps: int) -> dict[str, float]:
     """Val diffusion loss on fixed pairs; evidence after 1 and 8 imagined steps from fixed 9-row val slices."""
     model.eval()
     losses = [model.loss(b, generator=torch.Generator().manual_seed(i))["diffusion"].item()
@@ -137,11 +137,11 @@ def main(argv=None):
     starts = slice_buffer(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
     torch.manual_seed(args.seed)
     if args.evaluate is not None:
-        figures = validate(WorldModel(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
+        figures = validate(DiffusionTransition(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
         print(json.dumps(figures, indent=1))
         return figures
 
-    model = WorldModel(CausalTransition(config)).to(device)
+    model = DiffusionTransition(CausalTransition(config)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
     schedule = get_constant_schedule_with_warmup(optimizer, num_warmup_steps=min(500, args.steps // 10))
     ema = EMAModel(model.parameters(), decay=args.ema_decay, foreach=True)

@@ -192,11 +192,11 @@ def test_turn_reversal_gap_on_hand_made_readings():
 def test_evidence_readout_on_logged_style_rollouts():
     from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.data.detectors import load_detector
-    from cstwm_torchrl.world_model.diffusion import WorldModel
+    from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
-    model = WorldModel(CausalTransition(config)).eval()
+    model = DiffusionTransition(CausalTransition(config)).eval()
     k = 6
     g = torch.Generator().manual_seed(0)
     latent = torch.randn(k, 9, 4, 16, 16, generator=g)

@@ -11,8 +11,8 @@ from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
-from cstwm_torchrl.world_model.diffusion import WorldModel
-from cstwm_torchrl.planning.world_model_env import WorldModelEnv, start_state
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
 
 ROBOT = RobotConfig()  # v_max 1.2, omega_max 1.2, delta_max 0.5, dt 0.2: v_max dt + d_safe = 0.44 m
 
@@ -50,7 +50,7 @@ def stub_env(reward_module, reward_in_keys):
         TensorDictModule(StepCounter(), in_keys=["latent"], out_keys=["latent"]),
         TensorDictModule(reward_module, in_keys=reward_in_keys, out_keys=["reward"]),
     )
-    return WorldModelEnv(modules, latent_shape=(1, 1, 1), robot=ROBOT)
+    return ImaginedTrackingEnv(modules, latent_shape=(1, 1, 1), robot=ROBOT)
 
 
 def stub_state(batch=()):
@@ -178,7 +178,7 @@ def test_projected_samples_are_what_the_platform_executes_and_all_valid():
 def tiny_world_model():
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64)
-    return WorldModel(CausalTransition(config, ROBOT)).eval()
+    return DiffusionTransition(CausalTransition(config, ROBOT)).eval()
 
 
 def tiny_state(batch=()):
@@ -189,7 +189,7 @@ def tiny_state(batch=()):
 
 def test_world_model_env_specs_rollout_and_penalties_through_the_modules():
     model = tiny_world_model()
-    env = WorldModelEnv.from_world_model(model, sampling_steps=2)
+    env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=2)
     check_env_specs(env)
     start = env.reset(tiny_state())
     assert torch.equal(start["latent"], tiny_state()["latent"])
@@ -219,7 +219,7 @@ def test_swapping_the_reward_module_changes_what_the_planner_optimises():
 def test_torchrl_cem_planner_runs_on_the_env_unchanged():
     from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
-    env = WorldModelEnv.from_world_model(tiny_world_model(), sampling_steps=1)
+    env = ImaginedTrackingEnv.from_world_model(tiny_world_model(), sampling_steps=1)
     action = TorchRLCEMPlanner(env, planning_horizon=2, optim_steps=2, num_candidates=6, top_k=3)(tiny_state())["action"]
     assert action.shape == (3,) and torch.all(action.abs() <= torch.as_tensor(ROBOT.action_high))
 
@@ -238,14 +238,14 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
     assert PlannerBudget.preset("fast").denoising_passes == 120 and PlannerBudget.preset("paper").denoising_passes == 800
     # the planner's count: M T S passes, or M T for a deterministic transition (one regression per step)
     assert CEMPlanner.from_world_model(model, budget).denoising_passes == 12
-    deterministic = WorldModel(CausalTransition(TransitionConfig(
+    deterministic = DiffusionTransition(CausalTransition(TransitionConfig(
         latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64).variant_of("deterministic"), ROBOT))
     assert CEMPlanner.from_world_model(deterministic, budget).denoising_passes == 6
     with pytest.raises(ValueError, match="elites must lie"):
         PlannerBudget(candidates=8, elites=1)
     with pytest.raises(ValueError, match="unknown planner budget"):
         PlannerBudget.preset("gpu")
-    env = WorldModelEnv.from_world_model(model, sampling_steps=4)
+    env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=4)
     with pytest.raises(ValueError, match="samples 4 DDIM steps"):
         CEMPlanner(env, budget)
     with pytest.raises(KeyError, match="start state"):
@@ -259,10 +259,10 @@ def test_decode_and_detect_readout_swaps_in_for_the_head():
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
-    model = WorldModel(CausalTransition(config, ROBOT)).eval()
+    model = DiffusionTransition(CausalTransition(config, ROBOT)).eval()
     codec, detector = LatentCodec.load(SHIPPED_CODEC), load_detector("learned")
     readout = TensorDictModule(DecodedViewEvidence(codec, detector), in_keys=["latent"], out_keys=["evidence"])
-    env = WorldModelEnv.from_world_model(model, sampling_steps=1, readout=readout)
+    env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=1, readout=readout)
     state = start_state(torch.randn(1, 4, 16, 16), torch.tensor([[0.8, 0.03]]), torch.zeros(1, 3), torch.zeros(1, 3))
     out = imagine_candidates(env.world_model, state, torch.rand(1, 3, 2, 3) * 0.4, keys=("latent", "evidence"))
     # the evidence state is the detector's reading of the decoded imagined views, not the head's
@@ -278,10 +278,10 @@ def test_latent_head_readout_swaps_in_for_the_head():
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
-    model = WorldModel(CausalTransition(config, ROBOT)).eval()
+    model = DiffusionTransition(CausalTransition(config, ROBOT)).eval()
     head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16, channels=(8, 16, 16), hidden=16)).eval()
     readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
-    env = WorldModelEnv.from_world_model(model, sampling_steps=1, readout=readout)
+    env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=1, readout=readout)
     state = start_state(torch.randn(1, 4, 16, 16), torch.tensor([[0.8, 0.03]]), torch.zeros(1, 3), torch.zeros(1, 3))
     out = imagine_candidates(env.world_model, state, torch.rand(1, 3, 2, 3) * 0.4, keys=("latent", "evidence"))
     # the evidence state is the latent head's reading of the imagined latents, in the detector's format

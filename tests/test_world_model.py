@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
-from cstwm_torchrl.world_model.diffusion import WorldModel, scalar_from_head
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition, scalar_from_head
 
 
 def tiny(variant="full"):
@@ -24,7 +24,7 @@ def batch(b=8, seed=0):
 @pytest.mark.parametrize("variant", ["full", "deterministic", "nwm"])
 def test_a_few_training_steps_on_a_fixed_batch_reduce_the_loss(variant):
     torch.manual_seed(0)
-    model = WorldModel(CausalTransition(tiny(variant)))
+    model = DiffusionTransition(CausalTransition(tiny(variant)))
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
     data = batch()
 
@@ -40,16 +40,16 @@ def test_a_few_training_steps_on_a_fixed_batch_reduce_the_loss(variant):
 
 
 def test_warm_start_and_distance_weight():
-    model = WorldModel(CausalTransition(tiny()))
+    model = DiffusionTransition(CausalTransition(tiny()))
     losses = model.loss(batch(), heads=False)
     assert losses["evidence"] == 0 and losses["distance"] == 0 and losses["loss"] == losses["diffusion"]
-    losses = WorldModel(CausalTransition(tiny("no_distance_loss"))).loss(batch())
+    losses = DiffusionTransition(CausalTransition(tiny("no_distance_loss"))).loss(batch())
     assert losses["distance"] == 0 and losses["evidence"] > 0
 
 
 def test_imagination_shapes_cache_equivalence_and_evidence_feedback():
     torch.manual_seed(0)
-    model = WorldModel(CausalTransition(tiny())).eval()
+    model = DiffusionTransition(CausalTransition(tiny())).eval()
     data = batch(b=3)
     actions = torch.rand(3, 4, 3) - 0.5
 
@@ -74,7 +74,7 @@ def test_imagination_shapes_cache_equivalence_and_evidence_feedback():
 
 
 def test_deterministic_imagination_is_one_pass_per_step():
-    model = WorldModel(CausalTransition(tiny("deterministic"))).eval()
+    model = DiffusionTransition(CausalTransition(tiny("deterministic"))).eval()
     data = batch(b=2)
     out = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
     again = model.imagine(data["latent"], data["evidence"], data["pose"], torch.zeros(2, 3, 3))
@@ -123,7 +123,7 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
                                      "trackvla", "nwm"])
 def test_every_variant_trains_and_imagines(variant):
     torch.manual_seed(0)
-    model = WorldModel(CausalTransition(tiny(variant)))
+    model = DiffusionTransition(CausalTransition(tiny(variant)))
     losses = model.loss(batch(b=4))
     losses["loss"].backward()
     assert torch.isfinite(losses["loss"]) and losses["evidence"] > 0

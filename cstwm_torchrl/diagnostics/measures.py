@@ -409,7 +409,7 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
     views predicts the detector's reading of the real future frames.
 
     From K logged starts, the model is rolled out under the logged actions (the head's reading fed back,
-    :meth:`~cstwm_torchrl.world_model.diffusion.WorldModel.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
+    :meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.imagine`, noise seeded by ``seed``). Read-outs: ``copy``
     (the start's reading held, no model), ``head`` (the evidence head at the final pass, u = 0, as the
     planner reads it), ``head_first_pass`` (at the first sampling pass), with a codec and a detector
     ``decode_and_detect`` (the detector on the decoded imagined view) and, with ``latent_head``,
@@ -420,7 +420,7 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
     (:func:`turn_reversal_gap`) repeats the rollout with every omega negated and the same noise.
 
     Args:
-        world_model: a :class:`~cstwm_torchrl.world_model.diffusion.WorldModel`.
+        world_model: a :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`.
         latent: [K, L + 1, C, h, w] logged latents (index 0 = the start).
         evidence: [K, L + 1, 2] the detector's readings (H_vis, H_area) of the logged frames (labels).
         pose: [K, L + 1, 3]; actions: [K, L + 1, 3] (the first L are executed).

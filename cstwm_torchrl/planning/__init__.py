@@ -1,7 +1,7 @@
 """Planning with the world model (the paper's Figure 2c): imagine N candidates, score, refit, act.
 
 - :mod:`~cstwm_torchrl.planning.objective`: :class:`TrackingReward`, the paper's objective (Eq. reward).
-- :mod:`~cstwm_torchrl.planning.world_model_env`: :class:`WorldModelEnv`, the world model as a TorchRL
+- :mod:`~cstwm_torchrl.planning.world_model_env`: :class:`ImaginedTrackingEnv`, the world model as a TorchRL
   ``ModelBasedEnvBase`` (its key/shape table), and the evidence read-outs of imagined steps.
 - :mod:`~cstwm_torchrl.planning.cem`: :class:`CEMPlanner`, the paper's CEM as an ``MPCPlannerBase``,
   at a :class:`PlannerBudget`.
@@ -10,10 +10,10 @@
 """
 
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
-from cstwm_torchrl.planning.world_model_env import WorldModelEnv, imagine_candidates, start_state
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
 from cstwm_torchrl.planning.cem import RATE_LIMITS, CEMPlanner, PlannerBudget
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner, SimulatorRollout
 from cstwm_torchrl.planning.mpc import MPCPolicy
 
 __all__ = ["RATE_LIMITS", "CEMPlanner", "MPCPolicy", "PlannerBudget", "RewardConfig", "SimulatorCEMPlanner",
-           "SimulatorRollout", "TrackingReward", "WorldModelEnv", "imagine_candidates", "start_state"]
+           "SimulatorRollout", "TrackingReward", "ImaginedTrackingEnv", "imagine_candidates", "start_state"]

@@ -1,7 +1,7 @@
 """The CEM planner of CST-WM (paper Sec. 3.3, App. A "CEM update", Algorithm 2) as a TorchRL planner.
 
 :class:`CEMPlanner` subclasses ``torchrl.modules.MPCPlannerBase`` and plans on any env
-that accepts batched start states, usually the :class:`~cstwm_torchrl.planning.world_model_env.WorldModelEnv`.
+that accepts batched start states, usually the :class:`~cstwm_torchrl.planning.world_model_env.ImaginedTrackingEnv`.
 One call:
 
 1. start from the previous plan's mean shifted by one step (warm start; zeros at an
@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
-from cstwm_torchrl.planning.world_model_env import STATE_KEYS, WorldModelEnv, imagine_candidates
+from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # CEMPlanner's rate_limit modes, the default first
 
@@ -109,7 +109,7 @@ class CEMPlanner(MPCPlannerBase):
     Args:
         env: an env with ``batch_size=()`` that accepts batched start states; its
             ``world_model`` (a ``TensorDictSequential``) maps a state with ``action`` to the
-            next state with ``reward`` [..., 1] (a :class:`WorldModelEnv`). If the env has an
+            next state with ``reward`` [..., 1] (a :class:`ImaginedTrackingEnv`). If the env has an
             :class:`~cstwm_torchrl.planning.world_model_env.ImaginedStep`, its sampling steps must equal
             the budget's S.
         budget: a :class:`PlannerBudget` or a preset name.
@@ -144,7 +144,7 @@ class CEMPlanner(MPCPlannerBase):
         >>> action = planner(state)["action"]        # [3]
     """
 
-    def __init__(self, env: WorldModelEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.25,
+    def __init__(self, env: ImaginedTrackingEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.25,
                  min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
                  evidence_key: str = "evidence", rate_limit: str = "project"):
         super().__init__(env=env, action_key="action")
@@ -172,17 +172,17 @@ class CEMPlanner(MPCPlannerBase):
     @classmethod
     def from_world_model(cls, world_model, budget: PlannerBudget | str = "cpu", reward: nn.Module | None = None,
                          readout=None, use_cache: bool = True, seed: int = 0, **kwargs) -> "CEMPlanner":
-        """The planner on a :class:`WorldModelEnv` built for the budget's sampling steps.
+        """The planner on a :class:`ImaginedTrackingEnv` built for the budget's sampling steps.
 
         Args:
-            world_model: a trained :class:`~cstwm_torchrl.world_model.diffusion.WorldModel`.
+            world_model: a trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`.
             budget: a :class:`PlannerBudget` or preset name.
-            reward, readout, use_cache: passed to :meth:`WorldModelEnv.from_world_model`.
+            reward, readout, use_cache: passed to :meth:`ImaginedTrackingEnv.from_world_model`.
             seed: seeds the planner's generator and the env's noise.
             **kwargs: further :class:`CEMPlanner` options.
         """
         budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
-        env = WorldModelEnv.from_world_model(world_model, budget.sampling_steps, use_cache, reward, readout, seed)
+        env = ImaginedTrackingEnv.from_world_model(world_model, budget.sampling_steps, use_cache, reward, readout, seed)
         return cls(env, budget, seed=seed, **kwargs)
 
     @property

@@ -38,7 +38,7 @@ from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model.diffusion import WorldModel
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence
 
 
@@ -104,7 +104,7 @@ class MPCPolicy(TensorDictSequential):
         from cstwm_torchrl.world_model.transition import load_transition
 
         transition = load_transition(world_model).to(device).eval()
-        model = WorldModel(transition)
+        model = DiffusionTransition(transition)
         readout = None
         if latent_head is not None:
             head = LatentEvidenceHead.load(latent_head).to(device).eval()

@@ -43,7 +43,7 @@ from tensordict.nn import TensorDictSequential
 from cstwm_torchrl.data.detectors import EvidenceDetector
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
 from cstwm_torchrl.planning.objective import TrackingReward
-from cstwm_torchrl.planning.world_model_env import WorldModelEnv, objective_modules
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
 
 
 class SimulatorRollout:
@@ -140,8 +140,8 @@ class SimulatorCEMPlanner(CEMPlanner):
     def __init__(self, detector: EvidenceDetector, reward: TrackingReward, budget: PlannerBudget | str = "cpu",
                  latent_shape=(4, 16, 16), **kwargs):
         # the env gives the planner its action spec; its world model is the objective's part of
-        # WorldModelEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
-        env = WorldModelEnv(TensorDictSequential(*objective_modules(reward.robot, reward)), latent_shape, reward.robot)
+        # ImaginedTrackingEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
+        env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(reward.robot, reward)), latent_shape, reward.robot)
         super().__init__(env, budget, **kwargs)
         self.reward = reward
         self.simulator = SimulatorRollout(detector)

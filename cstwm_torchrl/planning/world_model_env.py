@@ -1,6 +1,6 @@
 """The world model as a TorchRL env: imagination one step at a time, for planners.
 
-:class:`WorldModelEnv` is a ``torchrl.envs.model_based.ModelBasedEnvBase`` with
+:class:`ImaginedTrackingEnv` is a ``torchrl.envs.model_based.ModelBasedEnvBase`` with
 ``batch_size=()``, so a planner can feed candidate batches of any shape ([N] or [B, N]).
 Its state is the paper's structured state plus what the objective needs, all carried in
 both ``state_spec`` and ``observation_spec`` (TorchRL carries only state that is also an
@@ -31,7 +31,7 @@ which a user can swap (:func:`world_model_modules` builds the default):
 5. ``action -> prev_action`` (the smoothness limit of the next step compares with it).
 
 Example:
-    >>> env = WorldModelEnv.from_world_model(world_model, sampling_steps=4)
+    >>> env = ImaginedTrackingEnv.from_world_model(world_model, sampling_steps=4)
     >>> start = env.reset(TensorDict(latent=z0, evidence=h0, pose=x0, prev_action=a_prev))
     >>> rollout = env.rollout(4, auto_reset=False, tensordict=start.expand(32).clone())
     >>> rollout["next", "reward"].shape
@@ -50,7 +50,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model.diffusion import WorldModel, evidence_from_head
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 
@@ -73,7 +73,7 @@ class ImaginedStep(nn.Module):
     [*N, 2] = (H_vis, sqrt(H_area)) at the final pass (u = 0).
     """
 
-    def __init__(self, world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
+    def __init__(self, world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                  common_noise: bool = True, seed: int = 0):
         super().__init__()
         if sampling_steps < 1:
@@ -176,10 +176,10 @@ class Kinematics(nn.Module):
         return next_pose, (next_pose[..., :2] - pose[..., :2]).norm(dim=-1)
 
 
-def world_model_modules(world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
+def world_model_modules(world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                         reward: nn.Module | None = None, readout: TensorDictModule | None = None,
                         seed: int = 0, common_noise: bool = True) -> TensorDictSequential:
-    """The default ``TensorDictSequential`` of :class:`WorldModelEnv` (see the module docstring).
+    """The default ``TensorDictSequential`` of :class:`ImaginedTrackingEnv` (see the module docstring).
 
     Args:
         world_model: the trained world model.
@@ -210,7 +210,7 @@ def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> li
     ]
 
 
-class WorldModelEnv(ModelBasedEnvBase):
+class ImaginedTrackingEnv(ModelBasedEnvBase):
     """Imagined tracking as a TorchRL env (``batch_size=()``, any input batch shape).
 
     Args:
@@ -226,7 +226,7 @@ class WorldModelEnv(ModelBasedEnvBase):
     the start state directly (``auto_reset=False``).
 
     Example:
-        >>> env = WorldModelEnv.from_world_model(world_model, sampling_steps=4)
+        >>> env = ImaginedTrackingEnv.from_world_model(world_model, sampling_steps=4)
         >>> from torchrl.envs.utils import check_env_specs
         >>> check_env_specs(env)
     """
@@ -250,11 +250,11 @@ class WorldModelEnv(ModelBasedEnvBase):
         self.reward_spec = Unbounded((1,), device=device)
 
     @classmethod
-    def from_world_model(cls, world_model: WorldModel, sampling_steps: int = 10, use_cache: bool = True,
+    def from_world_model(cls, world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                          reward: nn.Module | None = None, readout: TensorDictModule | None = None,
                          seed: int = 0, common_noise: bool = True,
-                         device: str | torch.device | None = None) -> "WorldModelEnv":
-        """The env over a trained :class:`~cstwm_torchrl.world_model.diffusion.WorldModel` (see :func:`world_model_modules`)."""
+                         device: str | torch.device | None = None) -> "ImaginedTrackingEnv":
+        """The env over a trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition` (see :func:`world_model_modules`)."""
         device = device if device is not None else next(world_model.parameters()).device
         modules = world_model_modules(world_model, sampling_steps, use_cache, reward, readout, seed, common_noise)
         return cls(modules, world_model.config.latent_shape, world_model.transition.robot, device)
@@ -292,7 +292,7 @@ def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase,
     (imagined episodes never end, so there are no done checks or ``step_mdp``).
 
     Args:
-        world_model: the env's ``TensorDictSequential`` (``WorldModelEnv.world_model``).
+        world_model: the env's ``TensorDictSequential`` (``ImaginedTrackingEnv.world_model``).
         state: start states, batch [B] (``latent``, ``evidence``, ``pose``, ``prev_action``).
         actions: [B, N, T, 3].
         keys: the keys to return after every step.
@@ -315,7 +315,7 @@ def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase,
 
 def start_state(latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor,
                 prev_action: torch.Tensor) -> TensorDict:
-    """A start-state tensordict S_0 for :class:`WorldModelEnv` from tensors with a common batch shape."""
+    """A start-state tensordict S_0 for :class:`ImaginedTrackingEnv` from tensors with a common batch shape."""
     batch = latent.shape[:-3]
     return TensorDict(latent=latent, evidence=evidence, pose=pose, prev_action=prev_action, batch_size=batch,
                       device=latent.device)

@@ -3,15 +3,15 @@
 - :mod:`~cstwm_torchrl.world_model.codec`: :class:`LatentCodec`, the VAE between frames and latents Z.
 - :mod:`~cstwm_torchrl.world_model.transition`: :class:`CausalTransition`, the masked E/R/O transition;
   every variant (no mask, single branch, adapted NWM, ...) is a :class:`TransitionConfig`.
-- :mod:`~cstwm_torchrl.world_model.diffusion`: :class:`WorldModel`, DDPM training and DDIM imagination.
+- :mod:`~cstwm_torchrl.world_model.diffusion`: :class:`DiffusionTransition`, DDPM training and DDIM imagination.
 - :mod:`~cstwm_torchrl.world_model.latent_head`: :class:`LatentEvidenceHead`, H from a latent alone.
 """
 
 from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
                                                   save_transition)
-from cstwm_torchrl.world_model.diffusion import WorldModel
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 
 __all__ = ["VARIANTS", "CausalTransition", "CodecConfig", "LatentCodec", "LatentEvidenceHead", "LatentHeadConfig",
-           "TransitionConfig", "WorldModel", "load_transition", "save_transition"]
+           "TransitionConfig", "DiffusionTransition", "load_transition", "save_transition"]

@@ -5,10 +5,10 @@ steps, the transition's ``prediction_type``) noises the next latent,
 L = L_diff + lambda_ev L_ev + lambda_dist L_dist with L_ev the smooth-L1 (threshold
 0.05) between the head's reading and [H_vis, sqrt(H_area)] of the real next frame, and
 L_dist the binary cross-entropy of g_dist for the in-range next distance. The heads
-join after a diffusion-only warm start (``heads=False`` in :meth:`WorldModel.loss`).
+join after a diffusion-only warm start (``heads=False`` in :meth:`DiffusionTransition.loss`).
 A deterministic transition regresses the next latent in one pass (L_diff = MSE).
 
-Imagination (:meth:`WorldModel.imagine`, used by the planner and the diagnostics): from
+Imagination (:meth:`DiffusionTransition.imagine`, used by the planner and the diagnostics): from
 start states (Z_0, H_0, x_0) and action sequences [B, T, 3], each imagined step samples
 the next latent with S DDIM steps (``DDIMScheduler``, the train schedule's config), the
 step context computed once and reused in every pass (cacheable variants); the head is
@@ -16,7 +16,7 @@ read from the final pass (u = 0), and its reading becomes the next evidence inpu
 0.4 H_vis + 0.6 sqrt(H_area) (App. D protocol); the pose follows the kinematics.
 
 Example:
-    >>> model = WorldModel(CausalTransition(TransitionConfig.preset("cpu")))
+    >>> model = DiffusionTransition(CausalTransition(TransitionConfig.preset("cpu")))
     >>> out = model.imagine(z0, h0, x0, actions, sampling_steps=4)   # actions [B, T, 3]
     >>> out["latent"].shape, out["evidence"].shape, out["pose"].shape
     (torch.Size([B, T, 4, 16, 16]), torch.Size([B, T, 2]), torch.Size([B, T, 3]))
@@ -52,7 +52,7 @@ def scalar_from_head(reading: torch.Tensor) -> torch.Tensor:
     return evidence_scalar(evidence[..., 0], evidence[..., 1])
 
 
-class WorldModel(nn.Module):
+class DiffusionTransition(nn.Module):
     """A :class:`~cstwm_torchrl.world_model.transition.CausalTransition` with its diffusion schedules.
 
     Args:
