@@ -49,9 +49,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget  # noqa: E402
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
-from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
 
 
 def interleaved_medians(fns: dict, repeats: int, device) -> dict:

@@ -35,6 +35,7 @@ loss event or protocol window); :func:`aggregate` ignores them.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -682,8 +683,11 @@ def mean_interval(values, n_resamples: int = 1000, seed: int = 0, confidence: fl
     mean = float(values.mean())
     if np.all(values == values[0]):  # scipy warns on a degenerate distribution; its interval is [mean, mean]
         return {"mean": mean, "lo": mean, "hi": mean, "count": n}
-    interval = stats.bootstrap((values,), np.mean, n_resamples=n_resamples, confidence_level=confidence,
-                               method="percentile", rng=np.random.default_rng(seed)).confidence_interval
+    with warnings.catch_warnings():
+        # scipy also returns the resamples' standard error, undefined (a RuntimeWarning) for one resample
+        warnings.simplefilter("ignore" if n_resamples < 2 else "default", RuntimeWarning)
+        interval = stats.bootstrap((values,), np.mean, n_resamples=n_resamples, confidence_level=confidence,
+                                   method="percentile", rng=np.random.default_rng(seed)).confidence_interval
     return {"mean": mean, "lo": float(interval.low), "hi": float(interval.high), "count": n}
 
 

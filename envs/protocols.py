@@ -56,11 +56,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cstwm_envs.metrics import MetricThresholds
 from cstwm_envs.geometry import Box, ObstacleMap, path_length, point_along_path, resample_path
+from cstwm_envs.metrics import MetricThresholds
+from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import EYE_LINE, Scene
-from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.world import HUMAN_RADIUS, PlanarWorld, turn_toward
 
 PROTOCOLS = ("standard", "short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")

@@ -40,6 +40,7 @@ replays bit-identically.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass, fields, replace
 
 import gymnasium as gym
 import numpy as np
@@ -65,17 +66,72 @@ _PARKED = sapien.Pose([0.0, 0.0, -20.0])  # unused occluders wait below the floo
 _THRESHOLDS = metrics_lib.MetricThresholds()
 
 
-@register_env(ENV_ID, max_episode_steps=None)
-class TrackingEnv(BaseEnv):
-    """The tracking task. Keyword options (all validated):
+@dataclass(frozen=True)
+class TaskConfig:
+    """The options of one tracking task: the single definition of their defaults and checks.
+
+    Collection, the paired interventions and the benchmark hold these options and validate
+    them here; :class:`TrackingEnv` takes them as keyword options (or ``config=``).
 
     Args:
         scene_family: ``"apartment"`` or ``"hall"``.
         split: ``"train"``, ``"val"`` or ``"test"`` (scene-disjoint seed ranges).
         protocol: one of :data:`~cstwm_envs.protocols.PROTOCOLS`.
-        image_size: side of the square RGB view in pixels (default 64; the paper uses 224).
-        num_distractors: other humanoids, 0-3.
-        max_episode_steps: step limit (truncation).
+        image_size: side of the square RGB view in pixels, 16-1024 (the ``cpu`` preset's 64;
+            the paper uses 224).
+        num_distractors: other humanoids, 0-3 (``distractor_crossing`` needs at least one).
+        max_episode_steps: step limit (truncation), at least 10.
+
+    Example:
+        >>> TaskConfig(scene_family="hall", protocol="long_occlusion").image_size
+        64
+        >>> TaskConfig(num_distractors=0, protocol="distractor_crossing")
+        Traceback (most recent call last):
+        ValueError: protocol 'distractor_crossing' needs num_distractors >= 1
+    """
+
+    scene_family: str = "apartment"
+    split: str = "train"
+    protocol: str = "standard"
+    image_size: int = 64
+    num_distractors: int = 2
+    max_episode_steps: int = 200
+
+    def __post_init__(self):
+        if self.scene_family not in FAMILIES:
+            raise ValueError(f"scene_family must be one of {FAMILIES}, got {self.scene_family!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {sorted(SPLITS)}, got {self.split!r}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        if not (isinstance(self.image_size, int) and 16 <= self.image_size <= 1024):
+            raise ValueError(f"image_size must be an int in [16, 1024], got {self.image_size!r}")
+        if not (isinstance(self.num_distractors, int) and 0 <= self.num_distractors <= 3):
+            raise ValueError(f"num_distractors must be an int in [0, 3], got {self.num_distractors!r}")
+        if self.protocol == "distractor_crossing" and self.num_distractors < 1:
+            raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
+        if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 10):
+            raise ValueError(f"max_episode_steps must be an int >= 10, got {self.max_episode_steps!r}")
+
+    @classmethod
+    def pop_from(cls, options: dict, config: "TaskConfig | None" = None) -> "TaskConfig":
+        """``config`` (default: the defaults) with the task options that ``options`` names, which are
+        removed from ``options`` (the rest are the caller's own)."""
+        given = {f.name: options.pop(f.name) for f in fields(cls) if f.name in options}
+        return replace(config or cls(), **given)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@register_env(ENV_ID, max_episode_steps=None)
+class TrackingEnv(BaseEnv):
+    """The tracking task. Keyword options (all validated):
+
+    Args:
+        config: the task's :class:`TaskConfig`; its fields can also be given one by one as
+            keyword options (``scene_family=``, ``split=``, ``protocol=``, ``image_size=``,
+            ``num_distractors=``, ``max_episode_steps=``), which replace the config's.
         robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
         expert_noise_std, expert_burst_prob: exploration noise of the privileged expert's
             command ``info["expert_action"]`` (see :mod:`cstwm_envs.policies`); 0 (default)
@@ -94,34 +150,19 @@ class TrackingEnv(BaseEnv):
     SUPPORTED_OBS_MODES = ("rgb+segmentation",)
     SUPPORTED_REWARD_MODES = ("none",)
 
-    def __init__(self, *args, scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
-                 image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
-                 robot: RobotConfig | dict | None = None, expert_noise_std: float = 0.0,
-                 expert_burst_prob: float = 0.0, humanoid_triangles: int = 12000,
+    def __init__(self, *args, config: TaskConfig | None = None, robot: RobotConfig | dict | None = None,
+                 expert_noise_std: float = 0.0, expert_burst_prob: float = 0.0, humanoid_triangles: int = 12000,
                  mesh_cache_dir: str | None = None, **kwargs):
-        if scene_family not in FAMILIES:
-            raise ValueError(f"scene_family must be one of {FAMILIES}, got {scene_family!r}")
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-        if not (isinstance(image_size, int) and 16 <= image_size <= 1024):
-            raise ValueError(f"image_size must be an int in [16, 1024], got {image_size!r}")
-        if not (isinstance(num_distractors, int) and 0 <= num_distractors <= 3):
-            raise ValueError(f"num_distractors must be an int in [0, 3], got {num_distractors!r}")
-        if protocol == "distractor_crossing" and num_distractors < 1:
-            raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
-        if not (isinstance(max_episode_steps, int) and max_episode_steps >= 10):
-            raise ValueError(f"max_episode_steps must be an int >= 10, got {max_episode_steps!r}")
+        self.config = TaskConfig.pop_from(kwargs, config)
         self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob)  # validates now
         self.expert_noise = (float(expert_noise_std), float(expert_burst_prob))
-        self.scene_family, self.split, self.protocol = scene_family, split, protocol
-        self.image_size, self.num_distractors = image_size, num_distractors
-        self.max_episode_steps = max_episode_steps
+        self.scene_family, self.split, self.protocol = self.config.scene_family, self.config.split, self.config.protocol
+        self.image_size, self.num_distractors = self.config.image_size, self.config.num_distractors
+        self.max_episode_steps = self.config.max_episode_steps
         self._urdf = decimated_g1_urdf(humanoid_triangles, mesh_cache_dir)
-        self._scene_seed = scene_seed_for(split, 0)
-        self.layout: Scene = make_scene(scene_family, self._scene_seed)
+        self._scene_seed = scene_seed_for(self.split, 0)
+        self.layout: Scene = make_scene(self.scene_family, self._scene_seed)
         self.spec_episode: EpisodeSpec | None = None
         kwargs.setdefault("obs_mode", "rgb+segmentation")
         kwargs.setdefault("reward_mode", "none")

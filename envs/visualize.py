@@ -38,9 +38,9 @@ import numpy as np
 from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.geometry import Box, Cylinder
 from cstwm_envs.protocols import EpisodeSpec, HumanTrack
-from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import Prop, Scene
+from cstwm_envs.world import HUMAN_RADIUS
 
 __all__ = [
     "BACKGROUND_RGB",

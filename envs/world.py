@@ -24,8 +24,8 @@ import math
 import numpy as np
 
 from cstwm_envs.geometry import ObstacleMap, path_length, point_along_path, resample_path
-from cstwm_envs.policies import ExplorationNoise, expert_command
 from cstwm_envs.metrics import MetricThresholds
+from cstwm_envs.policies import ExplorationNoise, expert_command
 from cstwm_envs.robot import RobotConfig, integrate_pose, wrap_angle
 from cstwm_envs.scenes import EYE_LINE
 

@@ -56,19 +56,19 @@ import torch
 
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval, table
-from cstwm_torchrl.diagnostics import measures
-from cstwm_torchrl.evaluation import load_episode_states
 from cstwm_torchrl.checkpoint import checkpoint_digest
-from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import is_visible, load_detector
+from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_held_still,
                                          collect_interventions)
-from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.evaluation import load_episode_states
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
-from cstwm_torchrl.world_model.transition import load_transition
-from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
+from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.world_model.transition import load_transition
 
 HORIZONS = (1, 5, 10, 20, 40)
 RESULT_KEYS = {"ranking", "regret", "fidelity", "view_sensitivity", "jacobian", "invariance", "readout"}

@@ -18,8 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from cstwm_torchrl.world_model.codec import LatentCodec, codec_fingerprint
 from cstwm_torchrl.data.datasets import write_latents
+from cstwm_torchrl.world_model.codec import LatentCodec, codec_fingerprint
 
 
 def main(argv=None):

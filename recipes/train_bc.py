@@ -31,9 +31,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.baselines.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
-from cstwm_torchrl.baselines.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 
 KEYS = ["rgb", "prev_action", "action"]
 MIRROR = torch.tensor([1.0, -1.0, -1.0])  # a horizontal image flip negates vy and omega

@@ -26,9 +26,9 @@ import torch.nn.functional as F
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
 from cstwm_torchrl.world_model.diffusion import head_target
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 
 
 def augment(latent: torch.Tensor, generator: torch.Generator, noise: float = 0.1) -> torch.Tensor:

@@ -27,8 +27,8 @@ import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from tqdm import tqdm
 
-from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 
 
 @torch.no_grad()

@@ -46,8 +46,8 @@ from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
 

@@ -103,11 +103,15 @@ def test_method_specs_and_config_validate():
         BenchmarkConfig(episodes=0)
 
 
-def _record(label, family, protocol, seed, passes=0, **values):
+def _record(label, family, protocol, seed, passes=0, name=None, budget="cpu", training_seed=None, **values):
+    """A record as the runner writes it, of method ``label`` (its MethodSpec fields: ``name``, default the
+    label, ``budget`` and ``training_seed``)."""
     m = {k: math.nan for k in METRIC_NAMES}
     m.update(values)
-    return {"label": label, "method": label, "family": family, "split": "test", "protocol": protocol, "seed": seed,
-            "denoising_passes": passes, "steps": 10, "wall_s": 2.0, "terminated_by": "step_limit", "metrics": m}
+    spec = {"name": name or label, "checkpoint": None, "budget": budget, "latent_head": None, "seed": training_seed}
+    return {"label": label, "method": label, "method_spec": spec, "family": family, "split": "test",
+            "protocol": protocol, "seed": seed, "denoising_passes": passes, "steps": 10, "wall_s": 2.0,
+            "terminated_by": "step_limit", "metrics": m}
 
 
 def test_summary_and_tables_on_hand_made_records():
@@ -170,11 +174,17 @@ def test_paired_differences_on_hand_made_records():
 def test_spread_over_training_seeds_on_hand_made_records():
     from cstwm_torchrl.evaluation.stats import seed_groups, seed_spread
 
-    assert seed_groups(["cst-wm", "cst-wm.seed1", "cst-wm@robot", "pid", "nwm.seed2"]) == {"cst-wm": ["cst-wm", "cst-wm.seed1"]}
-    records = [_record(label, "hall", "standard", s, passes=24, F=f, TR=f, CR_any=0.0)
-               for label, f in (("m", 0.2), ("m.seed1", 0.6)) for s in range(2)]
+    grouped = [_record("cst-wm", "hall", "standard", 0), _record("cst-wm.seed1", "hall", "standard", 0, name="cst-wm",
+                                                                  training_seed=1),
+               _record("cst-wm@robot", "hall", "standard", 0, name="cst-wm", budget="robot"),
+               _record("pid", "hall", "standard", 0), _record("nwm.seed2", "hall", "standard", 0, name="nwm", training_seed=2)]
+    assert seed_groups(grouped) == {"cst-wm": ["cst-wm", "cst-wm.seed1"]}
+    seed1 = dict(name="m", training_seed=1)
+    records = [_record(label, "hall", "standard", s, passes=24, F=f, TR=f, CR_any=0.0, **fields)
+               for label, f, fields in (("m", 0.2, {}), ("m.seed1", 0.6, seed1)) for s in range(2)]
     records += [_record("m", "hall", "long_occlusion", 0, passes=24, TR=0.0, F=0.0, CR_any=1.0, **{"Re-acq": 1.0}),
-                _record("m.seed1", "hall", "long_occlusion", 0, passes=24, TR=0.0, F=0.0, CR_any=1.0, **{"Re-acq": 0.0})]
+                _record("m.seed1", "hall", "long_occlusion", 0, passes=24, TR=0.0, F=0.0, CR_any=1.0, **seed1,
+                        **{"Re-acq": 0.0})]
     # episodes only seed 0 ran (another cell, another episode seed): left out of the comparison
     records += [_record("m", "hall", "standard", 2, passes=24, F=1.0, TR=1.0, CR_any=1.0),
                 _record("m", "apartment", "standard", 0, passes=24, F=1.0, TR=1.0, CR_any=1.0),
@@ -202,13 +212,17 @@ def test_spread_over_training_seeds_on_hand_made_records():
 def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
     from cstwm_torchrl.evaluation.stats import budget_groups, compute_curves
 
-    assert budget_groups(["cst-wm", "cst-wm@robot", "cst-wm.seed1", "nwm@fast", "pid"]) == {
-        "cst-wm": ["cst-wm", "cst-wm@robot"]}
+    grouped = [_record("cst-wm", "hall", "standard", 0), _record("cst-wm@robot", "hall", "standard", 0, name="cst-wm",
+                                                                  budget="robot"),
+               _record("cst-wm.seed1", "hall", "standard", 0, name="cst-wm", training_seed=1),
+               _record("nwm@fast", "hall", "standard", 0, name="nwm", budget="fast"), _record("pid", "hall", "standard", 0)]
+    assert budget_groups(grouped) == {"cst-wm": ["cst-wm", "cst-wm@robot"]}
     records = [_record("m", "hall", "long_occlusion", s, passes=24, **{"Re-acq": v})
                for s, v in enumerate([1.0, 0.0, 1.0, math.nan])]  # seed 3: no loss event
-    records += [_record("m@robot", "hall", "long_occlusion", s, passes=80, **{"Re-acq": 1.0}) for s in (0, 1, 3)]
+    robot = dict(name="m", budget="robot")
+    records += [_record("m@robot", "hall", "long_occlusion", s, passes=80, **robot, **{"Re-acq": 1.0}) for s in (0, 1, 3)]
     records += [_record("m", "hall", "standard", 0, passes=24, **{"Re-acq": 0.0}),  # not a recovery protocol
-                _record("m@robot", "hall", "standard", 0, passes=80, **{"Re-acq": 1.0}),
+                _record("m@robot", "hall", "standard", 0, passes=80, **robot, **{"Re-acq": 1.0}),
                 _record("n", "hall", "long_occlusion", 0, passes=24, **{"Re-acq": 0.0})]  # one budget: no curve
     curves = compute_curves(records, n_resamples=50)
     assert set(curves) == {"m"} and curves["m"]["episodes"] == 3  # seeds 0, 1, 3 of long_occlusion
@@ -230,8 +244,8 @@ def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
 
 
 def test_transfer_table_on_hand_made_records(tmp_path):
-    from cstwm_torchrl.evaluation.methods import method_train_families
     from cstwm_torchrl.data.datasets import trained_families
+    from cstwm_torchrl.evaluation.methods import method_train_families
 
     # a recipe's OUT/best reads OUT/provenance.json; the shipped checkpoints name both families
     run = tmp_path / "run"
@@ -345,9 +359,9 @@ def test_a_directory_from_before_the_rate_limit_setting_ran_the_penalty(tmp_path
 def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
     """A checkpoint retrained at the same path (same label, same spec) must not pool its episodes
     with the old ones: the weights digest of config.json and of each record tells them apart."""
+    from cstwm_torchrl.checkpoint import checkpoint_digest, save_checkpoint
     from cstwm_torchrl.evaluation import method_weights
     from cstwm_torchrl.evaluation.records import update_config
-    from cstwm_torchrl.checkpoint import checkpoint_digest, save_checkpoint
 
     run = tmp_path / "run"
     save_checkpoint(run, torch.nn.Linear(2, 2), {"in": 2})

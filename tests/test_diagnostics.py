@@ -190,8 +190,8 @@ def test_turn_reversal_gap_on_hand_made_readings():
 
 
 def test_evidence_readout_on_logged_style_rollouts():
-    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.data.detectors import load_detector
+    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 
     torch.manual_seed(0)

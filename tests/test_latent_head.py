@@ -23,8 +23,8 @@ def test_shapes_range_and_errors():
 def test_the_shipped_head_reads_the_shipped_codec_latents():
     import json
 
-    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.data.datasets import trained_families
+    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.world_model.latent_head import SHIPPED_LATENT_HEAD
 
     head = LatentEvidenceHead.load(SHIPPED_LATENT_HEAD).eval()

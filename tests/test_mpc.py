@@ -52,8 +52,7 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
 
 def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "mpc"
-    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--policy", "mpc", "--world-model", str(cpu_checkpoint),
-                                      "--budget", "cpu", "--family", "hall", "--split", "val", "--episodes", "1",
+    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", f"tiny={cpu_checkpoint}@cpu", "--family", "hall", "--split", "val", "--episodes", "1",
                                       "--max-steps", "3", "--out", str(out)])
     runpy.run_path(str(RECIPE), run_name="__main__")
     episodes = json.loads((out / "episodes.json").read_text())["episodes"]

@@ -10,9 +10,9 @@ from torchrl.envs.utils import check_env_specs
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
-from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
 
 ROBOT = RobotConfig()  # v_max 1.2, omega_max 1.2, delta_max 0.5, dt 0.2: v_max dt + d_safe = 0.44 m
 
@@ -253,9 +253,9 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
 
 
 def test_decode_and_detect_readout_swaps_in_for_the_head():
-    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
     from cstwm_torchrl.data.detectors import load_detector
     from cstwm_torchrl.planning.world_model_env import DecodedViewEvidence, imagine_candidates
+    from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
@@ -272,9 +272,9 @@ def test_decode_and_detect_readout_swaps_in_for_the_head():
 
 
 def test_latent_head_readout_swaps_in_for_the_head():
-    from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
-    from cstwm_torchrl.world_model.diffusion import evidence_from_head
     from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence, imagine_candidates
+    from cstwm_torchrl.world_model.diffusion import evidence_from_head
+    from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
 
     torch.manual_seed(0)
     config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)

@@ -12,7 +12,7 @@ RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "run_episodes.py"
 
 def test_run_episodes_writes_results(tmp_path, monkeypatch):
     out = tmp_path / "run"
-    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--policy", "pid", "--family", "hall", "--split", "test",
+    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", "pid", "--family", "hall", "--split", "test",
                                       "--episodes", "2", "--videos", "1", "--max-steps", "12", "--out", str(out)])
     runpy.run_path(str(RECIPE), run_name="__main__")
     episodes = json.loads((out / "episodes.json").read_text())["episodes"]

@@ -8,7 +8,7 @@ import torch
 from cstwm_torchrl.data.detectors import load_detector
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
-from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner, SimulatorRollout
 from cstwm_torchrl.planning.world_model_env import start_state
@@ -110,7 +110,7 @@ def test_sim_cem_runs_as_a_benchmark_method():
         BenchmarkConfig(methods=["sim-cem"], rate_limit="clip")
     env = make_env("hall", "val", image_size=64, max_episode_steps=2, episode_seeds=[0])
     policy = build_method(MethodSpec.parse("sim-cem"), task_of(env).robot_config, "segmentation",
-                          rate_limit="project")
+                          PlannerConfig(rate_limit="project"))
     record = run_episode(env, policy, 2)
     assert record["steps"] == 2 and record["states"]["action"].shape == (2, 3)
     assert policy.planner.simulator.task is task_of(env)

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, scalar_from_head
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
 
 
 def tiny(variant="full"):

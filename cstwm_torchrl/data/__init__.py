@@ -10,11 +10,11 @@ sets and the target-evidence detectors (the paper's Figure 2a: H from the curren
   reference, the shipped RGB CNN, GroundingDINO).
 """
 
-from cstwm_torchrl.data.tracking_env import INFO_KEYS, UnbatchedTrackingEnv, make_env, task_of
-from cstwm_torchrl.data.expert import ExpertActor
+from cstwm_torchrl.data.datasets import CollectionConfig, collect, open_dataset, provenance, read_rows
 from cstwm_torchrl.data.detectors import (CNNEvidenceDetector, EvidenceDetector, GroundingDinoDetector,
                                           SegmentationEvidence, load_detector)
-from cstwm_torchrl.data.datasets import CollectionConfig, collect, open_dataset, provenance, read_rows
+from cstwm_torchrl.data.expert import ExpertActor
+from cstwm_torchrl.data.tracking_env import INFO_KEYS, UnbatchedTrackingEnv, make_env, task_of
 
 __all__ = ["INFO_KEYS", "CNNEvidenceDetector", "CollectionConfig", "EvidenceDetector", "ExpertActor",
            "GroundingDinoDetector", "SegmentationEvidence", "UnbatchedTrackingEnv", "collect", "load_detector",

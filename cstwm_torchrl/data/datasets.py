@@ -71,10 +71,10 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs import StepCounter, TransformedEnv
 
-from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS
+from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS, TaskConfig
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.data.expert import ExpertActor
+from cstwm_torchrl.data.tracking_env import make_env
 
 FORMAT = 1
 SPLIT_NAMES = tuple(sorted(SPLITS))
@@ -101,25 +101,20 @@ class CollectionConfig:
         image_size, num_distractors, max_episode_steps: task options.
     """
 
-    family: str = "apartment"
-    split: str = "train"
-    protocol: str = "standard"
+    family: str = TaskConfig.scene_family
+    split: str = TaskConfig.split
+    protocol: str = TaskConfig.protocol
     episodes: int = 10
     seed_start: int = 0
     workers: int = 1
     noise_std: float = 0.2
     burst_prob: float = 0.05
-    image_size: int = 64
-    num_distractors: int = 2
-    max_episode_steps: int = 200
+    image_size: int = TaskConfig.image_size
+    num_distractors: int = TaskConfig.num_distractors
+    max_episode_steps: int = TaskConfig.max_episode_steps
 
     def __post_init__(self):
-        if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
-        if self.split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLIT_NAMES}, got {self.split!r}")
-        if self.protocol not in PROTOCOLS:
-            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        self.task_config()  # raises on bad task options (checked where they are defined)
         for name in ("episodes", "workers"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
@@ -127,6 +122,11 @@ class CollectionConfig:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
         if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:
             raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {self.noise_std}, {self.burst_prob}")
+
+    def task_config(self) -> TaskConfig:
+        """The options of the task the episodes run on."""
+        return TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors,
+                          self.max_episode_steps)
 
     @property
     def seeds(self) -> list[int]:

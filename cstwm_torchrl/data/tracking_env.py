@@ -50,6 +50,7 @@ from torchrl.envs import GymWrapper
 from torchrl.envs.gym_like import default_info_dict_reader
 
 import cstwm_envs
+from cstwm_envs import TaskConfig
 
 INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info``
     "distance": ((1,), torch.float32),
@@ -142,31 +143,31 @@ class UnbatchedTrackingEnv(gym.Wrapper):
                 self._info(info))
 
 
-def make_env(scene_family: str = "apartment", split: str = "train", protocol: str = "standard",
-             image_size: int = 64, num_distractors: int = 2, max_episode_steps: int = 200,
-             device: str | torch.device = "cpu", episode_seeds=None, **task_kwargs) -> GymWrapper:
+def make_env(scene_family: str = TaskConfig.scene_family, split: str = TaskConfig.split,
+             protocol: str = TaskConfig.protocol, device: str | torch.device = "cpu", episode_seeds=None,
+             **task_options) -> GymWrapper:
     """A TorchRL env over ``CSTWM-Track-v0`` (``batch_size=()``).
 
     Args:
-        scene_family, split, protocol, image_size, num_distractors, max_episode_steps:
-            task options (see :class:`cstwm_envs.TrackingEnv`).
+        scene_family, split, protocol: of the task (:class:`cstwm_envs.TaskConfig`).
         device: device of the output tensordicts.
         episode_seeds: optional sequence of episode seeds that resets without a seed take
             in order (see :class:`UnbatchedTrackingEnv`); give each collector worker its own.
-        **task_kwargs: further task options (``robot=``, ``humanoid_triangles=`` ...).
+        **task_options: further task options: the other :class:`cstwm_envs.TaskConfig` fields
+            (``image_size=``, ``num_distractors=``, ``max_episode_steps=``) or ``config=`` a whole
+            one, and the task's own (``robot=``, ``expert_noise_std=``, ``humanoid_triangles=`` ...).
 
     Returns:
-        ``GymWrapper`` with the info keys of :data:`INFO_KEYS`. For reproducible episodes
-        give ``episode_seeds``; ``env.set_seed(s)`` seeds only the first reset.
+        ``GymWrapper`` with the info keys of :data:`INFO_KEYS`; :func:`task_of` gives its live
+        task. For reproducible episodes give ``episode_seeds``; ``env.set_seed(s)`` seeds only
+        the first reset.
 
     Example:
         >>> env = make_env("apartment", "val", protocol="long_occlusion")
         >>> from torchrl.envs.utils import check_env_specs
         >>> check_env_specs(env)
     """
-    task = gym.make(cstwm_envs.ENV_ID, scene_family=scene_family, split=split, protocol=protocol,
-                    image_size=image_size, num_distractors=num_distractors,
-                    max_episode_steps=max_episode_steps, **task_kwargs)
+    task = gym.make(cstwm_envs.ENV_ID, scene_family=scene_family, split=split, protocol=protocol, **task_options)
     env = GymWrapper(UnbatchedTrackingEnv(task, episode_seeds), device=device)
     spec = Composite({k: (Unbounded(shape, dtype=dt) if dt != torch.bool else
                           Bounded(0, 1, shape, dtype=torch.bool)) for k, (shape, dt) in INFO_KEYS.items()})

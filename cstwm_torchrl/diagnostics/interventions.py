@@ -47,6 +47,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 import cstwm_envs
+from cstwm_envs import TaskConfig
 from cstwm_envs.robot import RobotConfig
 
 CANDIDATES = 32
@@ -73,21 +74,22 @@ class InterventionConfig:
         seed_start: first episode seed; seed: seed of the random candidates.
     """
 
-    family: str = "apartment"
+    family: str = TaskConfig.scene_family
     split: str = "val"
-    protocol: str = "standard"
+    protocol: str = TaskConfig.protocol
     episodes: int = 4
     states_per_episode: int = 4
     first_step: int = 10
     stride: int = 25
     horizon: int = 40
-    image_size: int = 64
-    num_distractors: int = 2
-    max_episode_steps: int = 200
+    image_size: int = TaskConfig.image_size
+    num_distractors: int = TaskConfig.num_distractors
+    max_episode_steps: int = TaskConfig.max_episode_steps
     seed_start: int = 0
     seed: int = 0
 
     def __post_init__(self):
+        self.task_config()  # raises on bad task options (checked where they are defined)
         if self.split not in ("val", "test"):
             raise ValueError(f"interventions come from held-out scenes: split must be 'val' or 'test', got {self.split!r}")
         for name in ("episodes", "states_per_episode", "stride", "horizon"):
@@ -95,6 +97,11 @@ class InterventionConfig:
                 raise ValueError(f"InterventionConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.first_step < 0:
             raise ValueError(f"InterventionConfig.first_step must be >= 0, got {self.first_step}")
+
+    def task_config(self) -> TaskConfig:
+        """The options of the task the states are saved from."""
+        return TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors,
+                          self.max_episode_steps)
 
     def to_dict(self) -> dict:
         return asdict(self)

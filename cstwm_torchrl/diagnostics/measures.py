@@ -37,8 +37,8 @@ import torch
 
 from cstwm_envs.metrics import mean_interval
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.world_model.transition import CausalTransition
 from cstwm_torchrl.world_model.diffusion import head_target
+from cstwm_torchrl.world_model.transition import CausalTransition
 
 __all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
            "jacobian_distribution",

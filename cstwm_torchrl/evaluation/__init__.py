@@ -15,13 +15,13 @@ Example:
     >>> report = write_report("results/bench_smoke")
 """
 
-from cstwm_torchrl.evaluation.methods import BUILTIN_METHODS, MethodSpec, build_method, method_weights
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
+from cstwm_torchrl.evaluation.methods import BUILTIN_METHODS, MethodSpec, build_method, method_weights
 from cstwm_torchrl.evaluation.records import load_episode_states, load_records
+from cstwm_torchrl.evaluation.report import report_markdown, write_report
 from cstwm_torchrl.evaluation.runner import run_benchmark, run_episode
 from cstwm_torchrl.evaluation.stats import (compute_curves, paired_differences, paired_with_reference, seed_spread,
                                             summarise)
-from cstwm_torchrl.evaluation.report import report_markdown, write_report
 
 __all__ = ["BUILTIN_METHODS", "BenchmarkConfig", "MethodSpec", "build_method", "compute_curves", "load_episode_states",
            "load_records", "method_weights", "paired_differences", "paired_with_reference", "report_markdown",

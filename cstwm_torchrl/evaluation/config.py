@@ -1,12 +1,19 @@
-"""What a closed-loop benchmark runs: :class:`BenchmarkConfig`, validated once."""
+"""What a closed-loop benchmark runs: :class:`BenchmarkConfig`, and its named presets.
+
+The task options are checked by :class:`cstwm_envs.TaskConfig` and the planner options by
+:class:`~cstwm_torchrl.planning.cem.PlannerConfig`, where their defaults are defined; the presets
+(:data:`PRESETS`) are the one home of the ``quick``, ``demo`` and ``full`` settings.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
 
 import cstwm_envs
-from cstwm_torchrl.evaluation.methods import MethodSpec
-from cstwm_torchrl.planning.cem import RATE_LIMITS
+from cstwm_envs import TaskConfig
+from cstwm_torchrl.evaluation.methods import MethodArg, MethodSpec
+from cstwm_torchrl.planning.cem import RATE_LIMITS, PlannerConfig
 
 
 @dataclass
@@ -23,7 +30,7 @@ class BenchmarkConfig:
         split: the held-out split the episodes come from (``test`` for reported numbers).
         episodes: episodes per cell, seeds ``seed_start .. seed_start + episodes - 1``.
         seed_start: first episode seed.
-        max_steps: episode length limit (the task's truncation).
+        max_steps: the rollout's step limit per episode.
         videos: mp4s written for the first ``videos`` episodes of each cell.
         detector: the evidence detector of the PID tracker and the planners (``learned``:
             the shipped RGB CNN; ``segmentation``: the privileged reference).
@@ -32,42 +39,52 @@ class BenchmarkConfig:
             (:class:`~cstwm_torchrl.planning.cem.CEMPlanner`): ``project`` (default: samples pass through
             the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
             A_valid penalty charges them; the setting of ``results/benchmark``).
-        image_size, num_distractors: task options.
+        image_size, num_distractors: task options (:class:`cstwm_envs.TaskConfig`).
     """
 
-    methods: list = field(default_factory=lambda: ["cst-wm", "pid"])
-    protocols: list = field(default_factory=lambda: ["standard", "long_occlusion"])
-    families: list = field(default_factory=lambda: ["apartment", "hall"])
-    split: str = "test"
+    methods: list[MethodArg] = field(default_factory=lambda: [MethodSpec("cst-wm"), MethodSpec("pid")])
+    protocols: list[Literal[cstwm_envs.PROTOCOLS]] = field(default_factory=lambda: ["standard", "long_occlusion"])
+    families: list[Literal[cstwm_envs.FAMILIES]] = field(default_factory=lambda: list(cstwm_envs.FAMILIES))
+    split: Literal[tuple(cstwm_envs.SPLITS)] = "test"
     episodes: int = 5
     seed_start: int = 0
-    max_steps: int = 200
+    max_steps: int = TaskConfig.max_episode_steps
     videos: int = 1
     detector: str = "learned"
     planner_seed: int = 0
-    rate_limit: str = "project"
-    image_size: int = 64
-    num_distractors: int = 2
+    rate_limit: Literal[RATE_LIMITS] = PlannerConfig.rate_limit
+    image_size: int = TaskConfig.image_size
+    num_distractors: int = TaskConfig.num_distractors
 
     def __post_init__(self):
         self.methods = [m if isinstance(m, MethodSpec) else MethodSpec.parse(str(m)) for m in self.methods]
         labels = [m.label for m in self.methods]
         if not labels or len(set(labels)) != len(labels):
             raise ValueError(f"methods must be a non-empty list of distinct labels, got {labels}")
-        for name, values, allowed in (("protocols", self.protocols, cstwm_envs.PROTOCOLS),
-                                      ("families", self.families, cstwm_envs.FAMILIES)):
-            bad = [v for v in values if v not in allowed]
-            if not values or bad or len(set(values)) != len(values):
-                raise ValueError(f"{name} must be distinct values of {list(allowed)}, got {list(values)}")
-        if self.split not in cstwm_envs.SPLITS:
-            raise ValueError(f"split must be one of {list(cstwm_envs.SPLITS)}, got {self.split!r}")
+        for name, values in (("protocols", self.protocols), ("families", self.families)):
+            if not values or len(set(values)) != len(values):
+                raise ValueError(f"{name} must be a non-empty list of distinct values, got {list(values)}")
+        for family in self.families:  # every cell's task options, checked where they are defined
+            for protocol in self.protocols:
+                try:
+                    self.task_config(family, protocol)
+                except ValueError as error:
+                    raise ValueError(f"families x protocols, cell ({family!r}, {protocol!r}): {error}") from None
         for name in ("episodes", "max_steps"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        if self.rate_limit not in RATE_LIMITS:
-            raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {self.rate_limit!r}")
+        self.planner_config()  # raises on a bad rate limit
         if self.seed_start < 0 or self.videos < 0:
             raise ValueError(f"seed_start and videos must be >= 0, got {self.seed_start}, {self.videos}")
+
+    def task_config(self, family: str, protocol: str) -> TaskConfig:
+        """The task options of the cell (``family``, ``protocol``)."""
+        return TaskConfig(family, self.split, protocol, self.image_size, self.num_distractors)
+
+    def planner_config(self, method: MethodSpec | None = None) -> PlannerConfig:
+        """How the planners plan: the rate limit and seed of this benchmark, the budget of ``method``."""
+        return PlannerConfig("cpu" if method is None else method.budget, rate_limit=self.rate_limit,
+                             seed=self.planner_seed)
 
     @property
     def seeds(self) -> list[int]:
@@ -77,3 +94,15 @@ class BenchmarkConfig:
         out = asdict(self)
         out["methods"] = [str(m) for m in self.methods]
         return out
+
+
+# The named benchmarks (recipes/benchmark.py --preset NAME; options given with it replace its values)
+PRESETS = {
+    "quick": BenchmarkConfig(protocols=["standard", "long_occlusion"], families=["hall"], split="val", episodes=1,
+                             max_steps=20),
+    "demo": BenchmarkConfig(protocols=["standard", "long_occlusion"], families=["apartment"], split="test",
+                            episodes=3),
+    "full": BenchmarkConfig(methods=[MethodSpec(m) for m in ("cst-wm", "pid", "bc", "expert", "random")],
+                            protocols=list(cstwm_envs.PROTOCOLS), families=list(cstwm_envs.FAMILIES), split="test",
+                            episodes=5),
+}

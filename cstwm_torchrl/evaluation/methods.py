@@ -1,6 +1,7 @@
 """The methods of the closed-loop benchmark, and how each is built as a TorchRL policy module.
 
-A method is a :class:`MethodSpec`, written ``name[=checkpoint[+latent_head]][@budget]``:
+A method is a :class:`MethodSpec` (name, checkpoints, budget, training seed), written
+``name[.seedK][=checkpoint[+latent_head]][@budget]`` on the command line:
 
 ==================  ===========================================================================
 ``cst-wm``          CST-WM + CEM (:class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
@@ -23,34 +24,44 @@ from (:func:`method_weights`: a digest per checkpoint the method loads).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Annotated
 
+import tyro
+
+from cstwm_envs.policies import make_policy
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.baselines.reference import ActPolicyModule
 from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import trained_families
 from cstwm_torchrl.data.detectors import detector_checkpoint, load_detector
 from cstwm_torchrl.data.expert import ExpertActor
-from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.planning.cem import PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
-from cstwm_envs.policies import make_policy
 
 
 BUILTIN_METHODS = ("cst-wm", "sim-cem", "pid", "bc", "expert", "random")
 SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
+def method_label(name: str, budget: str = "cpu", seed: int | None = None) -> str:
+    """The label of a method in records, directories and tables: ``name``, ``.seedK`` for training
+    seed K, ``@budget`` for a budget other than ``cpu`` (e.g. ``cst-wm.seed1@robot``)."""
+    return name + ("" if seed is None else f"{SEED_SUFFIX}{seed}") + ("" if budget == "cpu" else f"@{budget}")
+
+
 @dataclass(frozen=True)
 class MethodSpec:
-    """One method of the benchmark, parsed from ``name[=checkpoint[+latent_head]][@budget]``.
+    """One method of the benchmark; written ``name[.seedK][=checkpoint[+latent_head]][@budget]`` on the
+    command line (:meth:`parse`), stored as its fields in every record (:meth:`to_dict`).
 
     Args:
         name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
-            label of a world-model method (letters, digits, ``-``, ``_``, ``.``).
+            name of a world-model method (letters, digits, ``-``, ``_``, ``.``).
         checkpoint: a transition checkpoint directory (planned with CEM like ``cst-wm``).
         budget: the planner budget of a world-model method (``cpu``, ``robot``, ``fast``, ``paper``).
         latent_head: a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` directory: the planner
@@ -58,10 +69,14 @@ class MethodSpec:
             (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`) instead of with the
             transition's own head. Such a method needs a name of its own (not a built-in one),
             so its records never mix with those of the same transition read by its head.
+        seed: the training seed of ``checkpoint`` when it is another seed of method ``name``
+            (label ``name.seedK``; the report's spread over seeds); None for the method itself.
 
     Example:
         >>> MethodSpec.parse("nwm=runs/cpu_nwm/best@robot")
-        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None)
+        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None, seed=None)
+        >>> MethodSpec.parse("cst-wm.seed1=runs/cpu_full_seed1/best").label
+        'cst-wm.seed1'
         >>> MethodSpec.parse("cst-wm-lh=cstwm_torchrl/checkpoints/cstwm_cpu+runs/latent_head").latent_head
         'runs/latent_head'
     """
@@ -70,10 +85,12 @@ class MethodSpec:
     checkpoint: str | None = None
     budget: str = "cpu"
     latent_head: str | None = None
+    seed: int | None = None
 
     def __post_init__(self):
-        if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name):
-            raise ValueError(f"method name {self.name!r}: use letters, digits, '-', '_' or '.'")
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name) or re.search(rf"{re.escape(SEED_SUFFIX)}\d+$", self.name):
+            raise ValueError(f"method name {self.name!r}: use letters, digits, '-', '_' or '.' (a training seed "
+                             f"is the seed field, written NAME{SEED_SUFFIX}K=DIR)")
         if self.latent_head is not None and (self.checkpoint is None or self.name in BUILTIN_METHODS):
             raise ValueError(f"a latent-head read-out is written NAME=CHECKPOINT+HEAD with a name of its own "
                              f"(not one of {list(BUILTIN_METHODS)}), got {str(self)!r}")
@@ -82,12 +99,16 @@ class MethodSpec:
                              f"or give a world-model checkpoint as NAME=DIR")
         if self.checkpoint is not None and self.name in BUILTIN_METHODS and self.name != "cst-wm":
             raise ValueError(f"{self.name!r} is a built-in method without a checkpoint; name the world model otherwise")
+        if self.seed is not None and (self.checkpoint is None or not isinstance(self.seed, int) or self.seed < 0):
+            raise ValueError(f"a training seed is written NAME{SEED_SUFFIX}K=DIR (K >= 0, the checkpoint of that "
+                             f"seed), got {str(self)!r}")
         if self.budget != "cpu" and not self.plans:
             raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to planners only")
-        PlannerBudget.preset(self.budget)  # an unknown budget fails here, before any episode runs
+        PlannerConfig(self.budget)  # an unknown budget fails here, before any episode runs
 
     @classmethod
     def parse(cls, text: str) -> "MethodSpec":
+        """The method written ``name[.seedK][=checkpoint[+latent_head]][@budget]`` (the one parser)."""
         rest, _, budget = text.partition("@")
         name, equals, checkpoint = rest.partition("=")
         if equals:
@@ -96,7 +117,9 @@ class MethodSpec:
             name, plus, latent_head = name.partition("+")
         if plus and not latent_head:
             raise ValueError(f"{text!r}: '+' must be followed by a latent-head directory")
-        return cls(name, checkpoint or None, budget or "cpu", latent_head or None)
+        seeded = re.fullmatch(rf"(.+){re.escape(SEED_SUFFIX)}(\d+)", name)
+        name, seed = (seeded.group(1), int(seeded.group(2))) if seeded else (name, None)
+        return cls(name, checkpoint or None, budget or "cpu", latent_head or None, seed)
 
     @property
     def is_world_model(self) -> bool:
@@ -116,44 +139,56 @@ class MethodSpec:
 
     @property
     def label(self) -> str:
-        """The directory and table name: ``name``, plus ``@budget`` for a non-default budget."""
-        return self.name if self.budget == "cpu" else f"{self.name}@{self.budget}"
+        """The directory and table name (:func:`method_label`)."""
+        return method_label(self.name, self.budget, self.seed)
 
     @property
     def denoising_passes(self) -> int:
         """M T S of the budget; 0 for a method that does not plan (a deterministic checkpoint runs M T:
         the records take :attr:`~cstwm_torchrl.planning.cem.CEMPlanner.denoising_passes` of the built planner)."""
-        return PlannerBudget.preset(self.budget).denoising_passes if self.is_world_model else 0
+        return PlannerConfig(self.budget).planner_budget.denoising_passes if self.is_world_model else 0
+
+    def to_dict(self) -> dict:
+        """The fields, as records store them (``method_spec``)."""
+        return asdict(self)
 
     def __str__(self) -> str:
-        text = self.name if self.checkpoint is None else f"{self.name}={self.checkpoint}"
+        text = method_label(self.name, seed=self.seed)
+        text += "" if self.checkpoint is None else f"={self.checkpoint}"
         text += "" if self.latent_head is None else f"+{self.latent_head}"
         return text if self.budget == "cpu" else f"{text}@{self.budget}"
 
 
-def build_method(spec: MethodSpec, robot, detector: str = "learned", planner_seed: int = 0,
-                 target_scale: float | None = None, **planner_kwargs):
+# A MethodSpec on the command line (tyro): written as MethodSpec.parse reads it
+MethodArg = Annotated[MethodSpec, tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1, metavar="NAME[.seedK][=DIR[+HEAD]][@BUDGET]", instance_from_str=lambda args: MethodSpec.parse(args[0]),
+    is_instance=lambda value: isinstance(value, MethodSpec), str_from_instance=lambda spec: [str(spec)])]
+
+
+def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: PlannerConfig | None = None,
+                 target_scale: float | None = None):
     """The TorchRL policy module of a method (each but the expert has ``reset(seed)``).
 
     Args:
         spec: the method.
         robot: the platform (:class:`~cstwm_envs.robot.RobotConfig` of the env).
         detector: evidence detector of the PID tracker and of the planners.
-        planner_seed: seeds a planner's candidates and imagined noise.
+        planner: how a planner plans (:class:`~cstwm_torchrl.planning.cem.PlannerConfig`: rate limit,
+            covariance, seed ...); its budget is the method's (``spec.budget``). Default: the defaults.
         target_scale: a planner's alpha (default: the task's,
             :data:`~cstwm_torchrl.planning.objective.TASK_TARGET_SCALE`).
-        **planner_kwargs: further :class:`~cstwm_torchrl.planning.cem.CEMPlanner` options (``covariance=``).
     """
     if spec.plans:
+        planner = replace(planner or PlannerConfig(), budget=spec.budget)
         reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
         if spec.is_world_model:
-            return MPCPolicy.from_checkpoint(spec.transition, spec.budget, detector, seed=planner_seed, reward=reward,
-                                             latent_head=spec.latent_head, **planner_kwargs)
+            return MPCPolicy.from_checkpoint(spec.transition, planner, detector, reward=reward,
+                                             latent_head=spec.latent_head)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
-        return MPCPolicy.on_simulator(robot, spec.budget, detector, seed=planner_seed, reward=reward, **planner_kwargs)
-    if planner_kwargs or target_scale is not None:
-        given = sorted(planner_kwargs) + (["target_scale"] if target_scale is not None else [])
+        return MPCPolicy.on_simulator(robot, planner, detector, reward=reward)
+    if planner is not None or target_scale is not None:
+        given = (["planner"] if planner is not None else []) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
     if spec.name == "expert":
         return ExpertActor(robot)

@@ -6,12 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cstwm_torchrl.evaluation.stats import sample_passes
-
 
 def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = None) -> list[Path]:
     """Metric bars with 95% intervals per cell, and Re-acq against candidate passes per planning step
-    (M T S N, :func:`sample_passes`):
+    (M T S N, :func:`~cstwm_torchrl.evaluation.stats.sample_passes`):
     a line per group of :func:`compute_curves` (its budgets on their common episodes), a point for
     every other planner (on all its recovery episodes)."""
     import matplotlib
@@ -57,7 +55,7 @@ def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = No
         for label in planners:
             s = summary[label]
             a = s["recovery"]["Re-acq"]
-            ax.errorbar([sample_passes(label, s["denoising_passes"])], [a["mean"]],
+            ax.errorbar([s["sample_passes"]], [a["mean"]],
                         yerr=[[a["mean"] - a["lo"]], [a["hi"] - a["mean"]]],
                         fmt="o", capsize=3, label=label)
         ax.set_xlabel("candidate denoising passes per planning step (M T S N)")

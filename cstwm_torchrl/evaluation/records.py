@@ -101,6 +101,9 @@ def _check_weights(where, old: dict[str, dict[str, str]], new: dict[str, dict[st
 def load_records(out: str | os.PathLike) -> list[dict]:
     """Every episode record under ``out/episodes`` (sorted by method, cell, seed).
 
+    Each has ``method_spec``, the fields of its :class:`~cstwm_torchrl.evaluation.methods.MethodSpec`
+    (for a record written before records kept them: parsed from its ``method``, here and only here).
+
     Raises:
         ValueError: two records of one label name other weights (their ``weights``, see
             :func:`method_weights`; records written before digests were kept have none, and pass).
@@ -108,6 +111,8 @@ def load_records(out: str | os.PathLike) -> list[dict]:
     records = [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
     first: dict[str, dict] = {}
     for r in records:
+        if "method_spec" not in r:
+            r["method_spec"] = MethodSpec.parse(r["method"]).to_dict()
         if "weights" in r:
             seen = first.setdefault(r["label"], r)
             if r["weights"] != seen["weights"]:
@@ -115,6 +120,11 @@ def load_records(out: str | os.PathLike) -> list[dict]:
                 raise ValueError(f"{out}: the records of {r['label']!r} come from other weights ({where[0]}: "
                                  f"{seen['weights']}, {where[1]}: {r['weights']}); delete the stale ones and rerun")
     return records
+
+
+def config_labels(config: dict) -> list[str]:
+    """The labels of the methods of a ``config.json``, in the order they were given."""
+    return [MethodSpec.parse(m).label for m in config["methods"]]
 
 
 def load_episode_states(out: str | os.PathLike, label: str) -> list[tuple[dict, dict[str, torch.Tensor]]]:

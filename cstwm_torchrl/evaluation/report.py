@@ -10,9 +10,10 @@ import numpy as np
 
 import cstwm_envs
 from cstwm_envs.metrics import table
-from cstwm_torchrl.evaluation.methods import SEED_SUFFIX, MethodSpec
+from cstwm_torchrl.evaluation.methods import SEED_SUFFIX
 from cstwm_torchrl.evaluation.plots import plot_report
-from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, load_records, write_json
+from cstwm_torchrl.evaluation.records import (SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, config_labels, load_records,
+                                              write_json)
 from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCE, RECOVERY_PROTOCOLS,
                                             SPREAD_METRICS, _pooled_means, compute_curves, paired_with_reference,
                                             seed_spread, summarise)
@@ -195,7 +196,7 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     if not records:
         raise FileNotFoundError(f"no episode records under {out / 'episodes'}; run the benchmark first")
     summary = summarise(records)
-    order = [MethodSpec.parse(m).label for m in config["methods"]]  # rows in the order the methods were given
+    order = config_labels(config)  # rows in the order the methods were given
     summary = dict(sorted(summary.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]

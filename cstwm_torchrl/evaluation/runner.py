@@ -140,9 +140,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
                        num_distractors=config.num_distractors, max_episode_steps=config.max_steps,
                        episode_seeds=seeds)
         if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
-            options = {"rate_limit": config.rate_limit} if method.plans else {}
-            policies = {method.label: build_method(method, task_of(env).robot_config, config.detector,
-                                                   config.planner_seed, **options)}
+            planner = config.planner_config(method) if method.plans else None
+            policies = {method.label: build_method(method, task_of(env).robot_config, config.detector, planner)}
         policy = policies[method.label]
         cell = cell_name(family, config.split, protocol)
         for seed in seeds:
@@ -153,7 +152,8 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
             if record["seed"] != seed:
                 raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
             passes = policy.planner.denoising_passes if method.is_world_model else 0  # M T (S): a deterministic model has S = 1
-            record.update(method=str(method), label=method.label, family=family, split=config.split,
+            record.update(method=str(method), label=method.label, method_spec=method.to_dict(), family=family,
+                          split=config.split,
                           denoising_passes=passes, train_families=train_families[method.label],
                           weights=weights[method.label])
             path = episode_path(out, method.label, family, config.split, protocol, seed)

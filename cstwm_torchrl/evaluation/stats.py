@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 from cstwm_envs import metrics
-from cstwm_torchrl.evaluation.methods import SEED_SUFFIX
+from cstwm_torchrl.evaluation.methods import method_label
 from cstwm_torchrl.evaluation.records import cell_name
-from cstwm_torchrl.planning.cem import PlannerBudget
+from cstwm_torchrl.planning.cem import PlannerConfig
 
 
 RECOVERY_PROTOCOLS = ("short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing")
@@ -22,7 +22,8 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     """Aggregate episode records per method and cell, and per method over the recovery protocols.
 
     Returns:
-        ``{label: {"method", "denoising_passes", "train_families", "cells": {cell: {"episodes",
+        ``{label: {"method", "method_spec", "denoising_passes", "sample_passes" (:func:`sample_passes`),
+        "train_families", "cells": {cell: {"episodes",
         "wall_s_per_step", "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol
         episodes, "recovery_by_family": {family: aggregate over its recovery-protocol episodes},
         "all": aggregate over all its episodes, "terminated_by": {ending: count}, "wall_s_per_step"}}``;
@@ -35,7 +36,9 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     out = {}
     for label, cells in grouped.items():
         first = next(iter(cells.values()))[0]
-        entry = {"method": first["method"], "denoising_passes": first["denoising_passes"],
+        entry = {"method": first["method"], "method_spec": first["method_spec"],
+                 "denoising_passes": first["denoising_passes"],
+                 "sample_passes": sample_passes(first["method_spec"]["budget"], first["denoising_passes"]),
                  "train_families": first.get("train_families"), "cells": {}}
         recovery, by_family = [], {}
         for cell, rs in sorted(cells.items()):
@@ -62,28 +65,24 @@ def _endings_and_wall_time(records: list[dict]) -> dict:
             "terminated_by": {k: sum(r["terminated_by"] == k for r in records) for k in ("collision", "lost", "step_limit")}}
 
 
-def _groups_of(labels: list[str], key) -> dict[str, list[str]]:
-    """``labels`` grouped by ``key(label)``, only the groups of two or more."""
-    groups: dict[str, list[str]] = {}
-    for label in labels:
-        groups.setdefault(key(label), []).append(label)
-    return {g: m for g, m in groups.items() if len(m) > 1}
+def _groups_of(records: list[dict], key) -> dict[str, list[str]]:
+    """The labels of ``records`` grouped by ``key(method_spec)``, only the groups of two or more."""
+    groups: dict[str, set[str]] = {}
+    for r in records:
+        groups.setdefault(key(r["method_spec"]), set()).add(r["label"])
+    return {g: sorted(m) for g, m in sorted(groups.items()) if len(m) > 1}
 
 
-def seed_groups(labels: list[str]) -> dict[str, list[str]]:
-    """Labels that are training seeds of one method: ``NAME`` and ``NAME.seedK`` form group ``NAME``
-    (only groups of two or more are returned)."""
-    def key(label):
-        name, at, budget = label.partition("@")
-        return name.split(SEED_SUFFIX)[0] + at + budget
-
-    return _groups_of(labels, key)
+def seed_groups(records: list[dict]) -> dict[str, list[str]]:
+    """Labels that are training seeds of one method (the same name and budget; ``NAME`` and
+    ``NAME.seedK`` form group ``NAME``), only groups of two or more."""
+    return _groups_of(records, lambda spec: method_label(spec["name"], spec["budget"]))
 
 
-def budget_groups(labels: list[str]) -> dict[str, list[str]]:
-    """Labels that plan one transition with other budgets: ``NAME`` and ``NAME@BUDGET`` form group
-    ``NAME`` (only groups of two or more are returned)."""
-    return _groups_of(labels, lambda label: label.partition("@")[0])
+def budget_groups(records: list[dict]) -> dict[str, list[str]]:
+    """Labels that plan one transition with other budgets (the same name and training seed; ``NAME``
+    and ``NAME@BUDGET`` form group ``NAME``), only groups of two or more."""
+    return _groups_of(records, lambda spec: method_label(spec["name"], seed=spec["seed"]))
 
 
 def _common_episodes(records: list[dict], members: list[str]) -> list[list[dict]]:
@@ -177,7 +176,7 @@ def seed_spread(records: list[dict]) -> dict:
         metric no seed defines is NaN, and a group with no common episode is left out.
     """
     out = {}
-    for group, members in seed_groups(sorted({r["label"] for r in records})).items():
+    for group, members in seed_groups(records).items():
         common = _common_episodes(records, members)
         if not common[0]:
             continue
@@ -197,10 +196,10 @@ def seed_spread(records: list[dict]) -> dict:
     return out
 
 
-def sample_passes(label: str, denoising_passes: int) -> int:
-    """Denoising passes per planning step times the candidates of the label's budget (M T S N): the
-    paper's compute axis in units of one candidate's pass (``NAME@BUDGET``; ``cpu`` without one)."""
-    return denoising_passes * PlannerBudget.preset(label.partition("@")[2] or "cpu").candidates
+def sample_passes(budget: str, denoising_passes: int) -> int:
+    """Denoising passes per planning step times the candidates N of the planner ``budget`` (M T S N): the
+    paper's compute axis in units of one candidate's pass."""
+    return denoising_passes * PlannerConfig(budget).planner_budget.candidates
 
 
 def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
@@ -216,7 +215,7 @@ def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
     """
     recovery = [r for r in records if r["protocol"] in RECOVERY_PROTOCOLS]
     out = {}
-    for group, members in budget_groups(sorted({r["label"] for r in recovery})).items():
+    for group, members in budget_groups(recovery).items():
         common = _common_episodes(recovery, members)
         if not common[0]:
             continue
@@ -224,7 +223,7 @@ def compute_curves(records: list[dict], n_resamples: int = 1000) -> dict:
         for m, rs in zip(members, common):
             entry = summarise(rs, n_resamples=n_resamples)[m]
             points.append({"label": m, "denoising_passes": entry["denoising_passes"],
-                           "sample_passes": sample_passes(m, entry["denoising_passes"]),
+                           "sample_passes": entry["sample_passes"],
                            "wall_s_per_step": entry["wall_s_per_step"], "Re-acq": entry["recovery"]["Re-acq"]})
         out[group] = {"episodes": len(common[0]), "points": sorted(points, key=lambda q: q["sample_passes"])}
     return out

@@ -23,12 +23,13 @@ so a swapped reward or read-out is used) in a plain loop over the horizon instea
 ``env.rollout``: imagined episodes never end, so there is nothing for the rollout
 machinery (done checks, spec checks, ``step_mdp``, stacking) to do.
 
-Named budgets (:class:`PlannerBudget`): ``paper`` (T=10, N=128, K=16, M=4, S=20),
+What a planner does is one :class:`PlannerConfig` (budget, rate limit, covariance, spreads, warm
+start, seed), checked once. Named budgets (:class:`PlannerBudget`): ``paper`` (T=10, N=128, K=16, M=4, S=20),
 ``fast`` (6, 64, 8, 2, 10), ``robot`` (4, 24, 8, 2, 10) and ``cpu`` (4, 32, 8, 2, 3),
 chosen for the ``cpu`` model on 2 CPU cores (see the README for its measured rate).
 
 Example:
-    >>> planner = CEMPlanner.from_world_model(world_model, budget="cpu")
+    >>> planner = CEMPlanner.from_world_model(world_model, "cpu")
     >>> out = planner(start_state(z0, h0, x0, a_prev))   # batch () or [B]
     >>> out["action"].shape, out["plan_actions"].shape, out["plan_evidence"].shape
     (torch.Size([3]), torch.Size([4, 3]), torch.Size([4, 2]))
@@ -103,6 +104,68 @@ class PlannerBudget:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class PlannerConfig:
+    """How a CEM planner plans: its budget and sampling options, checked once, here.
+
+    Args:
+        budget: a :class:`PlannerBudget` or a preset name (``cpu``, ``robot``, ``fast``, ``paper``).
+        rate_limit: ``"project"`` (default): each sampled sequence is passed through the platform's
+            rate limiter from a_{-1} (a_t <- a_{t-1} + clip(a_t - a_{t-1}, +-delta_max)), what the
+            platform would execute anyway, as the samples are clamped to the velocity box; every
+            candidate is then in A_valid and the elites are ranked by the evidence terms.
+            ``"penalise"``: sequences are scored as drawn and the objective's A_valid term charges
+            every step that changes by more than delta_max (the paper states only the penalty). With
+            independent per-step samples most candidates break the limit a few times, so the
+            penalty count, not the evidence, decides the ranking: on this task even the simulator
+            as world model then lets the target walk away (docs/planning.md).
+        covariance: ``"diagonal"`` (default) or ``"full"`` (App. A: Sigma over all 3T entries).
+        init_std: initial standard deviation, as a fraction of each action bound (the paper does
+            not give one; 0.25, i.e. 0.3 m/s and 0.3 rad/s on the task's platform, keeps a fair share
+            of independently sampled steps within the smoothness limit delta_max = 0.5, whose
+            violations the objective penalises by 1 each).
+        min_std: the floor of the standard deviation, as a fraction of each action bound.
+        warm_start: start from the previous plan shifted by one step.
+        seed: seeds the planner's candidate sampling (and a world-model env's imagined noise).
+
+    Example:
+        >>> PlannerConfig("robot", rate_limit="penalise").planner_budget.denoising_passes
+        80
+        >>> PlannerConfig.of("cpu", covariance="full").covariance
+        'full'
+    """
+
+    budget: PlannerBudget | str = "cpu"
+    rate_limit: str = RATE_LIMITS[0]
+    covariance: str = "diagonal"
+    init_std: float = 0.25
+    min_std: float = 0.05
+    warm_start: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.budget, str):
+            PlannerBudget.preset(self.budget)  # an unknown name raises here, before any planning
+        if self.rate_limit not in RATE_LIMITS:
+            raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {self.rate_limit!r}")
+        if self.covariance not in ("diagonal", "full"):
+            raise ValueError(f"covariance must be 'diagonal' or 'full', got {self.covariance!r}")
+        if not (0 < self.min_std <= self.init_std and math.isfinite(self.init_std)):
+            raise ValueError(f"need 0 < min_std <= init_std, got min_std={self.min_std}, init_std={self.init_std}")
+
+    @classmethod
+    def of(cls, config: "PlannerConfig | PlannerBudget | str" = "cpu", **options) -> "PlannerConfig":
+        """``config`` (a PlannerConfig, or a budget for one) with ``options`` (its fields) replaced."""
+        if isinstance(config, PlannerConfig):
+            return replace(config, **options)
+        return cls(config, **options)
+
+    @property
+    def planner_budget(self) -> PlannerBudget:
+        """The budget as a :class:`PlannerBudget` (a preset name resolved)."""
+        return PlannerBudget.preset(self.budget) if isinstance(self.budget, str) else self.budget
+
+
 class CEMPlanner(MPCPlannerBase):
     """CEM over whole action sequences with warm start, returning the best sequence's first action.
 
@@ -112,25 +175,10 @@ class CEMPlanner(MPCPlannerBase):
             next state with ``reward`` [..., 1] (a :class:`ImaginedTrackingEnv`). If the env has an
             :class:`~cstwm_torchrl.planning.world_model_env.ImaginedStep`, its sampling steps must equal
             the budget's S.
-        budget: a :class:`PlannerBudget` or a preset name.
-        init_std: initial standard deviation, as a fraction of each action bound (the paper does
-            not give one; 0.25, i.e. 0.3 m/s and 0.3 rad/s on the task's platform, keeps a fair share
-            of independently sampled steps within the smoothness limit delta_max = 0.5, whose
-            violations the objective penalises by 1 each).
-        min_std: the floor of the standard deviation, as a fraction of each action bound.
-        covariance: ``"diagonal"`` (default) or ``"full"`` (App. A: Sigma over all 3T entries).
-        warm_start: start from the previous plan shifted by one step.
-        seed: seed of the planner's generator (candidate sampling).
+        config: a :class:`PlannerConfig` (budget, rate limit, covariance, spreads, warm start, seed),
+            or a budget (a :class:`PlannerBudget` or a preset name) for the default one.
         evidence_key: the state key whose per-step values are returned as ``plan_evidence``.
-        rate_limit: ``"project"`` (default): each sampled sequence is passed through the platform's
-            rate limiter from a_{-1} (a_t <- a_{t-1} + clip(a_t - a_{t-1}, +-delta_max)), what the
-            platform would execute anyway, as the samples are clamped to the velocity box; every
-            candidate is then in A_valid and the elites are ranked by the evidence terms.
-            ``"penalise"``: sequences are scored as drawn and the objective's A_valid term charges
-            every step that changes by more than delta_max (the paper states only the penalty). With
-            independent per-step samples most candidates break the limit a few times, so the
-            penalty count, not the evidence, decides the ranking: on this task even the simulator
-            as world model then lets the target walk away (README, Planning).
+        **options: :class:`PlannerConfig` fields that replace ``config``'s (``rate_limit=``, ``seed=`` ...).
 
     Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
     [B]) and, if present, ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
@@ -139,30 +187,23 @@ class CEMPlanner(MPCPlannerBase):
     [*B, T, 2] (its imagined evidence, H_vis and H_area) and ``plan_return`` [*B, 1].
 
     Example:
-        >>> planner = CEMPlanner.from_world_model(world_model, budget=PlannerBudget.preset("robot"))
+        >>> planner = CEMPlanner.from_world_model(world_model, PlannerConfig("robot", covariance="full"))
         >>> planner.reset()                          # new episode: no warm start
         >>> action = planner(state)["action"]        # [3]
     """
 
-    def __init__(self, env: ImaginedTrackingEnv, budget: PlannerBudget | str = "cpu", init_std: float = 0.25,
-                 min_std: float = 0.05, covariance: str = "diagonal", warm_start: bool = True, seed: int = 0,
-                 evidence_key: str = "evidence", rate_limit: str = "project"):
+    def __init__(self, env: ImaginedTrackingEnv, config: PlannerConfig | PlannerBudget | str = "cpu",
+                 evidence_key: str = "evidence", **options):
         super().__init__(env=env, action_key="action")
-        if rate_limit not in RATE_LIMITS:
-            raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {rate_limit!r}")
-        self.rate_limit = rate_limit
-        self.budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
-        if covariance not in ("diagonal", "full"):
-            raise ValueError(f"covariance must be 'diagonal' or 'full', got {covariance!r}")
-        if not (0 < min_std <= init_std and math.isfinite(init_std)):
-            raise ValueError(f"need 0 < min_std <= init_std, got min_std={min_std}, init_std={init_std}")
+        self.config = PlannerConfig.of(config, **options)
+        self.budget, self.rate_limit = self.config.planner_budget, self.config.rate_limit
         step = getattr(env, "imagined_step", None)
         if step is not None and step.sampling_steps != self.budget.sampling_steps:
             raise ValueError(f"the env samples {step.sampling_steps} DDIM steps per imagined step but the budget asks "
                              f"for S={self.budget.sampling_steps}; build the env with the budget's sampling steps "
                              f"(CEMPlanner.from_world_model does)")
-        self.init_std, self.min_std, self.covariance = init_std, min_std, covariance
-        self.warm_start, self.seed, self.evidence_key = warm_start, seed, evidence_key
+        self.init_std, self.min_std, self.covariance = self.config.init_std, self.config.min_std, self.config.covariance
+        self.warm_start, self.seed, self.evidence_key = self.config.warm_start, self.config.seed, evidence_key
         self.out_keys = ["action", "plan_actions", "plan_evidence", "plan_return"]
         high = self.action_spec.space.high
         self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32).reshape(3), persistent=False)
@@ -170,20 +211,22 @@ class CEMPlanner(MPCPlannerBase):
         self.reset()
 
     @classmethod
-    def from_world_model(cls, world_model, budget: PlannerBudget | str = "cpu", reward: nn.Module | None = None,
-                         readout=None, use_cache: bool = True, seed: int = 0, **kwargs) -> "CEMPlanner":
+    def from_world_model(cls, world_model, config: PlannerConfig | PlannerBudget | str = "cpu",
+                         reward: nn.Module | None = None, readout=None, use_cache: bool = True,
+                         **options) -> "CEMPlanner":
         """The planner on a :class:`ImaginedTrackingEnv` built for the budget's sampling steps.
 
         Args:
             world_model: a trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`.
-            budget: a :class:`PlannerBudget` or preset name.
+            config: a :class:`PlannerConfig`, or a budget for the default one; its seed also seeds
+                the env's imagined noise.
             reward, readout, use_cache: passed to :meth:`ImaginedTrackingEnv.from_world_model`.
-            seed: seeds the planner's generator and the env's noise.
-            **kwargs: further :class:`CEMPlanner` options.
+            **options: :class:`PlannerConfig` fields that replace ``config``'s.
         """
-        budget = PlannerBudget.preset(budget) if isinstance(budget, str) else budget
-        env = ImaginedTrackingEnv.from_world_model(world_model, budget.sampling_steps, use_cache, reward, readout, seed)
-        return cls(env, budget, seed=seed, **kwargs)
+        config = PlannerConfig.of(config, **options)
+        env = ImaginedTrackingEnv.from_world_model(world_model, config.planner_budget.sampling_steps, use_cache, reward,
+                                                   readout, config.seed)
+        return cls(env, config)
 
     @property
     def denoising_passes(self) -> int:

@@ -17,7 +17,7 @@ episode start, or add TorchRL's ``InitTracker`` to the env (``is_init`` drops it
 The benchmark runner (:mod:`cstwm_torchrl.evaluation`) runs it like every other method.
 
 Example:
-    >>> policy = MPCPolicy.from_checkpoint("runs/cpu_full/best", budget="cpu")
+    >>> policy = MPCPolicy.from_checkpoint("runs/cpu_full/best", "cpu")
     >>> env = make_env("apartment", "val", episode_seeds=[0])
     >>> td = env.rollout(3, policy)
     >>> td["plan_evidence"].shape
@@ -33,13 +33,15 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
+from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
-from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
 from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence
+from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
+from cstwm_torchrl.world_model.diffusion import DiffusionTransition
+from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.world_model.transition import load_transition
 
 
 class ViewEncoder(nn.Module):
@@ -82,27 +84,27 @@ class MPCPolicy(TensorDictSequential):
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
 
     @classmethod
-    def from_checkpoint(cls, world_model: str | os.PathLike, budget: PlannerBudget | str = "cpu",
+    def from_checkpoint(cls, world_model: str | os.PathLike, planner: PlannerConfig | PlannerBudget | str = "cpu",
                         detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
-                        reward: RewardConfig = RewardConfig(), seed: int = 0, device: str | torch.device = "cpu",
-                        latent_head: str | os.PathLike | None = None, **planner_kwargs) -> "MPCPolicy":
+                        reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
+                        latent_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
             world_model: checkpoint directory of the transition.
-            budget: planner budget (a :class:`PlannerBudget` or preset name).
+            planner: a :class:`~cstwm_torchrl.planning.cem.PlannerConfig`, or a budget (a
+                :class:`PlannerBudget` or preset name) for the default one; its seed also seeds the
+                imagined noise.
             detector: a detector or a :func:`~cstwm_torchrl.data.detectors.load_detector` name.
             codec: directory of the VAE (default: the shipped ``cpu`` codec).
             reward: the objective's weights (paper defaults).
-            seed: seeds the planner and the imagined noise.
             latent_head: directory of a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` trained on
                 this codec's latents: it reads the evidence of every imagined future from the imagined
                 latent (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`); default (None): the
                 transition's own evidence head.
-            **planner_kwargs: further :class:`CEMPlanner` options (``covariance=``, ``init_std=`` ...).
+            **planner_options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace
+                ``planner``'s (``seed=``, ``rate_limit=``, ``covariance=`` ...).
         """
-        from cstwm_torchrl.world_model.transition import load_transition
-
         transition = load_transition(world_model).to(device).eval()
         model = DiffusionTransition(transition)
         readout = None
@@ -112,15 +114,16 @@ class MPCPolicy(TensorDictSequential):
                 raise ValueError(f"the latent head {latent_head} reads latents {head.config.latent_shape} but the world model "
                                  f"imagines {tuple(transition.config.latent_shape)}")
             readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
-        planner = CEMPlanner.from_world_model(model, budget, reward=TrackingReward(reward, transition.robot),
-                                              readout=readout, seed=seed, **planner_kwargs)
+        cem = CEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
+                                          readout=readout, **planner_options)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
-        return cls(detector, LatentCodec.load(codec, device).eval(), planner)
+        return cls(detector, LatentCodec.load(codec, device).eval(), cem)
 
     @classmethod
-    def on_simulator(cls, robot, budget: PlannerBudget | str = "cpu", detector: str | EvidenceDetector = "learned",
-                     codec: str | os.PathLike = SHIPPED_CODEC, reward: RewardConfig = RewardConfig(), seed: int = 0,
-                     device: str | torch.device = "cpu", **planner_kwargs) -> "MPCPolicy":
+    def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = "cpu",
+                     detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
+                     reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
+                     **planner_options) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
         The planner is a :class:`~cstwm_torchrl.planning.simulator_cem.SimulatorCEMPlanner`: it executes its
@@ -129,15 +132,13 @@ class MPCPolicy(TensorDictSequential):
 
         Args:
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
-            budget, detector, codec, reward, seed, device, **planner_kwargs: as :meth:`from_checkpoint`.
+            planner, detector, codec, reward, device, **planner_options: as :meth:`from_checkpoint`.
         """
-        from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
-
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         codec = LatentCodec.load(codec, device).eval()
-        planner = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), budget,
-                                      latent_shape=codec.config.latent_shape, seed=seed, **planner_kwargs)
-        policy = cls(detector, codec, planner)
+        cem = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), planner,
+                                  latent_shape=codec.config.latent_shape, **planner_options)
+        policy = cls(detector, codec, cem)
         policy.name = "sim-cem"
         return policy
 

@@ -26,7 +26,7 @@ only the steps that remain are simulated and scored (the rest would be equal for
 candidate); their evidence repeats the last simulated step's.
 
 Example:
-    >>> planner = SimulatorCEMPlanner(load_detector("learned"), TrackingReward(RewardConfig(), robot), budget="cpu")
+    >>> planner = SimulatorCEMPlanner(load_detector("learned"), TrackingReward(RewardConfig(), robot), "cpu")
     >>> planner.attach(task_of(env))          # the live ManiSkill task of a make_env env
     >>> out = planner(start_state(z0, h0, x0, a_prev))
     >>> out["action"].shape, out["plan_evidence"].shape
@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
+from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
 
@@ -129,20 +129,22 @@ class SimulatorCEMPlanner(CEMPlanner):
     Args:
         detector: reads the simulated views' evidence (usually the detector the policy reads H_0 with).
         reward: the objective, a :class:`~cstwm_torchrl.planning.objective.TrackingReward` (its robot is the task's).
-        budget: a :class:`~cstwm_torchrl.planning.cem.PlannerBudget` or preset name; its S is unused.
+        config: a :class:`~cstwm_torchrl.planning.cem.PlannerConfig`, or a budget for the default one
+            (its S is unused).
         latent_shape: (C, h, w) of the start state's ``latent`` (read, unused: the policy chain is the
             world-model planners' one, detector -> encoder -> planner).
-        **kwargs: further :class:`~cstwm_torchrl.planning.cem.CEMPlanner` options (``seed=``, ``init_std=`` ...).
+        **options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace ``config``'s
+            (``seed=``, ``init_std=`` ...).
 
     Plans one start state at a time (batch () or [1]): there is one simulator.
     """
 
-    def __init__(self, detector: EvidenceDetector, reward: TrackingReward, budget: PlannerBudget | str = "cpu",
-                 latent_shape=(4, 16, 16), **kwargs):
+    def __init__(self, detector: EvidenceDetector, reward: TrackingReward,
+                 config: PlannerConfig | PlannerBudget | str = "cpu", latent_shape=(4, 16, 16), **options):
         # the env gives the planner its action spec; its world model is the objective's part of
         # ImaginedTrackingEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
         env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(reward.robot, reward)), latent_shape, reward.robot)
-        super().__init__(env, budget, **kwargs)
+        super().__init__(env, config, **options)
         self.reward = reward
         self.simulator = SimulatorRollout(detector)
 

@@ -8,10 +8,10 @@
 """
 
 from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
-from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
-                                                  save_transition)
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
+from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
+                                                  save_transition)
 
 __all__ = ["VARIANTS", "CausalTransition", "CodecConfig", "LatentCodec", "LatentEvidenceHead", "LatentHeadConfig",
            "TransitionConfig", "DiffusionTransition", "load_transition", "save_transition"]
