@@ -14,38 +14,58 @@ Splits are scene-disjoint by construction (fixed scene seed ranges per split).
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+import tyro
 
 import cstwm_envs
+from cstwm_envs import TaskConfig
 from cstwm_torchrl.data.datasets import CollectionConfig, collect, summarise
 
 
+@dataclass
+class Args:
+    """Logged data sets of the noisy expert (recipes/collect.py); the task and noise defaults are
+    :class:`cstwm_envs.TaskConfig`'s and :class:`~cstwm_torchrl.data.datasets.CollectionConfig`'s."""
+
+    out: Path
+    """The data sets' parent directory (OUT/train, OUT/val, OUT/test)."""
+    family: Literal[cstwm_envs.FAMILIES] = TaskConfig.scene_family
+    protocol: Literal[cstwm_envs.PROTOCOLS] = TaskConfig.protocol
+    train_episodes: int = 40
+    """train episodes (0: skip the split)."""
+    val_episodes: int = 8
+    """val episodes (0: skip the split)."""
+    test_episodes: int = 8
+    """test episodes (0: skip the split)."""
+    workers: int = 2
+    """Simulator processes (at most the episodes of a split)."""
+    noise_std: float = CollectionConfig.noise_std
+    burst_prob: float = CollectionConfig.burst_prob
+    image_size: int = TaskConfig.image_size
+    num_distractors: int = TaskConfig.num_distractors
+    max_steps: int = TaskConfig.max_episode_steps
+    """The episodes' step limit."""
+
+    def configs(self) -> dict[str, CollectionConfig]:
+        """What each split collects (checked on construction); splits with 0 episodes are left out."""
+        return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes,
+                                        workers=min(self.workers, episodes), noise_std=self.noise_std,
+                                        burst_prob=self.burst_prob, image_size=self.image_size,
+                                        num_distractors=self.num_distractors, max_episode_steps=self.max_steps)
+                for split, episodes in (("train", self.train_episodes), ("val", self.val_episodes),
+                                        ("test", self.test_episodes)) if episodes != 0}
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--family", default="apartment", choices=list(cstwm_envs.FAMILIES))
-    p.add_argument("--protocol", default="standard", choices=list(cstwm_envs.PROTOCOLS))
-    for split, default in (("train", 40), ("val", 8), ("test", 8)):
-        p.add_argument(f"--{split}-episodes", type=int, default=default, help=f"{split} episodes (0: skip the split)")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--noise-std", type=float, default=0.2)
-    p.add_argument("--burst-prob", type=float, default=0.05)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--num-distractors", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=200)
-    p.add_argument("--out", type=Path, required=True)
-    args = p.parse_args(argv)
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    configs = args.configs()  # every split's settings are checked before the first is collected
     summaries = {}
-    for split in ("train", "val", "test"):
-        episodes = getattr(args, f"{split}_episodes")
-        if episodes == 0:
-            continue
-        config = CollectionConfig(args.family, split, args.protocol, episodes=episodes,
-                                  workers=min(args.workers, episodes), noise_std=args.noise_std,
-                                  burst_prob=args.burst_prob, image_size=args.image_size,
-                                  num_distractors=args.num_distractors, max_episode_steps=args.max_steps)
-        print(f"[collect] {args.family}/{split}: {episodes} episodes -> {args.out / split}", flush=True)
+    for split, config in configs.items():
+        print(f"[collect] {args.family}/{split}: {config.episodes} episodes -> {args.out / split}", flush=True)
         collect(args.out / split, config)
         summaries[split] = summarise(args.out / split)
         print(json.dumps({k: v for k, v in summaries[split].items() if k != "settings"}, indent=1), flush=True)

@@ -1,4 +1,5 @@
 import os
+import sys
 
 import pytest
 
@@ -32,8 +33,10 @@ def recipe():
     from pathlib import Path
 
     def load(name):
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py")
+        spec = importlib.util.spec_from_file_location(f"recipe_{name}",
+                                                      Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py")
         module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
         spec.loader.exec_module(module)
         return module
 

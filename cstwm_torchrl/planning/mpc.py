@@ -5,7 +5,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 
 1. an evidence detector (default: the shipped RGB CNN) reads ``rgb`` and writes
    ``evidence`` (H_0 = (H_vis, H_area)) and ``evidence_box``;
-2. :class:`ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
+2. :class:`~cstwm_torchrl.planning.world_model_env.ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
 3. the :class:`~cstwm_torchrl.planning.cem.CEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
@@ -31,37 +31,16 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
 
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
 from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
-from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence
+from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence, ViewEncoder
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
 from cstwm_torchrl.world_model.transition import load_transition
-
-
-class ViewEncoder(nn.Module):
-    """Z = E(O): uint8 views [*B, S, S, 3] -> scaled latents [*B, C, h, w] (posterior mean).
-
-    Args:
-        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` the world model was trained on.
-    """
-
-    def __init__(self, codec: LatentCodec):
-        super().__init__()
-        self.codec = codec
-
-    @torch.no_grad()
-    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        if rgb.ndim < 3:
-            raise ValueError(f"rgb must be [*B, H, W, 3] uint8, got {tuple(rgb.shape)}")
-        batch = rgb.shape[:-3]
-        latent = self.codec.encode(rgb.reshape(-1, *rgb.shape[-3:]))
-        return latent.reshape(*batch, *latent.shape[1:]).to(rgb.device)
 
 
 class MPCPolicy(TensorDictSequential):

@@ -1,10 +1,13 @@
-"""The world model as a TorchRL env: imagination one step at a time, for planners.
+"""The world model as a TorchRL ``WorldModel`` and env: imagination one step at a time, for planners.
 
-:class:`ImaginedTrackingEnv` is a ``torchrl.envs.model_based.ModelBasedEnvBase`` with
-``batch_size=()``, so a planner can feed candidate batches of any shape ([N] or [B, N]).
-Its state is the paper's structured state plus what the objective needs, all carried in
-both ``state_spec`` and ``observation_spec`` (TorchRL carries only state that is also an
-observation):
+:func:`tracking_world_model` composes CST-WM as a ``torchrl.modules.WorldModel`` (encoder:
+detector + VAE encode; dynamics: the transition step, the evidence read-out and the
+kinematics; reward head: the objective; decoder: VAE decode), and
+:class:`ImaginedTrackingEnv` is the ``torchrl.envs.model_based.WorldModelEnv`` that rolls it
+out, with ``batch_size=()`` so that a planner can feed candidate batches of any shape
+([N] or [B, N]). Its state is the paper's structured state plus what the objective needs,
+all carried in both ``state_spec`` and ``observation_spec`` (TorchRL carries only state
+that is also an observation):
 
 =================  ====================  ===============================================
 key                shape                 meaning
@@ -15,10 +18,12 @@ key                shape                 meaning
 ``prev_action``    [*N, 3] float         a_{t-1}, the previous (for t = 0: last executed) action
 ``action``         [*N, 3] float         a_t = (vx, vy, omega), bounded by the robot's box
 ``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
+``rgb``            [*N, S, S, 3] uint8   the decoded view (only with a decoder)
 =================  ====================  ===============================================
 
-Its world model is a ``TensorDictSequential`` of separate ``TensorDictModule`` s, any of
-which a user can swap (:func:`world_model_modules` builds the default):
+One imagined step is a chain of separate ``TensorDictModule`` s, any of which a user can
+swap; all of them write root keys in place, so the state after a step is the input of the
+next one (no ``("next", ...)`` sub-tensordict to move back):
 
 1. transition step (:class:`ImaginedStep`): ``latent, evidence, pose, action -> latent,
    head_evidence``, S DDIM passes with the step context cached;
@@ -30,9 +35,15 @@ which a user can swap (:func:`world_model_modules` builds the default):
    displacement -> reward``;
 5. ``action -> prev_action`` (the smoothness limit of the next step compares with it).
 
+In the ``WorldModel``, steps 1-3 are its ``dynamics`` and steps 4-5 its ``reward_head``:
+the carry ``action -> prev_action`` must run after the reward, the last reader of
+a_{t-1}, and TorchRL runs the reward head after the dynamics. :func:`world_model_modules`
+builds the same five modules as one flat ``TensorDictSequential``.
+
 Example:
-    >>> env = ImaginedTrackingEnv.from_world_model(world_model, sampling_steps=4)
-    >>> start = env.reset(TensorDict(latent=z0, evidence=h0, pose=x0, prev_action=a_prev))
+    >>> world_model = tracking_world_model(transition, codec, detector, sampling_steps=4)
+    >>> env = ImaginedTrackingEnv(world_model, codec.config.latent_shape, transition.transition.robot)
+    >>> start = env.reset(world_model.encode(observation))    # rgb [S, S, 3] uint8, pose [3], prev_action [3]
     >>> rollout = env.rollout(4, auto_reset=False, tensordict=start.expand(32).clone())
     >>> rollout["next", "reward"].shape
     torch.Size([32, 4, 1])
@@ -40,15 +51,19 @@ Example:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.model_based import ModelBasedEnvBase
+from torchrl.envs.model_based import ModelBasedEnvBase, WorldModelEnv
+from torchrl.modules import WorldModel
 
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
+from cstwm_torchrl.data.detectors import load_detector
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
@@ -176,10 +191,24 @@ class Kinematics(nn.Module):
         return next_pose, (next_pose[..., :2] - pose[..., :2]).norm(dim=-1)
 
 
+def transition_modules(world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
+                       readout: TensorDictModule | None = None, seed: int = 0,
+                       common_noise: bool = True) -> list[TensorDictModule]:
+    """Steps 1-2 of the module docstring: the :class:`ImaginedStep` and the evidence read-out
+    (default :class:`HeadEvidence` on ``head_evidence``). Arguments as :func:`world_model_modules`."""
+    return [
+        TensorDictModule(ImaginedStep(world_model, sampling_steps, use_cache, common_noise, seed),
+                         in_keys=["latent", "evidence", "pose", "action"], out_keys=["latent", "head_evidence"]),
+        readout if readout is not None else
+        TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"]),
+    ]
+
+
 def world_model_modules(world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                         reward: nn.Module | None = None, readout: TensorDictModule | None = None,
                         seed: int = 0, common_noise: bool = True) -> TensorDictSequential:
-    """The default ``TensorDictSequential`` of :class:`ImaginedTrackingEnv` (see the module docstring).
+    """One imagined step as a flat ``TensorDictSequential`` of the five modules of the module docstring
+    (the same modules, in the same order, as the ``step_module`` of :func:`tracking_world_model`).
 
     Args:
         world_model: the trained world model.
@@ -188,15 +217,13 @@ def world_model_modules(world_model: DiffusionTransition, sampling_steps: int = 
             default :class:`TrackingReward` with the paper's weights and the model's robot.
         readout: a ``TensorDictModule`` writing ``evidence``; default :class:`HeadEvidence` on
             ``head_evidence``.
+
+    Example:
+        >>> step = world_model_modules(model, sampling_steps=4)
+        >>> out = imagine_candidates(step, start, actions)     # start batch [B], actions [B, N, T, 3]
     """
-    robot = world_model.transition.robot
-    return TensorDictSequential(
-        TensorDictModule(ImaginedStep(world_model, sampling_steps, use_cache, common_noise, seed),
-                         in_keys=["latent", "evidence", "pose", "action"], out_keys=["latent", "head_evidence"]),
-        readout if readout is not None else
-        TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"]),
-        *objective_modules(robot, reward),
-    )
+    transition = transition_modules(world_model, sampling_steps, use_cache, readout, seed, common_noise)
+    return TensorDictSequential(*transition, *objective_modules(world_model.transition.robot, reward))
 
 
 def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> list[TensorDictModule]:
@@ -210,20 +237,197 @@ def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> li
     ]
 
 
-class ImaginedTrackingEnv(ModelBasedEnvBase):
-    """Imagined tracking as a TorchRL env (``batch_size=()``, any input batch shape).
+class StartState(TensorDictModuleBase):
+    """The encoder's last module: checks that the start state S_0 is complete and makes it contiguous.
+
+    Reads and writes ``latent`` [*B, C, h, w], ``evidence`` [*B, 2], ``pose`` [*B, 3] and
+    ``prev_action`` [*B, 3] (same values). The pose (odometry) and the previous action come
+    with the real observation; the latent and the evidence come from the encoder's modules
+    before it, or from the caller for a state that is already encoded.
+
+    Contiguous because the VAE's posterior mean is a channel slice of its moments: a clone
+    keeps those strides, which then differ between an [N] and a [B, N] expansion of the same
+    start state, and with them the last bits of the transition's matrix products; from a
+    contiguous start, a rollout of N candidates and :func:`imagine_candidates` agree bit for bit.
+
+    Example:
+        >>> StartState()(start_state(z0, h0, x0, a_prev))    # the same tensordict
+    """
+
+    in_keys = list(STATE_KEYS)
+    out_keys = list(STATE_KEYS)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in STATE_KEYS if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"a start state needs {list(STATE_KEYS)}; missing {missing}")
+        for key in STATE_KEYS:
+            tensordict.set(key, tensordict.get(key).contiguous())
+        return tensordict
+
+
+class ViewEncoder(nn.Module):
+    """Z = E(O): uint8 views [*B, S, S, 3] -> scaled latents [*B, C, h, w] (posterior mean).
 
     Args:
-        world_model: a ``TensorDictSequential`` over the keys of the module docstring
-            (:func:`world_model_modules` builds the default one).
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` the world model was trained on.
+    """
+
+    def __init__(self, codec: LatentCodec):
+        super().__init__()
+        self.codec = codec
+
+    @torch.no_grad()
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        if rgb.ndim < 3:
+            raise ValueError(f"rgb must be [*B, H, W, 3] uint8, got {tuple(rgb.shape)}")
+        batch = rgb.shape[:-3]
+        latent = self.codec.encode(rgb.reshape(-1, *rgb.shape[-3:]))
+        return latent.reshape(*batch, *latent.shape[1:]).to(rgb.device)
+
+
+class ViewDecoder(nn.Module):
+    """O = D(Z): scaled latents [*B, C, h, w] -> uint8 views [*B, S, S, 3] with the world model's VAE.
+
+    Args:
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` the world model was trained on.
+
+    Example:
+        >>> ViewDecoder(codec)(torch.zeros(2, 5, *codec.config.latent_shape)).shape
+        torch.Size([2, 5, 64, 64, 3])
+    """
+
+    def __init__(self, codec):
+        super().__init__()
+        self.codec = codec
+
+    @property
+    def view_shape(self) -> tuple[int, int, int]:
+        """(S, S, 3) of the decoded views."""
+        side = self.codec.config.image_size
+        return (side, side, 3)
+
+    @torch.no_grad()
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        batch = latent.shape[:-3]
+        frames = self.codec.decode(latent.reshape(-1, *latent.shape[-3:]))
+        return frames.reshape(*batch, *frames.shape[1:]).to(latent.device)
+
+
+def tracking_encoder(codec=None, detector=None) -> TensorDictSequential:
+    """The encoder of :func:`tracking_world_model`: a real observation -> the start state S_0 (in place).
+
+    Args:
+        codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` whose encoder writes ``latent``
+            [*B, C, h, w] from ``rgb`` [*B, S, S, 3] uint8 (:class:`ViewEncoder`,
+            as the MPC policy encodes); None: the observation carries ``latent`` already.
+        detector: an :class:`~cstwm_torchrl.data.detectors.EvidenceDetector` writing ``evidence``
+            [*B, 2] (and ``evidence_box`` [*B, 4]), or a :func:`~cstwm_torchrl.data.detectors.load_detector`
+            name; None: the observation carries ``evidence`` already.
+
+    ``pose`` [*B, 3] and ``prev_action`` [*B, 3] pass through; :class:`StartState` checks that
+    all four state keys are there.
+
+    Example:
+        >>> encoder = tracking_encoder(LatentCodec.load(SHIPPED_CODEC), "learned")
+        >>> encoder(make_env("hall", "val").reset())["latent"].shape
+        torch.Size([4, 16, 16])
+    """
+    modules = []
+    if detector is not None:
+        modules.append(load_detector(detector) if isinstance(detector, (str, Path)) else detector)
+    if codec is not None:
+        modules.append(TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"]))
+    return TensorDictSequential(*modules, StartState())
+
+
+def tracking_world_model(transition: DiffusionTransition, codec=None, detector=None, sampling_steps: int = 10,
+                         use_cache: bool = True, reward: nn.Module | None = None,
+                         readout: TensorDictModule | None = None, seed: int = 0, common_noise: bool = True,
+                         decoder: bool = False) -> WorldModel:
+    """CST-WM as a ``torchrl.modules.WorldModel`` (module docstring).
+
+    - ``encoder``: :func:`tracking_encoder` (detector -> ``evidence``, VAE encode -> ``latent``);
+    - ``dynamics``: the :class:`ImaginedStep`, the evidence read-out and the :class:`Kinematics`
+      (steps 1-3);
+    - ``reward_head``: the reward and ``action -> prev_action`` (steps 4-5; the carry follows the
+      reward because the reward reads a_{t-1} and TorchRL runs the reward head after the dynamics);
+    - ``decoder`` (``decoder=True``): :class:`ViewDecoder`, ``latent -> rgb``. TorchRL's
+      ``step_module`` includes the decoder, so every imagined step then also decodes its view
+      (imagined videos); planners leave it off.
+
+    Its ``step_module`` computes exactly what :func:`world_model_modules` computes for the same
+    arguments (the same modules in the same order), and :func:`imagine_candidates` drives it.
+
+    Args:
+        transition: the trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`.
+        codec, detector: of :func:`tracking_encoder` (None: the start state is given encoded).
+        sampling_steps, use_cache, reward, readout, seed, common_noise: as :func:`world_model_modules`.
+        decoder: add the VAE decoder (needs ``codec``).
+
+    Example:
+        >>> world_model = tracking_world_model(transition, codec, "learned", sampling_steps=4)
+        >>> start = world_model.encode(observation)           # rgb [*B, S, S, 3], pose [*B, 3], prev_action [*B, 3]
+        >>> start["action"] = torch.zeros(*start.shape, 3)
+        >>> world_model.step(start)["reward"].shape             # [*B, 1]; latent, evidence, pose, prev_action advanced
+    """
+    latent_shape = tuple(transition.config.latent_shape)
+    if codec is not None and tuple(codec.config.latent_shape) != latent_shape:
+        raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
+                         f"imagines {latent_shape}")
+    if decoder and codec is None:
+        raise ValueError("decoder=True needs the codec")
+    kinematics, reward_module, carry = objective_modules(transition.transition.robot, reward)
+    dynamics = TensorDictSequential(
+        *transition_modules(transition, sampling_steps, use_cache, readout, seed, common_noise), kinematics)
+    view_decoder = TensorDictModule(ViewDecoder(codec), in_keys=["latent"], out_keys=["rgb"]) if decoder else None
+    return WorldModel(tracking_encoder(codec, detector), dynamics, TensorDictSequential(reward_module, carry),
+                      decoder=view_decoder)
+
+
+class ImaginedTrackingEnv(WorldModelEnv):
+    """Imagined tracking as TorchRL's ``WorldModelEnv`` (``batch_size=()``, any input batch shape).
+
+    Args:
+        world_model: a ``torchrl.modules.WorldModel`` over the keys of the module docstring
+            (:func:`tracking_world_model` builds the default), or a bare step module (a
+            ``TensorDictModuleBase`` writing the next state and ``reward`` in place, e.g.
+            :func:`world_model_modules`), which becomes the dynamics of a ``WorldModel`` whose
+            encoder is :class:`StartState` and whose reward head is empty.
         latent_shape: (C, h, w) of the latents.
         robot: the platform, for the action bounds.
         device: device of the env.
+        view_shape: (S, S, 3) of the ``rgb`` observation of a world model with a decoder (default:
+            its :class:`ViewDecoder`'s).
 
-    A reset takes the start state from the tensordict it is given (``latent``, ``evidence``,
-    ``pose``, ``prev_action``; all four, any batch shape); without one it returns a zero
-    state of batch shape () (spec checks). Planners usually skip reset and roll out from
-    the start state directly (``auto_reset=False``).
+    ``env.world_model`` is the ``WorldModel``'s ``step_module``, as in ``WorldModelEnv``
+    (:func:`imagine_candidates` drives it); :attr:`full_model` is the whole ``WorldModel``,
+    and :meth:`encode` / :meth:`decode` reach its encoder and decoder. A reset takes the
+    start state from the tensordict it is given (``latent``, ``evidence``, ``pose``,
+    ``prev_action``; all four, any batch shape; with a decoder also ``rgb``, decoded from
+    the latent if absent); without one it returns a zero state of batch shape () (spec
+    checks). Planners usually skip reset and roll out from the start state directly
+    (``auto_reset=False``).
+
+    ``WorldModelEnv``'s contract holds: a step runs the step module in latent space, never
+    the encoder, and a reset starts from the caller's encoded state. Three parts of its
+    implementation assume what this env cannot have, and are overridden:
+
+    - ``__init__``: ``WorldModelEnv`` copies the specs of a reference env and expands them to
+      a fixed batch size. The planner's candidates come as [N] or [B, N] batches whose sizes
+      change with the budget, so the batch size is () (which ``WorldModelEnv`` cannot expand
+      leaf specs to), and the imagined state (latent, evidence, pose, previous action) has no
+      real env to copy from; the specs are built here and ``ModelBasedEnvBase.__init__`` is
+      called directly.
+    - ``_step``: ``WorldModelEnv`` reads the step's outputs under ``("next", ...)``. Here every
+      module writes root keys in place: the planner's hot loop (:func:`imagine_candidates`)
+      feeds each step's output to the next step without moving keys, and the swappable
+      read-outs and rewards (``in_keys=["latent"]`` meaning the imagined latent) are written
+      against root keys; ``ModelBasedEnvBase``'s root-key step is used.
+    - ``_reset``: ``WorldModelEnv`` needs only ``latent`` and fills the done flags with the
+      spec's zeros at its batch size ([1] for a () batch, which does not fit an [N] batch).
+      Here a reset needs the whole start state, and neither it nor a step writes done flags
+      (imagined episodes never end): ``EnvBase`` completes them at the input's batch shape.
 
     Example:
         >>> env = ImaginedTrackingEnv.from_world_model(world_model, sampling_steps=4)
@@ -231,9 +435,14 @@ class ImaginedTrackingEnv(ModelBasedEnvBase):
         >>> check_env_specs(env)
     """
 
-    def __init__(self, world_model: TensorDictSequential, latent_shape, robot: RobotConfig,
-                 device: str | torch.device = "cpu"):
-        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+    def __init__(self, world_model: WorldModel | TensorDictModuleBase, latent_shape, robot: RobotConfig,
+                 device: str | torch.device = "cpu", view_shape=None):
+        if not isinstance(world_model, WorldModel):
+            world_model = WorldModel(TensorDictSequential(StartState()), world_model, TensorDictSequential())
+        # WorldModelEnv.__init__ would expand a reference env's specs to a fixed batch (class docstring)
+        ModelBasedEnvBase.__init__(self, world_model.step_module, device=device, batch_size=torch.Size([]))
+        self._world_model = world_model.to(self.device)
+        self.latent_key = "latent"
         self.robot = robot
         self.latent_shape = tuple(latent_shape)
         high = torch.as_tensor(robot.action_high, dtype=torch.float32)
@@ -244,20 +453,43 @@ class ImaginedTrackingEnv(ModelBasedEnvBase):
             prev_action=Bounded(-high, high, (3,), device=device),
             device=device,
         )
-        self.observation_spec = state.clone()
-        self.state_spec = state.clone()
+        observation = state.clone()
+        if world_model.decoder is not None:
+            view_shape = view_shape or getattr(getattr(world_model.decoder, "module", None), "view_shape", None)
+            if view_shape is None:
+                raise ValueError("a world model with a decoder needs view_shape=(S, S, 3) for its rgb observation")
+            observation["rgb"] = Bounded(0, 255, tuple(view_shape), dtype=torch.uint8, device=device)
+        self.observation_spec = observation
+        self.state_spec = state
         self.action_spec = Bounded(-high, high, (3,), device=device)
         self.reward_spec = Unbounded((1,), device=device)
 
     @classmethod
     def from_world_model(cls, world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                          reward: nn.Module | None = None, readout: TensorDictModule | None = None,
-                         seed: int = 0, common_noise: bool = True,
-                         device: str | torch.device | None = None) -> "ImaginedTrackingEnv":
-        """The env over a trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition` (see :func:`world_model_modules`)."""
+                         seed: int = 0, common_noise: bool = True, device: str | torch.device | None = None, *,
+                         codec=None, detector=None, decoder: bool = False) -> "ImaginedTrackingEnv":
+        """The env over a trained :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`, driven by
+        :func:`tracking_world_model` (all arguments but ``device`` are its; without ``codec`` and ``detector``
+        :meth:`encode` only checks a given start state)."""
         device = device if device is not None else next(world_model.parameters()).device
-        modules = world_model_modules(world_model, sampling_steps, use_cache, reward, readout, seed, common_noise)
-        return cls(modules, world_model.config.latent_shape, world_model.transition.robot, device)
+        model = tracking_world_model(world_model, codec, detector, sampling_steps, use_cache, reward, readout, seed,
+                                     common_noise, decoder)
+        return cls(model, world_model.config.latent_shape, world_model.transition.robot, device)
+
+    @property
+    def full_model(self) -> WorldModel:
+        """The ``torchrl.modules.WorldModel`` (encoder, dynamics, reward head, decoder) this env rolls out."""
+        return self._world_model
+
+    def encode(self, observation: TensorDictBase) -> TensorDictBase:
+        """The start state of a real observation (``rgb`` [*B, S, S, 3] uint8, ``pose``, ``prev_action``),
+        written into ``observation`` by the world model's encoder (its keys: the module docstring's)."""
+        return self._world_model.encode(observation)
+
+    def decode(self, state: TensorDictBase) -> TensorDictBase:
+        """``rgb`` [*B, S, S, 3] uint8 from ``latent`` [*B, C, h, w], written into ``state`` by the decoder."""
+        return self._world_model.decode(state)
 
     @property
     def imagined_step(self) -> ImaginedStep | None:
@@ -267,13 +499,23 @@ class ImaginedTrackingEnv(ModelBasedEnvBase):
                 return module
         return None
 
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is None or not any(k in tensordict.keys() for k in STATE_KEYS):
-            return self.full_state_spec.zero()
+            return self.full_observation_spec.zero()
         missing = [k for k in STATE_KEYS if k not in tensordict.keys()]
         if missing:
             raise KeyError(f"a reset from a start state needs {list(STATE_KEYS)}; missing {missing}")
-        return tensordict.select(*STATE_KEYS).clone()
+        state = tensordict.select(*STATE_KEYS).clone()
+        if "rgb" in self.observation_spec.keys():
+            if "rgb" in tensordict.keys():  # the real view of an encoded observation
+                state.set("rgb", tensordict.get("rgb").clone())
+            else:
+                self.decode(state)
+        return state
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # the modules write root keys in place (class docstring)
+        return ModelBasedEnvBase._step(self, tensordict)
 
     def _set_seed(self, seed: int | None) -> None:
         step = self.imagined_step
@@ -292,7 +534,8 @@ def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase,
     (imagined episodes never end, so there are no done checks or ``step_mdp``).
 
     Args:
-        world_model: the env's ``TensorDictSequential`` (``ImaginedTrackingEnv.world_model``).
+        world_model: a step module writing root keys in place: the env's ``ImaginedTrackingEnv.world_model``
+            (its ``WorldModel``'s ``step_module``), or :func:`world_model_modules`.
         state: start states, batch [B] (``latent``, ``evidence``, ``pose``, ``prev_action``).
         actions: [B, N, T, 3].
         keys: the keys to return after every step.

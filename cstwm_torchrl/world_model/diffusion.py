@@ -8,9 +8,12 @@ L_dist the binary cross-entropy of g_dist for the in-range next distance. The he
 join after a diffusion-only warm start (``heads=False`` in :meth:`DiffusionTransition.loss`).
 A deterministic transition regresses the next latent in one pass (L_diff = MSE).
 
-Imagination (:meth:`DiffusionTransition.imagine`, used by the planner and the diagnostics): from
-start states (Z_0, H_0, x_0) and action sequences [B, T, 3], each imagined step samples
-the next latent with S DDIM steps (``DDIMScheduler``, the train schedule's config), the
+Imagination: :meth:`DiffusionTransition.sample_next` is one imagined step (the planner runs it
+inside :class:`~cstwm_torchrl.planning.world_model_env.ImaginedStep`, the dynamics of the
+``torchrl.modules.WorldModel`` that :func:`~cstwm_torchrl.planning.world_model_env.tracking_world_model`
+composes), and :meth:`DiffusionTransition.imagine` rolls whole sequences (training's
+validation, the diagnostics). From start states (Z_0, H_0, x_0) and action sequences
+[B, T, 3], each imagined step samples the next latent with S DDIM steps (``DDIMScheduler``, the train schedule's config), the
 step context computed once and reused in every pass (cacheable variants); the head is
 read from the final pass (u = 0), and its reading becomes the next evidence input
 0.4 H_vis + 0.6 sqrt(H_area) (App. D protocol); the pose follows the kinematics.
