@@ -34,6 +34,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from cstwm_envs import TaskConfig
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 from cstwm_torchrl.data.detectors import CNNDetectorConfig, ImageEvidenceDetector, view_features, view_input
@@ -60,7 +61,7 @@ class ReactivePolicyConfig:
         0.5
     """
 
-    image_size: int = 64
+    image_size: int = TaskConfig.image_size
     channels: tuple[int, ...] = (24, 48, 64, 96)
     hidden: int = 128
     robot: RobotConfig = field(default_factory=RobotConfig)

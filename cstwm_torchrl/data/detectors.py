@@ -46,6 +46,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from cstwm_envs import TaskConfig
 from cstwm_envs.evidence import BOX_THRESHOLD, VISIBILITY_THRESHOLD, evidence_scalar
 from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 
@@ -202,7 +203,7 @@ class CNNDetectorConfig:
         hidden: width of the fully connected layer before the heads.
     """
 
-    image_size: int = 64
+    image_size: int = TaskConfig.image_size
     channels: tuple[int, ...] = (32, 64, 96, 128)
     hidden: int = 256
 

@@ -13,7 +13,7 @@ from typing import Literal
 import cstwm_envs
 from cstwm_envs import TaskConfig
 from cstwm_torchrl.evaluation.methods import MethodArg, MethodSpec
-from cstwm_torchrl.planning.cem import RATE_LIMITS, PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, RATE_LIMITS, PlannerConfig
 
 
 @dataclass
@@ -83,7 +83,7 @@ class BenchmarkConfig:
 
     def planner_config(self, method: MethodSpec | None = None) -> PlannerConfig:
         """How the planners plan: the rate limit and seed of this benchmark, the budget of ``method``."""
-        return PlannerConfig("cpu" if method is None else method.budget, rate_limit=self.rate_limit,
+        return PlannerConfig(DEFAULT_BUDGET if method is None else method.budget, rate_limit=self.rate_limit,
                              seed=self.planner_seed)
 
     @property

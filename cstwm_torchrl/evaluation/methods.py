@@ -37,7 +37,7 @@ from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import trained_families
 from cstwm_torchrl.data.detectors import detector_checkpoint, load_detector
 from cstwm_torchrl.data.expert import ExpertActor
-from cstwm_torchrl.planning.cem import PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
@@ -48,10 +48,10 @@ BUILTIN_METHODS = ("cst-wm", "sim-cem", "pid", "bc", "expert", "random")
 SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
-def method_label(name: str, budget: str = "cpu", seed: int | None = None) -> str:
+def method_label(name: str, budget: str = DEFAULT_BUDGET, seed: int | None = None) -> str:
     """The label of a method in records, directories and tables: ``name``, ``.seedK`` for training
     seed K, ``@budget`` for a budget other than ``cpu`` (e.g. ``cst-wm.seed1@robot``)."""
-    return name + ("" if seed is None else f"{SEED_SUFFIX}{seed}") + ("" if budget == "cpu" else f"@{budget}")
+    return name + ("" if seed is None else f"{SEED_SUFFIX}{seed}") + ("" if budget == DEFAULT_BUDGET else f"@{budget}")
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class MethodSpec:
 
     name: str
     checkpoint: str | None = None
-    budget: str = "cpu"
+    budget: str = DEFAULT_BUDGET
     latent_head: str | None = None
     seed: int | None = None
 
@@ -102,7 +102,7 @@ class MethodSpec:
         if self.seed is not None and (self.checkpoint is None or not isinstance(self.seed, int) or self.seed < 0):
             raise ValueError(f"a training seed is written NAME{SEED_SUFFIX}K=DIR (K >= 0, the checkpoint of that "
                              f"seed), got {str(self)!r}")
-        if self.budget != "cpu" and not self.plans:
+        if self.budget != DEFAULT_BUDGET and not self.plans:
             raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to planners only")
         PlannerConfig(self.budget)  # an unknown budget fails here, before any episode runs
 
@@ -119,7 +119,7 @@ class MethodSpec:
             raise ValueError(f"{text!r}: '+' must be followed by a latent-head directory")
         seeded = re.fullmatch(rf"(.+){re.escape(SEED_SUFFIX)}(\d+)", name)
         name, seed = (seeded.group(1), int(seeded.group(2))) if seeded else (name, None)
-        return cls(name, checkpoint or None, budget or "cpu", latent_head or None, seed)
+        return cls(name, checkpoint or None, budget or DEFAULT_BUDGET, latent_head or None, seed)
 
     @property
     def is_world_model(self) -> bool:
@@ -156,7 +156,7 @@ class MethodSpec:
         text = method_label(self.name, seed=self.seed)
         text += "" if self.checkpoint is None else f"={self.checkpoint}"
         text += "" if self.latent_head is None else f"+{self.latent_head}"
-        return text if self.budget == "cpu" else f"{text}@{self.budget}"
+        return text if self.budget == DEFAULT_BUDGET else f"{text}@{self.budget}"
 
 
 # A MethodSpec on the command line (tyro): written as MethodSpec.parse reads it

@@ -48,6 +48,7 @@ from torchrl.modules.planners.common import MPCPlannerBase
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # CEMPlanner's rate_limit modes, the default first
+DEFAULT_BUDGET = "cpu"  # the budget of PlannerBudget()'s defaults; method labels leave it out
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,8 @@ class PlannerBudget:
         iterations: M, CEM iterations.
         sampling_steps: S, DDIM passes per imagined step.
 
-    A planning step runs M T S denoising passes over N candidates.
+    A planning step runs M T S denoising passes over N candidates. The defaults are the ``cpu``
+    budget (:data:`DEFAULT_BUDGET`), chosen for the ``cpu`` model on 2 CPU cores.
 
     Example:
         >>> PlannerBudget.preset("robot")
@@ -89,7 +91,7 @@ class PlannerBudget:
             # the paper leaves K of the fast budget open ("-"); 8 keeps its N/K ratio of 8
             "fast": cls(horizon=6, candidates=64, elites=8, iterations=2, sampling_steps=10),
             "robot": cls(horizon=4, candidates=24, elites=8, iterations=2, sampling_steps=10),
-            "cpu": cls(horizon=4, candidates=32, elites=8, iterations=2, sampling_steps=3),
+            DEFAULT_BUDGET: cls(),  # the field defaults
         }
         if name not in presets:
             raise ValueError(f"unknown planner budget {name!r}; choose one of {sorted(presets)}")
@@ -135,7 +137,7 @@ class PlannerConfig:
         'full'
     """
 
-    budget: PlannerBudget | str = "cpu"
+    budget: PlannerBudget | str = DEFAULT_BUDGET
     rate_limit: str = RATE_LIMITS[0]
     covariance: str = "diagonal"
     init_std: float = 0.25
@@ -154,7 +156,7 @@ class PlannerConfig:
             raise ValueError(f"need 0 < min_std <= init_std, got min_std={self.min_std}, init_std={self.init_std}")
 
     @classmethod
-    def of(cls, config: "PlannerConfig | PlannerBudget | str" = "cpu", **options) -> "PlannerConfig":
+    def of(cls, config: "PlannerConfig | PlannerBudget | str" = DEFAULT_BUDGET, **options) -> "PlannerConfig":
         """``config`` (a PlannerConfig, or a budget for one) with ``options`` (its fields) replaced."""
         if isinstance(config, PlannerConfig):
             return replace(config, **options)
@@ -192,7 +194,7 @@ class CEMPlanner(MPCPlannerBase):
         >>> action = planner(state)["action"]        # [3]
     """
 
-    def __init__(self, env: ImaginedTrackingEnv, config: PlannerConfig | PlannerBudget | str = "cpu",
+    def __init__(self, env: ImaginedTrackingEnv, config: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                  evidence_key: str = "evidence", **options):
         super().__init__(env=env, action_key="action")
         self.config = PlannerConfig.of(config, **options)
@@ -211,7 +213,7 @@ class CEMPlanner(MPCPlannerBase):
         self.reset()
 
     @classmethod
-    def from_world_model(cls, world_model, config: PlannerConfig | PlannerBudget | str = "cpu",
+    def from_world_model(cls, world_model, config: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                          reward: nn.Module | None = None, readout=None, use_cache: bool = True,
                          **options) -> "CEMPlanner":
         """The planner on a :class:`ImaginedTrackingEnv` built for the budget's sampling steps.

@@ -33,7 +33,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget, PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, CEMPlanner, PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
 from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence, ViewEncoder
@@ -63,7 +63,7 @@ class MPCPolicy(TensorDictSequential):
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
 
     @classmethod
-    def from_checkpoint(cls, world_model: str | os.PathLike, planner: PlannerConfig | PlannerBudget | str = "cpu",
+    def from_checkpoint(cls, world_model: str | os.PathLike, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                         detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                         reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                         latent_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
@@ -99,7 +99,7 @@ class MPCPolicy(TensorDictSequential):
         return cls(detector, LatentCodec.load(codec, device).eval(), cem)
 
     @classmethod
-    def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = "cpu",
+    def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                      detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                      reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                      **planner_options) -> "MPCPolicy":

@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget, PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, CEMPlanner, PlannerBudget, PlannerConfig
 from cstwm_torchrl.planning.objective import TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
 
@@ -140,7 +140,7 @@ class SimulatorCEMPlanner(CEMPlanner):
     """
 
     def __init__(self, detector: EvidenceDetector, reward: TrackingReward,
-                 config: PlannerConfig | PlannerBudget | str = "cpu", latent_shape=(4, 16, 16), **options):
+                 config: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET, latent_shape=(4, 16, 16), **options):
         # the env gives the planner its action spec; its world model is the objective's part of
         # ImaginedTrackingEnv's (kinematics, reward): the transition is the simulator, in rollout_returns
         env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(reward.robot, reward)), latent_shape, reward.robot)

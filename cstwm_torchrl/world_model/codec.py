@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from cstwm_envs import TaskConfig
 from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS
 
 PRESETS = ("cpu", "paper")
@@ -53,7 +54,7 @@ class CodecConfig:
         scaling_factor: Z = scaling_factor * posterior mean.
     """
 
-    image_size: int = 64
+    image_size: int = TaskConfig.image_size
     block_out_channels: tuple[int, ...] = (16, 32, 64)
     layers_per_block: int = 1
     latent_channels: int = 4
