@@ -5,7 +5,6 @@
 method of the benchmark (:mod:`cstwm_torchrl.evaluation`) is run by the same TorchRL loop.
 """
 
-
 from __future__ import annotations
 
 import numpy as np
@@ -13,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.data.tracking_env import INFO_KEYS
 
 
 class ActPolicyModule(TensorDictModuleBase):
@@ -51,8 +50,6 @@ class ActPolicyModule(TensorDictModuleBase):
         self.policy.reset(seed)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from cstwm_torchrl.data.tracking_env import INFO_KEYS
-
         if tensordict.batch_dims != 0:
             raise ValueError(f"ActPolicyModule runs one env (batch_size ()), got batch {tuple(tensordict.batch_size)}")
         obs = {k: tensordict.get(k).detach().cpu().numpy() for k in self.in_keys}

@@ -62,16 +62,20 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs import StepCounter, TransformedEnv
+from tqdm import tqdm
 
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS, TaskConfig
+from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
@@ -154,8 +158,6 @@ def provenance(script: str, argv, args, **record) -> dict:
     and its arguments, ``sys.argv[1:]`` when ``argv`` is None), the code version, the settings (the
     parsed ``args``, paths as strings) and ``record`` (data descriptions, figures, times).
     """
-    import sys
-
     arguments = sys.argv[1:] if argv is None else list(argv)
     settings = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
                 for k, v in vars(args).items()}
@@ -247,9 +249,6 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
         >>> manifest = collect("data/hall_val", CollectionConfig("hall", "val", episodes=4, workers=2))
         >>> manifest["rows"], manifest["dropped"]
     """
-    from torchrl.collectors import Collector, MultiSyncCollector
-    from tqdm import tqdm
-
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     settings = asdict(config)
@@ -401,8 +400,6 @@ def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 2
     fingerprint for every committed row are kept as they are (their record is returned, with
     ``"skipped": True``) unless ``force``; new rows or another codec re-encode the whole data set.
     """
-    from tqdm import tqdm
-
     path = Path(path)
     target, record_path = path / "latents" / name, path / "latents" / f"{name}.json"
     if fingerprint is not None and not force and record_path.exists():
@@ -448,8 +445,6 @@ def summarise(path: str | os.PathLike) -> dict:
     Example:
         >>> print(json.dumps(summarise("data/apartment/train"), indent=1))
     """
-    from cstwm_envs.evidence import VISIBILITY_THRESHOLD
-
     buffer, manifest = open_dataset(path)
     rows = buffer[:]
     high = torch.as_tensor(RobotConfig().action_high, dtype=torch.float32)

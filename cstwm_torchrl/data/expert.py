@@ -11,7 +11,6 @@ valid commands would: the executed action then equals the logged one, and the da
 of :mod:`cstwm_torchrl.data.datasets` drops only what another policy sent outside the limits.
 """
 
-
 from __future__ import annotations
 
 import numpy as np

@@ -25,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass, replace
@@ -96,8 +97,6 @@ class CodecConfig:
 def codec_fingerprint(path: str | os.PathLike) -> str:
     """A digest of a saved codec directory (:meth:`LatentCodec.save`: config, codec.json and weights),
     recorded beside precomputed latents so that they are re-encoded only when the codec changed."""
-    import hashlib
-
     digest = hashlib.sha256()
     for file in sorted(p for p in Path(path).iterdir() if p.suffix in (".json", ".safetensors")):
         if file.name != "provenance.json":  # describes how it was trained, not what it computes
