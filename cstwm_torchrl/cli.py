@@ -12,30 +12,39 @@ measured max |dE/da| and max |dE/dO . v| on a random input.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
+from typing import Literal
+
+import tyro
+
+from cstwm_torchrl.world_model.codec import PRESETS
+from cstwm_torchrl.world_model.transition import VARIANTS, TransitionConfig, format_card, model_card
+
+
+@dataclass
+class ModelInfo:
+    """Parameters, FLOPs and structure Jacobians of a transition configuration."""
+
+    preset: Literal[PRESETS] = "cpu"
+    variant: Literal[VARIANTS] = "full"
+    json: bool = False
+    """Print the card as JSON."""
+    jacobians: bool = True
+    """Measure the autograd Jacobians (slow at paper size)."""
+
+    def run(self) -> int:
+        card = model_card(TransitionConfig.preset(self.preset, self.variant), jacobians=self.jacobians)
+        card["preset"] = self.preset
+        print(json.dumps(card, indent=1) if self.json else format_card(card))
+        return 0
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="cstwm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest="command", required=True)
-    info = commands.add_parser("model-info", help="parameters, FLOPs and structure Jacobians of a transition")
-    from cstwm_torchrl.world_model.transition import VARIANTS
-
-    info.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
-    info.add_argument("--variant", default="full", choices=list(VARIANTS))
-    info.add_argument("--json", action="store_true", help="print the card as JSON")
-    info.add_argument("--no-jacobians", action="store_true", help="skip the autograd Jacobians (slow at paper size)")
-    args = parser.parse_args(argv)
-
-
-    from cstwm_torchrl.world_model.transition import TransitionConfig, format_card, model_card
-
-    card = model_card(TransitionConfig.preset(args.preset, args.variant), jacobians=not args.no_jacobians)
-    card["preset"] = args.preset
-    print(json.dumps(card, indent=1) if args.json else format_card(card))
-    return 0
+    command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo}, args=argv, prog="cstwm",
+                                                   description=__doc__)
+    return command.run()
 
 
 if __name__ == "__main__":
