@@ -1,5 +1,5 @@
-"""The supervised training loop (and its command-line options) shared by the small learned parts
-(detector, reactive baseline, latent head).
+"""The supervised training loop and its command-line options (:class:`TrainingConfig`), shared by the small
+learned parts (detector, reactive baseline, latent head).
 
 Example:
     >>> history = fit(model, len(rows), lambda index, g: loss_of(rows[index], g), lambda: (val_loss(), {}),
@@ -9,6 +9,7 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -74,20 +75,41 @@ def fit(module: nn.Module, rows: int, batch_loss: Callable[[torch.Tensor, torch.
     return history
 
 
-def add_training_arguments(parser, epochs: int, batch_size: int = 128, lr: float = 2e-3) -> None:
-    """The options every supervised recipe takes: ``--train``, ``--val`` (data set directories), ``--epochs``,
-    ``--batch-size``, ``--lr``, ``--seed`` and ``--out``; :func:`check_training_arguments` validates them."""
-    parser.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
-    parser.add_argument("--val", type=Path, nargs="+", required=True,
-                        help="validation data set directories (other scenes)")
-    parser.add_argument("--epochs", type=int, default=epochs)
-    parser.add_argument("--batch-size", type=int, default=batch_size)
-    parser.add_argument("--lr", type=float, default=lr)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, required=True)
+@dataclass(kw_only=True)
+class TrainingConfig:
+    """The options every supervised recipe takes (the data, :func:`fit`'s schedule, the output), checked on
+    construction. A recipe's CLI subclasses it, adding its own options and restating the defaults that are
+    its own (e.g. ``epochs: int = 20``), so the flags stay ``--train``, ``--val``, ``--epochs``, ``--batch-size``,
+    ``--lr``, ``--seed`` and ``--out``, and ``vars(args)`` (the recorded settings) stays flat.
 
+    Example:
+        >>> @dataclass(kw_only=True)
+        ... class Args(TrainingConfig):
+        ...     epochs: int = 20
+        >>> args = tyro.cli(Args, args=["--train", "a", "b", "--val", "c", "--out", "d"])
+    """
 
-def check_training_arguments(parser, args) -> None:
-    """A clear command-line error for ``--epochs`` or ``--batch-size`` below 1."""
-    if args.epochs < 1 or args.batch_size < 1:
-        parser.error("--epochs and --batch-size must be >= 1")
+    train: list[Path]
+    """Training data set directories."""
+    val: list[Path]
+    """Validation data set directories (other scenes)."""
+    epochs: int = 10
+    """Passes over the training rows."""
+    batch_size: int = 128
+    """Rows per optimiser step."""
+    lr: float = 2e-3
+    """The one-cycle schedule's peak learning rate (AdamW)."""
+    seed: int = 0
+    """Initialisation, shuffling and augmentation."""
+    out: Path
+    """The output directory."""
+
+    def __post_init__(self):
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"--lr must be > 0, got {self.lr}")
+        for name in ("train", "val"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name} needs at least one data set directory")

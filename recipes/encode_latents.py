@@ -14,21 +14,36 @@ changed; ``--force`` re-encodes everything.
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
+
+import tyro
 
 from cstwm_torchrl.data.datasets import write_latents
 from cstwm_torchrl.world_model.codec import LatentCodec, codec_fingerprint
 
 
+@dataclass(kw_only=True)
+class Args:
+    """Precomputed VAE latents of data sets (recipes/encode_latents.py)."""
+
+    codec: Path
+    """A LatentCodec directory (LatentCodec.save)."""
+    data: list[Path]
+    """Data set directories."""
+    name: str | None = None
+    """Name of the latents (None: the codec directory's name)."""
+    force: bool = False
+    """Re-encode data sets whose latents are up to date."""
+
+    def __post_init__(self):
+        if not self.data:
+            raise ValueError("--data needs at least one data set directory")
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--codec", type=Path, required=True, help="a LatentCodec directory (LatentCodec.save)")
-    p.add_argument("--data", type=Path, nargs="+", required=True, help="data set directories")
-    p.add_argument("--name", default=None, help="name of the latents (default: the codec directory's name)")
-    p.add_argument("--force", action="store_true", help="re-encode data sets whose latents are up to date")
-    args = p.parse_args(argv)
+    args = tyro.cli(Args, args=argv, description=__doc__)
     codec = LatentCodec.load(args.codec)
     name = args.name or args.codec.name
     fingerprint = codec_fingerprint(args.codec)

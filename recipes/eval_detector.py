@@ -14,28 +14,43 @@ box-centre error), and writes it as JSON with ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import tyro
 
 from cstwm_torchrl.data.datasets import read_rows
-from cstwm_torchrl.data.detectors import ImageEvidenceDetector, evaluate_detector, load_detector
+from cstwm_torchrl.data.detectors import ImageEvidenceDetector, detector_checkpoint, evaluate_detector, load_detector
 
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
            "centre_error")
 
 
+@dataclass(kw_only=True)
+class Args:
+    """An evidence detector scored on logged data sets (recipes/eval_detector.py)."""
+
+    detector: str = "learned"
+    """'learned' (the shipped CNN), a CNN checkpoint directory or 'grounding-dino:PATH'."""
+    data: list[Path]
+    """Data set directories."""
+    out: Path | None = None
+    """JSON file for the results."""
+
+    def __post_init__(self):
+        if detector_checkpoint(self.detector) is None:  # the privileged reference: no weights, no images read
+            raise ValueError(f"--detector {self.detector} does not read images (the segmentation reference scores 0 error)")
+        if not self.data:
+            raise ValueError("--data needs at least one data set directory")
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--detector", default="learned")
-    p.add_argument("--data", type=Path, nargs="+", required=True, help="data set directories")
-    p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
-    args = p.parse_args(argv)
+    args = tyro.cli(Args, args=argv, description=__doc__)
     detector = load_detector(args.detector)
     if not isinstance(detector, ImageEvidenceDetector):
-        p.error(f"--detector {args.detector} does not read images (the segmentation reference scores 0 error)")
+        raise ValueError(f"--detector {args.detector} does not read images")
     results, everything = {}, []
     for path in args.data:
         rows = read_rows([path], ["rgb", "evidence_any", "box_any"])[0]

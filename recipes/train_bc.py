@@ -22,21 +22,30 @@ kept (early stopping). The defaults (12 epochs) train in about 2.5 minutes on on
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+import tyro
 from tensordict import TensorDict
 
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.baselines.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 from cstwm_torchrl.data.datasets import provenance, read_rows
-from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
+from cstwm_torchrl.training import TrainingConfig, fit
 
 KEYS = ["rgb", "prev_action", "action"]
 MIRROR = torch.tensor([1.0, -1.0, -1.0])  # a horizontal image flip negates vy and omega
+
+
+@dataclass(kw_only=True)
+class Args(TrainingConfig):
+    """The behaviour-cloned reactive baseline (recipes/train_bc.py); the training options are
+    :class:`~cstwm_torchrl.training.TrainingConfig`'s."""
+
+    epochs: int = 12
 
 
 def augment(rgb: torch.Tensor, prev_action: torch.Tensor, action: torch.Tensor, generator: torch.Generator):
@@ -103,10 +112,7 @@ def train(rows: TensorDict, val_rows: TensorDict, config: ReactivePolicyConfig, 
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_training_arguments(p, epochs=12)
-    args = p.parse_args(argv)
-    check_training_arguments(p, args)
+    args = tyro.cli(Args, args=argv, description=__doc__)
 
     # the logged action: the noisy expert's command, kept within the platform's limits (so the executed one)
     rows, train_manifests = read_rows(args.train, KEYS)

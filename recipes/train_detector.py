@@ -17,16 +17,27 @@ val figures (MAE of H_vis, sqrt(H_area) and the scalar input; visibility AUROC).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+import tyro
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
-from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
+from cstwm_torchrl.training import TrainingConfig, fit
+
+
+@dataclass(kw_only=True)
+class Args(TrainingConfig):
+    """The learned RGB evidence detector (recipes/train_detector.py); the other training options are
+    :class:`~cstwm_torchrl.training.TrainingConfig`'s."""
+
+    epochs: int = 20
+    box_weight: float = 4.0
+    """Weight of the box L1 loss."""
 
 
 def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
@@ -40,11 +51,7 @@ def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_training_arguments(p, epochs=20)
-    p.add_argument("--box-weight", type=float, default=4.0, help="weight of the box L1 loss")
-    args = p.parse_args(argv)
-    check_training_arguments(p, args)
+    args = tyro.cli(Args, args=argv, description=__doc__)
     torch.manual_seed(args.seed)
 
     # the "any humanoid" labels, as a "humanoid" prompt reads

@@ -17,18 +17,29 @@ manifests, seed, code version, training time, val AUROC and MAE), and prints the
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+import tyro
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.training import add_training_arguments, check_training_arguments, fit
+from cstwm_torchrl.training import TrainingConfig, fit
 from cstwm_torchrl.world_model.diffusion import head_target
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
+
+
+@dataclass(kw_only=True)
+class Args(TrainingConfig):
+    """The latent evidence head (recipes/train_latent_head.py); the other training options are
+    :class:`~cstwm_torchrl.training.TrainingConfig`'s."""
+
+    epochs: int = 10
+    latents: str = "vae_cpu"
+    """The precomputed latents' name in the data sets (recipes/encode_latents.py)."""
 
 
 def augment(latent: torch.Tensor, generator: torch.Generator, noise: float = 0.1) -> torch.Tensor:
@@ -90,11 +101,7 @@ def train(latent: torch.Tensor, target: torch.Tensor, val_latent: torch.Tensor, 
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_training_arguments(p, epochs=10)
-    p.add_argument("--latents", default="vae_cpu", help="the precomputed latents' name in the data sets")
-    args = p.parse_args(argv)
-    check_training_arguments(p, args)
+    args = tyro.cli(Args, args=argv, description=__doc__)
 
     rows, train_manifests = read_rows(args.train, ["evidence_any"], latents=args.latents)
     val_rows, val_manifests = read_rows(args.val, ["evidence_any"], latents=args.latents)

@@ -17,18 +17,54 @@ posterior mean, on val scenes).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import tyro
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
+
+
+@dataclass(kw_only=True)
+class Args:
+    """The cpu latent codec (recipes/train_vae.py): AdamW under a cosine schedule with warm-up, for a number
+    of steps (not epochs, so not :class:`~cstwm_torchrl.training.TrainingConfig`)."""
+
+    train: list[Path]
+    """Training data set directories."""
+    val: list[Path]
+    """Validation data set directories."""
+    steps: int = 2000
+    """Optimiser steps."""
+    batch_size: int = 32
+    """Frames per step."""
+    lr: float = 1e-3
+    """The schedule's peak learning rate."""
+    kl_weight: float = 1e-5
+    """Weight of the KL term, per latent element."""
+    val_every: int = 500
+    """Steps between val reconstruction errors (and after the last step)."""
+    seed: int = 0
+    """Initialisation, batch sampling and flips."""
+    out: Path
+    """The codec directory."""
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "val_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"--lr must be > 0, got {self.lr}")
+        for name in ("train", "val"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name} needs at least one data set directory")
 
 
 @torch.no_grad()
@@ -44,19 +80,7 @@ def reconstruction_error(codec: LatentCodec, frames: torch.Tensor, batch_size: i
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train", type=Path, nargs="+", required=True, help="training data set directories")
-    p.add_argument("--val", type=Path, nargs="+", required=True, help="validation data set directories")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--kl-weight", type=float, default=1e-5, help="per latent element")
-    p.add_argument("--val-every", type=int, default=500)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
-    args = p.parse_args(argv)
-    if args.steps < 1 or args.batch_size < 1:
-        p.error("--steps and --batch-size must be >= 1")
+    args = tyro.cli(Args, args=argv, description=__doc__)
     torch.manual_seed(args.seed)
     generator = torch.Generator().manual_seed(args.seed)
 
