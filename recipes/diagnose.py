@@ -47,22 +47,26 @@ numbers only) and ``OUT/fidelity.png``. Per-model results are cached in
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import torch
+import tyro
 
+import cstwm_envs
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval, table
 from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import is_visible, load_detector
 from cstwm_torchrl.diagnostics import measures
-from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, TURN_RATES, InterventionConfig, collect_held_still,
-                                         collect_interventions)
+from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, HELD_OUT_SPLITS, TURN_RATES, InterventionConfig,
+                                                    collect_held_still, collect_interventions)
 from cstwm_torchrl.evaluation import load_episode_states
+from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
@@ -72,9 +76,96 @@ from cstwm_torchrl.world_model.transition import load_transition
 
 HORIZONS = (1, 5, 10, 20, 40)
 RESULT_KEYS = {"ranking", "regret", "fidelity", "view_sensitivity", "jacobian", "invariance", "readout"}
+# the bank's sizes of --quick and --paper (the other fields keep InterventionConfig's defaults: 16 states of 40 steps)
 SIZES = {"quick": dict(episodes=1, states_per_episode=2, first_step=2, stride=3, horizon=5),
-         "default": dict(episodes=4, states_per_episode=4, first_step=10, stride=25, horizon=40),
-         "paper": dict(episodes=125, states_per_episode=4, first_step=10, stride=25, horizon=40)}
+         "paper": dict(episodes=125)}
+BANK_FIELDS = ("family", "split", "protocol", "episodes", "states_per_episode", "first_step", "stride", "horizon",
+               "seed_start")  # the options that are InterventionConfig's fields
+
+
+@dataclass
+class Args:
+    """Offline diagnostics (recipes/diagnose.py); the bank's options and defaults are
+    :class:`~cstwm_torchrl.diagnostics.interventions.InterventionConfig`'s."""
+
+    models: Annotated[list[str], tyro.conf.arg(metavar="NAME=DIR")]
+    """NAME=CHECKPOINT_DIR of each model under test."""
+    out: Annotated[Path, tyro.conf.arg(metavar="DIR")]
+    """The output directory (banks, per-model caches, the report)."""
+    family: Literal[cstwm_envs.FAMILIES] = InterventionConfig.family
+    """The scene family of the held-out episodes the states are saved from."""
+    split: Literal[HELD_OUT_SPLITS] = InterventionConfig.split
+    protocol: Literal[cstwm_envs.PROTOCOLS] = InterventionConfig.protocol
+    episodes: int = InterventionConfig.episodes
+    """Episodes (seeds --seed-start ..) to save states from."""
+    states_per_episode: int = InterventionConfig.states_per_episode
+    """States saved per episode (fewer if the episode ends first)."""
+    first_step: int = InterventionConfig.first_step
+    """The first saved step of an episode."""
+    stride: int = InterventionConfig.stride
+    """Steps between saved states."""
+    horizon: int = InterventionConfig.horizon
+    """T, steps every candidate is executed (and imagined) for."""
+    seed_start: int = InterventionConfig.seed_start
+    """The first episode seed."""
+    quick: bool = False
+    """Smoke size: 2 states, 5 steps (1 episode; 3-step held-still runs, 8 read-out starts)."""
+    paper: bool = False
+    """The paper's 500 states (125 episodes; hours on 2 CPU cores)."""
+    sampling_steps: int = PlannerBudget.sampling_steps
+    """S, DDIM steps per imagined step (the cpu budget's)."""
+    planning_horizon: int = 10
+    """Steps the candidates are scored over."""
+    detector: str = "learned"
+    """The detector of the simulated frames: 'learned', 'segmentation', a CNN directory or 'grounding-dino:PATH'."""
+    codec: Path = SHIPPED_CODEC
+    """The VAE that encodes the simulated frames."""
+    target_scale: float = TASK_TARGET_SCALE
+    """alpha, the reference sqrt(H_area) of the objective."""
+    readout_data: list[Path] = field(default_factory=list)
+    """Logged val sets for the evidence read-out table (with --latents precomputed)."""
+    latents: str = "vae_cpu"
+    """The latents' name in the --readout-data sets."""
+    readout_starts: int = 128
+    """Fixed 9-row logged slices of the read-out table."""
+    latent_head: Annotated[Path | None, tyro.conf.arg(metavar="DIR")] = None
+    """A recipes/train_latent_head.py checkpoint: adds its read-out of the imagined latents."""
+    closed_loop: Annotated[Path | None, tyro.conf.arg(metavar="DIR")] = None
+    """A recipes/benchmark.py directory: per-episode |dE/da| of the models named as its methods."""
+    seed: int = 0
+    """Seed of the imagination, the structure inputs and the read-out slices."""
+
+    def __post_init__(self):
+        if self.quick and self.paper:
+            raise ValueError("--quick and --paper are two sizes of the bank: give one")
+        size = "quick" if self.quick else "paper" if self.paper else None
+        for name, value in SIZES.get(size, {}).items():  # the size's values, unless an option says otherwise
+            if getattr(self, name) not in (getattr(InterventionConfig, name), value):
+                raise ValueError(f"--{name.replace('_', '-')} and --{size} both set the bank's size: give one")
+            setattr(self, name, value)
+        for name in ("sampling_steps", "planning_horizon", "readout_starts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        self.checkpoints()
+        self.interventions()
+
+    def checkpoints(self) -> dict[str, Path]:
+        """The models under test: name -> checkpoint directory."""
+        models = {}
+        for item in self.models:
+            name, sep, path = item.partition("=")
+            if not sep or not name or not path:
+                raise ValueError(f"--models takes NAME=CHECKPOINT_DIR, got {item!r}")
+            if name in models:
+                raise ValueError(f"--models names {name!r} twice")
+            models[name] = Path(path)
+        if not models:
+            raise ValueError("--models takes one or more NAME=CHECKPOINT_DIR")
+        return models
+
+    def interventions(self) -> InterventionConfig:
+        """The bank's configuration (checked where it is defined)."""
+        return InterventionConfig(**{name: getattr(self, name) for name in BANK_FIELDS})
 
 
 def simulated_scores(bank: dict, reward: TrackingReward, steps: int) -> torch.Tensor:
@@ -297,37 +388,8 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--models", nargs="+", required=True, help="NAME=CHECKPOINT_DIR of each model under test")
-    p.add_argument("--family", default="apartment")
-    p.add_argument("--split", default="val", choices=["val", "test"])
-    p.add_argument("--protocol", default="standard")
-    p.add_argument("--quick", action="store_true", help="smoke size: 2 states, 5 steps")
-    p.add_argument("--paper", action="store_true", help="the paper's 500 states (hours on 2 CPU cores)")
-    p.add_argument("--sampling-steps", type=int, default=3, help="S, DDIM steps per imagined step (the cpu budget's)")
-    p.add_argument("--planning-horizon", type=int, default=10, help="steps the candidates are scored over")
-    p.add_argument("--detector", default="learned")
-    p.add_argument("--codec", type=Path, default=SHIPPED_CODEC)
-    p.add_argument("--target-scale", type=float, default=TASK_TARGET_SCALE)
-    p.add_argument("--readout-data", type=Path, nargs="*", default=[],
-                   help="logged val sets for the evidence read-out table (with --latents precomputed)")
-    p.add_argument("--latents", default="vae_cpu", help="the latents' name in the --readout-data sets")
-    p.add_argument("--readout-starts", type=int, default=128)
-    p.add_argument("--latent-head", type=Path, default=None,
-                   help="a recipes/train_latent_head.py checkpoint: adds its read-out of the imagined latents")
-    p.add_argument("--closed-loop", type=Path, default=None,
-                   help="a recipes/benchmark.py directory: per-episode |dE/da| of the models named as its methods")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
-    args = p.parse_args(argv)
-    models = {}
-    for item in args.models:
-        name, sep, path = item.partition("=")
-        if not sep or not name or not path:
-            p.error(f"--models takes NAME=CHECKPOINT_DIR, got {item!r}")
-        models[name] = Path(path)
-    size = SIZES["quick" if args.quick else "paper" if args.paper else "default"]
-    config = InterventionConfig(family=args.family, split=args.split, protocol=args.protocol, **size)
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    models, config = args.checkpoints(), args.interventions()
     start = time.time()
     detector, codec = load_detector(args.detector), LatentCodec.load(args.codec)
     bank = collect_interventions(args.out / "interventions", config, detector, codec)

@@ -32,12 +32,14 @@ What it does, top to bottom:
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import torch
+import tyro
 from diffusers.optimization import get_constant_schedule_with_warmup
 from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
@@ -46,10 +48,85 @@ from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
+from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
+                                                  save_transition)
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
+
+
+@dataclass
+class Args:
+    """Transition training (recipes/train_world_model.py); the transition's sizes and variant are
+    :class:`~cstwm_torchrl.world_model.transition.TransitionConfig`'s (a preset, a variant, ``--set`` overrides)."""
+
+    latents: str
+    """Name of the precomputed latents (recipes/encode_latents.py)."""
+    train: list[Path]
+    """The logged training data sets."""
+    val: list[Path]
+    """The logged validation data sets."""
+    preset: Literal[PRESETS] = "cpu"
+    """The TransitionConfig preset (TransitionConfig.preset)."""
+    variant: Literal[VARIANTS] = TransitionConfig.variant
+    """The transition variant (TransitionConfig.variant_of), applied before --set."""
+    set: Annotated[list[str], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="FIELD=VALUE")] = field(
+        default_factory=list)
+    """Override a TransitionConfig field (JSON value), e.g. --set depth=6; repeatable."""
+    steps: int = 6000
+    warmup_steps: int = 1500
+    """Diffusion-only steps before the heads join."""
+    batch_size: int = 64
+    lr: float = 3e-4
+    ema_decay: float = 0.999
+    val_every: int = 500
+    val_starts: int = 128
+    """9-row val slices for the 1- and 8-step evidence."""
+    sampling_steps: int = 10
+    """DDIM steps per imagined step in validation."""
+    seed: int = 0
+    val_seed: int = 1
+    """Seed of the fixed validation material, independent of --seed so that every training seed is scored on
+    the same val pairs and slices."""
+    out: Annotated[Path | None, tyro.conf.arg(metavar="DIR")] = None
+    """Run directory (required unless --evaluate)."""
+    evaluate: Annotated[Path | None, tyro.conf.arg(metavar="CHECKPOINT")] = None
+    """Only validate a saved transition (e.g. OUT/best) on the same fixed val material."""
+
+    def __post_init__(self):
+        if self.out is None and self.evaluate is None:
+            raise ValueError("--out is required (or --evaluate CHECKPOINT)")
+        for name in ("train", "val"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name} takes one or more data set directories")
+        for name in ("steps", "batch_size", "val_every", "val_starts", "sampling_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        self.overrides()
+        if self.evaluate is None:
+            self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig
+
+    def overrides(self) -> dict:
+        """The ``--set`` fields and their (JSON) values."""
+        fields = set(TransitionConfig.__dataclass_fields__)
+        values = {}
+        for item in self.set:
+            name, sep, value = item.partition("=")
+            if not sep or name not in fields:
+                raise ValueError(f"--set takes FIELD=JSON_VALUE with FIELD a TransitionConfig field "
+                                 f"({', '.join(sorted(fields))}), got {item!r}")
+            try:
+                values[name] = json.loads(value)
+            except ValueError as error:
+                raise ValueError(f"--set takes FIELD=JSON_VALUE, got {item!r}: {error}") from None
+        return values
+
+    def transition_config(self) -> TransitionConfig:
+        """The preset made into the variant (or, with --evaluate, the checkpoint's config), with --set applied."""
+        base = load_transition(self.evaluate).config if self.evaluate is not None else \
+            TransitionConfig.preset(self.preset, self.variant)
+        return TransitionConfig.from_dict({**base.to_dict(), **self.overrides()})
 
 
 def pairs(sample, batch_size: int) -> dict:
@@ -85,46 +162,11 @@ def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
-    p.add_argument("--variant", default="full")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a TransitionConfig field (JSON value), e.g. --set depth=6; repeatable")
-    p.add_argument("--latents", required=True, help="name of the precomputed latents (encode_latents.py)")
-    p.add_argument("--train", type=Path, nargs="+", required=True)
-    p.add_argument("--val", type=Path, nargs="+", required=True)
-    p.add_argument("--steps", type=int, default=6000)
-    p.add_argument("--warmup-steps", type=int, default=1500, help="diffusion-only steps before the heads join")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--ema-decay", type=float, default=0.999)
-    p.add_argument("--val-every", type=int, default=500)
-    p.add_argument("--val-starts", type=int, default=128, help="9-row val slices for the 1- and 8-step evidence")
-    p.add_argument("--sampling-steps", type=int, default=10, help="DDIM steps per imagined step in validation")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-seed", type=int, default=1,
-                   help="seed of the fixed validation material, independent of --seed so that every training seed "
-                        "is scored on the same val pairs and slices")
-    p.add_argument("--out", type=Path, default=None, help="run directory (required unless --evaluate)")
-    p.add_argument("--evaluate", type=Path, default=None, metavar="CHECKPOINT",
-                   help="only validate a saved transition (e.g. OUT/best) on the same fixed val material")
-    args = p.parse_args(argv)
-    if args.out is None and args.evaluate is None:
-        p.error("--out is required (or --evaluate CHECKPOINT)")
-    if args.steps < 1 or args.batch_size < 1 or args.val_every < 1:
-        p.error("--steps, --batch-size and --val-every must be >= 1")
+    args = tyro.cli(Args, args=argv, description=__doc__)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(args.seed)
 
-    if args.evaluate is not None:
-        config = load_transition(args.evaluate).config
-    else:
-        config = TransitionConfig.preset(args.preset, args.variant)
-    try:
-        overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    except ValueError as error:
-        p.error(f"--set takes FIELD=JSON_VALUE: {error}")
-    config = TransitionConfig.from_dict({**config.to_dict(), **overrides})
+    config = args.transition_config()
     rows, train_sources = read_rows(args.train, KEYS, latents=args.latents)
     val_rows, val_sources = read_rows(args.val, KEYS, latents=args.latents)
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):

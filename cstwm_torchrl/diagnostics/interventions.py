@@ -51,6 +51,7 @@ from cstwm_envs import TaskConfig
 from cstwm_envs.robot import RobotConfig
 
 CANDIDATES = 32
+HELD_OUT_SPLITS = ("val", "test")  # the splits interventions come from, the default first
 TURN_RATES = (-1.0, -0.5, 0.0, 0.5, 1.0)
 FORWARD_SPEEDS = (-0.3, 0.0, 0.4, 0.8)
 SIDEWAYS_SPEED = 0.5
@@ -75,7 +76,7 @@ class InterventionConfig:
     """
 
     family: str = TaskConfig.scene_family
-    split: str = "val"
+    split: str = HELD_OUT_SPLITS[0]
     protocol: str = TaskConfig.protocol
     episodes: int = 4
     states_per_episode: int = 4
@@ -90,8 +91,9 @@ class InterventionConfig:
 
     def __post_init__(self):
         self.task_config()  # raises on bad task options (checked where they are defined)
-        if self.split not in ("val", "test"):
-            raise ValueError(f"interventions come from held-out scenes: split must be 'val' or 'test', got {self.split!r}")
+        if self.split not in HELD_OUT_SPLITS:
+            raise ValueError(f"interventions come from held-out scenes: split must be one of {HELD_OUT_SPLITS}, "
+                             f"got {self.split!r}")
         for name in ("episodes", "states_per_episode", "stride", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"InterventionConfig.{name} must be >= 1, got {getattr(self, name)}")
