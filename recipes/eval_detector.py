@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 import tyro
 
+from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import ImageEvidenceDetector, detector_checkpoint, evaluate_detector, load_detector
 
@@ -59,11 +60,8 @@ def main(argv=None):
     if len(args.data) > 1:
         rows = torch.cat(everything)
         results["all"] = evaluate_detector(detector, rows["rgb"], rows["evidence_any"], rows["box_any"])
-    lines = ["| data | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
-    for name, r in results.items():
-        lines.append(f"| {name} | " + " | ".join(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}"
-                                                 for c in COLUMNS) + " |")
-    print("\n".join(lines))
+    print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
+                                     for name, r in results.items()]))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"detector": args.detector, "results": results}, indent=1))
