@@ -17,6 +17,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from cstwm_torchrl.options import check_options
+
 
 def fit(module: nn.Module, rows: int, batch_loss: Callable[[torch.Tensor, torch.Generator], torch.Tensor],
         validate: Callable[[], tuple[float, dict]], epochs: int, batch_size: int, lr: float, seed: int,
@@ -105,11 +107,4 @@ class TrainingConfig:
     """The output directory."""
 
     def __post_init__(self):
-        for name in ("epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"--lr must be > 0, got {self.lr}")
-        for name in ("train", "val"):
-            if not getattr(self, name):
-                raise ValueError(f"--{name} needs at least one data set directory")
+        check_options(self, at_least_one=("epochs", "batch_size"), positive=("lr",), non_empty=("train", "val"))

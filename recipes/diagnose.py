@@ -66,6 +66,7 @@ from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, HELD_OUT_SPLITS, TURN_RATES, InterventionConfig,
                                                     collect_held_still, collect_interventions)
 from cstwm_torchrl.evaluation import load_episode_states
+from cstwm_torchrl.options import check_options
 from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
@@ -143,9 +144,7 @@ class Args:
             if getattr(self, name) not in (getattr(InterventionConfig, name), value):
                 raise ValueError(f"--{name.replace('_', '-')} and --{size} both set the bank's size: give one")
             setattr(self, name, value)
-        for name in ("sampling_steps", "planning_horizon", "readout_starts"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        check_options(self, at_least_one=("sampling_steps", "planning_horizon", "readout_starts"))
         self.checkpoints()
         self.interventions()
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import tyro
 
 from cstwm_torchrl.data.datasets import write_latents
+from cstwm_torchrl.options import check_options
 from cstwm_torchrl.world_model.codec import LatentCodec, codec_fingerprint
 
 
@@ -38,8 +39,7 @@ class Args:
     """Re-encode data sets whose latents are up to date."""
 
     def __post_init__(self):
-        if not self.data:
-            raise ValueError("--data needs at least one data set directory")
+        check_options(self, non_empty=("data",))
 
 
 def main(argv=None):

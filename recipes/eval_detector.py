@@ -24,6 +24,7 @@ import tyro
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import ImageEvidenceDetector, detector_checkpoint, evaluate_detector, load_detector
+from cstwm_torchrl.options import check_options
 
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
            "centre_error")
@@ -43,8 +44,7 @@ class Args:
     def __post_init__(self):
         if detector_checkpoint(self.detector) is None:  # the privileged reference: no weights, no images read
             raise ValueError(f"--detector {self.detector} does not read images (the segmentation reference scores 0 error)")
-        if not self.data:
-            raise ValueError("--data needs at least one data set directory")
+        check_options(self, non_empty=("data",))
 
 
 def main(argv=None):

@@ -45,6 +45,7 @@ from cstwm_envs import TaskConfig, metrics
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
 from cstwm_torchrl.evaluation.methods import MethodArg
+from cstwm_torchrl.options import check_options
 from cstwm_torchrl.planning.cem import RATE_LIMITS, PlannerConfig
 
 TABLE_METRICS = ["SR", "TR", "CR", "CR_contact", "F", "DRS", "ES", "Re-acq", "TTR", "Post-F", "Rec-ES"]
@@ -88,9 +89,7 @@ class Args:
 
     def __post_init__(self):
         TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors)
-        for name in ("episodes", "max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        check_options(self, at_least_one=("episodes", "max_steps"))
         planner_options = {"covariance": self.covariance, "rate_limit": self.rate_limit, "seed": self.seed,
                            "target_scale": self.target_scale}
         given = [k for k, v in planner_options.items() if v != getattr(Args, k)]

@@ -29,6 +29,7 @@ from diffusers.optimization import get_cosine_schedule_with_warmup
 from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.options import check_options
 from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 
 
@@ -57,14 +58,8 @@ class Args:
     """The codec directory."""
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "val_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"--lr must be > 0, got {self.lr}")
-        for name in ("train", "val"):
-            if not getattr(self, name):
-                raise ValueError(f"--{name} needs at least one data set directory")
+        check_options(self, at_least_one=("steps", "batch_size", "val_every"), positive=("lr",),
+                      non_empty=("train", "val"))
 
 
 @torch.no_grad()

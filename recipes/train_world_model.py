@@ -48,6 +48,7 @@ from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.options import check_options
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
@@ -97,12 +98,8 @@ class Args:
     def __post_init__(self):
         if self.out is None and self.evaluate is None:
             raise ValueError("--out is required (or --evaluate CHECKPOINT)")
-        for name in ("train", "val"):
-            if not getattr(self, name):
-                raise ValueError(f"--{name} takes one or more data set directories")
-        for name in ("steps", "batch_size", "val_every", "val_starts", "sampling_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps"),
+                      positive=("lr",), non_empty=("train", "val"))
         self.overrides()
         if self.evaluate is None:
             self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig

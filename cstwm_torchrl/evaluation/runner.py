@@ -24,14 +24,15 @@ from cstwm_envs.visualize import VideoWriter, frame_for_env
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
 from cstwm_torchrl.evaluation.methods import build_method, method_train_families, method_weights
-from cstwm_torchrl.evaluation.records import update_config, write_json, cell_name, episode_path
+from cstwm_torchrl.evaluation.records import cell_name, episode_path, update_config, write_json
+from cstwm_torchrl.planning.world_model_env import STATE_KEYS
 
 
 def _item(value) -> float | bool:
     return value.reshape(-1)[0].item()
 
 
-STATE_KEYS = ("latent", "evidence", "pose", "prev_action", "action")  # what a planner saw and chose, per step
+RECORDED_KEYS = (*STATE_KEYS, "action")  # what a planner saw and chose, per step
 
 
 def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | None = None,
@@ -51,7 +52,7 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
     Returns:
         ``{"seed", "scene_seed", "protocol", "events", "terminated_by", "steps", "wall_s",
         "action_limited_rate", "metrics", "log"}`` (JSON-ready), and for a planner (a policy
-        that writes ``latent``) ``"states"``: {key: tensor [L, ...]} of :data:`STATE_KEYS`, the
+        that writes ``latent``) ``"states"``: {key: tensor [L, ...]} of :data:`RECORDED_KEYS`, the
         start state Z, H, x, a_prev and the chosen action of every step (the closed-loop input
         of the diagnostics' per-episode |dE/da|).
     """
@@ -103,7 +104,7 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
             "wall_s": time.perf_counter() - start,
             "action_limited_rate": float(nxt["action_limited"].float().mean()),
             "metrics": metrics.episode_metrics(log), "log": log.to_dict(),
-            **({"states": {k: rollout[k].detach().cpu().contiguous() for k in STATE_KEYS}}
+            **({"states": {k: rollout[k].detach().cpu().contiguous() for k in RECORDED_KEYS}}
                if "latent" in rollout.keys() else {})}
 
 

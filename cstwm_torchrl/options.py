@@ -1,0 +1,38 @@
+"""The checks the recipes' option dataclasses share: a ValueError that names the flag (``--batch-size``).
+
+Example:
+    >>> from dataclasses import dataclass
+    >>> @dataclass
+    ... class Args:
+    ...     steps: int = 10
+    ...     def __post_init__(self):
+    ...         check_options(self, at_least_one=("steps",))
+"""
+
+from __future__ import annotations
+
+
+def flag(name: str) -> str:
+    """The command-line spelling of option ``name`` (``batch_size`` -> ``--batch-size``)."""
+    return "--" + name.replace("_", "-")
+
+
+def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[str, ...] = (),
+                  non_empty: tuple[str, ...] = ()) -> None:
+    """Raise ValueError naming the first option of ``options`` that is out of range.
+
+    Args:
+        options: the dataclass (any object with the named attributes).
+        at_least_one: integer options that must be >= 1 (counts, sizes, steps).
+        positive: real options that must be > 0 (learning rates).
+        non_empty: list options that need at least one value (data set directories).
+    """
+    for name in at_least_one:
+        if getattr(options, name) < 1:
+            raise ValueError(f"{flag(name)} must be >= 1, got {getattr(options, name)}")
+    for name in positive:
+        if not getattr(options, name) > 0:
+            raise ValueError(f"{flag(name)} must be > 0, got {getattr(options, name)}")
+    for name in non_empty:
+        if not getattr(options, name):
+            raise ValueError(f"{flag(name)} needs at least one value")
