@@ -3,7 +3,7 @@
 
 For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one run:
 
-* ``step_s``: median wall time of :meth:`CEMPlanner.plan` from one start state (after a
+* ``step_s``: median wall time of :meth:`TrackingCEMPlanner.plan` from one start state (after a
   warm-up call), everything included (sampling, the M T imagined steps of N candidates,
   the S DDIM passes of each with the sampler update, read-out, kinematics, reward, refits);
 * ``passes_s``: the M T S denoising passes of that step timed alone, back to back
@@ -48,7 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget  # noqa: E402
+from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner  # noqa: E402
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
@@ -81,8 +81,8 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
     n, imagined_steps = budget.candidates, budget.iterations * budget.horizon
     ctx = torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast)
 
-    ours = CEMPlanner.from_world_model(model, budget)
-    no_cache = CEMPlanner.from_world_model(model, budget, use_cache=False)
+    ours = TrackingCEMPlanner.from_world_model(model, budget)
+    no_cache = TrackingCEMPlanner.from_world_model(model, budget, use_cache=False)
     env = ImaginedTrackingEnv.from_world_model(model, budget.sampling_steps)
     theirs = TorchRLCEMPlanner(env, budget.horizon, budget.iterations, n, budget.elites)
 

@@ -17,7 +17,7 @@ side: :class:`LatentCodec` (the VAE),
 :class:`CausalTransition` / :class:`TransitionConfig` (the transition and its variants),
 :class:`DiffusionTransition` (diffusion training and imagination), :class:`ImaginedTrackingEnv` (the world
 model as a TorchRL ``ModelBasedEnvBase``), :class:`TrackingReward` / :class:`RewardConfig`
-(the paper's objective), :class:`CEMPlanner` / :class:`PlannerBudget` (the paper's CEM as
+(the paper's objective), :class:`TrackingCEMPlanner` / :class:`PlannerBudget` (the paper's CEM as
 an ``MPCPlannerBase``) and :class:`MPCPolicy` (detector, encoder and planner as one policy
 module for collectors).
 """
@@ -29,7 +29,8 @@ from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, loa
 _LAZY = {  # name: sub-package (these pull in diffusers and the model code, so they load on first use)
     "LatentCodec": "world_model", "CausalTransition": "world_model", "TransitionConfig": "world_model",
     "DiffusionTransition": "world_model", "ImaginedTrackingEnv": "planning", "TrackingReward": "planning",
-    "RewardConfig": "planning", "CEMPlanner": "planning", "PlannerBudget": "planning", "MPCPolicy": "planning",
+    "RewardConfig": "planning", "TrackingCEMPlanner": "planning", "PlannerBudget": "planning",
+    "PlannerConfig": "planning", "MPCPolicy": "planning",
 }
 
 __all__ = ["INFO_KEYS", "ExpertActor", "UnbatchedTrackingEnv", "load_detector", "make_env", "task_of", *_LAZY]

@@ -274,7 +274,7 @@ class PIDPolicy:
         return command.astype(np.float32)
 
 
-class RandomPolicy:
+class UniformRandomPolicy:
     """Uniform actions in the box."""
 
     name = "random"
@@ -293,7 +293,7 @@ class RandomPolicy:
 
 def make_policy(name: str, robot: RobotConfig, **kwargs):
     """``"expert"``, ``"pid"`` or ``"random"`` by name."""
-    table = {"expert": ExpertPolicy, "pid": PIDPolicy, "random": RandomPolicy}
+    table = {"expert": ExpertPolicy, "pid": PIDPolicy, "random": UniformRandomPolicy}
     if name not in table:
         raise ValueError(f"policy must be one of {sorted(table)}, got {name!r}")
     return table[name](robot, **kwargs)

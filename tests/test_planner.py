@@ -8,7 +8,7 @@ from torch import nn
 from torchrl.envs.utils import check_env_specs
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.planning.cem import CEMPlanner, PlannerBudget
+from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
@@ -70,14 +70,14 @@ def test_planner_finds_the_known_optimum_of_a_peaked_reward(covariance, horizon)
     env = stub_env(PeakedReward(target), ["latent", "action"])
     budget = PlannerBudget(horizon=horizon, candidates=256, elites=16, iterations=10, sampling_steps=1)
     # the stub rewards have no A_valid term: "penalise" leaves samples as drawn, so CEM optimises the reward alone
-    planner = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
+    planner = TrackingCEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
                          rate_limit="penalise")
     out = planner(stub_state())
     torch.testing.assert_close(out["plan_actions"], target, atol=0.05, rtol=0)
     torch.testing.assert_close(out["action"], target[0], atol=0.05, rtol=0)
     assert out["plan_return"].shape == (1,) and out["plan_return"].item() > -horizon * 3 * 0.05 ** 2
     # a batch of start states plans each element
-    batched = CEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False,
+    batched = TrackingCEMPlanner(env, budget, covariance=covariance, init_std=0.5, min_std=0.01, warm_start=False,
                          seed=3, rate_limit="penalise")(stub_state((2,)))
     assert batched["action"].shape == (2, 3) and batched["plan_evidence"].shape == (2, horizon, 2)
     torch.testing.assert_close(batched["plan_actions"], target.expand(2, horizon, 3), atol=0.05, rtol=0)
@@ -88,7 +88,7 @@ def test_best_sequence_is_returned_not_the_elite_mean():
 
     env = stub_env(TwoPeakReward(), ["action"])
     budget = PlannerBudget(horizon=1, candidates=512, elites=64, iterations=1, sampling_steps=1)
-    ours = CEMPlanner(env, budget, init_std=1.0, warm_start=False, seed=0, rate_limit="penalise")
+    ours = TrackingCEMPlanner(env, budget, init_std=1.0, warm_start=False, seed=0, rate_limit="penalise")
     out = ours.plan(stub_state((1,)))
     reward = TwoPeakReward()
     # the returned action is the best sample, and its return is the reward of the returned sequence
@@ -104,7 +104,7 @@ def test_best_sequence_is_returned_not_the_elite_mean():
 def test_warm_start_shifts_the_previous_mean_and_resets_at_an_episode_start():
     env = stub_env(PeakedReward(TARGET), ["latent", "action"])
     budget = PlannerBudget(horizon=3, candidates=128, elites=16, iterations=6, sampling_steps=1)
-    planner = CEMPlanner(env, budget, seed=0)
+    planner = TrackingCEMPlanner(env, budget, seed=0)
     assert torch.equal(planner.warm_start_mean(1), torch.zeros(1, 3, 3))
     out = planner.plan(stub_state((1,)))
     shifted = planner.warm_start_mean(1)
@@ -117,7 +117,7 @@ def test_warm_start_shifts_the_previous_mean_and_resets_at_an_episode_start():
     planner(state)
     planner.reset()
     assert torch.equal(planner.warm_start_mean(1), torch.zeros(1, 3, 3))
-    assert torch.equal(CEMPlanner(env, budget, warm_start=False).warm_start_mean(1), torch.zeros(1, 3, 3))
+    assert torch.equal(TrackingCEMPlanner(env, budget, warm_start=False).warm_start_mean(1), torch.zeros(1, 3, 3))
 
 
 # ------------------------------------------------------------------------------------------ objective
@@ -151,7 +151,7 @@ def test_each_penalty_is_counted_on_hand_made_sequences():
 def test_projected_samples_are_what_the_platform_executes_and_all_valid():
     env = stub_env(PeakedReward(TARGET), ["latent", "action"])  # TARGET jumps by up to 1.9 between steps
     budget = PlannerBudget(horizon=3, candidates=256, elites=16, iterations=6, sampling_steps=1)
-    projected = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3, rate_limit="project")
+    projected = TrackingCEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3, rate_limit="project")
     g = torch.Generator().manual_seed(0)
     actions = (torch.rand(2, 5, 3, 3, generator=g) * 2 - 1) * 1.2
     previous = (torch.rand(2, 3, generator=g) * 2 - 1) * 1.2
@@ -163,15 +163,15 @@ def test_projected_samples_are_what_the_platform_executes_and_all_valid():
                 executed, _ = ROBOT.saturate(actions[b, n, t].double().numpy(), executed)
                 torch.testing.assert_close(limited[b, n, t], torch.as_tensor(executed, dtype=torch.float32))
     # the paper's penalty leaves an unreachable optimum to the penalty; projection returns a valid plan
-    penalised = CEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
+    penalised = TrackingCEMPlanner(env, budget, init_std=0.5, min_std=0.01, warm_start=False, seed=3,
                            rate_limit="penalise")(stub_state())["plan_actions"]
     plan = projected(stub_state())["plan_actions"]
     first = torch.zeros(1, 3)
     assert invalid_actions(penalised, torch.cat([first, penalised[:-1]]), ROBOT).any()
     assert not invalid_actions(plan, torch.cat([first, plan[:-1]]), ROBOT).any()
-    assert CEMPlanner(env, budget).rate_limit == "project"  # the default
+    assert TrackingCEMPlanner(env, budget).rate_limit == "project"  # the default
     with pytest.raises(ValueError, match="rate_limit"):
-        CEMPlanner(env, budget, rate_limit="clip")
+        TrackingCEMPlanner(env, budget, rate_limit="clip")
 
 
 # ------------------------------------------------------------------------------------------ real model
@@ -199,7 +199,7 @@ def test_world_model_env_specs_rollout_and_penalties_through_the_modules():
     torch.testing.assert_close(rollout["next", "prev_action"], rollout["action"])
     # the A_valid count of the hand-made sequence through the whole chain (evidence terms weighted 0)
     penalties_only = TrackingReward(RewardConfig(vis_weight=0, scale_weight=0), ROBOT)
-    planner = CEMPlanner.from_world_model(model, PlannerBudget(6, 2, 2, 1, 2), reward=penalties_only)
+    planner = TrackingCEMPlanner.from_world_model(model, PlannerBudget(6, 2, 2, 1, 2), reward=penalties_only)
     returns, evidence = planner.rollout_returns(tiny_state((1,)), ACTIONS[None, None])
     assert returns.item() == pytest.approx(-3.0)  # displacements stay under 0.44 m under the kinematics
     assert evidence.shape == (1, 1, 6, 2)
@@ -212,7 +212,7 @@ def test_swapping_the_reward_module_changes_what_the_planner_optimises():
         def forward(self, evidence, action, prev_action, displacement):
             return torch.full((*action.shape[:-1], 1), 0.25)
 
-    planner = CEMPlanner.from_world_model(tiny_world_model(), PlannerBudget(3, 4, 2, 1, 1), reward=ConstantReward())
+    planner = TrackingCEMPlanner.from_world_model(tiny_world_model(), PlannerBudget(3, 4, 2, 1, 1), reward=ConstantReward())
     assert planner(tiny_state())["plan_return"].item() == pytest.approx(0.75)
 
 
@@ -227,8 +227,8 @@ def test_torchrl_cem_planner_runs_on_the_env_unchanged():
 def test_planner_outputs_bounds_seeding_and_budget_checks():
     model = tiny_world_model()
     budget = PlannerBudget(horizon=3, candidates=8, elites=2, iterations=2, sampling_steps=2)
-    first = CEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
-    again = CEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
+    first = TrackingCEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
+    again = TrackingCEMPlanner.from_world_model(model, budget, seed=5)(tiny_state())
     assert first["plan_actions"].shape == (3, 3) and first["plan_evidence"].shape == (3, 2)
     torch.testing.assert_close(first["plan_actions"], again["plan_actions"])
     torch.testing.assert_close(first["plan_evidence"], again["plan_evidence"])
@@ -237,19 +237,19 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
     assert PlannerBudget.preset("robot") == PlannerBudget(4, 24, 8, 2, 10)
     assert PlannerBudget.preset("fast").denoising_passes == 120 and PlannerBudget.preset("paper").denoising_passes == 800
     # the planner's count: M T S passes, or M T for a deterministic transition (one regression per step)
-    assert CEMPlanner.from_world_model(model, budget).denoising_passes == 12
+    assert TrackingCEMPlanner.from_world_model(model, budget).denoising_passes == 12
     deterministic = DiffusionTransition(CausalTransition(TransitionConfig(
         latent_size=8, patch_size=2, hidden=32, depth=2, heads=2, ffn=64).variant_of("deterministic"), ROBOT))
-    assert CEMPlanner.from_world_model(deterministic, budget).denoising_passes == 6
+    assert TrackingCEMPlanner.from_world_model(deterministic, budget).denoising_passes == 6
     with pytest.raises(ValueError, match="elites must lie"):
         PlannerBudget(candidates=8, elites=1)
     with pytest.raises(ValueError, match="unknown planner budget"):
         PlannerBudget.preset("gpu")
     env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=4)
     with pytest.raises(ValueError, match="samples 4 DDIM steps"):
-        CEMPlanner(env, budget)
+        TrackingCEMPlanner(env, budget)
     with pytest.raises(KeyError, match="start state"):
-        CEMPlanner.from_world_model(model, budget)(TensorDict(latent=torch.zeros(4, 8, 8)))
+        TrackingCEMPlanner.from_world_model(model, budget)(TensorDict(latent=torch.zeros(4, 8, 8)))
 
 
 def test_decode_and_detect_readout_swaps_in_for_the_head():

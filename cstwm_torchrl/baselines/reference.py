@@ -24,12 +24,12 @@ class ActPolicyModule(TensorDictModuleBase):
     per-episode state (a PID's integrators, a random generator).
 
     Args:
-        policy: e.g. :class:`cstwm_envs.policies.PIDPolicy` or ``RandomPolicy``.
+        policy: e.g. :class:`cstwm_envs.policies.PIDPolicy` or ``UniformRandomPolicy``.
 
     Example:
-        >>> from cstwm_envs.policies import RandomPolicy
+        >>> from cstwm_envs.policies import UniformRandomPolicy
         >>> env = make_env("hall", "val", episode_seeds=[0])
-        >>> policy = ActPolicyModule(RandomPolicy(RobotConfig()))
+        >>> policy = ActPolicyModule(UniformRandomPolicy(RobotConfig()))
         >>> policy.reset(0)
         >>> env.rollout(3, policy)["action"].shape
         torch.Size([3, 3])

@@ -36,7 +36,7 @@ class BenchmarkConfig:
             the shipped RGB CNN; ``segmentation``: the privileged reference).
         planner_seed: seeds the planner and the imagined noise of world-model methods.
         rate_limit: how every planner treats the smoothness limit delta_max of its samples
-            (:class:`~cstwm_torchrl.planning.cem.CEMPlanner`): ``project`` (default: samples pass through
+            (:class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner`): ``project`` (default: samples pass through
             the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
             A_valid penalty charges them; the setting of ``results/benchmark``).
         image_size, num_distractors: task options (:class:`cstwm_envs.TaskConfig`).

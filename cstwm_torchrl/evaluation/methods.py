@@ -145,7 +145,7 @@ class MethodSpec:
     @property
     def denoising_passes(self) -> int:
         """M T S of the budget; 0 for a method that does not plan (a deterministic checkpoint runs M T:
-        the records take :attr:`~cstwm_torchrl.planning.cem.CEMPlanner.denoising_passes` of the built planner)."""
+        the records take :attr:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner.denoising_passes` of the built planner)."""
         return PlannerConfig(self.budget).planner_budget.denoising_passes if self.is_world_model else 0
 
     def to_dict(self) -> dict:

@@ -1,6 +1,6 @@
 """The CEM planner of CST-WM (paper Sec. 3.3, App. A "CEM update", Algorithm 2) as a TorchRL planner.
 
-:class:`CEMPlanner` subclasses ``torchrl.modules.MPCPlannerBase`` and plans on any env
+:class:`TrackingCEMPlanner` subclasses ``torchrl.modules.MPCPlannerBase`` and plans on any env
 that accepts batched start states, usually the :class:`~cstwm_torchrl.planning.world_model_env.ImaginedTrackingEnv`.
 One call:
 
@@ -29,7 +29,7 @@ start, seed), checked once. Named budgets (:class:`PlannerBudget`): ``paper`` (T
 chosen for the ``cpu`` model on 2 CPU cores (see the README for its measured rate).
 
 Example:
-    >>> planner = CEMPlanner.from_world_model(world_model, "cpu")
+    >>> planner = TrackingCEMPlanner.from_world_model(world_model, "cpu")
     >>> out = planner(start_state(z0, h0, x0, a_prev))   # batch () or [B]
     >>> out["action"].shape, out["plan_actions"].shape, out["plan_evidence"].shape
     (torch.Size([3]), torch.Size([4, 3]), torch.Size([4, 2]))
@@ -47,7 +47,7 @@ from torchrl.modules.planners.common import MPCPlannerBase
 
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, imagine_candidates
 
-RATE_LIMITS = ("project", "penalise")  # CEMPlanner's rate_limit modes, the default first
+RATE_LIMITS = ("project", "penalise")  # TrackingCEMPlanner's rate_limit modes, the default first
 DEFAULT_BUDGET = "cpu"  # the budget of PlannerBudget()'s defaults; method labels leave it out
 
 
@@ -168,7 +168,7 @@ class PlannerConfig:
         return PlannerBudget.preset(self.budget) if isinstance(self.budget, str) else self.budget
 
 
-class CEMPlanner(MPCPlannerBase):
+class TrackingCEMPlanner(MPCPlannerBase):
     """CEM over whole action sequences with warm start, returning the best sequence's first action.
 
     Args:
@@ -189,7 +189,7 @@ class CEMPlanner(MPCPlannerBase):
     [*B, T, 2] (its imagined evidence, H_vis and H_area) and ``plan_return`` [*B, 1].
 
     Example:
-        >>> planner = CEMPlanner.from_world_model(world_model, PlannerConfig("robot", covariance="full"))
+        >>> planner = TrackingCEMPlanner.from_world_model(world_model, PlannerConfig("robot", covariance="full"))
         >>> planner.reset()                          # new episode: no warm start
         >>> action = planner(state)["action"]        # [3]
     """
@@ -203,7 +203,7 @@ class CEMPlanner(MPCPlannerBase):
         if step is not None and step.sampling_steps != self.budget.sampling_steps:
             raise ValueError(f"the env samples {step.sampling_steps} DDIM steps per imagined step but the budget asks "
                              f"for S={self.budget.sampling_steps}; build the env with the budget's sampling steps "
-                             f"(CEMPlanner.from_world_model does)")
+                             f"(TrackingCEMPlanner.from_world_model does)")
         self.init_std, self.min_std, self.covariance = self.config.init_std, self.config.min_std, self.config.covariance
         self.warm_start, self.seed, self.evidence_key = self.config.warm_start, self.config.seed, evidence_key
         self.out_keys = ["action", "plan_actions", "plan_evidence", "plan_return"]
@@ -215,7 +215,7 @@ class CEMPlanner(MPCPlannerBase):
     @classmethod
     def from_world_model(cls, world_model, config: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                          reward: nn.Module | None = None, readout=None, use_cache: bool = True,
-                         **options) -> "CEMPlanner":
+                         **options) -> "TrackingCEMPlanner":
         """The planner on a :class:`ImaginedTrackingEnv` built for the budget's sampling steps.
 
         Args:

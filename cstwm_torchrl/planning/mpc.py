@@ -6,7 +6,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 1. an evidence detector (default: the shipped RGB CNN) reads ``rgb`` and writes
    ``evidence`` (H_0 = (H_vis, H_area)) and ``evidence_box``;
 2. :class:`~cstwm_torchrl.planning.world_model_env.ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
-3. the :class:`~cstwm_torchrl.planning.cem.CEMPlanner` reads ``latent``, ``evidence``, ``pose``
+3. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
    and ``plan_return`` [*B, 1].
@@ -33,7 +33,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, CEMPlanner, PlannerBudget, PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
 from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence, ViewEncoder
@@ -49,12 +49,12 @@ class MPCPolicy(TensorDictSequential):
     Args:
         detector: an :class:`~cstwm_torchrl.data.detectors.EvidenceDetector` writing ``evidence``.
         codec: the VAE of the world model's latents.
-        planner: the :class:`~cstwm_torchrl.planning.cem.CEMPlanner` (on the world model's env).
+        planner: the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` (on the world model's env).
     """
 
     name = "cst-wm"
 
-    def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: CEMPlanner):
+    def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: TrackingCEMPlanner):
         if tuple(codec.config.latent_shape) != tuple(planner.env.latent_shape):
             raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
                              f"imagines {tuple(planner.env.latent_shape)}")
@@ -93,7 +93,7 @@ class MPCPolicy(TensorDictSequential):
                 raise ValueError(f"the latent head {latent_head} reads latents {head.config.latent_shape} but the world model "
                                  f"imagines {tuple(transition.config.latent_shape)}")
             readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
-        cem = CEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
+        cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         return cls(detector, LatentCodec.load(codec, device).eval(), cem)

@@ -1,6 +1,6 @@
 """CEM with the simulator as its world model: the ceiling of planning on this objective.
 
-:class:`SimulatorCEMPlanner` is :class:`~cstwm_torchrl.planning.cem.CEMPlanner` (the same
+:class:`SimulatorCEMPlanner` is :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` (the same
 sampling, elites, warm start, budget and best-sequence rule) whose candidates are not
 imagined but executed: :class:`SimulatorRollout` restores the live simulator to the
 current state before each candidate (:meth:`cstwm_envs.TrackingEnv.set_state_dict`,
@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector
-from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, CEMPlanner, PlannerBudget, PlannerConfig
+from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
 
@@ -123,8 +123,8 @@ class SimulatorRollout:
         return out
 
 
-class SimulatorCEMPlanner(CEMPlanner):
-    """:class:`~cstwm_torchrl.planning.cem.CEMPlanner` whose candidates run in the simulator (module docstring).
+class SimulatorCEMPlanner(TrackingCEMPlanner):
+    """:class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` whose candidates run in the simulator (module docstring).
 
     Args:
         detector: reads the simulated views' evidence (usually the detector the policy reads H_0 with).
