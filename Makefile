@@ -56,14 +56,15 @@ latents: setup
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(TRAIN_SETS) $(VAL_SETS)
 
 # Train one transition variant at the cpu preset: make world-model VARIANT=no_mask STEPS=4000
-# FAMILIES picks the scene families of the training (and val) data, SEED the training seed, RUN the directory.
+# FAMILIES picks the scene families of the training (and val) data, SEED the training seed, RUN the directory;
+# STEPS and SEED default to the recipe's own defaults (recipes/train_world_model.py --help).
 VARIANT ?= full
-STEPS ?= 6000
-SEED ?= 0
+STEPS ?=
+SEED ?=
 FAMILIES ?= apartment hall
 RUN ?= runs/cpu_$(VARIANT)
 world-model: latents
-	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu --steps $(STEPS) --seed $(SEED) \
+	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu $(if $(STEPS),--steps $(STEPS)) $(if $(SEED),--seed $(SEED)) \
 	  --train $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(TRAIN_SETS)) \
 	  --val $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(VAL_SETS)) --out $(RUN)
 
