@@ -7,7 +7,7 @@ The task options are checked by :class:`cstwm_envs.TaskConfig` and the planner o
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import cstwm_envs
@@ -24,7 +24,8 @@ class BenchmarkConfig:
     :mod:`cstwm_envs.scenes`), so every method sees the same scenes, humanoid paths and events.
 
     Args:
-        methods: method specs (strings ``name[=checkpoint[+latent_head]][@budget]`` or :class:`MethodSpec`).
+        methods: the methods (:class:`MethodSpec`; strings ``name[.seedK][=checkpoint[+latent_head]][@budget]``
+            are parsed).
         protocols: of :data:`cstwm_envs.PROTOCOLS`.
         families: scene families (of :data:`cstwm_envs.FAMILIES`).
         split: the held-out split the episodes come from (``test`` for reported numbers).

@@ -65,6 +65,7 @@ from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import load_detector
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
+from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
