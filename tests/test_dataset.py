@@ -1,5 +1,7 @@
 """Data sets: whole-episode commits, resume, filtering, reopening, sampling."""
 
+import json
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -169,3 +171,29 @@ def test_read_rows_orders_episodes_by_seed_whatever_order_they_were_committed_in
     both, _ = read_rows([tmp_path / "a", tmp_path / "b"], keys, latents="fake")
     assert both["segment_id"][12:].tolist() == [6 + s for s in a["segment_id"].tolist()]
     assert both["episode_id"][12:].tolist() == [3 + e for e in a["episode_id"].tolist()]
+
+
+class _WritesAFileWhenUnpickled:
+    marker = None
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_shard_with_a_pickled_field_is_refused_and_runs_no_code(tmp_path):
+    """A crafted shard whose non-tensor field would write a file when unpickled: a clear error, no file."""
+    from tensordict import NonTensorData, TensorDict
+
+    from cstwm_torchrl.data.datasets import FORMAT, open_dataset
+
+    marker = tmp_path / "written_by_pickle"
+    _WritesAFileWhenUnpickled.marker = marker
+    shard = TensorDict(action=torch.zeros(3, 3), batch_size=[3])
+    shard["note"] = NonTensorData(_WritesAFileWhenUnpickled(), batch_size=[3])
+    shard.memmap(tmp_path / "data" / "shards" / "run_000")
+    marker.unlink(missing_ok=True)  # writing the shard pickled the object, not loading it
+    manifest = {"format": FORMAT, "shards": [{"dir": "run_000", "rows": 3}]}
+    (tmp_path / "data" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="pickled field"):
+        open_dataset(tmp_path / "data")
+    assert not marker.exists()

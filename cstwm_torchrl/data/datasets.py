@@ -188,6 +188,21 @@ def read_manifest(path: str | os.PathLike) -> dict | None:
     return json.loads(file.read_text()) if file.exists() else None
 
 
+def load_memmap(path: Path) -> TensorDict:
+    """A memory-mapped TensorDict written by this module, read without unpickling anything.
+
+    Raises:
+        ValueError: the directory holds a pickled (non-tensor) field, which loading would execute.
+    """
+    try:
+        return TensorDict.load_memmap(path, allow_pickle=False)
+    except RuntimeError as error:
+        if "pickle" not in str(error).lower():
+            raise
+        raise ValueError(f"{path} holds a pickled field, which this library never writes and does not load "
+                         "(unpickling runs code): the data set is not one of ours or was tampered with") from None
+
+
 def _write_manifest(path: Path, manifest: dict) -> None:
     tmp = path / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
@@ -314,7 +329,7 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
                  ) -> tuple[TensorDictReplayBuffer, dict]:
     """The committed rows of a data set as a replay buffer, and its manifest.
 
-    The shards' memmaps are read with ``TensorDict.load_memmap`` (no pickle) and cut to
+    The shards' memmaps are read with :func:`load_memmap` (a pickled field is refused) and cut to
     the committed row counts; the rows are concatenated in memory.
 
     Args:
@@ -329,7 +344,7 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
         raise FileNotFoundError(f"{path} has no manifest.json: not a data set")
     if manifest.get("format") != FORMAT:
         raise ValueError(f"{path}: data set format {manifest.get('format')} is not {FORMAT}")
-    parts = [TensorDict.load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in manifest["shards"] if s["rows"]]
+    parts = [load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in manifest["shards"] if s["rows"]]
     if not parts:
         raise ValueError(f"{path} holds no committed rows")
     rows = torch.cat([p.to_tensordict() for p in parts])
@@ -434,7 +449,7 @@ def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
     if record["rows"] != rows:
         raise ValueError(f"{path}: latents {name!r} cover {record['rows']} rows but the data set has {rows} "
                          f"(episodes were added): run recipes/encode_latents.py again")
-    return TensorDict.load_memmap(path / "latents" / name)["latent"].clone()
+    return load_memmap(path / "latents" / name)["latent"].clone()
 
 
 def summarise(path: str | os.PathLike) -> dict:
