@@ -66,7 +66,7 @@ from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, HELD_OUT_SPLITS, TURN_RATES, InterventionConfig,
                                                     collect_held_still, collect_interventions)
 from cstwm_torchrl.evaluation import load_episode_states
-from cstwm_torchrl.options import check_options
+from cstwm_torchrl.options import check_options, flag
 from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
@@ -142,7 +142,7 @@ class Args:
         size = "quick" if self.quick else "paper" if self.paper else None
         for name, value in SIZES.get(size, {}).items():  # the size's values, unless an option says otherwise
             if getattr(self, name) not in (getattr(InterventionConfig, name), value):
-                raise ValueError(f"--{name.replace('_', '-')} and --{size} both set the bank's size: give one")
+                raise ValueError(f"{flag(name)} and --{size} both set the bank's size: give one")
             setattr(self, name, value)
         check_options(self, at_least_one=("sampling_steps", "planning_horizon", "readout_starts"))
         self.checkpoints()
