@@ -17,7 +17,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -28,6 +27,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
 from cstwm_torchrl.data.datasets import CollectionConfig, collect, open_dataset  # noqa: E402
+from cstwm_torchrl.files import write_json  # noqa: E402
 
 
 def run(workers: int, episodes: int, steps: int) -> dict:
@@ -56,7 +56,7 @@ def main(argv=None):
     report = {"benchmark": "bench_collect", "machine": machine_info(), "quick": args.quick, "results": results,
               "speedup_2_workers": round(results[1]["transitions_per_s"] / results[0]["transitions_per_s"], 2)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1))
+    write_json(args.out, report)
     for r in results:
         print(f"  {r['workers']} worker(s): {r['transitions_per_s']} transitions/s ({r['rows']} rows in {r['seconds']} s), "
               f"{r['bytes_per_transition']} bytes/transition")

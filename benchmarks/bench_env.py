@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import platform
 import statistics
@@ -281,7 +280,9 @@ def main(argv=None) -> dict:
                     "machine": machine_info(), "loadavg_start": _loadavg()}
 
     def save():
-        args.out.write_text(json.dumps(report, indent=2) + "\n")
+        from cstwm_torchrl.files import write_json  # atomic: a killed run leaves the last whole report
+
+        write_json(args.out, report)
 
     print(f"[bench_env] steps={steps} out={args.out}", flush=True)
     report["single_process"] = []

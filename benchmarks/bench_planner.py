@@ -36,7 +36,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -48,6 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
+from cstwm_torchrl.files import write_json  # noqa: E402
 from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner  # noqa: E402
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
@@ -147,7 +147,7 @@ def main(argv=None):
     report = {"benchmark": "bench_planner", "machine": machine_info(), "threads": torch.get_num_threads(),
               "model": str(args.world_model) if args.world_model else "untrained cpu preset", "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1))
+    write_json(args.out, report)
     for r in results["cpu"] + results["tiny"]:
         print(f"{r['budget']}: step {r['step_s']:.3f} s ({r['planning_steps_per_s']:.2f}/s), "
               f"step/passes {r['step_over_passes']:.2f}, step/(passes+contexts) {r['step_over_passes_and_contexts']:.2f}, "

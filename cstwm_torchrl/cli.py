@@ -3,11 +3,16 @@
     cstwm model-info --preset paper                  # CST-WM at the paper's size
     cstwm model-info --preset paper --variant nwm    # the adapted NWM at CDiT-XL/2 size
     cstwm model-info --preset cpu --variant no_mask --json
+    cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
 GFLOPs per sample per denoising pass (and with the step context reused), and the
 measured max |dE/da| and max |dE/dO . v| on a random input.
+
+``seal`` writes ``digests.json`` into a checkpoint directory saved before digests were kept (or
+copied without it), so that it loads: every load checks a checkpoint's files against it
+(:func:`cstwm_torchrl.files.verify`). Seal only what you trust: it blesses the bytes as they are.
 """
 
 from __future__ import annotations
@@ -15,10 +20,12 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import tyro
 
+from cstwm_torchrl.files import DIGESTS, seal
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.transition import VARIANTS, TransitionConfig, format_card, model_card
 
@@ -41,8 +48,23 @@ class ModelInfo:
         return 0
 
 
+@dataclass
+class Seal:
+    """Record the sha256 of every file of a checkpoint directory in its digests.json."""
+
+    path: tyro.conf.Positional[Path]
+    """The checkpoint directory."""
+
+    def run(self) -> int:
+        if not self.path.is_dir():
+            raise SystemExit(f"cstwm seal: {self.path} is not a directory")
+        record = seal(self.path)
+        print(f"{self.path / DIGESTS}: {len(record['sha256'])} files")
+        return 0
+
+
 def main(argv=None) -> int:
-    command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo}, args=argv, prog="cstwm",
+    command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal}, args=argv, prog="cstwm",
                                                    description=__doc__)
     return command.run()
 

@@ -11,6 +11,10 @@ Example:
 
 from __future__ import annotations
 
+import json
+
+_ABSENT = object()
+
 
 def flag(name: str) -> str:
     """The command-line spelling of option ``name`` (``batch_size`` -> ``--batch-size``)."""
@@ -36,3 +40,21 @@ def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[s
     for name in non_empty:
         if not getattr(options, name):
             raise ValueError(f"{flag(name)} needs at least one value")
+
+
+def differences(old, new, prefix: str = "") -> list[str]:
+    """``"name: old -> new"`` for every field where the JSON values ``old`` and ``new`` differ: how a
+    resume names the settings that make it refuse (nested dicts by dotted name; a field only one of
+    them has shows as ``(absent)``).
+
+    Example:
+        >>> differences({"lr": 0.001, "set": {"depth": 2}}, {"lr": 0.003, "set": {"depth": 2}})
+        ['lr: 0.001 -> 0.003']
+    """
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [line for key in sorted(set(old) | set(new), key=str)
+                for line in differences(old.get(key, _ABSENT), new.get(key, _ABSENT), f"{prefix}{key}.")]
+    if old == new:
+        return []
+    show = lambda v: "(absent)" if v is _ABSENT else json.dumps(v)  # noqa: E731
+    return [f"{prefix[:-1]}: {show(old)} -> {show(new)}"]

@@ -12,10 +12,10 @@ Observation (to the policy, nothing else):
 
 Action: float32 [1, 3] (vx, vy, omega) in the robot frame. The platform executes the
 command limited to ``RobotConfig`` (|v|_inf <= v_max, |omega| <= omega_max, per-step
-change <= delta_max) and flags any limiting in ``info["action_limited"]``; a NaN or
-mis-shaped action raises. A move whose robot disc would overlap an obstacle or a human
-is blocked (the translation is not executed, the rotation is) and flagged as
-``info["contact"]``.
+change <= delta_max) and flags any limiting in ``info["action_limited"]``; a NaN, infinite,
+mis-shaped or non-real (complex, bool, string, object) action raises (:func:`check_action`).
+A move whose robot disc would overlap an obstacle or a human is blocked (the translation is
+not executed, the rotation is) and flagged as ``info["contact"]``.
 
 Privileged values, in ``info`` only (labels, metrics and the expert): ``distance`` and
 ``bearing`` of the target in the robot frame, ``target_pixel_fraction``,
@@ -26,26 +26,36 @@ humanoid box, as a "humanoid" prompt gives) and ``evidence_target`` / ``box_targ
 ``in_event``.
 
 Episodes end (``terminated``) on contact or when the target has been beyond 4 m for more
-than 20 consecutive steps (lost); they are ``truncated`` at ``max_episode_steps``.
+than 20 consecutive steps (lost); they are ``truncated`` at ``max_episode_steps``, the task's
+own option: ``gym.make(ENV_ID, max_episode_steps=n)`` hands ``n`` to the task (gymnasium takes
+that keyword for its ``TimeLimit``; :class:`TaskStepLimit`, the wrapper this id is registered
+with, moves it to the task and removes that ``TimeLimit``), so the episode is generated for
+``n`` steps and ``n`` is checked by :class:`TaskConfig`.
 
 Seeding: ``reset(seed=s)`` picks the scene ``SPLITS[split][s % n]`` of the family and
 generates the episode from ``s`` (a protocol maneuver that does not fit that scene moves
 to the next scene of the split, deterministically; ``options={"scene_seed": k}`` pins
-the scene); everything after is deterministic. The scene is
-rebuilt (ManiSkill reconfiguration) only when it changes. ``get_state_dict`` /
+the scene); everything after is deterministic. Seeds are integers in [0, 2**32 - 1]
+(:func:`check_seed`); the reset options are :data:`RESET_OPTIONS`, anything else raises.
+The scene is rebuilt (ManiSkill reconfiguration) only when it changes. ``get_state_dict`` /
 ``set_state_dict`` cover the simulator and every task variable, so a restored state
-replays bit-identically.
+replays bit-identically; ``set_state_dict`` checks the whole state before it writes anything.
 """
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import math
+import operator
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 
 import gymnasium as gym
 import numpy as np
 import sapien
 import torch
+from gymnasium.envs.registration import WrapperSpec
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils.registration import register_env
@@ -64,6 +74,87 @@ from cstwm_envs.scenes import FAMILIES, SPLITS, WALL_HEIGHT, Scene, make_scene, 
 ENV_ID = "CSTWM-Track-v0"
 _PARKED = sapien.Pose([0.0, 0.0, -20.0])  # unused occluders wait below the floor, out of every view
 _THRESHOLDS = metrics_lib.MetricThresholds()
+
+SEED_MAX = 2**32 - 1  # ManiSkill seeds numpy's RandomState with the episode seed: it takes [0, 2**32 - 1]
+RESET_OPTIONS = ("scene_seed", "reconfigure", "env_idx")  # the task's and ManiSkill's BaseEnv.reset's
+ACTION_FORMAT = "float [3] or [1, 3] (vx, vy, omega)"
+
+
+def check_seed(value, name: str = "seed") -> int:
+    """``value`` as a seed (episode or scene): a non-negative integer up to :data:`SEED_MAX`.
+
+    Python and numpy integers (and integer 0-d tensors) are seeds, and so is a float with an
+    integral value (``3.0``); nothing else is.
+
+    Args:
+        value: the seed.
+        name: what the seed is, for the error message.
+
+    Raises:
+        TypeError: ``value`` is not a number (a string, None, ...) or is a bool.
+        ValueError: negative, above :data:`SEED_MAX`, or a float with a fractional part (or not finite).
+
+    Example:
+        >>> check_seed(np.int64(7))
+        7
+        >>> check_seed(-1)
+        Traceback (most recent call last):
+        ValueError: seed must be an integer in [0, 2**32 - 1], got -1
+    """
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
+        raise TypeError(f"{name} must be a non-negative integer, got the bool {value!r}")
+    if isinstance(value, (float, np.floating)):
+        if not (math.isfinite(value) and float(value).is_integer()):
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        value = int(value)
+    try:
+        seed = operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be a non-negative integer, got {type(value).__name__} {value!r}") from None
+    if not 0 <= seed <= SEED_MAX:
+        raise ValueError(f"{name} must be an integer in [0, 2**32 - 1], got {seed}")
+    return seed
+
+
+def check_action(action) -> np.ndarray:
+    """``action`` as the float64 command [3] (vx, vy, omega) that the task executes.
+
+    Args:
+        action: real numbers (float or integer dtype: numpy, a torch tensor or a list) of shape
+            [3] or [1, 3].
+
+    Raises:
+        TypeError: a non-real dtype (complex, bool, string, object).
+        ValueError: None, another shape, or a NaN / infinite component.
+
+    Example:
+        >>> check_action(np.array([[0.5, 0.0, 0.1]], dtype=np.float32)).shape
+        (3,)
+        >>> check_action(np.array([1 + 1j, 0, 0]))
+        Traceback (most recent call last):
+        TypeError: action must be real numbers, float [3] or [1, 3] (vx, vy, omega); got dtype complex128
+    """
+    if action is None:
+        raise ValueError(f"CSTWM-Track-v0 needs an action, {ACTION_FORMAT}; got None")
+    if isinstance(action, torch.Tensor):
+        if action.dtype.is_complex or action.dtype == torch.bool:
+            raise TypeError(f"action must be real numbers, {ACTION_FORMAT}; got dtype {action.dtype}")
+        a = action.detach().to(device="cpu", dtype=torch.float64).numpy()
+    else:
+        try:
+            a = np.asarray(action)
+        except (TypeError, ValueError):  # e.g. a ragged list
+            raise ValueError(f"action must be {ACTION_FORMAT}, got {action!r} (not an array)") from None
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"action must be real numbers, {ACTION_FORMAT}; got dtype {a.dtype}")
+        a = a.astype(np.float64)
+    if a.shape == (1, 3):
+        a = a[0]
+    if a.shape != (3,):
+        raise ValueError(f"action must have shape [3] or [1, 3] = (vx, vy, omega), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, {ACTION_FORMAT}; got {a}")
+    return a
 
 
 @dataclass(frozen=True)
@@ -116,7 +207,14 @@ class TaskConfig:
     @classmethod
     def pop_from(cls, options: dict, config: "TaskConfig | None" = None) -> "TaskConfig":
         """``config`` (default: the defaults) with the task options that ``options`` names, which are
-        removed from ``options`` (the rest are the caller's own)."""
+        removed from ``options`` (the rest are the caller's own).
+
+        Raises:
+            TypeError: ``config`` is neither None nor a :class:`TaskConfig`.
+            ValueError: an option's value (the checks of :class:`TaskConfig`).
+        """
+        if config is not None and not isinstance(config, cls):
+            raise TypeError(f"config must be a TaskConfig (or None), got {type(config).__name__}")
         given = {f.name: options.pop(f.name) for f in fields(cls) if f.name in options}
         return replace(config or cls(), **given)
 
@@ -124,20 +222,59 @@ class TaskConfig:
         return asdict(self)
 
 
+_BASE_ENV_OPTIONS = tuple(name for name in inspect.signature(BaseEnv.__init__).parameters
+                          if name not in ("self", "robot_uids"))  # robot_uids: the task sets it ("none")
+_OWN_OPTIONS = ("config", "robot", "expert_noise_std", "expert_burst_prob", "humanoid_triangles", "mesh_cache_dir")
+
+
+def _check_base_env_options(options: dict) -> None:
+    """Refuse keyword options that neither :class:`TaskConfig`, :class:`TrackingEnv` nor ManiSkill's
+    ``BaseEnv`` take (``options``: what is left after the task's own), and ``num_envs`` other than 1."""
+    unknown = [k for k in options if k not in _BASE_ENV_OPTIONS]
+    if unknown:
+        valid = [f.name for f in fields(TaskConfig)] + list(_OWN_OPTIONS) + list(_BASE_ENV_OPTIONS)
+        hints = [f"{k!r} (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(str(k), valid, n=1))
+                 else repr(k) for k in unknown]
+        raise TypeError(f"{ENV_ID} got unknown option(s) {', '.join(hints)}; it takes the TaskConfig fields "
+                        f"{[f.name for f in fields(TaskConfig)]}, its own {list(_OWN_OPTIONS)} and ManiSkill "
+                        f"BaseEnv's {list(_BASE_ENV_OPTIONS)}")
+    num_envs = options.get("num_envs", 1)
+    if isinstance(num_envs, bool) or num_envs != 1:
+        raise ValueError(f"{ENV_ID} runs one simulator per process: num_envs must be 1, got {num_envs!r}")
+
+
+def _check_env_idx(env_idx) -> None:
+    """ManiSkill's ``env_idx`` (which parallel envs): this task has one, so only [0] (or 0)."""
+    try:
+        idx = np.asarray(env_idx.cpu() if isinstance(env_idx, torch.Tensor) else env_idx)
+    except (TypeError, ValueError):
+        idx = None
+    if idx is None or idx.dtype.kind not in "iu" or idx.reshape(-1).tolist() != [0]:
+        raise ValueError(f"env_idx must select the single env of {ENV_ID}, [0]; got {env_idx!r}")
+
+
 @register_env(ENV_ID, max_episode_steps=None)
 class TrackingEnv(BaseEnv):
-    """The tracking task. Keyword options (all validated):
+    """The tracking task. Keyword options (all validated; any other keyword raises a TypeError
+    naming it and the valid ones):
 
     Args:
         config: the task's :class:`TaskConfig`; its fields can also be given one by one as
             keyword options (``scene_family=``, ``split=``, ``protocol=``, ``image_size=``,
             ``num_distractors=``, ``max_episode_steps=``), which replace the config's.
+            ``gym.make``'s own ``max_episode_steps=`` reaches the task too (:class:`TaskStepLimit`).
         robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
         expert_noise_std, expert_burst_prob: exploration noise of the privileged expert's
             command ``info["expert_action"]`` (see :mod:`cstwm_envs.policies`); 0 (default)
             for the noise-free reference, e.g. 0.2 / 0.05 for logging.
         humanoid_triangles: requested triangle budget of each decimated G1 (see :mod:`cstwm_envs.humanoid`).
         mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
+        **kwargs: ManiSkill's ``BaseEnv`` options (``obs_mode``, ``sim_backend``, ``render_backend``, ...;
+            ``num_envs`` must be 1: one simulator per process).
+
+    Raises:
+        TypeError: an unknown keyword option, or ``config`` / ``robot`` of the wrong type.
+        ValueError: an option's value (:class:`TaskConfig`, :class:`RobotConfig`, the expert noise).
 
     Example:
         >>> import gymnasium as gym, cstwm_envs
@@ -150,10 +287,13 @@ class TrackingEnv(BaseEnv):
     SUPPORTED_OBS_MODES = ("rgb+segmentation",)
     SUPPORTED_REWARD_MODES = ("none",)
 
-    def __init__(self, *args, config: TaskConfig | None = None, robot: RobotConfig | dict | None = None,
+    def __init__(self, config: TaskConfig | None = None, robot: RobotConfig | dict | None = None,
                  expert_noise_std: float = 0.0, expert_burst_prob: float = 0.0, humanoid_triangles: int = 12000,
                  mesh_cache_dir: str | None = None, **kwargs):
         self.config = TaskConfig.pop_from(kwargs, config)
+        _check_base_env_options(kwargs)
+        if not (robot is None or isinstance(robot, (RobotConfig, Mapping))):
+            raise TypeError(f"robot must be a RobotConfig or a dict of its fields, got {type(robot).__name__}")
         self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob)  # validates now
         self.expert_noise = (float(expert_noise_std), float(expert_burst_prob))
@@ -168,7 +308,7 @@ class TrackingEnv(BaseEnv):
         kwargs.setdefault("reward_mode", "none")
         kwargs.setdefault("sim_backend", "physx_cpu")
         kwargs.setdefault("render_backend", "cpu" if not torch.cuda.is_available() else "gpu")
-        super().__init__(*args, robot_uids="none", **kwargs)
+        super().__init__(robot_uids="none", **kwargs)
         high = self.robot_config.action_high
         self.single_action_space = gym.spaces.Box(-high, high, dtype=np.float32)
         self._orig_single_action_space = self.single_action_space
@@ -242,12 +382,29 @@ class TrackingEnv(BaseEnv):
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed=None, options=None):
-        options = dict(options or {})
+        """Start the episode of ``seed`` (see the module docstring).
+
+        Args:
+            seed: the episode seed, an integer in [0, 2**32 - 1] (:func:`check_seed`; a list of one
+                such seed too, as ManiSkill passes); None draws a fresh one.
+            options: a dict of :data:`RESET_OPTIONS`: ``scene_seed`` (pins the scene: a seed of the
+                split's :data:`~cstwm_envs.scenes.SPLITS`), ManiSkill's ``reconfigure`` (a bool;
+                rebuild the scene) and ``env_idx`` (which envs: only the single env [0]).
+
+        Raises:
+            TypeError: a seed or an option of the wrong type.
+            ValueError: a seed out of range, an unknown option key, a ``scene_seed`` not in the split.
+        """
+        options = self._check_reset_options(options)
         if seed is None:
             seed = int(np.random.SeedSequence().entropy % (2**31))
-        seed = int(seed if np.isscalar(seed) else seed[0])
+        elif isinstance(seed, (list, tuple)) or (isinstance(seed, (np.ndarray, torch.Tensor)) and seed.ndim > 0):
+            if len(seed) != 1:
+                raise ValueError(f"{ENV_ID} runs one env: a seed list must hold exactly one seed, got {len(seed)}")
+            seed = seed[0]
+        seed = check_seed(seed)
         if "scene_seed" in options:
-            candidates = [int(options.pop("scene_seed"))]
+            candidates = [check_seed(options.pop("scene_seed"), "options['scene_seed']")]
             if candidates[0] not in SPLITS[self.split]:
                 raise ValueError(f"scene_seed {candidates[0]} is not in the {self.split} split {SPLITS[self.split]}")
         else:
@@ -270,6 +427,24 @@ class TrackingEnv(BaseEnv):
             options["reconfigure"] = True
         self._task_seed, self._next_spec = seed, spec
         return super().reset(seed=seed, options=options)
+
+    @staticmethod
+    def _check_reset_options(options) -> dict:
+        """A copy of the reset ``options`` after checking their keys and values."""
+        if options is None:
+            return {}
+        if not isinstance(options, Mapping):
+            raise TypeError(f"reset options must be a dict (keys {list(RESET_OPTIONS)}) or None, "
+                            f"got {type(options).__name__}")
+        options = dict(options)
+        unknown = [k for k in options if k not in RESET_OPTIONS]
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; {ENV_ID} takes {list(RESET_OPTIONS)}")
+        if "reconfigure" in options and not isinstance(options["reconfigure"], (bool, np.bool_)):
+            raise TypeError(f"options['reconfigure'] must be a bool, got {options['reconfigure']!r}")
+        if "env_idx" in options:
+            _check_env_idx(options["env_idx"])
+        return options
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         self.spec_episode = spec = self._next_spec
@@ -301,14 +476,7 @@ class TrackingEnv(BaseEnv):
 
     # ------------------------------------------------------------------ stepping
     def _step_action(self, action):
-        if action is None:
-            raise ValueError("CSTWM-Track-v0 needs an action of shape [3] or [1, 3]")
-        a = action.detach().cpu().numpy() if isinstance(action, torch.Tensor) else np.asarray(action)
-        a = a.astype(np.float64)
-        if a.shape == (1, 3):
-            a = a[0]
-        if a.shape != (3,):
-            raise ValueError(f"action must have shape [3] or [1, 3] = (vx, vy, omega), got {a.shape}")
+        a = check_action(action)
         if self.world.step_count >= self.max_episode_steps:
             raise RuntimeError("episode is over (max_episode_steps reached): call reset()")
         executed = self.world.step(a)
@@ -370,20 +538,176 @@ class TrackingEnv(BaseEnv):
     def compute_dense_reward(self, obs, action, info):
         return torch.zeros(1)
 
+    def _set_max_episode_steps(self, steps) -> None:
+        """Apply ``gym.make``'s ``max_episode_steps`` (:class:`TaskStepLimit`), checked by :class:`TaskConfig`;
+        the next ``reset`` generates its episode for that many steps."""
+        self.config = replace(self.config, max_episode_steps=steps)
+        self.max_episode_steps = self.config.max_episode_steps
+
     # ------------------------------------------------------------------ state
     def get_state_dict(self) -> dict:
-        """Simulator state plus every task variable (numpy copies), enough for a bit-exact replay."""
+        """Simulator state plus every task variable (numpy copies), enough for a bit-exact replay.
+
+        ``task`` holds the episode's identity and the world's state
+        (:meth:`~cstwm_envs.world.PlanarWorld.state`); ``sim`` the simulator's. The identity is
+        numbers only (ManiSkill turns a task's state into tensors): ``scene_family_id`` and
+        ``protocol_id`` (indices into :data:`~cstwm_envs.scenes.FAMILIES` and
+        :data:`~cstwm_envs.protocols.PROTOCOLS`), ``num_humans`` (target + distractors),
+        ``max_episode_steps``, ``scene_seed``, ``episode_seed``.
+        """
         state = dict(sim=self.scene.get_sim_state())
-        state["task"] = {"scene_seed": self._scene_seed, "episode_seed": self._task_seed, **self.world.state()}
+        state["task"] = {**self._identity(), "scene_seed": self._scene_seed, "episode_seed": self._task_seed,
+                         **self.world.state()}
         return state
 
+    def _identity(self) -> dict:
+        """What, besides the seeds, makes the episode of a state: the task options it is generated from."""
+        return {"scene_family_id": FAMILIES.index(self.scene_family), "protocol_id": PROTOCOLS.index(self.protocol),
+                "num_humans": 1 + self.num_distractors, "max_episode_steps": self.max_episode_steps}
+
     def set_state_dict(self, state: dict, env_idx=None):
-        """Restore a state from :meth:`get_state_dict` of the same episode (same ``reset`` seed)."""
-        task = state["task"]
-        if (task["scene_seed"], task["episode_seed"]) != (self._scene_seed, self._task_seed):
-            raise ValueError(f"state belongs to scene {task['scene_seed']} / episode seed {task['episode_seed']}; "
-                             f"call reset(seed={task['episode_seed']}) first")
-        self.scene.set_sim_state(state["sim"])
+        """Restore a state from :meth:`get_state_dict` of the same episode (same ``reset`` seed).
+
+        The whole state is checked first (:meth:`check_state_dict`); when that raises, nothing of the
+        env has changed.
+
+        Args:
+            state: a :meth:`get_state_dict` (states without the identity keys that this version adds,
+                ``scene_family_id``, ``protocol_id``, ``num_humans`` and ``max_episode_steps``, load too).
+            env_idx: ManiSkill's; only the single env, None or [0].
+        """
+        if env_idx is not None:
+            _check_env_idx(env_idx)
+        sim, task = self.check_state_dict(state)
+        self.scene.set_sim_state(sim)
         self._elapsed_steps[:] = int(task["step"])  # ManiSkill's own step counter (info["elapsed_steps"])
         self.world.load(task)
         self._place_actors()
+
+    def check_state_dict(self, state) -> tuple[dict, dict]:
+        """Check that ``state`` can be restored here, writing nothing; returns its simulator part (as
+        tensors of the scene's dtypes and device) and its task part.
+
+        Checks: ``sim`` and ``task`` parts; the episode's identity (scene family, protocol, number of
+        humans, step limit, scene and episode seed) is this env's; the world's state is whole, of the
+        right shapes and finite (:meth:`~cstwm_envs.world.PlanarWorld.check_state`), its step within
+        ``max_episode_steps``; the simulator state has the actors and articulations of
+        ``scene.get_sim_state()`` with the same tensor shapes, finite.
+
+        Raises:
+            TypeError: a part that is not a dict, a tensor of a non-real dtype.
+            ValueError: a missing key, a state of another episode / protocol / distractor count, a
+                wrong shape or a non-finite value.
+        """
+        if not isinstance(state, Mapping):
+            raise TypeError(f"state must be a dict from get_state_dict() (keys 'sim', 'task'), "
+                            f"got {type(state).__name__}")
+        missing = [k for k in ("sim", "task") if k not in state]
+        if missing:
+            raise ValueError(f"state lacks {missing}: a get_state_dict() state has 'sim' and 'task'")
+        task, sim = state["task"], state["sim"]
+        if not isinstance(task, Mapping):
+            raise TypeError(f"state['task'] must be a dict, got {type(task).__name__}")
+        missing = [k for k in ("scene_seed", "episode_seed") if k not in task]
+        if missing:
+            raise ValueError(f"state['task'] lacks {missing}")
+        names = {"scene_family_id": FAMILIES, "protocol_id": PROTOCOLS}
+        for key, value in self._identity().items():
+            given = np.asarray(task[key]).tolist() if key in task else value  # older states lack these keys
+            if given != value:
+                if key in names:
+                    known = names[key]
+                    given_name = known[given] if isinstance(given, int) and 0 <= given < len(known) else given
+                    raise ValueError(f"state is of another task: its {key[:-3]} is {given_name!r}, this env's is "
+                                     f"{known[value]!r}")
+                what = {"num_humans": "number of humans (target + distractors)"}.get(key, key)
+                raise ValueError(f"state is of another task: its {key} is {given!r}, this env's {what} is {value!r}")
+        if (task["scene_seed"], task["episode_seed"]) != (self._scene_seed, self._task_seed):
+            raise ValueError(f"state belongs to scene {task['scene_seed']} / episode seed {task['episode_seed']}; "
+                             f"call reset(seed={task['episode_seed']}) first")
+        self.world.check_state(task)
+        if int(task["step"]) > self.max_episode_steps:
+            raise ValueError(f"state step {int(task['step'])} is beyond max_episode_steps {self.max_episode_steps}")
+        return self._check_sim_state(sim), task
+
+    def _check_sim_state(self, sim) -> dict:
+        """``sim`` against ``scene.get_sim_state()``: the same parts, names and tensor shapes, finite."""
+        current = self.scene.get_sim_state()
+        if not isinstance(sim, Mapping):
+            raise TypeError(f"state['sim'] must be a dict (scene.get_sim_state()), got {type(sim).__name__}")
+        if set(sim) != set(current):
+            raise ValueError(f"state['sim'] has parts {sorted(map(str, sim))}, this scene's has {sorted(current)}")
+        checked = {}
+        for part, reference in current.items():
+            given = sim[part]
+            if not isinstance(given, Mapping):
+                raise TypeError(f"state['sim'][{part!r}] must be a dict, got {type(given).__name__}")
+            missing = sorted(set(reference) - set(given))
+            extra = sorted(map(str, set(given) - set(reference)))
+            if missing or extra:
+                raise ValueError(f"state['sim'][{part!r}] does not match this scene: missing {missing}, "
+                                 f"unknown {extra} (a state of another scene or distractor count?)")
+            checked[part] = {}
+            for name, ref in reference.items():
+                where = f"state['sim'][{part!r}][{name!r}]"
+                try:
+                    value = torch.as_tensor(given[name])
+                except (TypeError, ValueError, RuntimeError) as error:
+                    raise TypeError(f"{where} must be a tensor of shape {tuple(ref.shape)}, got "
+                                    f"{type(given[name]).__name__} ({error})") from None
+                if value.dtype.is_complex or value.dtype == torch.bool:
+                    raise TypeError(f"{where} must be real numbers, got dtype {value.dtype}")
+                if tuple(value.shape) != tuple(ref.shape):
+                    raise ValueError(f"{where} must have shape {tuple(ref.shape)}, got {tuple(value.shape)}")
+                if not bool(torch.isfinite(value).all()):
+                    raise ValueError(f"{where} must be finite, got {value}")
+                checked[part][name] = value.to(device=ref.device, dtype=ref.dtype)
+        return checked
+
+
+class TaskStepLimit(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """The wrapper ``gym.make("CSTWM-Track-v0")`` puts around the task (in place of ManiSkill's
+    time limit): it hands ``gym.make``'s ``max_episode_steps`` to the task.
+
+    ``gym.make`` takes ``max_episode_steps`` for itself and applies gymnasium's ``TimeLimit``
+    with it just before the registered wrappers; this wrapper finds that ``TimeLimit``, removes
+    it and sets the task's :attr:`TaskConfig.max_episode_steps` (checked there), so the task
+    generates its episodes for that many steps and truncates them itself. The value also goes
+    into the task's ``spec.kwargs``, so ``gym.make(env.spec)`` rebuilds the same task. Otherwise
+    the wrapper passes everything through (``truncated`` is the task's).
+
+    Args:
+        env: the env ``gym.make`` built (the task under gymnasium's wrappers).
+
+    Raises:
+        ValueError: the step limit is refused by :class:`TaskConfig` (the env is closed).
+    """
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        limit, parent, inner = None, None, env
+        while isinstance(inner, gym.Wrapper):
+            if isinstance(inner, gym.wrappers.TimeLimit):
+                limit = inner._max_episode_steps
+                if parent is None:
+                    env = inner.env
+                else:
+                    parent.env = inner.env
+                break
+            parent, inner = inner, inner.env
+        gym.Wrapper.__init__(self, env)
+        if limit is not None:
+            task = env.unwrapped
+            try:
+                task._set_max_episode_steps(limit)
+            except Exception:
+                env.close()
+                raise
+            if task.spec is not None:
+                task.spec = replace(task.spec, kwargs={**task.spec.kwargs, "max_episode_steps": limit})
+
+
+# gym.make applies the registered wrappers after its TimeLimit: the task's in place of ManiSkill's
+# (which would override the task's truncation, and by default never truncates).
+gym.registry[ENV_ID] = replace(gym.registry[ENV_ID], max_episode_steps=None, additional_wrappers=(
+    WrapperSpec("TaskStepLimit", f"{TaskStepLimit.__module__}:{TaskStepLimit.__name__}", {}),))

@@ -549,7 +549,8 @@ class VideoWriter:
     The frame size is fixed by the first frame. The encoder needs even sizes, so a frame with an
     odd height or width is padded by one black row / column (the file then holds the padded
     size). Nothing is written (and no file created) until the first frame; the parent folder is
-    created if missing.
+    created if missing. Frames go to a temporary file beside ``path`` that becomes ``path`` on
+    ``close``, so a killed run never leaves a truncated video under the final name.
 
     Args:
         path: output file (``.mp4``).
@@ -565,6 +566,8 @@ class VideoWriter:
         if not (math.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
         self.path = os.fspath(path)
+        stem, suffix = os.path.splitext(os.path.basename(self.path))
+        self._partial = os.path.join(os.path.dirname(self.path), f".{stem}.{os.getpid()}.tmp{suffix}")
         self.fps = fps
         self.frame_size: tuple[int, int] | None = None     # (height, width) of the frames given
         self.frames_written = 0
@@ -603,16 +606,17 @@ class VideoWriter:
         os.makedirs(parent, exist_ok=True)
         h, w = size
         even = (w + w % 2, h + h % 2)
-        writer = cv2.VideoWriter(self.path, cv2.VideoWriter.fourcc(*"mp4v"), self.fps, even)
+        writer = cv2.VideoWriter(self._partial, cv2.VideoWriter.fourcc(*"mp4v"), self.fps, even)
         if not writer.isOpened():
             raise RuntimeError(f"OpenCV could not open {self.path!r} for writing (fourcc mp4v)")
         self._writer, self.frame_size = writer, (int(h), int(w))
 
     def close(self) -> None:
-        """Finish the file (idempotent)."""
+        """Finish the file and move it to ``path`` (idempotent)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
+            os.replace(self._partial, self.path)
         self._closed = True
 
 

@@ -20,6 +20,7 @@ without noise). :meth:`state` / :meth:`load` copy it.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -42,6 +43,31 @@ _STATE_KEYS = ("step", "robot_pose", "prev_action", "human_progress", "human_yaw
                "action_limited", "trail_arc", "noise")
 TRAIL_SPACING = 0.05   # the expert's trail is resampled at this spacing (m)
 SHORTCUT = 2.0         # the expert skips a loop of the trail that comes back this close (m)
+
+
+def _check_array(value, name: str, shape: tuple, kinds: str, minimum=None, what: str = "") -> None:
+    """Check one state entry: an array (or scalar, shape ``()``) of ``shape`` whose dtype kind is one of
+    ``kinds`` ("b" bool, "iu" integer, "iuf" real), finite and at least ``minimum`` (numbers).
+
+    Raises:
+        ValueError: wrong shape (``what`` says what the length counts), not finite, below ``minimum``.
+        TypeError: wrong dtype.
+    """
+    try:
+        a = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise ValueError(f"state {name} must be an array of shape {shape}, got {value!r} ({error})") from None
+    expected = {"b": "bool", "iu": "integer", "iuf": "real number"}[kinds]
+    for_what = f" ({what})" if what else ""
+    if a.shape != shape:
+        raise ValueError(f"state {name} must have shape {shape}{for_what}, got {a.shape}")
+    if a.dtype.kind not in kinds:
+        raise TypeError(f"state {name} must be of {expected} dtype, got {a.dtype}")
+    if kinds != "b":
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"state {name} must be finite, got {a}")
+        if minimum is not None and np.any(a < minimum):
+            raise ValueError(f"state {name} must be >= {minimum}, got {a}")
 
 
 def turn_toward(yaw, heading, dt):
@@ -108,11 +134,50 @@ class PlanarWorld:
                                   self.human_yaw, self.lost_steps, self.contact, self.action_limited,
                                   self.trail_arc, {} if self.noise is None else self.noise.state()))}
 
-    def load(self, state: dict) -> None:
-        """Restore :meth:`state` (copies)."""
-        missing = set(_STATE_KEYS) - set(state)
+    def check_state(self, state) -> None:
+        """Check that ``state`` is a whole :meth:`state` of this world's episode, writing nothing.
+
+        Every key of :meth:`state`; ``step`` and ``lost_steps`` non-negative integers; ``robot_pose`` and
+        ``prev_action`` finite [3]; ``human_progress`` (non-negative) and ``human_yaw`` finite [N] for the
+        N humans of this world; ``contact`` and ``action_limited`` bools; ``trail_arc`` a finite number;
+        ``noise`` ``{}`` without exploration noise, else the noise state's arrays (same keys and shapes).
+
+        Raises:
+            TypeError: ``state`` (or ``noise``) is not a dict, or a value has the wrong dtype.
+            ValueError: a key is missing, or a value has the wrong shape or range (not finite, negative).
+        """
+        if not isinstance(state, Mapping):
+            raise TypeError(f"a world state must be a dict with keys {list(_STATE_KEYS)}, got {type(state).__name__}")
+        missing = [k for k in _STATE_KEYS if k not in state]
         if missing:
-            raise KeyError(f"world state lacks {sorted(missing)}")
+            raise ValueError(f"world state lacks {missing} (a state has {list(_STATE_KEYS)})")
+        n = len(self.paths)
+        for key in ("step", "lost_steps"):
+            _check_array(state[key], key, (), "iu", minimum=0)
+        for key in ("robot_pose", "prev_action"):
+            _check_array(state[key], key, (3,), "iuf")
+        per_human = f"one per human, {n} here"
+        _check_array(state["human_progress"], "human_progress", (n,), "iuf", minimum=0.0, what=per_human)
+        _check_array(state["human_yaw"], "human_yaw", (n,), "iuf", what=per_human)
+        for key in ("contact", "action_limited"):
+            _check_array(state[key], key, (), "b")
+        _check_array(state["trail_arc"], "trail_arc", (), "iuf")
+        noise = state["noise"]
+        if not isinstance(noise, Mapping):
+            raise TypeError(f"noise must be a dict (empty without exploration noise), got {type(noise).__name__}")
+        if bool(noise) != (self.noise is not None):
+            raise ValueError("the state and the world disagree on whether the expert has exploration noise")
+        if self.noise is not None:
+            reference = self.noise.state()
+            if set(noise) != set(reference):
+                raise ValueError(f"noise state must have keys {sorted(reference)}, got {sorted(noise)}")
+            for key, ref in reference.items():
+                _check_array(noise[key], f"noise[{key!r}]", ref.shape, "iu" if ref.dtype.kind in "iu" else "iuf",
+                             minimum=0 if ref.dtype.kind in "iu" else None)
+
+    def load(self, state: dict) -> None:
+        """Restore :meth:`state` (copies), after :meth:`check_state` (nothing is written when it raises)."""
+        self.check_state(state)
         self.step_count = int(state["step"])
         self.robot_pose = np.array(state["robot_pose"], dtype=np.float64).reshape(3)
         self.prev_action = np.array(state["prev_action"], dtype=np.float64).reshape(3)
@@ -122,8 +187,6 @@ class PlanarWorld:
         self.contact = bool(state["contact"])
         self.action_limited = bool(state["action_limited"])
         self.trail_arc = float(state["trail_arc"])
-        if bool(state["noise"]) != (self.noise is not None):
-            raise ValueError("the state and the world disagree on whether the expert has exploration noise")
         if self.noise is not None:
             self.noise.load(state["noise"])
         self._positions = None

@@ -15,7 +15,8 @@ the command line replaces the preset's:
 =========  ====================  =======================  =====  ==========  =====  =========
 preset     methods               protocols                split  families    eps    max steps
 =========  ====================  =======================  =====  ==========  =====  =========
-``quick``  cst-wm, pid           standard, long_occlusion val    hall        1      20
+``quick``  cst-wm, pid           standard,                val    hall        1      20
+                                 distractor_crossing
 ``demo``   cst-wm, pid           standard, long_occlusion test   apartment   3      200
 ``full``   cst-wm, pid, bc,      all five                 test   both        5      200
            expert, random
@@ -60,6 +61,9 @@ class Args:
     """Only rewrite the report of OUT from its records."""
     plots: bool = True
     """Write the report's plots."""
+    threads: int = 1
+    """Torch threads of this process (recorded in each record). On 2 cores one is fastest: a planning step
+    with two threads on a loaded machine was measured ten times slower than with one."""
 
 
 def main(argv=None):
@@ -71,7 +75,7 @@ def main(argv=None):
     default = Args(out=tyro.MISSING, benchmark=PRESETS[known.preset], preset=known.preset)
     args = tyro.cli(tyro.conf.OmitArgPrefixes[Args], args=argv, default=default, description=__doc__)
     if not args.report_only:
-        done = run_benchmark(args.benchmark, args.out)
+        done = run_benchmark(args.benchmark, args.out, threads=args.threads)
         print(f"{done['ran']} episodes run ({done['skipped']} already done) in {done['seconds']:.0f} s")
     write_report(args.out, plots=args.plots)
     print((args.out / "report.md").read_text())

@@ -43,6 +43,8 @@ class Args:
     """test episodes (0: skip the split)."""
     workers: int = 2
     """Simulator processes (at most the episodes of a split)."""
+    threads: int = CollectionConfig.threads
+    """Torch threads of each simulator process."""
     noise_std: float = CollectionConfig.noise_std
     burst_prob: float = CollectionConfig.burst_prob
     image_size: int = TaskConfig.image_size
@@ -53,7 +55,8 @@ class Args:
     def configs(self) -> dict[str, CollectionConfig]:
         """What each split collects (checked on construction); splits with 0 episodes are left out."""
         return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes,
-                                        workers=min(self.workers, episodes), noise_std=self.noise_std,
+                                        workers=min(self.workers, episodes), threads=self.threads,
+                                        noise_std=self.noise_std,
                                         burst_prob=self.burst_prob, image_size=self.image_size,
                                         num_distractors=self.num_distractors, max_episode_steps=self.max_steps)
                 for split, episodes in (("train", self.train_episodes), ("val", self.val_episodes),

@@ -39,14 +39,19 @@ Steps, top to bottom:
 
 Writes ``OUT/diagnostics.json``, ``OUT/diagnostics.md`` (tables laid out like the
 paper's tab:structural, tab:jacobian_distribution and fig:offline_rollout_vis, with our
-numbers only) and ``OUT/fidelity.png``. Per-model results are cached in
-``OUT/models/NAME.json``: a rerun skips finished models (delete the file to redo one).
+numbers only) and ``OUT/fidelity.png``, each written atomically. Per-model results are cached in
+``OUT/models/NAME.json`` with what they were computed from (the checkpoint's digest and the settings
+that decide them): a rerun skips finished models, and computes again a model whose weights or settings
+changed (delete the file to redo one). The banks' ``config.json`` record their settings and the
+detector's and codec's weights: a rerun into the same ``--out`` with other ones is refused, naming
+each difference. One diagnose run at a time writes a ``--out`` (a second is refused).
 ``--quick`` is a smoke size (2 states, 5 steps); the default is 16 states of 40 steps;
 ``--paper`` is the paper's 500 states.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -61,12 +66,13 @@ from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.metrics import mean_interval, table
 from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
-from cstwm_torchrl.data.detectors import is_visible, load_detector
+from cstwm_torchrl.data.detectors import detector_checkpoint, is_visible, load_detector
 from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, HELD_OUT_SPLITS, TURN_RATES, InterventionConfig,
                                                     collect_held_still, collect_interventions)
 from cstwm_torchrl.evaluation import load_episode_states
-from cstwm_torchrl.options import check_options, flag
+from cstwm_torchrl.files import WriterLock, read_json, write_bytes, write_json, write_text
+from cstwm_torchrl.options import check_options, differences, flag
 from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, imagine_candidates, start_state
@@ -165,6 +171,55 @@ class Args:
     def interventions(self) -> InterventionConfig:
         """The bank's configuration (checked where it is defined)."""
         return InterventionConfig(**{name: getattr(self, name) for name in BANK_FIELDS})
+
+
+def instruments(args) -> dict:
+    """What the banks' readings and latents depend on besides their InterventionConfig: the detector (its
+    weights' digest, or the name of the weight-free segmentation reference) and the codec's weights."""
+    weights = detector_checkpoint(args.detector)
+    return {"detector": args.detector if weights is None else checkpoint_digest(weights),
+            "codec": checkpoint_digest(args.codec)}
+
+
+def _readout_source(path: Path, latents: str) -> dict:
+    """A read-out data set as a model's cache records it: where, and which latents (their codec fingerprint, rows)."""
+    record_path = Path(path) / "latents" / f"{latents}.json"
+    record = read_json(record_path) if record_path.is_file() else {}
+    return {"path": str(Path(path).resolve()), "latents": latents, "fingerprint": record.get("fingerprint"),
+            "rows": record.get("rows")}
+
+
+def computed_from(path: Path, args, config: InterventionConfig, bank_instruments: dict) -> dict:
+    """What a model's cached measures (``OUT/models/NAME.json``) were computed from: the checkpoint's digest
+    and every setting that decides them (the bank, the imagination, the objective, the read-out); a cache
+    that records anything else is computed again."""
+    readout = None
+    if args.readout_data:
+        readout = {"data": [_readout_source(p, args.latents) for p in args.readout_data],
+                   "starts": 8 if args.quick else args.readout_starts,
+                   "latent_head": None if args.latent_head is None else checkpoint_digest(args.latent_head)}
+    return {"checkpoint": checkpoint_digest(path),
+            "settings": {"interventions": config.to_dict(), **bank_instruments, "sampling_steps": args.sampling_steps,
+                         "planning_horizon": args.planning_horizon, "target_scale": args.target_scale,
+                         "seed": args.seed, "readout": readout}}
+
+
+def cached_result(cache: Path, made_from: dict) -> dict | None:
+    """The cached measures in ``cache`` if they were computed from ``made_from`` with every current measure;
+    None (with a line saying why) when they must be computed again."""
+    if not cache.exists():
+        return None
+    cached = read_json(cache)  # a truncated file is an error naming it
+    saved = cached.get("computed_from") if isinstance(cached, dict) else None
+    if saved != json.loads(json.dumps(made_from)):
+        why = "it does not record what it was computed from" if saved is None else \
+            f"it was computed from other weights or settings ({'; '.join(differences(saved, made_from))})"
+        print(f"[diagnose] {cache}: {why}; computing it again", flush=True)
+        return None
+    if not RESULT_KEYS <= set(cached):  # a cache from before a measure was added
+        print(f"[diagnose] {cache} lacks {sorted(RESULT_KEYS - set(cached))}; computing it again", flush=True)
+        return None
+    return cached
 
 
 def simulated_scores(bank: dict, reward: TrackingReward, steps: int) -> torch.Tensor:
@@ -382,17 +437,27 @@ def plot(results: list[dict], path: Path) -> None:
     axes[1].set(xlabel="horizon (steps)", ylabel="AUROC", title="visibility AUROC", ylim=(0.4, 1.0))
     axes[1].legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    image = io.BytesIO()
+    fig.savefig(image, format="png", dpi=120)
     plt.close(fig)
+    write_bytes(path, image.getvalue())
 
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
+    with WriterLock(args.out, "diagnostics directory"):
+        return diagnose(args, argv)
+
+
+def diagnose(args: Args, argv=None) -> dict:
+    """The run of :func:`main` (holding ``--out``'s writer lock)."""
     models, config = args.checkpoints(), args.interventions()
     start = time.time()
     detector, codec = load_detector(args.detector), LatentCodec.load(args.codec)
-    bank = collect_interventions(args.out / "interventions", config, detector, codec)
-    held = collect_held_still(args.out / "held_still", config, detector, codec, steps=3 if args.quick else 10)
+    used = instruments(args)
+    bank = collect_interventions(args.out / "interventions", config, detector, codec, made_with=used)
+    held = collect_held_still(args.out / "held_still", config, detector, codec, steps=3 if args.quick else 10,
+                              made_with=used)
     # the transition's evidence input h_l along the same steps: how much robot motion alone moves the reading
     held_reference = measures.evidence_stability(evidence_scalar(*held["evidence"][:, :, :-1].unbind(-1)))
     held_reference = None if held_reference is None else held_reference["stability"]
@@ -402,22 +467,19 @@ def main(argv=None):
                                 args.seed)
     latent_head = None if args.latent_head is None else LatentEvidenceHead.load(args.latent_head)
     reward = TrackingReward(RewardConfig(target_scale=args.target_scale))
-    (args.out / "models").mkdir(parents=True, exist_ok=True)
     results = []
     for name, path in models.items():
         transition = load_transition(path).eval()
         cache = args.out / "models" / f"{name}.json"
-        if cache.exists():
-            cached = json.loads(cache.read_text())
-            stale = args.latent_head is not None and "latent_head" not in (cached.get("readout") or {"latent_head": 0})
-            if RESULT_KEYS <= set(cached) and not stale:  # a cache from before a measure was added is recomputed
-                results.append(cached)
-        if not results or results[-1]["model"] != name:
+        made_from = computed_from(path, args, config, used)
+        result = cached_result(cache, made_from)
+        if result is None:
             started = time.time()
             result = diagnose_model(name, path, transition, bank, reward, args, starts, codec, detector, latent_head)
             result["seconds"] = round(time.time() - started, 1)
-            cache.write_text(json.dumps(result, indent=1))
-            results.append(result)
+            result["computed_from"] = made_from
+            write_json(cache, result)
+        results.append({**result, "checkpoint": str(path)})
         # cheap, and the benchmark may have grown: never cached
         results[-1]["stability"] = held_still_stability(transition, held, args.seed)
         if args.closed_loop is not None:
@@ -433,10 +495,10 @@ def main(argv=None):
     report = {"settings": settings, "interventions": config.to_dict(), "states": int(bank["actions"].shape[0]),
               "results": results, "copy_reference": {"fidelity": reference}, "held_still_reference": held_reference,
               "visible_states": int(is_visible(bank["evidence"][:, 0]).sum()), "seconds": round(time.time() - start, 1)}
-    (args.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    write_json(args.out / "diagnostics.json", report)
+    write_json(args.out / "provenance.json", record)
     text = markdown(results, settings, report["states"], reference, held_reference)
-    (args.out / "diagnostics.md").write_text(text)
+    write_text(args.out / "diagnostics.md", text)
     plot(results, args.out / "fidelity.png")
     print(text)
     return report

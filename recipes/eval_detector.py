@@ -14,7 +14,6 @@ box-centre error), and writes it as JSON with ``--out``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import tyro
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import ImageEvidenceDetector, detector_checkpoint, evaluate_detector, load_detector
+from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
 
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
@@ -63,8 +63,7 @@ def main(argv=None):
     print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
                                      for name, r in results.items()]))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"detector": args.detector, "results": results}, indent=1))
+        write_json(args.out, {"detector": args.detector, "results": results})
     return results
 
 

@@ -31,7 +31,6 @@ objective's reference scale alpha defaults to the task's (``--target-scale``, se
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,6 +44,7 @@ from cstwm_envs import TaskConfig, metrics
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import MethodSpec, build_method, run_episode
 from cstwm_torchrl.evaluation.methods import MethodArg
+from cstwm_torchrl.files import write_json, write_text
 from cstwm_torchrl.options import check_options
 from cstwm_torchrl.planning.cem import RATE_LIMITS, PlannerConfig
 
@@ -65,7 +65,7 @@ class Args:
     episodes: int = 5
     seed_start: int = 0
     max_steps: int = TaskConfig.max_episode_steps
-    """The rollout's step limit per episode."""
+    """The episodes' step limit (the task's max_episode_steps)."""
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     videos: int | None = None
@@ -88,8 +88,8 @@ class Args:
     """Planners: the planner's and the imagination's seed."""
 
     def __post_init__(self):
-        TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors)
-        check_options(self, at_least_one=("episodes", "max_steps"))
+        TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors, self.max_steps)
+        check_options(self, at_least_one=("episodes",))
         planner_options = {"covariance": self.covariance, "rate_limit": self.rate_limit, "seed": self.seed,
                            "target_scale": self.target_scale}
         given = [k for k, v in planner_options.items() if v != getattr(Args, k)]
@@ -135,11 +135,10 @@ def main(argv=None):
     table = metrics.markdown_table({name: summary}, TABLE_METRICS)
     settings = {k: (str(v) if isinstance(v, (Path, MethodSpec)) else v) for k, v in asdict(args).items()}
     settings["method"] = str(args.method)
-    (args.out / "episodes.json").write_text(json.dumps({"settings": settings, "episodes": records}, indent=1))
-    (args.out / "summary.json").write_text(json.dumps({"settings": settings, "summary": summary,
-                                                       "wall_time_s": time.time() - start}, indent=1))
-    (args.out / "summary.md").write_text(f"# {name}\n\n{args.episodes} episodes, seeds {args.seed_start}.."
-                                         f"{args.seed_start + args.episodes - 1}; mean [95% bootstrap CI]\n\n{table}\n")
+    write_json(args.out / "episodes.json", {"settings": settings, "episodes": records})
+    write_json(args.out / "summary.json", {"settings": settings, "summary": summary, "wall_time_s": time.time() - start})
+    write_text(args.out / "summary.md", f"# {name}\n\n{args.episodes} episodes, seeds {args.seed_start}.."
+                                        f"{args.seed_start + args.episodes - 1}; mean [95% bootstrap CI]\n\n{table}\n")
     print(table)
     return summary
 

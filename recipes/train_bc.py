@@ -34,6 +34,7 @@ from tensordict import TensorDict
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.baselines.reactive import ACTION_NAMES, ReactivePolicy, ReactivePolicyConfig, evaluate_policy
 from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.files import write_json
 from cstwm_torchrl.training import TrainingConfig, fit
 
 KEYS = ["rgb", "prev_action", "action"]
@@ -137,7 +138,7 @@ def main(argv=None):
                         train_mean_action=[round(float(v), 4) for v in train_mean], best_epoch=val["epoch"], val=val,
                         history=history)
     policy.save(args.out, extra={"target": "logged action (noisy expert, kept valid)", "val": val})
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    write_json(args.out / "provenance.json", record)
     print("val MSE     " + "  ".join(f"{name:>8}" for name in (*ACTION_NAMES, "normalised")))
     for method in ("bc", "prev_action", "train_mean"):
         print(f"{method:<11} " + "  ".join(f"{val[method][name]:8.4f}" for name in (*ACTION_NAMES, "normalised")))

@@ -27,6 +27,7 @@ import tyro
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
+from cstwm_torchrl.files import write_json
 from cstwm_torchrl.training import TrainingConfig, fit
 
 
@@ -93,7 +94,7 @@ def main(argv=None):
     record = provenance("recipes/train_detector.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
                         train_data=train_manifests, val_data=val_manifests, train_rows=len(rgb), val=history[-1], history=history)
     detector.save(args.out, extra={"labels": "evidence_any / box_any (any humanoid)", "val": history[-1]})
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": history[-1], "train_seconds": round(seconds, 1)}, indent=1))
     return record
 

@@ -27,6 +27,7 @@ import tyro
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc, is_visible
+from cstwm_torchrl.files import write_json
 from cstwm_torchrl.training import TrainingConfig, fit
 from cstwm_torchrl.world_model.diffusion import head_target
 from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead, LatentHeadConfig
@@ -119,8 +120,9 @@ def main(argv=None):
     record = provenance("recipes/train_latent_head.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
                         train_data=train_manifests, val_data=val_manifests, train_rows=len(latent),
                         best_epoch=val["epoch"], val=val, history=history)
-    head.save(args.out, extra={"labels": "evidence_any as (H_vis, sqrt(H_area))", "latents": args.latents, "val": val})
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    head.save(args.out, extra={"labels": "evidence_any as (H_vis, sqrt(H_area))", "latents": args.latents,
+                               "val": val})
+    write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": val, "train_seconds": round(seconds, 1)}, indent=1))
     return record
 

@@ -29,6 +29,7 @@ from diffusers.optimization import get_cosine_schedule_with_warmup
 from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
 from cstwm_torchrl.world_model.codec import CodecConfig, LatentCodec
 
@@ -124,7 +125,7 @@ def main(argv=None):
                         train_data=train_sources, val_data=val_sources, train_rows=len(frames),
                         scaling_factor=codec.config.scaling_factor, val=history[-1], history=history)
     codec.save(args.out, extra={"val": history[-1]})
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": history[-1], "scaling_factor": codec.config.scaling_factor,
                       "train_seconds": round(seconds, 1)}, indent=1))
     return record

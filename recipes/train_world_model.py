@@ -25,14 +25,23 @@ What it does, top to bottom:
    the logged actions (MAE of (H_vis, sqrt(H_area)) and visibility AUROC against the labels,
    beside the same figures for copying the start's evidence, ``copy_*``).
    The checkpoint with the lowest 8-step evidence MAE is kept in ``OUT/best``.
-4. ``OUT/last`` is rewritten at every validation (weights, EMA, optimizer, step); running
-   the same command again after a kill resumes from it. Scalars go to a TorchRL
-   ``CSVLogger`` under ``OUT/logs``; ``OUT/provenance.json`` records the command and figures.
+4. ``OUT/last`` is rewritten at every validation, whole (a temporary directory swapped in) and
+   sealed (``digests.json``), in safetensors and JSON only: the weights, the EMA's weights, the
+   optimizer's state, the schedule's, the step, the history and the torch RNG state. Running the
+   same command again after a kill (even ``kill -9``) resumes from the last verified one and ends
+   with the same weights, bit for bit, as a run that was never interrupted: the data sampler and
+   the diffusion noise draw from the torch RNG, which is restored. ``OUT/run.json`` records the
+   settings that decide the result when a run starts; a resume with other settings is refused,
+   naming each difference. One training at a time writes ``OUT`` (a second is refused). Scalars go
+   to a TorchRL ``CSVLogger`` under ``OUT/logs`` (appended: a resumed run repeats the steps after
+   the last validation); ``OUT/provenance.json`` records the command and figures.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,19 +51,23 @@ import torch
 import tyro
 from diffusers.optimization import get_constant_schedule_with_warmup
 from diffusers.training_utils import EMAModel
-from safetensors.torch import load_file, save_file
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.options import check_options
+from cstwm_torchrl.files import (WriterLock, atomic_directory, load_tensors, read_json, save_tensors, seal, verify,
+                                 write_json)
+from cstwm_torchrl.options import check_options, differences
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
                                                   save_transition)
 
 KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
+LAST_FORMAT = 1  # of OUT/last (state.json's "format")
+# the Args fields that do not decide a run's result (all others are recorded in OUT/run.json)
+NOT_SETTINGS = ("out", "evaluate")
 
 
 @dataclass
@@ -158,12 +171,118 @@ def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling
     return figures
 
 
-def main(argv=None):
-    args = tyro.cli(Args, args=argv, description=__doc__)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    torch.manual_seed(args.seed)
+def run_settings(args: Args, config: TransitionConfig, sources: dict[str, list[dict]], device: torch.device) -> dict:
+    """What decides a run's result, as ``OUT/run.json`` records it: every option but --out and --evaluate
+    (--set as the fields it sets, in any order), the TransitionConfig they make, the data sets (resolved
+    path, rows, the latents' codec fingerprint, so that re-collected data or re-encoded latents count
+    as other settings) and the device type (CUDA trains in bf16)."""
+    options = {k: v for k, v in vars(args).items() if k not in (*NOT_SETTINGS, "train", "val", "set")}
+    data = {split: [{"path": str(Path(s["path"]).resolve()), "rows": s["rows"],
+                     "latents_fingerprint": read_json(Path(s["path"]) / "latents" / f"{args.latents}.json").get(
+                         "fingerprint")} for s in described]
+            for split, described in sources.items()}
+    return json.loads(json.dumps({**options, "set": args.overrides(), "transition": config.to_dict(), "data": data,
+                                  "device": device.type}))
 
-    config = args.transition_config()
+
+def open_run(out: Path, settings: dict, command: str) -> None:
+    """Record ``settings`` in ``out/run.json`` when a run starts; when it resumes, refuse other settings,
+    naming each (old -> new)."""
+    run_file = out / "run.json"
+    if run_file.exists():
+        saved = read_json(run_file).get("settings", {})
+        changed = differences(saved, settings)
+        if changed:
+            raise ValueError(f"{out} holds a run made with other settings ({'; '.join(changed)}): run the command "
+                             f"it was made with to resume it, or train into another --out")
+        return
+    left = [name for name in ("last", "best", "provenance.json") if (out / name).exists()]
+    if left:
+        raise ValueError(f"{out} holds {', '.join(left)} but no run.json: it was written by an older version of this "
+                         "recipe, with settings that cannot be checked (and a pickled last/state.pt, which is not "
+                         "read); train into another --out, or remove those to start over")
+    write_json(run_file, {"command": command, "settings": settings})
+
+
+def split_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """An optimizer's ``state_dict()`` as safetensors (its per-parameter tensors, ``INDEX.NAME``) and JSON
+    (``param_groups`` and any per-parameter value that is not a tensor)."""
+    tensors, other = {}, {}
+    for index, values in state["state"].items():
+        other[str(index)] = {}
+        for name, value in values.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{index}.{name}"] = value
+            else:
+                other[str(index)][name] = value
+    return tensors, {"state": other, "param_groups": state["param_groups"]}
+
+
+def join_optimizer(tensors: dict[str, torch.Tensor], saved: dict, groups: list[dict]) -> dict:
+    """The ``state_dict()`` that :func:`split_optimizer` split (``groups``: the optimizer's own param groups,
+    whose tuples, e.g. AdamW's betas, JSON made lists)."""
+    state = {int(index): dict(values) for index, values in saved["state"].items()}
+    for key, value in tensors.items():
+        index, name = key.split(".", 1)
+        state.setdefault(int(index), {})[name] = value
+    param_groups = [{k: tuple(v) if isinstance(ours.get(k), tuple) else v for k, v in group.items()}
+                    for group, ours in zip(saved["param_groups"], groups)]
+    return {"state": state, "param_groups": param_groups}
+
+
+def save_last(path: Path, model, ema: EMAModel, optimizer, schedule, step: int, best: float, history: list,
+              seconds: float) -> None:
+    """Write ``OUT/last`` whole and sealed: ``model``, ``ema`` (shadow weights), ``optimizer`` and ``rng``
+    (the torch RNG states) ``.safetensors``, and ``state.json`` (step, best, history, seconds, the
+    optimizer's param groups, the schedule's and the EMA's scalars)."""
+    optimizer_tensors, optimizer_rest = split_optimizer(optimizer.state_dict())
+    rng = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng.update({f"cuda_{i}": r for i, r in enumerate(torch.cuda.get_rng_state_all())})
+    with atomic_directory(path) as tmp:
+        save_tensors(model.state_dict(), tmp / "model.safetensors")
+        save_tensors({str(i): p for i, p in enumerate(ema.shadow_params)}, tmp / "ema.safetensors")
+        save_tensors(optimizer_tensors, tmp / "optimizer.safetensors")
+        save_tensors(rng, tmp / "rng.safetensors")
+        write_json(tmp / "state.json", {
+            "format": LAST_FORMAT, "step": step, "best": best, "history": history, "seconds": seconds,
+            "optimizer": optimizer_rest, "schedule": schedule.state_dict(),
+            "ema": {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}})
+        seal(tmp)
+
+
+def load_last(path: Path, model, ema: EMAModel, optimizer, schedule, device: torch.device
+              ) -> tuple[int, float, list, float]:
+    """Restore what :func:`save_last` wrote in ``path`` (verified against its digests first) into the
+    modules and the torch RNG; returns ``(step, best, history, seconds)``.
+
+    Raises:
+        FileNotFoundError, ValueError: ``path`` is incomplete, damaged or of another format (named).
+    """
+    if (path / "state.pt").exists():
+        raise ValueError(f"{path} was written by an older version of this recipe (state.pt, a pickle, is not read): "
+                         "remove it to start the run over, or train into another --out")
+    verify(path)
+    state = read_json(path / "state.json")
+    if state.get("format") != LAST_FORMAT:
+        raise ValueError(f"{path / 'state.json'} is of format {state.get('format')!r}, not {LAST_FORMAT}")
+    model.load_state_dict(load_tensors(path / "model.safetensors", device))
+    shadow = load_tensors(path / "ema.safetensors", device)
+    ema.load_state_dict({**state["ema"], "shadow_params": [shadow[str(i)] for i in range(len(shadow))]})
+    optimizer.load_state_dict(join_optimizer(load_tensors(path / "optimizer.safetensors"), state["optimizer"],
+                                             optimizer.state_dict()["param_groups"]))
+    schedule.load_state_dict(state["schedule"])
+    rng = load_tensors(path / "rng.safetensors")
+    torch.set_rng_state(rng["cpu"])
+    if torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([rng[f"cuda_{i}"] for i in range(torch.cuda.device_count())])
+    best = math.inf if state["best"] is None else state["best"]
+    return state["step"], best, state["history"], state["seconds"]
+
+
+def material(args: Args, config: TransitionConfig):
+    """The training rows and buffer, and the fixed validation material (drawn with --val-seed); leaves the
+    torch RNG seeded with --seed."""
     rows, train_sources = read_rows(args.train, KEYS, latents=args.latents)
     val_rows, val_sources = read_rows(args.val, KEYS, latents=args.latents)
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):
@@ -175,10 +294,31 @@ def main(argv=None):
     val_pairs = [pairs(slice_buffer(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
     starts = slice_buffer(val_rows, 9, args.val_starts).sample().reshape(args.val_starts, 9)
     torch.manual_seed(args.seed)
+    return rows, train_sources, val_rows, val_sources, train, val_pairs, starts
+
+
+def main(argv=None):
+    args = tyro.cli(Args, args=argv, description=__doc__)
     if args.evaluate is not None:
+        torch.manual_seed(args.seed)
+        *_, val_pairs, starts = material(args, args.transition_config())
         figures = validate(DiffusionTransition(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
         print(json.dumps(figures, indent=1))
         return figures
+    with WriterLock(args.out, "training run"):
+        return train_run(args, argv)
+
+
+def train_run(args: Args, argv=None) -> dict:
+    """Train (or resume) the run of ``args`` in ``args.out``; returns its provenance record."""
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(args.seed)
+    config = args.transition_config()
+    rows, train_sources, val_rows, val_sources, train, val_pairs, starts = material(args, config)
+    command = provenance("recipes/train_world_model.py", argv, args)["command"]
+    open_run(args.out, run_settings(args, config, {"train": train_sources, "val": val_sources}, device), command)
+    for stale in args.out.glob(".*.tmp"):  # what a killed run was writing (this process holds the run's lock)
+        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
 
     model = DiffusionTransition(CausalTransition(config)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
@@ -186,14 +326,8 @@ def main(argv=None):
     ema = EMAModel(model.parameters(), decay=args.ema_decay, foreach=True)
     last, best_dir = args.out / "last", args.out / "best"
     step, best, history, seconds = 0, float("inf"), [], 0.0
-    if (last / "state.pt").is_file():  # resume after an interruption
-        state = torch.load(last / "state.pt", weights_only=True)
-        model.load_state_dict(load_file(last / "model.safetensors"))
-        optimizer.load_state_dict(state["optimizer"])
-        schedule.load_state_dict(state["schedule"])
-        ema.load_state_dict(state["ema"])
-        step, best, history, seconds = state["step"], state["best"], json.loads(state["history"]), state["seconds"]
-        torch.set_rng_state(state["rng"])
+    if last.exists():  # resume after an interruption (a kill leaves the last complete one: it is written whole)
+        step, best, history, seconds = load_last(last, model, ema, optimizer, schedule, device)
         print(f"[train_world_model] resumed from {last} at step {step}", flush=True)
     logger = CSVLogger(exp_name=f"{args.preset}_{args.variant}", log_dir=str(args.out / "logs"))
     print(f"[train_world_model] {config.variant}: {sum(q.numel() for q in model.parameters()) / 1e6:.2f}M parameters, "
@@ -203,6 +337,8 @@ def main(argv=None):
     started = time.time() - seconds
     model.train()
     while step < args.steps:
+        # the sampler and the noise draw from the torch RNG (restored on resume): the steps after a resume are
+        # those of an uninterrupted run
         batch = {k: v.to(device) for k, v in pairs(train.sample(), args.batch_size).items()}
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             losses = model.loss(batch, heads=step >= args.warmup_steps)
@@ -231,18 +367,14 @@ def main(argv=None):
                 save_transition(model.transition, best_dir, extra={"step": step, "val": history[-1], "ema": True})
             ema.restore(model.parameters())
             bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))
-            last.mkdir(parents=True, exist_ok=True)
-            save_file({k: v.contiguous() for k, v in model.state_dict().items()}, last / "model.safetensors")
-            torch.save({"optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
-                        "ema": ema.state_dict(), "step": step, "best": best, "history": json.dumps(history),
-                        "seconds": time.time() - started, "rng": torch.get_rng_state()}, last / "state.pt")
+            save_last(last, model, ema, optimizer, schedule, step, best, history, time.time() - started)
     bar.close()
     seconds = time.time() - started
-    record = provenance("recipes/train_world_model.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
-                        config=config.to_dict(), train_data=train_sources, val_data=val_sources,
-                        train_rows=len(rows), best=min(history, key=lambda h: h["evidence_mae_8"]),
-                        history=history)
-    (args.out / "provenance.json").write_text(json.dumps(record, indent=1))
+    record = provenance(
+        "recipes/train_world_model.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
+        config=config.to_dict(), train_data=train_sources, val_data=val_sources, train_rows=len(rows),
+        best=min(history, key=lambda h: h["evidence_mae_8"]), history=history)
+    write_json(args.out / "provenance.json", record)
     print(json.dumps({"best": record["best"], "train_seconds": record["train_seconds"]}, indent=1))
     return record
 

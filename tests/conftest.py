@@ -51,3 +51,26 @@ def tiny_data(tmp_path_factory, recipe):
                             "--workers", "1", "--image-size", "32", "--num-distractors", "1", "--max-steps", "16",
                             "--out", str(out)])
     return out
+
+
+@pytest.fixture
+def lock_holder():
+    """``with lock_holder(path) as process:`` another process that holds the :class:`WriterLock` of ``path``
+    until it is killed (SIGKILL on leaving the block: the holder never releases the lock itself)."""
+    import contextlib
+    import subprocess
+
+    @contextlib.contextmanager
+    def hold(path, what="directory"):
+        process = subprocess.Popen(
+            [sys.executable, "-c", "import time; from cstwm_torchrl.files import WriterLock\n"
+             f"with WriterLock({str(path)!r}, {what!r}):\n    print('held', flush=True); time.sleep(300)"],
+            stdout=subprocess.PIPE, text=True)
+        try:
+            assert process.stdout.readline().strip() == "held"
+            yield process
+        finally:
+            process.kill()
+            process.wait()
+
+    return hold

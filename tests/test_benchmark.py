@@ -21,16 +21,17 @@ RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
 
 def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypatch):
     out = tmp_path / "bench"
-    argv = ["benchmark.py", "--preset", "quick", "--methods", "cst-wm", "pid", "--max-steps", "4", "--out", str(out)]
+    argv = ["benchmark.py", "--preset", "quick", "--methods", "cst-wm", "pid", "--out", str(out)]
     monkeypatch.setattr(sys, "argv", argv)
     runpy.run_path(str(RECIPE), run_name="__main__")
     records = sorted(out.glob("episodes/*/*/seed_*.json"))
     assert [p.relative_to(out / "episodes").as_posix() for p in records] == [
-        "cst-wm/hall-val-long_occlusion/seed_0000.json", "cst-wm/hall-val-standard/seed_0000.json",
-        "pid/hall-val-long_occlusion/seed_0000.json", "pid/hall-val-standard/seed_0000.json"]
+        "cst-wm/hall-val-distractor_crossing/seed_0000.json", "cst-wm/hall-val-standard/seed_0000.json",
+        "pid/hall-val-distractor_crossing/seed_0000.json", "pid/hall-val-standard/seed_0000.json"]
     record = json.loads(records[0].read_text())
-    assert record["steps"] == 4 and len(record["log"]["distance"]) == 4 and record["denoising_passes"] == 24
-    assert record["seed"] == 0 and record["protocol"] == "long_occlusion"
+    assert record["steps"] == 20 and len(record["log"]["distance"]) == 20 and record["denoising_passes"] == 24
+    assert record["threads"] == 1 and record["events"] and max(end for _, _, end in record["events"]) < 20  # in the episode
+    assert record["seed"] == 0 and record["protocol"] == "distractor_crossing"
     # each record names the weights it came from, as config.json does for its label
     from cstwm_torchrl.checkpoint import checkpoint_digest
 
@@ -42,15 +43,15 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     pairs = load_episode_states(out, "cst-wm")
     assert len(pairs) == 2 and not list((out / "episodes" / "pid").glob("*/*.safetensors"))
     states = pairs[0][1]
-    assert states["latent"].shape == (4, 4, 16, 16) and states["evidence"].shape == (4, 2)
-    assert states["action"].shape == (4, 3) and states["pose"].shape == (4, 3)
-    assert pairs[0][0]["steps"] == 4 and all(torch.isfinite(v).all() for v in states.values())
+    assert states["latent"].shape == (20, 4, 16, 16) and states["evidence"].shape == (20, 2)
+    assert states["action"].shape == (20, 3) and states["pose"].shape == (20, 3)
+    assert pairs[0][0]["steps"] == 20 and all(torch.isfinite(v).all() for v in states.values())
     videos = sorted(p.relative_to(out / "videos").as_posix() for p in out.glob("videos/*/*/*.mp4"))
     assert len(videos) == 4
     import cv2
 
     video = cv2.VideoCapture(str(out / "videos" / "cst-wm" / "hall-val-standard" / "seed_0000.mp4"))
-    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5  # the first view and one per step
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 21  # the first view and one per step
     report = json.loads((out / "report.json").read_text())["summary"]
     assert set(report) == {"cst-wm", "pid"}
     assert report["pid"]["cells"]["hall-val-standard"]["metrics"]["TR"]["count"] == 1
@@ -61,7 +62,7 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     # resume: nothing is rerun (the records keep their bytes), and one more episode per cell runs alone
     before = {p: p.read_bytes() for p in records}
     config = BenchmarkConfig(methods=["pid"], protocols=["standard"], families=["hall"], split="val", episodes=2,
-                             max_steps=4, videos=0)
+                             max_steps=20, videos=0)
     assert run_benchmark(config, out, progress=False)["ran"] == 1
     assert all(p.read_bytes() == b for p, b in before.items())
     assert (out / "episodes" / "pid" / "hall-val-standard" / "seed_0001.json").exists()
@@ -69,10 +70,10 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     # a directory holds one benchmark: other fixed settings, or a label reused for another checkpoint, raise
     with pytest.raises(ValueError, match="max_steps"):
         run_benchmark(BenchmarkConfig(methods=["pid"], protocols=["standard"], families=["hall"], split="val",
-                                      episodes=1, max_steps=5), out)
+                                      episodes=1, max_steps=21), out)
     with pytest.raises(ValueError, match="another checkpoint or budget"):
         run_benchmark(BenchmarkConfig(methods=[f"cst-wm={tmp_path}"], protocols=["standard"], families=["hall"],
-                                      split="val", episodes=1, max_steps=4), out)
+                                      split="val", episodes=1, max_steps=20), out)
 
 
 def test_method_specs_and_config_validate():

@@ -80,32 +80,53 @@ def test_collect_recipe_end_to_end(tmp_path, recipe):
     assert 0.0 <= train["visible_fraction"] <= 1.0
 
 
-def test_a_killed_collection_resumes_without_losing_or_duplicating_episodes(tmp_path):
-    """Kill the collect recipe's process (SIGKILL) once it has committed an episode, then run it again."""
+def test_a_killed_collection_resumes_to_the_data_of_an_uninterrupted_one(tmp_path):
+    """Kill the collect recipe's process (SIGKILL) at a random point after its k-th commit (k random),
+    run it again, and compare with the same collection run without interruption."""
     import json
     import os
+    import random
     import signal
     import subprocess
     import sys
     import time
     from pathlib import Path
 
+    from cstwm_torchrl.data.datasets import read_rows
+
+    draw = random.Random(time.time_ns())
+    commits, delay = draw.randint(1, 3), draw.uniform(0.0, 0.5)
+    where = f"killed {delay:.2f} s after commit {commits}"   # in every failure message: the point to replay
     recipe = Path(__file__).resolve().parents[1] / "recipes" / "collect.py"
     argv = [sys.executable, str(recipe), "--family", "hall", "--train-episodes", "4", "--val-episodes", "0",
             "--test-episodes", "0", "--workers", "1", "--image-size", "32", "--num-distractors", "0",
-            "--max-steps", "30", "--out", str(tmp_path)]
-    manifest_file = tmp_path / "train" / "manifest.json"
+            "--max-steps", "30", "--out", str(tmp_path / "killed")]
+    manifest_file = tmp_path / "killed" / "train" / "manifest.json"
     process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def committed():
+        return len(json.loads(manifest_file.read_text())["episodes"]) if manifest_file.exists() else 0
+
     deadline = time.time() + 240
-    while time.time() < deadline and not manifest_file.exists():
-        time.sleep(0.05)
+    while time.time() < deadline and committed() < commits and process.poll() is None:
+        time.sleep(0.02)
+    time.sleep(delay)
     os.killpg(process.pid, signal.SIGKILL)   # the recipe and anything it started
     process.wait()
-    assert manifest_file.exists(), "the collection committed nothing within the time limit"
+    assert manifest_file.exists(), f"the collection committed nothing within the time limit ({where})"
     first = json.loads(manifest_file.read_text())
-    assert 1 <= len(first["episodes"]) < 4
+    assert commits <= len(first["episodes"]), where
     subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
-    buffer, manifest = open_dataset(tmp_path / "train")
+    buffer, manifest = open_dataset(tmp_path / "killed" / "train")
+    reference = collect(tmp_path / "reference", CollectionConfig("hall", "train", episodes=4, image_size=32,
+                                                                 num_distractors=0, max_episode_steps=30),
+                        progress=False)
+    keys = ["rgb", "pose", "prev_action", "action", "evidence_any", "evidence_target", "distance", "contact",
+            "done", "step", "episode_seed", "scene_seed", "segment_id", "episode_id"]
+    ours, _ = read_rows([tmp_path / "killed" / "train"], keys)
+    theirs, _ = read_rows([tmp_path / "reference"], keys)
+    assert (ours == theirs).all(), where                      # the same rows, whatever the kill point
+    assert manifest["rows"] == reference["rows"], where
     assert sorted(e["episode_seed"] for e in manifest["episodes"]) == [0, 1, 2, 3]     # each planned seed once
     assert manifest["episodes"][: len(first["episodes"])] == first["episodes"]       # committed ones kept
     rows = buffer[:]
@@ -116,12 +137,23 @@ def test_a_killed_collection_resumes_without_losing_or_duplicating_episodes(tmp_
         assert rows["step"][mine].tolist() == sorted(rows["step"][mine].tolist())
 
 
+def _manifest(config, episodes, segments):
+    """A well-formed manifest of ``config`` whose ``episodes`` ({episode_id, episode_seed, rows}) are in shard run_000."""
+    from dataclasses import asdict
+
+    from cstwm_torchrl.data.datasets import FORMAT
+
+    episodes = [{"scene_seed": 0, "shard": "run_000", "steps": e["rows"], **e} for e in episodes]
+    rows = sum(e["rows"] for e in episodes)
+    return {"format": FORMAT, "settings": asdict(config), "planned_seeds": config.seeds, "episodes": episodes,
+            "rows": rows, "segments": segments, "dropped": {"action_limited": 0, "unplanned_episodes": 0},
+            "shards": [{"dir": "run_000", "rows": rows, "code_version": "test"}]}
+
+
 def _write_fake_dataset(path, seeds, lengths):
     """A data set of fake episodes committed in the order of ``seeds`` (as a collection's workers
     do, in the order they finish), with a per-row latent that encodes (seed, step)."""
-    import json
-
-    from cstwm_torchrl.data.datasets import FORMAT, write_latents
+    from cstwm_torchrl.data.datasets import write_latents
 
     config = CollectionConfig(**TINY, episodes=len(seeds))
     parts, episodes, segments = [], [], 0
@@ -136,9 +168,7 @@ def _write_fake_dataset(path, seeds, lengths):
         segments += n_segments
     rows = torch.cat(parts)
     rows.memmap(path / "shards" / "run_000")
-    (path / "manifest.json").write_text(json.dumps({
-        "format": FORMAT, "settings": {}, "episodes": episodes, "rows": len(rows), "segments": segments,
-        "shards": [{"dir": "run_000", "rows": len(rows), "code_version": "test"}]}))
+    (path / "manifest.json").write_text(json.dumps(_manifest(config, episodes, segments)))
 
     class Codec:   # the view's two marked channels as a [2, 1, 1] latent
         config = CollectionConfig(**TINY)
@@ -184,15 +214,13 @@ def test_a_shard_with_a_pickled_field_is_refused_and_runs_no_code(tmp_path):
     """A crafted shard whose non-tensor field would write a file when unpickled: a clear error, no file."""
     from tensordict import NonTensorData, TensorDict
 
-    from cstwm_torchrl.data.datasets import FORMAT, open_dataset
-
     marker = tmp_path / "written_by_pickle"
     _WritesAFileWhenUnpickled.marker = marker
     shard = TensorDict(action=torch.zeros(3, 3), batch_size=[3])
     shard["note"] = NonTensorData(_WritesAFileWhenUnpickled(), batch_size=[3])
     shard.memmap(tmp_path / "data" / "shards" / "run_000")
     marker.unlink(missing_ok=True)  # writing the shard pickled the object, not loading it
-    manifest = {"format": FORMAT, "shards": [{"dir": "run_000", "rows": 3}]}
+    manifest = _manifest(CollectionConfig(**TINY, episodes=1), [{"episode_id": 0, "episode_seed": 0, "rows": 3}], 1)
     (tmp_path / "data" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="pickled field"):
         open_dataset(tmp_path / "data")

@@ -106,3 +106,80 @@ def test_diagnose_correlates_closed_loop_sensitivity_with_performance(tmp_path, 
     _closed_loop_dir(tmp_path / "bench", ["no_mask"], weights={"no_mask": checkpoint_digest(two_models["full"])})
     with pytest.raises(SystemExit, match="the episodes of 'no_mask' were planned with transition weights"):
         recipe("diagnose").main(argv)
+
+
+def test_a_bank_of_other_settings_or_with_damaged_files_is_refused_before_the_simulator_starts(tmp_path):
+    from dataclasses import replace
+
+    from cstwm_torchrl.diagnostics.interventions import InterventionConfig, collect_held_still, collect_interventions
+    from cstwm_torchrl.files import WriterBusyError, WriterLock, save_tensors, write_json
+
+    config = InterventionConfig(family="hall", episodes=1, states_per_episode=2, first_step=2, stride=3, horizon=5)
+    out = tmp_path / "bank"
+    write_json(out / "config.json", {"config": config.to_dict(), "candidates": CANDIDATES})  # as collect writes it
+    # other settings: each difference named, old -> new (no detector, codec or simulator is needed to refuse)
+    with pytest.raises(ValueError, match=r"other settings \(config\.horizon: 5 -> 6; config\.stride: 3 -> 4\)"):
+        collect_interventions(out, replace(config, horizon=6, stride=4), None, None)
+    with pytest.raises(ValueError, match=r'made_with: \(absent\) -> \{"codec": "abc"\}'):
+        collect_interventions(out, config, None, None, made_with={"codec": "abc"})
+    # a truncated state file is an error naming it, not a finished state
+    save_tensors({"a": torch.zeros(3), "b": torch.ones(2, 2)}, out / "state_0000.safetensors")
+    whole = (out / "state_0000.safetensors").read_bytes()
+    (out / "state_0001.safetensors").write_bytes(whole[:-5])
+    (out / ".state_0001.safetensors.123.tmp").write_bytes(whole[:9])   # what a killed writer leaves
+    with pytest.raises(ValueError, match=r"state_0001\.safetensors is truncated or not a safetensors file"):
+        collect_interventions(out, config, None, None)
+    assert not (out / ".state_0001.safetensors.123.tmp").exists()       # cleared by the bank's writer
+    with pytest.raises(ValueError, match=r"state_0001\.safetensors is truncated"):
+        load_interventions(out)
+    # every state file must hold the same keys and shapes
+    save_tensors({"a": torch.zeros(4), "b": torch.ones(2, 2)}, out / "state_0001.safetensors")
+    with pytest.raises(ValueError, match=r"state_0001\.safetensors does not hold what state_0000\.safetensors holds "
+                                         r"\(a is F32 \[4\], not F32 \[3\]\)"):
+        load_interventions(out)
+    save_tensors({"a": torch.zeros(3)}, out / "state_0001.safetensors")
+    with pytest.raises(ValueError, match="b is missing"):
+        load_interventions(out)
+    # one writer per bank
+    with WriterLock(out / "held", "test"), pytest.raises(WriterBusyError, match="held-still bank"):
+        collect_held_still(out / "held", config, None, None)
+
+
+def test_intervention_config_keeps_every_candidate_run_within_the_episode():
+    from cstwm_torchrl.diagnostics.interventions import InterventionConfig
+
+    assert InterventionConfig().last_saved_step() + InterventionConfig().horizon <= InterventionConfig().max_episode_steps
+    InterventionConfig(first_step=10, stride=25, states_per_episode=7, horizon=40)           # 160 + 40 = 200: fits
+    with pytest.raises(ValueError, match=r"last saved state \(step 185 = first_step 10 \+ \(states_per_episode 8 - 1\) "
+                                         r"x stride 25\) plus the horizon \(40\) is step 225, past the episode's end "
+                                         r"\(max_episode_steps 200\)"):
+        InterventionConfig(first_step=10, stride=25, states_per_episode=8, horizon=40)
+
+
+def test_a_model_cache_is_reused_only_for_the_weights_and_settings_it_was_computed_from(tmp_path, recipe, two_models,
+                                                                                       capsys):
+    from cstwm_torchrl.files import write_json
+
+    diagnose = recipe("diagnose")
+    args = diagnose.Args(models=[f"full={two_models['full']}"], out=tmp_path, family="hall", quick=True)
+    config, used = args.interventions(), diagnose.instruments(args)
+    made_from = diagnose.computed_from(two_models["full"], args, config, used)
+    cache = tmp_path / "models" / "full.json"
+    result = {**{key: {} for key in diagnose.RESULT_KEYS}, "model": "full", "computed_from": made_from}
+    write_json(cache, result)
+    assert diagnose.cached_result(cache, made_from) == result
+    # other settings, or other weights under the same name: computed again, saying what differs
+    other = diagnose.Args(models=[f"full={two_models['full']}"], out=tmp_path, family="hall", quick=True,
+                          sampling_steps=5)
+    assert diagnose.cached_result(cache, diagnose.computed_from(two_models["full"], other, config, used)) is None
+    assert "settings.sampling_steps: 3 -> 5" in capsys.readouterr().out
+    assert diagnose.cached_result(cache, diagnose.computed_from(two_models["no_mask"], args, config, used)) is None
+    assert "checkpoint: " in capsys.readouterr().out
+    # a cache that does not say what it was computed from (written before it was recorded) is computed again
+    write_json(cache, {key: value for key, value in result.items() if key != "computed_from"})
+    assert diagnose.cached_result(cache, made_from) is None
+    assert "does not record what it was computed from" in capsys.readouterr().out
+    # a truncated one is an error naming it
+    cache.write_text('{"model": "fu')
+    with pytest.raises(ValueError, match="full.json is truncated or not JSON"):
+        diagnose.cached_result(cache, made_from)

@@ -145,8 +145,8 @@ def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tm
     out = tmp_path / "detector"
     provenance = recipe("train_detector").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"),
                                                 "--epochs", "2", "--batch-size", "8", "--out", str(out)])
-    assert {p.name for p in out.iterdir()} == {"model.safetensors", "config.json", "provenance.json"}
-    assert json.loads((out / "provenance.json").read_text()) == provenance
+    assert {p.name for p in out.iterdir()} == {"model.safetensors", "config.json", "digests.json", "provenance.json"}
+    assert (out / "provenance.json").read_text() == json.dumps(provenance, indent=1) + "\n"  # text: NaN == NaN
     assert provenance["train_rows"] == provenance["train_data"][0]["rows"] and len(provenance["history"]) == 2
     # the recorded val figures are those of the saved weights
     from cstwm_torchrl.data.datasets import open_dataset
@@ -158,5 +158,5 @@ def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tm
     # the evaluation recipe reads the same checkpoint and data to the same figures
     table = recipe("eval_detector").main(["--detector", str(out), "--data", str(tiny_data / "val"),
                                           "--out", str(tmp_path / "eval.json")])
-    assert table[str(tiny_data / "val")] == again
+    assert json.dumps(table[str(tiny_data / "val")], sort_keys=True) == json.dumps(again, sort_keys=True)  # NaN == NaN
     assert json.loads((tmp_path / "eval.json").read_text())["results"][str(tiny_data / "val")]["rows"] == again["rows"]

@@ -35,25 +35,25 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
     from cstwm_torchrl.planning.mpc import MPCPolicy
 
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET)
-    env = TransformedEnv(make_env("hall", "val", episode_seeds=[0, 1], max_episode_steps=3), InitTracker())
-    collector = Collector(env, policy, frames_per_batch=4, total_frames=4, auto_register_policy_transforms=False)
+    env = TransformedEnv(make_env("hall", "val", episode_seeds=[0, 1], max_episode_steps=10), InitTracker())
+    collector = Collector(env, policy, frames_per_batch=11, total_frames=11, auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
-    assert batch["action"].shape == (4, 3) and batch["plan_actions"].shape == (4, 2, 3)
-    assert batch["plan_evidence"].shape == (4, 2, 2) and batch["plan_return"].shape == (4, 1)
-    assert batch["latent"].shape == (4, 4, 16, 16) and batch["evidence"].shape == (4, 2)
+    assert batch["action"].shape == (11, 3) and batch["plan_actions"].shape == (11, 2, 3)
+    assert batch["plan_evidence"].shape == (11, 2, 2) and batch["plan_return"].shape == (11, 1)
+    assert batch["latent"].shape == (11, 4, 16, 16) and batch["evidence"].shape == (11, 2)
     high = torch.as_tensor(task_of(env).robot_config.action_high)
     assert torch.all(batch["action"].abs() <= high + 1e-6)
-    # the first action is the first step of the chosen sequence; episodes restart after 3 steps
+    # the first action is the first step of the chosen sequence; episodes restart after 10 steps
     torch.testing.assert_close(batch["action"], batch["plan_actions"][:, 0])
-    assert batch["is_init"].reshape(-1).tolist() == [True, False, False, True]
+    assert batch["is_init"].reshape(-1).tolist() == [True] + [False] * 9 + [True]
     env.close()
 
 
 def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "mpc"
     monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", f"tiny={cpu_checkpoint}@cpu", "--family", "hall", "--split", "val", "--episodes", "1",
-                                      "--max-steps", "3", "--out", str(out)])
+                                      "--max-steps", "10", "--out", str(out)])
     runpy.run_path(str(RECIPE), run_name="__main__")
     episodes = json.loads((out / "episodes.json").read_text())["episodes"]
     assert len(episodes) == 1 and 0 <= episodes[0]["action_limited_rate"] <= 1

@@ -287,3 +287,29 @@ def test_latent_head_readout_swaps_in_for_the_head():
     # the evidence state is the latent head's reading of the imagined latents, in the detector's format
     expected = evidence_from_head(head(out["latent"].reshape(-1, 4, 16, 16)))
     torch.testing.assert_close(out["evidence"].reshape(-1, 2), expected)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("pose", torch.tensor([float("nan"), 0.0, 0.0]), "'pose' must be finite"),
+    ("prev_action", torch.tensor([0.0, float("inf"), 0.0]), "'prev_action' must be finite"),
+    ("prev_action", torch.tensor([2.0, 0.0, 0.0]), r"'prev_action' must lie in \[\[-1.2, -1.2, -1.2\]"),
+    ("evidence", torch.tensor([1.5, 0.0]), r"'evidence' must lie in \[\[0.0, 0.0\], \[1.0, 1.0\]\]"),
+    ("latent", torch.zeros(1, 2, 1), r"'latent' must be \[\*B, 1, 1, 1\]"),
+    ("pose", torch.zeros(3, dtype=torch.int64), "'pose' must be finite floats, got torch.int64"),
+])
+def test_the_planner_refuses_a_start_state_it_would_plan_a_nan_or_wrong_action_from(key, value, message):
+    planner = TrackingCEMPlanner(stub_env(PeakedReward(TARGET), ["latent", "action"]),
+                                 PlannerBudget(horizon=3, candidates=8, elites=2, iterations=1))
+    planner(stub_state())  # a valid state plans
+    state = stub_state()
+    state.set(key, value)
+    with pytest.raises(ValueError, match=message):
+        planner(state)
+
+
+def test_planner_seeds_must_be_non_negative_integers():
+    from cstwm_torchrl.planning.cem import PlannerConfig
+
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+            PlannerConfig(seed=seed)

@@ -58,7 +58,7 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
 
 
 def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
-    robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=2)).robot_config
+    robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=10)).robot_config
     reward = TrackingReward(RewardConfig(target_scale=TASK_TARGET_SCALE), robot)
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
@@ -108,7 +108,7 @@ def test_sim_cem_runs_as_a_benchmark_method():
         MethodSpec.parse("sim-cem=runs/x")
     with pytest.raises(ValueError, match="rate_limit"):
         BenchmarkConfig(methods=["sim-cem"], rate_limit="clip")
-    env = make_env("hall", "val", image_size=64, max_episode_steps=2, episode_seeds=[0])
+    env = make_env("hall", "val", image_size=64, max_episode_steps=10, episode_seeds=[0])
     policy = build_method(MethodSpec.parse("sim-cem"), task_of(env).robot_config, "segmentation",
                           PlannerConfig(rate_limit="project"))
     record = run_episode(env, policy, 2)

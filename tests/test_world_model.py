@@ -82,7 +82,8 @@ def test_deterministic_imagination_is_one_pass_per_step():
 
 
 def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data):
-    """VAE -> latents -> transition training on a tiny data set; a second run with more steps resumes."""
+    """VAE -> latents -> transition training on a tiny data set; the same command again resumes (nothing is
+    redone), another step count is refused (the schedule depends on it)."""
     import json
 
     recipe("train_vae").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"), "--steps", "2",
@@ -97,10 +98,12 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
               "--val", str(tiny_data / "val"), "--set", "latent_size=8", "--set", "hidden=32", "--set", "depth=2",
               "--set", "heads=2", "--set", "ffn=64", "--batch-size", "4", "--warmup-steps", "2", "--val-every", "2",
               "--val-starts", "2", "--sampling-steps", "2", "--out", str(tmp_path / "wm")]
-    first = recipe("train_world_model").main(common + ["--steps", "2"])
-    assert [h["step"] for h in first["history"]] == [2]
-    second = recipe("train_world_model").main(common + ["--steps", "4"])
-    assert [h["step"] for h in second["history"]] == [2, 4]             # resumed: step 2 was not redone
+    first = recipe("train_world_model").main(common + ["--steps", "4"])
+    assert [h["step"] for h in first["history"]] == [2, 4]
+    second = recipe("train_world_model").main(common + ["--steps", "4"])   # the same command: resumed, nothing redone
+    assert json.dumps(second["history"]) == json.dumps(first["history"])  # as text: NaN figures compare equal
+    with pytest.raises(ValueError, match=r"steps: 4 -> 6"):
+        recipe("train_world_model").main(common + ["--steps", "6"])
     assert set(second["history"][-1]) >= {"val_diffusion", "evidence_mae_1", "evidence_mae_8", "visibility_auroc_8"}
     from cstwm_torchrl.world_model.transition import load_transition
 

@@ -17,6 +17,14 @@ episodes in flight; rows written past the manifest's count are ignored on reopen
 and a new run (``collect`` again with the same directory) collects the planned seeds
 that were not committed, into a new shard.
 
+One writer at a time: ``collect`` and :func:`write_latents` hold the data set's
+:class:`~cstwm_torchrl.files.WriterLock`, so a second collection into the same directory is
+refused with the holder's pid and command. Every reader checks the manifest against the
+shards on disk (:func:`check_manifest`: its fields, its row counts, each shard's episode ids,
+seeds and steps), so a manifest that was edited, replaced or cut short is refused with the
+path and the mismatch, never trusted and never overwritten. How a collection runs (``workers``,
+``threads``) does not change its data, so a rerun may change it.
+
 Rows (one per executed step t; the next observation is the next row of the same
 segment, so ``("next", ...)`` entries are not stored):
 
@@ -58,9 +66,7 @@ go to the manifest.
 from __future__ import annotations
 
 import functools
-import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -79,6 +85,7 @@ from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
+from cstwm_torchrl.files import WriterLock, atomic_directory, read_json, write_json
 
 FORMAT = 1
 SPLIT_NAMES = tuple(sorted(SPLITS))
@@ -86,6 +93,8 @@ SPLIT_NAMES = tuple(sorted(SPLITS))
 # info of the step that produced x_t beside it)
 OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "evidence_target", "box_target")
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
+# settings of how a collection runs, not of what it collects: a rerun may change them
+RUN_SETTINGS = ("workers", "threads")
 
 
 @dataclass
@@ -100,6 +109,8 @@ class CollectionConfig:
         seed_start: first episode seed.
         workers: simulator processes (1: ``Collector`` in this process; more:
             ``MultiSyncCollector`` with spawned workers).
+        threads: torch threads of each simulator process (1: on a small machine more threads
+            per process only contend with the other processes and the renderer).
         noise_std, burst_prob: exploration noise of the logging expert (task options
             ``expert_noise_std`` / ``expert_burst_prob``).
         image_size, num_distractors, max_episode_steps: task options.
@@ -111,6 +122,7 @@ class CollectionConfig:
     episodes: int = 10
     seed_start: int = 0
     workers: int = 1
+    threads: int = 1
     noise_std: float = 0.2
     burst_prob: float = 0.05
     image_size: int = TaskConfig.image_size
@@ -119,9 +131,11 @@ class CollectionConfig:
 
     def __post_init__(self):
         self.task_config()  # raises on bad task options (checked where they are defined)
-        for name in ("episodes", "workers"):
+        for name in ("episodes", "workers", "threads"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+        if not (isinstance(self.seed_start, int) and self.seed_start >= 0):
+            raise ValueError(f"seed_start must be an int >= 0, got {self.seed_start!r}")
         if self.workers > self.episodes:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
         if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:
@@ -136,6 +150,10 @@ class CollectionConfig:
     def seeds(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.episodes))
 
+    def data_settings(self) -> dict:
+        """The settings that decide the data (all but :data:`RUN_SETTINGS`)."""
+        return {k: v for k, v in asdict(self).items() if k not in RUN_SETTINGS}
+
 
 def code_version() -> str:
     """``git describe --always --dirty`` of this checkout ("unknown" outside git), for manifests and provenance."""
@@ -147,6 +165,7 @@ def code_version() -> str:
 
 
 def _worker_env(config: CollectionConfig, seeds: list[int]):
+    torch.set_num_threads(config.threads)  # in a spawned worker: this process's own setting
     env = make_env(config.family, config.split, protocol=config.protocol, image_size=config.image_size,
                    num_distractors=config.num_distractors, max_episode_steps=config.max_episode_steps,
                    episode_seeds=seeds, expert_noise_std=config.noise_std, expert_burst_prob=config.burst_prob)
@@ -176,16 +195,107 @@ def trained_families(checkpoint: str | os.PathLike) -> list[str] | None:
     directory = Path(checkpoint)
     for file in (directory / "provenance.json", directory.parent / "provenance.json"):
         if file.exists():
-            data = json.loads(file.read_text()).get("train_data")
+            data = read_json(file).get("train_data")
             if isinstance(data, list) and data:
                 return sorted({d["settings"]["family"] for d in data})
             return None
     return None
 
 
+# the manifest's fields and their JSON types (check_manifest)
+MANIFEST_FIELDS = {"format": int, "settings": dict, "planned_seeds": list, "shards": list, "episodes": list,
+                   "rows": int, "segments": int, "dropped": dict}
+SHARD_FIELDS = {"dir": str, "rows": int}
+EPISODE_FIELDS = {"episode_id": int, "episode_seed": int, "scene_seed": int, "shard": str, "steps": int, "rows": int}
+
+
 def read_manifest(path: str | os.PathLike) -> dict | None:
+    """The checked manifest of the data set ``path`` (:func:`check_manifest`), or None if it has none."""
     file = Path(path) / "manifest.json"
-    return json.loads(file.read_text()) if file.exists() else None
+    if not file.exists():
+        return None
+    manifest = read_json(file)
+    check_manifest(path, manifest)
+    return manifest
+
+
+def _fields(where: str, record, fields: dict) -> None:
+    if not isinstance(record, dict):
+        raise ValueError(f"{where} must be an object, got {type(record).__name__}")
+    wrong = [f"{k} ({'missing' if k not in record else type(record[k]).__name__}, not {t.__name__})"
+             for k, t in fields.items() if not isinstance(record.get(k), t) or isinstance(record.get(k), bool)]
+    if wrong:
+        raise ValueError(f"{where}: {', '.join(wrong)}")
+
+
+def check_manifest(path: str | os.PathLike, manifest) -> None:
+    """Raise ValueError, naming the manifest and the mismatch, unless ``manifest`` is a well-formed
+    manifest of the data set directory ``path`` that agrees with the shards on disk.
+
+    Checked: every field and its type; the settings make a valid :class:`CollectionConfig` whose
+    seeds are the planned ones; episode ids count up from 0, each seed planned and committed once;
+    the rows per episode add up to each shard's and the data set's; and each shard on disk holds at
+    least its committed rows, whose ``episode_id``, ``episode_seed`` and ``step`` columns are those
+    of the committed episodes (rows the manifest claims but no episode wrote are zeros and fail this).
+    """
+    path = Path(path)
+    where = path / "manifest.json"
+
+    def refuse(problem: str):
+        raise ValueError(f"{where} does not match the data set: {problem}; it was edited, replaced or damaged "
+                         "(restore it, or collect into a new directory)")
+
+    try:
+        _fields("the manifest", manifest, MANIFEST_FIELDS)
+        for i, shard in enumerate(manifest["shards"]):
+            _fields(f"shards[{i}]", shard, SHARD_FIELDS)
+        for i, episode in enumerate(manifest["episodes"]):
+            _fields(f"episodes[{i}]", episode, EPISODE_FIELDS)
+    except ValueError as error:
+        refuse(str(error))
+    if manifest["format"] != FORMAT:
+        refuse(f"format {manifest['format']} is not {FORMAT}")
+    try:
+        config = CollectionConfig(**manifest["settings"])
+    except (TypeError, ValueError) as error:
+        refuse(f"its settings are not a CollectionConfig ({error})")
+    if manifest["planned_seeds"] != config.seeds:
+        refuse(f"planned_seeds {manifest['planned_seeds'][:5]}... are not the seeds of its settings")
+    episodes, shards = manifest["episodes"], {s["dir"]: s for s in manifest["shards"]}
+    if [e["episode_id"] for e in episodes] != list(range(len(episodes))):
+        refuse("episode ids do not count up from 0")
+    seeds = [e["episode_seed"] for e in episodes]
+    if len(set(seeds)) != len(seeds) or not set(seeds) <= set(config.seeds):
+        refuse("an episode seed is committed twice or was not planned")
+    unknown = sorted({e["shard"] for e in episodes} - set(shards))
+    if unknown or len(shards) != len(manifest["shards"]):
+        refuse(f"episodes name shards it does not list ({unknown})" if unknown else "a shard is listed twice")
+    for name, shard in shards.items():
+        rows = sum(e["rows"] for e in episodes if e["shard"] == name)
+        if rows != shard["rows"]:
+            refuse(f"shard {name} lists {shard['rows']} rows, its episodes {rows}")
+    if sum(s["rows"] for s in shards.values()) != manifest["rows"]:
+        refuse(f"rows {manifest['rows']} is not the sum of its shards' rows")
+    for name, shard in shards.items():
+        if not shard["rows"]:
+            continue
+        directory = path / "shards" / name
+        if not directory.is_dir():
+            refuse(f"shard {name} is missing ({directory})")
+        stored = load_memmap(directory)
+        if len(stored) < shard["rows"]:
+            refuse(f"shard {name} holds {len(stored)} rows, the manifest commits {shard['rows']}")
+        mine = [e for e in episodes if e["shard"] == name]
+        counts = torch.tensor([e["rows"] for e in mine])
+        expected = {"episode_id": torch.tensor([e["episode_id"] for e in mine]),
+                    "episode_seed": torch.tensor([e["episode_seed"] for e in mine])}
+        for key, values in expected.items():
+            if not torch.equal(stored[key][: shard["rows"]].reshape(-1), values.repeat_interleave(counts)):
+                refuse(f"the {key} column of shard {name} is not that of its committed episodes")
+        steps = stored["step"][: shard["rows"]].reshape(-1)
+        same_episode = stored["episode_id"][1: shard["rows"]].reshape(-1) == stored["episode_id"][: shard["rows"] - 1].reshape(-1)
+        if bool((same_episode & (steps[1:] <= steps[:-1])).any()):
+            refuse(f"the step column of shard {name} does not increase within an episode")
 
 
 def load_memmap(path: Path) -> TensorDict:
@@ -201,12 +311,6 @@ def load_memmap(path: Path) -> TensorDict:
             raise
         raise ValueError(f"{path} holds a pickled field, which this library never writes and does not load "
                          "(unpickling runs code): the data set is not one of ours or was tampered with") from None
-
-
-def _write_manifest(path: Path, manifest: dict) -> None:
-    tmp = path / "manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, path / "manifest.json")  # atomic: a reader sees the old or the new manifest
 
 
 def episode_rows(episode: TensorDict, config: CollectionConfig, episode_id: int, first_segment: int
@@ -249,8 +353,10 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
 
     Args:
         path: the data set directory (created if needed). If it holds a manifest of the
-            same settings, the planned seeds it has not committed are collected into a
-            new shard; other settings raise ``ValueError``.
+            same settings (but :data:`RUN_SETTINGS`), the planned seeds it has not committed
+            are collected into a new shard; other settings, or a manifest that does not match
+            the shards (:func:`check_manifest`), raise ``ValueError``; another process
+            collecting into it raises :class:`~cstwm_torchrl.files.WriterBusyError`.
         config: what to collect.
         policy: a TensorDict module writing ``action`` (default: the logging expert with
             ``config``'s noise).
@@ -264,25 +370,36 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
         >>> manifest = collect("data/hall_val", CollectionConfig("hall", "val", episodes=4, workers=2))
         >>> manifest["rows"], manifest["dropped"]
     """
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    settings = asdict(config)
+    with WriterLock(path, "data set"):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(config.threads)  # the one-worker collector steps the env in this process
+        try:
+            return _collect(Path(path), config, policy, progress, max_new_episodes)
+        finally:
+            torch.set_num_threads(threads)
+
+
+def _collect(path: Path, config: CollectionConfig, policy, progress: bool, max_new_episodes: int | None) -> dict:
     manifest = read_manifest(path) or {"format": FORMAT, "what": "CST-WM logged tracking data (cstwm_torchrl.data.datasets)",
-                                       "settings": settings, "planned_seeds": config.seeds, "shards": [],
+                                       "settings": asdict(config), "planned_seeds": config.seeds, "shards": [],
                                        "episodes": [], "rows": 0, "segments": 0,
                                        "dropped": {"action_limited": 0, "unplanned_episodes": 0}}
-    if manifest["settings"] != settings:
-        raise ValueError(f"{path} holds a data set with other settings: {manifest['settings']} != {settings}")
+    theirs, ours = CollectionConfig(**manifest["settings"]).data_settings(), config.data_settings()
+    if theirs != ours:
+        changed = ", ".join(f"{k}: {theirs[k]!r} -> {ours[k]!r}" for k in ours if theirs[k] != ours[k])
+        raise ValueError(f"{path} holds a data set with other settings ({changed}); collect into another directory")
     done = {e["episode_seed"] for e in manifest["episodes"]}
     todo = [s for s in config.seeds if s not in done]
     if max_new_episodes is not None:
         todo = todo[:max_new_episodes]
     if not todo:
         return manifest
+    # a shard directory the manifest does not list holds only rows a killed run never committed
     shard = f"run_{len(manifest['shards']):03d}"
-    manifest["shards"].append({"dir": shard, "rows": 0, "code_version": code_version(),
-                               "policy": "expert" if policy is None else type(policy).__name__})
     workers = min(config.workers, len(todo))
+    manifest["shards"].append({"dir": shard, "rows": 0, "code_version": code_version(),
+                               "policy": "expert" if policy is None else type(policy).__name__,
+                               "workers": workers, "threads": config.threads})
     policy = policy if policy is not None else ExpertActor(RobotConfig())
     env_fns = [functools.partial(_worker_env, config, todo[i::workers]) for i in range(workers)]
     frames = config.max_episode_steps
@@ -314,7 +431,7 @@ def collect(path: str | os.PathLike, config: CollectionConfig, policy=None, prog
             manifest["segments"] += segments
             manifest["shards"][-1]["rows"] += len(rows)
             manifest["dropped"]["action_limited"] += dropped
-            _write_manifest(path, manifest)   # the episode is committed from here on
+            write_json(path / "manifest.json", manifest)   # atomic: the episode is committed from here on
             bar.update(1)
             bar.set_postfix(transitions_per_s=f"{manifest['shards'][-1]['rows'] / (time.time() - start):.1f}")
             if not wanted:
@@ -342,8 +459,6 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     manifest = read_manifest(path)
     if manifest is None:
         raise FileNotFoundError(f"{path} has no manifest.json: not a data set")
-    if manifest.get("format") != FORMAT:
-        raise ValueError(f"{path}: data set format {manifest.get('format')} is not {FORMAT}")
     parts = [load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in manifest["shards"] if s["rows"]]
     if not parts:
         raise ValueError(f"{path} holds no committed rows")
@@ -416,10 +531,16 @@ def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 2
     ``"skipped": True``) unless ``force``; new rows or another codec re-encode the whole data set.
     """
     path = Path(path)
+    with WriterLock(path, "data set"):
+        return _write_latents(path, codec, name, batch_size, progress, fingerprint, force)
+
+
+def _write_latents(path: Path, codec, name: str, batch_size: int, progress: bool, fingerprint: str | None,
+                   force: bool) -> dict:
     target, record_path = path / "latents" / name, path / "latents" / f"{name}.json"
     if fingerprint is not None and not force and record_path.exists():
-        old, manifest = json.loads(record_path.read_text()), read_manifest(path)
-        if old.get("fingerprint") == fingerprint and manifest is not None and old["rows"] == manifest["rows"]:
+        old, manifest = read_json(record_path), read_manifest(path)
+        if old.get("fingerprint") == fingerprint and manifest is not None and old.get("rows") == manifest["rows"]:
             return dict(old, skipped=True)
     buffer, manifest = open_dataset(path)
     rgb = buffer[:]["rgb"]
@@ -428,14 +549,13 @@ def write_latents(path: str | os.PathLike, codec, name: str, batch_size: int = 2
         for i in tqdm(range(0, len(rgb), batch_size), desc=f"latents {path}", disable=not progress, unit="batch"):
             chunks.append(codec.encode(rgb[i:i + batch_size]).float().cpu())
     latent = torch.cat(chunks)
-    # the JSON record is written last: latents without one are never read
+    # the JSON record is written last: latents without one (or of another row count) are never read
     record_path.unlink(missing_ok=True)
-    if target.exists():
-        shutil.rmtree(target)
-    TensorDict({"latent": latent}, batch_size=[len(latent)]).memmap(target)
+    with atomic_directory(target) as tmp:
+        TensorDict({"latent": latent}, batch_size=[len(latent)]).memmap(tmp)
     record = {"rows": int(len(latent)), "shape": list(latent.shape[1:]), "codec": asdict(codec.config),
               "fingerprint": fingerprint, "code_version": code_version()}
-    record_path.write_text(json.dumps(record, indent=1))
+    write_json(record_path, record)
     return record
 
 
@@ -445,11 +565,15 @@ def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
     record_path = path / "latents" / f"{name}.json"
     if not record_path.is_file():
         raise FileNotFoundError(f"{path} has no latents named {name!r}: run recipes/encode_latents.py first")
-    record = json.loads(record_path.read_text())
-    if record["rows"] != rows:
-        raise ValueError(f"{path}: latents {name!r} cover {record['rows']} rows but the data set has {rows} "
+    record = read_json(record_path)
+    if record.get("rows") != rows:
+        raise ValueError(f"{path}: latents {name!r} cover {record.get('rows')} rows but the data set has {rows} "
                          f"(episodes were added): run recipes/encode_latents.py again")
-    return load_memmap(path / "latents" / name)["latent"].clone()
+    latent = load_memmap(path / "latents" / name)["latent"]
+    if list(latent.shape) != [rows, *record.get("shape", [])]:
+        raise ValueError(f"{path / 'latents' / name} holds latents {list(latent.shape)}, its record {record_path} "
+                         f"says [{rows}, {', '.join(map(str, record.get('shape', [])))}]: encode them again")
+    return latent.clone()
 
 
 def summarise(path: str | os.PathLike) -> dict:

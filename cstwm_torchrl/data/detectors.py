@@ -311,7 +311,9 @@ class GroundingDinoDetector(ImageEvidenceDetector):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
-        self.model = GroundingDinoForObjectDetection.from_pretrained(path, local_files_only=True).to(device).eval()
+        # use_safetensors: a pytorch_model.bin (a pickle) beside it is never read
+        self.model = GroundingDinoForObjectDetection.from_pretrained(path, local_files_only=True,
+                                                                     use_safetensors=True).to(device).eval()
         self.prompt, self.box_threshold, self.text_threshold = prompt, box_threshold, text_threshold
         self.input_size = int(input_size)
 
@@ -337,6 +339,9 @@ class GroundingDinoDetector(ImageEvidenceDetector):
         return _reading(h_vis, box, seen)
 
 
+DETECTOR_NAMES = ("learned", "segmentation")  # the detectors load_detector knows by name
+
+
 def load_detector(name_or_path: str | os.PathLike = "learned", device: str | torch.device = "cpu") -> EvidenceDetector:
     """A detector by name: ``"learned"`` (the shipped CNN), ``"segmentation"`` (privileged
     reference), a directory saved by :meth:`CNNEvidenceDetector.save`, or
@@ -346,6 +351,9 @@ def load_detector(name_or_path: str | os.PathLike = "learned", device: str | tor
         return SegmentationEvidence("any")
     if name.startswith("grounding-dino:"):
         return GroundingDinoDetector(detector_checkpoint(name), device=device)
+    if name != "learned" and not Path(name).is_dir():
+        raise ValueError(f"unknown detector {name!r}: give one of {DETECTOR_NAMES}, a CNN checkpoint directory "
+                         "(CNNEvidenceDetector.save) or 'grounding-dino:PATH'")
     return CNNEvidenceDetector.load(detector_checkpoint(name), device)
 
 

@@ -51,6 +51,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 
 import cstwm_envs
 from cstwm_envs import TaskConfig
+from cstwm_envs.task import check_action, check_seed
 
 INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info``
     "distance": ((1,), torch.float32),
@@ -88,7 +89,12 @@ class UnbatchedTrackingEnv(gym.Wrapper):
             schedule goes on with ``last + 1, last + 2, ...``: a collector always starts one
             more episode after the last one it returns, and that episode must not fail (the
             collection driver keeps only the seeds it planned). Without ``episode_seeds``, a
-            reset without a seed draws a fresh random one (not reproducible).
+            reset without a seed draws a fresh random one (not reproducible). Each seed is a
+            non-negative integer (:func:`cstwm_envs.task.check_seed`).
+
+    Raises:
+        TypeError: ``episode_seeds`` is not a sequence of integers.
+        ValueError: it is empty or holds a negative (or too large) seed.
     """
 
     @property
@@ -102,9 +108,14 @@ class UnbatchedTrackingEnv(gym.Wrapper):
 
     def __init__(self, env: gym.Env, episode_seeds=None):
         super().__init__(env)
-        self.episode_seeds = None if episode_seeds is None else [int(s) for s in episode_seeds]
-        if self.episode_seeds is not None and not self.episode_seeds:
-            raise ValueError("episode_seeds must hold at least one seed (or be None)")
+        if episode_seeds is not None:
+            if isinstance(episode_seeds, (str, bytes)) or not hasattr(episode_seeds, "__iter__"):
+                raise TypeError(f"episode_seeds must be a sequence of integer seeds (or None), got "
+                                f"{type(episode_seeds).__name__} {episode_seeds!r}")
+            episode_seeds = [check_seed(s, f"episode_seeds[{i}]") for i, s in enumerate(episode_seeds)]
+            if not episode_seeds:
+                raise ValueError("episode_seeds must hold at least one seed (or be None)")
+        self.episode_seeds = episode_seeds
         self._next_seed = 0
         task = env.unwrapped
         s = task.image_size
@@ -130,32 +141,40 @@ class UnbatchedTrackingEnv(gym.Wrapper):
         return out
 
     def reset(self, *, seed=None, options=None):
-        if seed is None and self.episode_seeds is not None:
+        scheduled = seed is None and self.episode_seeds is not None
+        if scheduled:
             k = self._next_seed
             seed = self.episode_seeds[k] if k < len(self.episode_seeds) else self.episode_seeds[-1] + k - len(self.episode_seeds) + 1
-            self._next_seed += 1
         obs, info = self.env.reset(seed=seed, options=options)
+        if scheduled:  # a refused reset (bad options) does not use up the scheduled seed
+            self._next_seed += 1
         return self._obs(obs), self._info(info)
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        """One step with ``action`` [3] (vx, vy, omega), real numbers (:func:`cstwm_envs.task.check_action`)."""
+        action = check_action(action).astype(np.float32)  # raises on a non-real, mis-shaped or NaN action
+        obs, reward, terminated, truncated, info = self.env.step(action)
         return (self._obs(obs), float(np.asarray(reward).reshape(-1)[0]), bool(terminated[0]), bool(truncated[0]),
                 self._info(info))
 
 
-def make_env(scene_family: str = TaskConfig.scene_family, split: str = TaskConfig.split,
-             protocol: str = TaskConfig.protocol, device: str | torch.device = "cpu", episode_seeds=None,
-             **task_options) -> GymWrapper:
+def make_env(scene_family: str | None = None, split: str | None = None, protocol: str | None = None,
+             device: str | torch.device = "cpu", episode_seeds=None, **task_options) -> GymWrapper:
     """A TorchRL env over ``CSTWM-Track-v0`` (``batch_size=()``).
 
+    The task options are gathered into one :class:`cstwm_envs.TaskConfig` (checked there) that the
+    task is built with, so every one of them, ``max_episode_steps`` included, reaches the task.
+
     Args:
-        scene_family, split, protocol: of the task (:class:`cstwm_envs.TaskConfig`).
+        scene_family, split, protocol: of the task (:class:`cstwm_envs.TaskConfig`); None: those of
+            ``config=`` (default: the TaskConfig defaults).
         device: device of the output tensordicts.
         episode_seeds: optional sequence of episode seeds that resets without a seed take
             in order (see :class:`UnbatchedTrackingEnv`); give each collector worker its own.
         **task_options: further task options: the other :class:`cstwm_envs.TaskConfig` fields
             (``image_size=``, ``num_distractors=``, ``max_episode_steps=``) or ``config=`` a whole
             one, and the task's own (``robot=``, ``expert_noise_std=``, ``humanoid_triangles=`` ...).
+            An unknown option raises a TypeError naming it.
 
     Returns:
         ``GymWrapper`` with the info keys of :data:`INFO_KEYS`; :func:`task_of` gives its live
@@ -167,7 +186,11 @@ def make_env(scene_family: str = TaskConfig.scene_family, split: str = TaskConfi
         >>> from torchrl.envs.utils import check_env_specs
         >>> check_env_specs(env)
     """
-    task = gym.make(cstwm_envs.ENV_ID, scene_family=scene_family, split=split, protocol=protocol, **task_options)
+    named = {k: v for k, v in dict(scene_family=scene_family, split=split, protocol=protocol).items() if v is not None}
+    options = {**task_options, **named}
+    config = TaskConfig.pop_from(options, options.pop("config", None))
+    # config=, not max_episode_steps=: gym.make would take that keyword for itself (see cstwm_envs.task)
+    task = gym.make(cstwm_envs.ENV_ID, config=config, **options)
     env = GymWrapper(UnbatchedTrackingEnv(task, episode_seeds), device=device)
     spec = Composite({k: (Unbounded(shape, dtype=dt) if dt != torch.bool else
                           Bounded(0, 1, shape, dtype=torch.bool)) for k, (shape, dt) in INFO_KEYS.items()})

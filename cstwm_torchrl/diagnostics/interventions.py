@@ -20,8 +20,9 @@ executes exactly what the models are given):
 * 2: sideways, vy = +-0.5 m/s;
 * 9: smooth random sequences (a new uniform command in the velocity box every 5 steps).
 
-Per state the bank stores (``state_XXXX.safetensors``, one file per state, so a killed
-collection resumes): the start ``rgb`` [S, S, 3], ``latent`` [C, h, w] (the codec's),
+Per state the bank stores (``state_XXXX.safetensors``, one file per state, each written atomically,
+so a killed collection resumes from the states it finished; ``config.json`` records what the bank was
+made with, and a resume with other settings is refused naming them): the start ``rgb`` [S, S, 3], ``latent`` [C, h, w] (the codec's),
 ``evidence`` [2] (the detector's reading H_0), ``evidence_label`` [2] (segmentation,
 privileged), ``pose`` [3], ``prev_action`` [3]; and per candidate ``actions`` [32, T, 3],
 the simulated ``sim_latent`` [32, T, C, h, w], ``sim_evidence`` [32, T, 2] (the detector
@@ -43,12 +44,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
 from tqdm import tqdm
 
 import cstwm_envs
 from cstwm_envs import TaskConfig
 from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.files import WriterLock, load_tensors, read_json, save_tensors, write_json
+from cstwm_torchrl.options import differences
 
 CANDIDATES = 32
 HELD_OUT_SPLITS = ("val", "test")  # the splits interventions come from, the default first
@@ -99,6 +102,17 @@ class InterventionConfig:
                 raise ValueError(f"InterventionConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.first_step < 0:
             raise ValueError(f"InterventionConfig.first_step must be >= 0, got {self.first_step}")
+        last = self.last_saved_step()
+        if last + self.horizon > self.max_episode_steps:
+            raise ValueError(
+                f"InterventionConfig: the last saved state (step {last} = first_step {self.first_step} + "
+                f"(states_per_episode {self.states_per_episode} - 1) x stride {self.stride}) plus the horizon "
+                f"({self.horizon}) is step {last + self.horizon}, past the episode's end (max_episode_steps "
+                f"{self.max_episode_steps}): save fewer or earlier states, or use a shorter horizon")
+
+    def last_saved_step(self) -> int:
+        """The step of an episode's last saved state."""
+        return self.first_step + (self.states_per_episode - 1) * self.stride
 
     def task_config(self) -> TaskConfig:
         """The options of the task the states are saved from."""
@@ -178,17 +192,41 @@ def _encode(frames: np.ndarray, detector, codec, batch: int = 256) -> tuple[torc
     return torch.cat(evidence).float(), torch.cat(latents).float()
 
 
-def _open_cache(out: str | os.PathLike, meta: dict) -> Path:
-    """``out`` as a cache directory for ``meta`` (written on first use; any other ``meta`` is refused)."""
-    out, meta = Path(out), json.loads(json.dumps(meta))  # compared as JSON reads it back (tuples as lists)
-    out.mkdir(parents=True, exist_ok=True)
+def _open_cache(out: Path, meta: dict) -> None:
+    """Make ``out`` the cache directory of ``meta`` (``config.json``, written atomically on first use); a
+    cache made with another ``meta`` is refused, naming each differing field (old -> new). Call it holding
+    the directory's :class:`~cstwm_torchrl.files.WriterLock`: it also clears the temporary files a killed
+    writer left."""
+    meta = json.loads(json.dumps(meta))  # compared as JSON reads it back (tuples as lists)
+    for stale in out.glob(".*.tmp"):  # a killed writer's unfinished file (this process holds the lock)
+        stale.unlink(missing_ok=True)
     if (out / "config.json").exists():
-        saved = json.loads((out / "config.json").read_text())
+        saved = read_json(out / "config.json")
         if saved != meta:
-            raise ValueError(f"{out} holds a bank made with {saved}, not {meta}; use another directory")
+            raise ValueError(f"{out} holds a bank made with other settings ({'; '.join(differences(saved, meta))}); "
+                             "use another directory, or the settings it was made with")
     else:
-        (out / "config.json").write_text(json.dumps(meta, indent=1))
-    return out
+        write_json(out / "config.json", meta)
+
+
+def _check_done(out: Path, prefix: str) -> None:
+    """Check every state file already in ``out`` before any is computed: each bank file is written atomically,
+    so it exists whole or not at all, and a damaged one (from outside) is an error naming it, rather than a
+    state to skip, or to stack, crashing later."""
+    for file in sorted(out.glob(f"{prefix}_*.safetensors")):
+        _header(file)
+
+
+def _header(file: Path) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """``{key: (dtype, shape)}`` of the safetensors file ``file``, read from its header (which safetensors
+    checks against the file's size: a truncated file is an error naming it)."""
+    try:
+        with safe_open(str(file), "pt") as stream:
+            return {key: (stream.get_slice(key).get_dtype(), tuple(stream.get_slice(key).get_shape()))
+                    for key in stream.keys()}
+    except (SafetensorError, OSError) as error:
+        raise ValueError(f"{file} is truncated or not a safetensors file ({error}): the bank was damaged after it "
+                         "was written; delete that file to compute its state again") from None
 
 
 def _saved_states(c: InterventionConfig, done, progress: bool, desc: str):
@@ -200,9 +238,12 @@ def _saved_states(c: InterventionConfig, done, progress: bool, desc: str):
 
     from cstwm_envs.policies import make_policy
 
+    # the task's own step limit is max_episode_steps, which the episode generator also depends on (so these
+    # are the episodes the committed results were made from); InterventionConfig checks that every
+    # candidate's run ends within it
     env = gym.make(cstwm_envs.ENV_ID, scene_family=c.family, split=c.split, protocol=c.protocol,
                    image_size=c.image_size, num_distractors=c.num_distractors,
-                   max_episode_steps=c.max_episode_steps + c.horizon)
+                   max_episode_steps=c.max_episode_steps)
     expert = make_policy("expert", env.unwrapped.robot_config)
     saves = [c.first_step + i * c.stride for i in range(c.states_per_episode)]
     try:
@@ -224,31 +265,41 @@ def _saved_states(c: InterventionConfig, done, progress: bool, desc: str):
 
 
 def collect_interventions(out: str | os.PathLike, config: InterventionConfig, detector, codec,
-                          progress: bool = True) -> dict[str, torch.Tensor]:
+                          progress: bool = True, made_with: dict | None = None) -> dict[str, torch.Tensor]:
     """Make (or finish) the bank of paired interventions in ``out`` and return it stacked over states.
 
     Args:
-        out: cache directory (``config.json`` + one ``state_XXXX.safetensors`` per state).
+        out: cache directory (``config.json`` + one ``state_XXXX.safetensors`` per state, each written
+            atomically: a killed collection resumes from the states it finished, and its bank is the
+            same as an uninterrupted one's).
         config: where states come from and the horizon.
         detector: an :class:`~cstwm_torchrl.data.detectors.ImageEvidenceDetector` (H_0 and the simulated readings).
         codec: the :class:`~cstwm_torchrl.world_model.codec.LatentCodec` of the models under test.
         progress: show a progress bar over episodes.
+        made_with: what else the bank depends on (JSON; e.g. the detector's and the codec's weight digests),
+            recorded in ``config.json`` beside ``config`` so that a bank made with other ones is refused.
 
     Returns:
         The bank, every key with a leading state dimension K (see the module docstring).
 
     Raises:
-        ValueError: when ``out`` holds a bank made with another configuration.
+        ValueError: when ``out`` holds a bank made with another configuration (each differing field
+            named, old -> new) or a damaged state file (named).
+        cstwm_torchrl.files.WriterBusyError: another process is writing ``out``.
     """
-    out = _open_cache(out, {"config": config.to_dict(), "candidates": CANDIDATES})
+    out = Path(out)
+    meta = {"config": config.to_dict(), "candidates": CANDIDATES, **({} if made_with is None else {"made_with": made_with})}
+    with WriterLock(out, "intervention bank"):
+        _open_cache(out, meta)
+        _check_done(out, "state")
 
-    def file(index):
-        return out / f"state_{index:04d}.safetensors"
+        def file(index):
+            return out / f"state_{index:04d}.safetensors"
 
-    for index, env, expert, obs, info in _saved_states(config, lambda i: file(i).exists(), progress, "interventions"):
-        rng = np.random.default_rng([config.seed, index])  # per state: a resumed bank is the same
-        _save_state(file(index), env, obs, info, expert, config, rng, detector, codec)
-    return load_interventions(out)
+        for index, env, expert, obs, info in _saved_states(config, lambda i: file(i).exists(), progress, "interventions"):
+            rng = np.random.default_rng([config.seed, index])  # per state: a resumed bank is the same
+            _save_state(file(index), env, obs, info, expert, config, rng, detector, codec)
+        return load_interventions(out)
 
 
 def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, detector, codec) -> None:
@@ -282,17 +333,17 @@ def _save_state(file: Path, env, obs, info, expert, c: InterventionConfig, rng, 
         "sim_pose": torch.as_tensor(np.stack([r["pose"] for r in runs]), dtype=torch.float32),
         "sim_contact": torch.as_tensor(np.stack([r["contact"] for r in runs])),
     }
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(file))
+    save_tensors(tensors, file)
 
 
 def collect_held_still(out: str | os.PathLike, config: InterventionConfig, detector, codec, steps: int = 10,
-                       progress: bool = True) -> dict[str, torch.Tensor]:
+                       progress: bool = True, made_with: dict | None = None) -> dict[str, torch.Tensor]:
     """Robot-motion-only runs from the same saved states as :func:`collect_interventions`: every human held
     still (:meth:`cstwm_envs.TrackingEnv.hold_humans`) while the robot executes each of the M =
     ``len(HELD_STILL_COMMANDS)`` constant commands (turning either way in place, forward, back, sideways;
     rate-limited from the state's previous action) for ``steps`` steps.
 
-    Per state (``held_XXXX.safetensors`` in ``out``, resumable), with index 0 the saved state itself and j
+    Per state (``held_XXXX.safetensors`` in ``out``, written atomically, resumable), with index 0 the saved state itself and j
     the state after j steps: ``actions`` [M, T, 3] (executed), ``latent`` [M, T+1, C, h, w] (the codec's),
     ``evidence`` [M, T+1, 2] (the detector's reading), ``pose`` [M, T+1, 3], ``humans`` [M, T+1, N, 2]
     (world positions, constant along each run).
@@ -300,17 +351,29 @@ def collect_held_still(out: str | os.PathLike, config: InterventionConfig, detec
     Args:
         out: cache directory.
         config: where states come from (its ``horizon`` is not used).
-        detector, codec: as for :func:`collect_interventions`.
+        detector, codec, made_with: as for :func:`collect_interventions`.
         steps: T, steps per command.
         progress: show a progress bar over episodes.
 
     Returns:
         The runs, every key with a leading state dimension K.
+
+    Raises:
+        ValueError, cstwm_torchrl.files.WriterBusyError: as :func:`collect_interventions`.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    out = _open_cache(out, {"config": config.to_dict(), "steps": steps, "commands": HELD_STILL_COMMANDS})
+    out = Path(out)
+    meta = {"config": config.to_dict(), "steps": steps, "commands": HELD_STILL_COMMANDS,
+            **({} if made_with is None else {"made_with": made_with})}
+    with WriterLock(out, "held-still bank"):
+        _open_cache(out, meta)
+        _check_done(out, "held")
+        return _collect_held_still(out, config, detector, codec, steps, progress)
 
+
+def _collect_held_still(out: Path, config: InterventionConfig, detector, codec, steps: int, progress: bool
+                        ) -> dict[str, torch.Tensor]:
     def file(index):
         return out / f"held_{index:04d}.safetensors"
 
@@ -337,15 +400,30 @@ def collect_held_still(out: str | os.PathLike, config: InterventionConfig, detec
         tensors = {"actions": torch.as_tensor(actions), "latent": latents.reshape(m, steps + 1, *latents.shape[1:]),
                    "evidence": evidence.reshape(m, steps + 1, 2), "pose": torch.as_tensor(poses, dtype=torch.float32),
                    "humans": torch.as_tensor(humans, dtype=torch.float32)}
-        save_file({k: v.contiguous() for k, v in tensors.items()}, str(file(index)))
+        save_tensors(tensors, file(index))
     return load_interventions(out, "held")
 
 
 def load_interventions(path: str | os.PathLike, prefix: str = "state") -> dict[str, torch.Tensor]:
     """The bank in ``path`` stacked over its states (``PREFIX_XXXX.safetensors``: ``state`` for
-    :func:`collect_interventions`, ``held`` for :func:`collect_held_still`; nothing is unpickled)."""
+    :func:`collect_interventions`, ``held`` for :func:`collect_held_still`; nothing is unpickled).
+
+    Raises:
+        FileNotFoundError: no state files. ValueError: a file is truncated or damaged, or holds other keys,
+            dtypes or shapes than the first (each named).
+    """
     files = sorted(Path(path).glob(f"{prefix}_*.safetensors"))
     if not files:
         raise FileNotFoundError(f"{path} holds no saved states (run collect_interventions first)")
-    states = [load_file(str(f)) for f in files]
-    return {key: torch.stack([s[key] for s in states]) for key in states[0]}
+    layout = _header(files[0])
+    for f in files[1:]:  # from the headers, before any data is read
+        other = _header(f)
+        if other != layout:
+            problems = [f"{key} is missing" for key in sorted(set(layout) - set(other))]
+            problems += [f"{key} is not in {files[0].name}" for key in sorted(set(other) - set(layout))]
+            problems += [f"{key} is {other[key][0]} {list(other[key][1])}, not {layout[key][0]} {list(layout[key][1])}"
+                         for key in sorted(set(layout) & set(other)) if other[key] != layout[key]]
+            raise ValueError(f"{f} does not hold what {files[0].name} holds ({'; '.join(problems)}): the bank's "
+                             "files come from different settings or versions; make the bank again in a new directory")
+    states = [load_tensors(f) for f in files]
+    return {key: torch.stack([s[key] for s in states]) for key in layout}

@@ -31,7 +31,8 @@ class BenchmarkConfig:
         split: the held-out split the episodes come from (``test`` for reported numbers).
         episodes: episodes per cell, seeds ``seed_start .. seed_start + episodes - 1``.
         seed_start: first episode seed.
-        max_steps: the rollout's step limit per episode.
+        max_steps: the episodes' step limit (the task's ``max_episode_steps``: the protocol places its
+            events within it, and TR is measured over it).
         videos: mp4s written for the first ``videos`` episodes of each cell.
         detector: the evidence detector of the PID tracker and the planners (``learned``:
             the shipped RGB CNN; ``segmentation``: the privileged reference).
@@ -71,16 +72,16 @@ class BenchmarkConfig:
                     self.task_config(family, protocol)
                 except ValueError as error:
                     raise ValueError(f"families x protocols, cell ({family!r}, {protocol!r}): {error}") from None
-        for name in ("episodes", "max_steps"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not (isinstance(self.episodes, int) and self.episodes >= 1):
+            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+        for name in ("seed_start", "videos", "planner_seed"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be an integer >= 0, got {getattr(self, name)!r}")
         self.planner_config()  # raises on a bad rate limit
-        if self.seed_start < 0 or self.videos < 0:
-            raise ValueError(f"seed_start and videos must be >= 0, got {self.seed_start}, {self.videos}")
 
     def task_config(self, family: str, protocol: str) -> TaskConfig:
         """The task options of the cell (``family``, ``protocol``)."""
-        return TaskConfig(family, self.split, protocol, self.image_size, self.num_distractors)
+        return TaskConfig(family, self.split, protocol, self.image_size, self.num_distractors, self.max_steps)
 
     def planner_config(self, method: MethodSpec | None = None) -> PlannerConfig:
         """How the planners plan: the rate limit and seed of this benchmark, the budget of ``method``."""
@@ -99,7 +100,8 @@ class BenchmarkConfig:
 
 # The named benchmarks (recipes/benchmark.py --preset NAME; options given with it replace its values)
 PRESETS = {
-    "quick": BenchmarkConfig(protocols=["standard", "long_occlusion"], families=["hall"], split="val", episodes=1,
+    # 20 steps: the shortest episode a recovery protocol's event fits in (distractor_crossing's)
+    "quick": BenchmarkConfig(protocols=["standard", "distractor_crossing"], families=["hall"], split="val", episodes=1,
                              max_steps=20),
     "demo": BenchmarkConfig(protocols=["standard", "long_occlusion"], families=["apartment"], split="test",
                             episodes=3),

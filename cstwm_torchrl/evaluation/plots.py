@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cstwm_torchrl.files import atomic_path
+
 
 def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = None) -> list[Path]:
     """Metric bars with 95% intervals per cell, and Re-acq against candidate passes per planning step
@@ -35,7 +37,8 @@ def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = No
         ax.set_title(f"{metric}, mean and 95% bootstrap interval over episodes")
         fig.tight_layout()
         path = out / f"bars_{metric}.png"
-        fig.savefig(path, dpi=120)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120)
         plt.close(fig)
         written.append(path)
     curves = curves or {}
@@ -64,7 +67,8 @@ def plot_report(summary: dict, config: dict, out: Path, curves: dict | None = No
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # beside the axes: points overlap
         fig.tight_layout()
         path = out / "reacq_vs_compute.png"
-        fig.savefig(path, dpi=120)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120)
         plt.close(fig)
         written.append(path)
     return written

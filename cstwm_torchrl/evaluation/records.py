@@ -10,21 +10,24 @@ Layout of a benchmark directory (resumable: an episode whose record exists is no
 
 ``config.json`` keeps the weights of each label (:func:`~cstwm_torchrl.evaluation.methods.method_weights`):
 a checkpoint retrained at the same path is refused under a label that has episodes of the old weights,
-instead of pooling with them. Files are written atomically and read without pickle.
+instead of pooling with them. Files are written atomically and read without pickle; a record that
+does not parse names its path. One process at a time runs a cell of a method: the runner holds the
+:class:`~cstwm_torchrl.files.WriterLock` of ``OUT/episodes/METHOD/CELL`` while it runs it, so processes
+started together on other methods or families share a directory and a second one on the same
+cells is refused.
 """
 
 from __future__ import annotations
 
 import fcntl
-import json
 import os
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
 from cstwm_torchrl.evaluation.methods import MethodSpec
+from cstwm_torchrl.files import load_tensors, read_json, write_json
 
 
 # settings added to BenchmarkConfig after directories were written without them: what those directories ran
@@ -36,14 +39,12 @@ def cell_name(family: str, split: str, protocol: str) -> str:
 
 
 def episode_path(out: Path, method: str, family: str, split: str, protocol: str, seed: int) -> Path:
-    return Path(out) / "episodes" / method / cell_name(family, split, protocol) / f"seed_{seed:04d}.json"
+    return cell_dir(out, method, family, split, protocol) / f"seed_{seed:04d}.json"
 
 
-def write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: several may write one directory
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)  # a killed run never leaves a half-written record that resume would trust
+def cell_dir(out: Path, method: str, family: str, split: str, protocol: str) -> Path:
+    """The directory of one method's records of one cell (the unit a runner locks)."""
+    return Path(out) / "episodes" / method / cell_name(family, split, protocol)
 
 
 def update_config(out: Path, config: BenchmarkConfig, weights: dict[str, dict[str, str]]) -> None:
@@ -62,7 +63,7 @@ def _merged_config(out: Path, config: BenchmarkConfig, weights: dict[str, dict[s
     path, new = out / "config.json", dict(config.to_dict(), weights=weights)
     if not path.exists():
         return new
-    old = json.loads(path.read_text())
+    old = read_json(path)
     fixed = [k for k in new if k not in ("methods", "protocols", "families", "episodes", "videos", "weights")]
     old = {**SETTINGS_BEFORE_THEY_WERE_KEPT, **old}
     changed = [k for k in fixed if old.get(k) != new[k]]
@@ -108,7 +109,7 @@ def load_records(out: str | os.PathLike) -> list[dict]:
         ValueError: two records of one label name other weights (their ``weights``, see
             :func:`method_weights`; records written before digests were kept have none, and pass).
     """
-    records = [json.loads(p.read_text()) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
+    records = [read_json(p) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
     first: dict[str, dict] = {}
     for r in records:
         if "method_spec" not in r:
@@ -134,5 +135,5 @@ def load_episode_states(out: str | os.PathLike, label: str) -> list[tuple[dict, 
     for path in sorted((Path(out) / "episodes" / label).glob("*/seed_*.json")):
         states = path.with_suffix(".states.safetensors")
         if states.exists():
-            pairs.append((json.loads(path.read_text()), load_file(states)))
+            pairs.append((read_json(path), load_tensors(states)))
     return pairs

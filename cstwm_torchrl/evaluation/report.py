@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -12,11 +11,11 @@ import cstwm_envs
 from cstwm_envs.metrics import table
 from cstwm_torchrl.evaluation.methods import SEED_SUFFIX
 from cstwm_torchrl.evaluation.plots import plot_report
-from cstwm_torchrl.evaluation.records import (SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, config_labels, load_records,
-                                              write_json)
+from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, config_labels, load_records
 from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCE, RECOVERY_PROTOCOLS,
                                             SPREAD_METRICS, _pooled_means, compute_curves, paired_with_reference,
                                             seed_spread, summarise)
+from cstwm_torchrl.files import read_json, write_json, write_text
 
 
 # Columns of the tables; which paper table each one mirrors is said in the report.
@@ -191,7 +190,7 @@ def _transfer_section(summary: dict, families: list[str], split: str) -> list[st
 def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     """Summarise the records under ``out`` into ``report.json``, ``report.md`` (and plots); returns the summary."""
     out = Path(out)
-    config = json.loads((out / "config.json").read_text())
+    config = read_json(out / "config.json")
     records = load_records(out)
     if not records:
         raise FileNotFoundError(f"no episode records under {out / 'episodes'}; run the benchmark first")
@@ -204,7 +203,7 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     spread, curves, paired = seed_spread(records), compute_curves(records), paired_with_reference(records)
     write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread,
                                       "compute_curves": curves, "paired_with_reference": paired})
-    (out / "report.md").write_text(report_markdown(summary, config, spread, curves, paired))
+    write_text(out / "report.md", report_markdown(summary, config, spread, curves, paired))
     if plots:
         plot_report(summary, config, out, curves)
     return summary

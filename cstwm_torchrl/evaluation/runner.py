@@ -10,13 +10,13 @@ the episodes kept.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from tqdm import tqdm
 
 from cstwm_envs import metrics
@@ -24,7 +24,8 @@ from cstwm_envs.visualize import VideoWriter, frame_for_env
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
 from cstwm_torchrl.evaluation.methods import build_method, method_train_families, method_weights
-from cstwm_torchrl.evaluation.records import cell_name, episode_path, update_config, write_json
+from cstwm_torchrl.evaluation.records import cell_dir, cell_name, episode_path, update_config
+from cstwm_torchrl.files import WriterLock, save_tensors, write_json
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS
 
 
@@ -108,18 +109,44 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
                if "latent" in rollout.keys() else {})}
 
 
-def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True) -> dict:
+def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True, threads: int = 1) -> dict:
     """Run every pending episode of ``config`` into ``out`` (finished episodes are skipped).
 
     A directory holds one benchmark: rerunning with another config raises unless only
     ``methods``, ``protocols``, ``families`` or ``episodes`` grew (then the new episodes run).
     It also raises if a method label was run before with other weights (:func:`method_weights`:
     a retrained checkpoint at the same path), since its new episodes would pool with the old.
+    Processes may share ``out`` on other methods or cells; one whose pending cells another process
+    is running raises :class:`~cstwm_torchrl.files.WriterBusyError` naming it, before it runs anything.
+
+    Args:
+        config: what to run.
+        out: the results directory.
+        progress: show a progress bar.
+        threads: torch threads while it runs (restored after; recorded in each record). One per
+            process: on a small machine more only contend with the renderer and other processes.
 
     Returns:
         ``{"ran": n, "skipped": n, "seconds": s}``.
     """
+    if not (isinstance(threads, int) and threads >= 1):
+        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     out = Path(out)
+    with contextlib.ExitStack() as locks:
+        cells = [(m, f, p) for m in config.methods for f in config.families for p in config.protocols]
+        for method, family, protocol in cells:  # every cell this run may write, or none
+            if not all(episode_path(out, method.label, family, config.split, protocol, s).exists() for s in config.seeds):
+                locks.enter_context(WriterLock(cell_dir(out, method.label, family, config.split, protocol),
+                                               f"benchmark cell {method.label} {cell_name(family, config.split, protocol)}"))
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return _run_pending(config, out, progress, threads)
+        finally:
+            torch.set_num_threads(before)
+
+
+def _run_pending(config: BenchmarkConfig, out: Path, progress: bool, threads: int) -> dict:
     pending = {}
     for method in config.methods:
         for family in config.families:
@@ -156,12 +183,11 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
             record.update(method=str(method), label=method.label, method_spec=method.to_dict(), family=family,
                           split=config.split,
                           denoising_passes=passes, train_families=train_families[method.label],
-                          weights=weights[method.label])
+                          weights=weights[method.label], threads=threads)
             path = episode_path(out, method.label, family, config.split, protocol, seed)
             states = record.pop("states", None)
             if states is not None:  # before the record: a record on disk means the episode is complete
-                path.parent.mkdir(parents=True, exist_ok=True)
-                save_file(states, path.with_suffix(".states.safetensors"))
+                save_tensors(states, path.with_suffix(".states.safetensors"))
             write_json(path, record)
             bar.update(1)
             bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])

@@ -45,7 +45,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
-from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, imagine_candidates
+from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, check_start_state, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # TrackingCEMPlanner's rate_limit modes, the default first
 DEFAULT_BUDGET = "cpu"  # the budget of PlannerBudget()'s defaults; method labels leave it out
@@ -154,6 +154,8 @@ class PlannerConfig:
             raise ValueError(f"covariance must be 'diagonal' or 'full', got {self.covariance!r}")
         if not (0 < self.min_std <= self.init_std and math.isfinite(self.init_std)):
             raise ValueError(f"need 0 < min_std <= init_std, got min_std={self.min_std}, init_std={self.init_std}")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
     @classmethod
     def of(cls, config: "PlannerConfig | PlannerBudget | str" = DEFAULT_BUDGET, **options) -> "PlannerConfig":
@@ -351,11 +353,9 @@ class TrackingCEMPlanner(MPCPlannerBase):
         return self._plan_tensordict(tensordict)["action"]
 
     def _plan_tensordict(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
-        missing = [k for k in STATE_KEYS if k not in tensordict.keys()]
-        if missing:
-            raise KeyError(f"the planner needs the start state {list(STATE_KEYS)}; missing {missing}")
         if tensordict.batch_dims > 1:
             raise ValueError(f"the planner takes a start state of batch () or [B], got {tuple(tensordict.batch_size)}")
+        check_start_state(tensordict, self.env.state_spec)  # the boundary: a NaN here would plan a NaN action
         state = tensordict.select(*STATE_KEYS)
         unbatched = tensordict.batch_dims == 0
         if unbatched:

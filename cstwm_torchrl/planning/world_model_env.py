@@ -267,6 +267,35 @@ class StartState(TensorDictModuleBase):
         return tensordict
 
 
+def check_start_state(state: TensorDictBase, spec: Composite) -> None:
+    """Raise, naming the key, unless every :data:`STATE_KEYS` entry of ``state`` (batch [*B]) has the
+    shape of its ``spec`` entry after the batch dimensions, holds only finite values, and lies in the
+    entry's range where it is :class:`~torchrl.data.Bounded` (``evidence`` in [0, 1], ``prev_action``
+    within the action box). A NaN start state would otherwise plan a NaN action.
+
+    Raises:
+        KeyError: a key is missing. ValueError: a key is mis-shaped, not finite or out of range.
+    """
+    missing = [k for k in STATE_KEYS if k not in state.keys()]
+    if missing:
+        raise KeyError(f"a start state needs {list(STATE_KEYS)}; missing {missing}")
+    for key in STATE_KEYS:
+        value, entry = state.get(key), spec[key]
+        if tuple(value.shape[state.batch_dims:]) != tuple(entry.shape):
+            raise ValueError(f"start state {key!r} must be [*B, {', '.join(map(str, entry.shape))}], "
+                             f"got {tuple(value.shape)} with batch {tuple(state.batch_size)}")
+        if not value.is_floating_point() or not torch.isfinite(value).all():
+            raise ValueError(f"start state {key!r} must be finite floats, got {value.dtype} "
+                             f"{'with NaN or inf' if value.is_floating_point() else ''}".rstrip())
+        if isinstance(entry, Bounded):
+            low, high = entry.space.low.to(value.device), entry.space.high.to(value.device)
+            tolerance = 1e-5 * (1 + high.abs())
+            if bool(((value < low - tolerance) | (value > high + tolerance)).any()):
+                bounds = [[float(f"{x:.4g}") for x in bound.tolist()] for bound in (low, high)]
+                raise ValueError(f"start state {key!r} must lie in [{bounds[0]}, {bounds[1]}], "
+                                 f"got values in [{value.min().item():.4g}, {value.max().item():.4g}]")
+
+
 class ViewEncoder(nn.Module):
     """Z = E(O): uint8 views [*B, S, S, 3] -> scaled latents [*B, C, h, w] (posterior mean).
 

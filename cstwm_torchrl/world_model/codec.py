@@ -26,7 +26,6 @@ Example:
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -35,10 +34,19 @@ import torch
 from torch import nn
 
 from cstwm_envs import TaskConfig
-from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, load_state, replaceable
+from cstwm_torchrl.files import atomic_directory, load_tensors, read_json, seal, verify, write_json
 
 PRESETS = ("cpu", "paper")
 SHIPPED_CODEC = SHIPPED_CHECKPOINTS / "vae_cpu"  # the cpu preset's VAE (recipes/train_vae.py)
+CODEC_FILES = ("config.json", "diffusion_pytorch_model.safetensors", "codec.json")  # a saved codec's directory
+# the AutoencoderKL config fields a CodecConfig decides (LatentCodec.load checks both files agree on them)
+AUTOENCODER_FIELDS = ("block_out_channels", "layers_per_block", "latent_channels", "norm_num_groups", "sample_size",
+                      "scaling_factor", "mid_block_add_attention")
+
+
+def _as_tuple(value):
+    return tuple(value) if isinstance(value, (list, tuple)) else value
 
 
 @dataclass
@@ -163,22 +171,43 @@ class LatentCodec(nn.Module):
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """``save_pretrained`` layout (``config.json`` + ``diffusion_pytorch_model.safetensors``) plus
-        ``codec.json`` (the :class:`CodecConfig` and ``extra``)."""
+        ``codec.json`` (the :class:`CodecConfig` and ``extra``), written whole and sealed like every
+        checkpoint (:func:`~cstwm_torchrl.checkpoint.save_checkpoint`)."""
         path = Path(path)
-        self.vae.save_pretrained(path, safe_serialization=True)
-        (path / "codec.json").write_text(json.dumps({"config": asdict(self.config), "extra": extra or {}}, indent=1))
+        replaceable(path, CODEC_FILES)
+        with atomic_directory(path) as tmp:
+            self.vae.save_pretrained(tmp, safe_serialization=True)
+            write_json(tmp / "codec.json", {"config": asdict(self.config), "extra": extra or {}})
+            seal(tmp)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "LatentCodec":
-        """A codec written by :meth:`save` (safetensors; nothing is unpickled or downloaded)."""
+        """A codec written by :meth:`save`, verified against its digests (safetensors and JSON; nothing
+        is unpickled or downloaded).
+
+        Raises:
+            FileNotFoundError: a file is missing. ValueError: a file is damaged, or ``codec.json``, the
+                VAE's ``config.json`` and its weights disagree.
+        """
         from diffusers import AutoencoderKL
 
         path = Path(path)
         if not (path / "codec.json").is_file():
             raise FileNotFoundError(f"{path} has no codec.json (write it with LatentCodec.save)")
-        config = CodecConfig(**json.loads((path / "codec.json").read_text())["config"])
-        # low_cpu_mem_usage=False: the default asks for `accelerate` (not a dependency) and warns without it
-        vae = AutoencoderKL.from_pretrained(path, local_files_only=True, use_safetensors=True, low_cpu_mem_usage=False)
+        verify(path)
+        try:
+            config = CodecConfig(**read_json(path / "codec.json")["config"])
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"{path / 'codec.json'} does not describe a CodecConfig ({error})") from None
+        vae_config = read_json(path / "config.json")
+        expected = cls(config).vae.config
+        differ = [k for k in AUTOENCODER_FIELDS
+                  if _as_tuple(vae_config.get(k)) != _as_tuple(expected[k])]
+        if differ:
+            raise ValueError(f"{path}: codec.json and the VAE's config.json disagree on "
+                             + ", ".join(f"{k} ({expected[k]} vs {vae_config.get(k)})" for k in differ))
+        vae = AutoencoderKL.from_config(vae_config)
+        load_state(vae, load_tensors(path / "diffusion_pytorch_model.safetensors"), path)
         return cls(config, vae).to(device).eval()
 
     @classmethod
@@ -191,7 +220,7 @@ class LatentCodec(nn.Module):
         path = Path(path)
         if not path.is_dir():
             raise FileNotFoundError(f"AutoencoderKL directory {path} does not exist (nothing is downloaded)")
-        vae = AutoencoderKL.from_pretrained(path, local_files_only=True)
+        vae = AutoencoderKL.from_pretrained(path, local_files_only=True, use_safetensors=True)  # never a pickle
         c = vae.config
         config = CodecConfig(image_size=image_size, block_out_channels=tuple(c.block_out_channels),
                              layers_per_block=c.layers_per_block, latent_channels=c.latent_channels,

@@ -75,7 +75,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig, integrate_pose
-from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, read_checkpoint, save_checkpoint
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, load_state, read_checkpoint, save_checkpoint
 
 SHIPPED_WORLD_MODEL = SHIPPED_CHECKPOINTS / "cstwm_cpu"  # the cpu preset's full model (`make world-model`)
 
@@ -560,7 +560,7 @@ def load_transition(path, expected: TransitionConfig | None = None, device: str 
         diff = {k: (theirs[k], ours[k]) for k in ours if ours[k] != theirs[k]}
         raise ValueError(f"{path} holds a transition of another configuration; (checkpoint, expected): {diff}")
     model = CausalTransition(config, RobotConfig(**meta["robot"]))
-    model.load_state_dict(state)
+    load_state(model, state, path)
     return model.to(device).eval()
 
 
