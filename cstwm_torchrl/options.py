@@ -22,7 +22,7 @@ def flag(name: str) -> str:
 
 
 def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[str, ...] = (),
-                  non_empty: tuple[str, ...] = ()) -> None:
+                  non_empty: tuple[str, ...] = (), seeds: tuple[str, ...] = ()) -> None:
     """Raise ValueError naming the first option of ``options`` that is out of range.
 
     Args:
@@ -30,6 +30,7 @@ def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[s
         at_least_one: integer options that must be >= 1 (counts, sizes, steps).
         positive: real options that must be > 0 (learning rates).
         non_empty: list options that need at least one value (data set directories).
+        seeds: options that must be integers >= 0 (seeds, first episode seeds).
     """
     for name in at_least_one:
         if getattr(options, name) < 1:
@@ -40,6 +41,10 @@ def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[s
     for name in non_empty:
         if not getattr(options, name):
             raise ValueError(f"{flag(name)} needs at least one value")
+    for name in seeds:
+        value = getattr(options, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{flag(name)} must be an integer >= 0, got {value!r}")
 
 
 def differences(old, new, prefix: str = "") -> list[str]:

@@ -107,4 +107,5 @@ class TrainingConfig:
     """The output directory."""
 
     def __post_init__(self):
-        check_options(self, at_least_one=("epochs", "batch_size"), positive=("lr",), non_empty=("train", "val"))
+        check_options(self, at_least_one=("epochs", "batch_size"), positive=("lr",), non_empty=("train", "val"),
+                      seeds=("seed",))

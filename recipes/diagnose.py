@@ -150,7 +150,7 @@ class Args:
             if getattr(self, name) not in (getattr(InterventionConfig, name), value):
                 raise ValueError(f"{flag(name)} and --{size} both set the bank's size: give one")
             setattr(self, name, value)
-        check_options(self, at_least_one=("sampling_steps", "planning_horizon", "readout_starts"))
+        check_options(self, at_least_one=("sampling_steps", "planning_horizon", "readout_starts"), seeds=("seed",))
         self.checkpoints()
         self.interventions()
 

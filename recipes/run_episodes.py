@@ -89,7 +89,7 @@ class Args:
 
     def __post_init__(self):
         TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors, self.max_steps)
-        check_options(self, at_least_one=("episodes",))
+        check_options(self, at_least_one=("episodes",), seeds=("seed_start",))
         planner_options = {"covariance": self.covariance, "rate_limit": self.rate_limit, "seed": self.seed,
                            "target_scale": self.target_scale}
         given = [k for k, v in planner_options.items() if v != getattr(Args, k)]

@@ -60,7 +60,7 @@ class Args:
 
     def __post_init__(self):
         check_options(self, at_least_one=("steps", "batch_size", "val_every"), positive=("lr",),
-                      non_empty=("train", "val"))
+                      non_empty=("train", "val"), seeds=("seed",))
 
 
 @torch.no_grad()

@@ -112,7 +112,7 @@ class Args:
         if self.out is None and self.evaluate is None:
             raise ValueError("--out is required (or --evaluate CHECKPOINT)")
         check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps"),
-                      positive=("lr",), non_empty=("train", "val"))
+                      positive=("lr",), non_empty=("train", "val"), seeds=("seed", "val_seed"))
         self.overrides()
         if self.evaluate is None:
             self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig

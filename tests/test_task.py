@@ -152,7 +152,7 @@ def test_limits_and_odometry(make_task):
 @pytest.mark.parametrize("protocol", ["short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing"])
 def test_protocol_event_happens_to_the_expert(make_task, protocol, family):
     """Each protocol's event happens, in the rendered frames, to the noise-free expert, in its stated window."""
-    env = make_task(scene_family=family, split="val", protocol=protocol, max_episode_steps=120)
+    env = make_task(scene_family=family, split="val", protocol=protocol)
     task = env.unwrapped
     robot = task.robot_config
     expert = make_policy("expert", robot)

@@ -38,3 +38,19 @@ def test_fit_rejects_bad_settings():
         fit(model, 10, None, None, epochs=0, batch_size=4, lr=1e-3, seed=0, desc="x")
     with pytest.raises(ValueError, match="keep"):
         fit(model, 10, None, None, epochs=1, batch_size=4, lr=1e-3, seed=0, desc="x", keep="median")
+
+
+def test_every_seed_option_must_be_a_non_negative_integer(tmp_path):
+    from cstwm_torchrl.data.datasets import CollectionConfig
+    from cstwm_torchrl.diagnostics.interventions import InterventionConfig
+    from cstwm_torchrl.evaluation import BenchmarkConfig
+    from cstwm_torchrl.training import TrainingConfig
+
+    for make, match in [(lambda: TrainingConfig(train=[tmp_path], val=[tmp_path], out=tmp_path, seed=-1), "--seed"),
+                        (lambda: CollectionConfig(seed_start=-2), "seed_start"),
+                        (lambda: InterventionConfig(seed=-1), "InterventionConfig.seed"),
+                        (lambda: InterventionConfig(seed_start=1.5), "InterventionConfig.seed_start"),
+                        (lambda: BenchmarkConfig(planner_seed=-1), "planner_seed"),
+                        (lambda: BenchmarkConfig(seed_start=-1), "seed_start")]:
+        with pytest.raises(ValueError, match=f"{match} must be an integer >= 0"):
+            make()

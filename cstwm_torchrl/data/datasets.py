@@ -135,7 +135,7 @@ class CollectionConfig:
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.seed_start, int) and self.seed_start >= 0):
-            raise ValueError(f"seed_start must be an int >= 0, got {self.seed_start!r}")
+            raise ValueError(f"seed_start must be an integer >= 0, got {self.seed_start!r}")
         if self.workers > self.episodes:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
         if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:

@@ -100,8 +100,9 @@ class InterventionConfig:
         for name in ("episodes", "states_per_episode", "stride", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"InterventionConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.first_step < 0:
-            raise ValueError(f"InterventionConfig.first_step must be >= 0, got {self.first_step}")
+        for name in ("first_step", "seed_start", "seed"):
+            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"InterventionConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
         last = self.last_saved_step()
         if last + self.horizon > self.max_episode_steps:
             raise ValueError(
