@@ -27,15 +27,23 @@ are measured in the same process, timed round-robin (the order rotating every re
 reported as medians, because these machines are noisy. ``--paper`` adds the ``paper`` preset in
 bf16 on CUDA when a GPU is present (skipped, and said so, without one).
 
+``--threads 1 2`` measures instead what the torch thread count does to one planning step of each
+budget on this machine as it is loaded now (``step_s_threads_N``, round-robin in one run, the
+load average recorded before and after): the reason the benchmark and the collectors default to
+one thread per process (``--threads`` of recipes/benchmark.py and recipes/collect.py).
+
 Usage::
 
     python benchmarks/bench_planner.py [--budgets cpu robot] [--repeats 5] [--quick]
         [--out benchmarks/results/bench_planner.json]
+    python benchmarks/bench_planner.py --budgets cpu --threads 1 2 --out benchmarks/results/bench_planner_threads.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
 import sys
 import time
@@ -116,6 +124,33 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
             "no_cache_s": round(t["no_cache"], 4), "cache_speedup": round(t["no_cache"] / t["step"], 3)}
 
 
+def bench_threads(model: DiffusionTransition, budget: PlannerBudget, counts: list[int], repeats: int) -> dict:
+    """One planning step with each torch thread count of ``counts``, timed round-robin in one run."""
+    g = torch.Generator().manual_seed(0)
+    state = start_state(torch.randn(model.config.latent_shape, generator=g), torch.tensor([0.8, 0.04]),
+                        torch.zeros(3), torch.zeros(3)).unsqueeze(0)
+    planner, before = TrackingCEMPlanner.from_world_model(model, budget), torch.get_num_threads()
+
+    def on(threads):
+        def step():
+            torch.set_num_threads(threads)
+            planner.plan(state)
+        return step
+
+    fns = {threads: on(threads) for threads in counts}
+    try:
+        with torch.inference_mode():
+            for fn in fns.values():
+                fn()  # warm-up
+            load = os.getloadavg()[0]
+            t = interleaved_medians(fns, repeats, torch.device("cpu"))
+    finally:
+        torch.set_num_threads(before)
+    return {"budget": budget.to_dict(), "repeats": repeats, "loadavg_1min": [round(load, 2), round(os.getloadavg()[0], 2)],
+            **{f"step_s_threads_{n}": round(t[n], 4) for n in counts},
+            **{f"threads_{n}_over_threads_{counts[0]}": round(t[n] / t[counts[0]], 3) for n in counts[1:]}}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--budgets", nargs="+", default=["cpu", "robot"])
@@ -123,14 +158,26 @@ def main(argv=None):
     p.add_argument("--world-model", type=Path, default=None, help="a cpu-preset checkpoint (default: untrained)")
     p.add_argument("--quick", action="store_true", help="one repeat, the cpu budget only (smoke run)")
     p.add_argument("--paper", action="store_true", help="also the paper preset in bf16 (CUDA only)")
+    p.add_argument("--threads", type=int, nargs="+", default=None,
+                   help="compare these torch thread counts on one planning step (instead of the other measures)")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "bench_planner.json")
     args = p.parse_args(argv)
+    if args.threads is not None and (len(args.threads) < 2 or min(args.threads) < 1):
+        p.error("--threads takes two or more thread counts >= 1")
     budgets, repeats = (["cpu"], 1) if args.quick else (args.budgets, args.repeats)
     device = torch.device("cpu")
     torch.manual_seed(0)
     transition = (load_transition(args.world_model) if args.world_model else
                   CausalTransition(TransitionConfig.preset("cpu")))
     model = DiffusionTransition(transition.to(device).eval())
+    if args.threads is not None:
+        report = {"benchmark": "bench_planner --threads", "machine": machine_info(),
+                  "model": str(args.world_model) if args.world_model else "untrained cpu preset",
+                  "results": [bench_threads(model, PlannerBudget.preset(b), args.threads, repeats) for b in budgets]}
+        write_json(args.out, report)
+        for r in report["results"]:
+            print(json.dumps(r))
+        return report
     results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False) for b in budgets]}
     # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
     tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)

@@ -62,8 +62,8 @@ class Args:
     plots: bool = True
     """Write the report's plots."""
     threads: int = 1
-    """Torch threads of this process (recorded in each record). On 2 cores one is fastest: a planning step
-    with two threads on a loaded machine was measured ten times slower than with one."""
+    """Torch threads of this process (recorded in each record). On 2 cores one is fastest when anything else
+    runs: benchmarks/bench_planner.py --threads 1 2 measured a planning step 2.5 times slower with two."""
 
 
 def main(argv=None):
