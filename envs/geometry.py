@@ -5,7 +5,8 @@ primitives: oriented boxes (walls, shelves, furniture) and cylinders (pillars, p
 each with a height. All the reasoning the environment needs about the floor plan happens in the
 ``(x, y)`` plane, in metres:
 
-* :meth:`ObstacleMap.signed_distance` / :meth:`ObstacleMap.collides` for the robot and human discs,
+* :meth:`ObstacleMap.signed_distance` / :meth:`ObstacleMap.collides` for the robot and human discs, and
+  :meth:`ObstacleMap.signed_distance_gradient` for the contact normal of a sliding robot,
 * :meth:`ObstacleMap.line_of_sight` for occlusions (obstacles lower than an eye line are ignored),
 * :meth:`ObstacleMap.plan_path` (A* on an inflated occupancy grid, then shortcut smoothing) for the
   walking humans, and :func:`point_along_path` / :func:`resample_path` to move them by distance.
@@ -200,6 +201,29 @@ def _box_sdf(points, centers, cos_yaw, sin_yaw, half_sizes) -> np.ndarray:
     return outside + inside
 
 
+def _box_sdf_gradient(points, centers, cos_yaw, sin_yaw, half_sizes) -> np.ndarray:
+    """Unit gradient of :func:`_box_sdf` (world frame), points [n, 2] against rectangles [m] -> [n, m, 2].
+
+    Outside a box: the direction from its nearest boundary point, ``(sign(x) max(q_x, 0), sign(y)
+    max(q_y, 0)) / |.|`` in the box frame; inside: the outward normal of the nearest face (the axis of
+    the larger ``q``, ``x`` on a tie). ``sign(0) = +1``.
+    """
+    local_x, local_y = _to_box_frame(points[:, None, :] - centers[None], cos_yaw, sin_yaw)
+    sign_x = np.where(local_x >= 0.0, 1.0, -1.0)
+    sign_y = np.where(local_y >= 0.0, 1.0, -1.0)
+    excess_x = np.abs(local_x) - half_sizes[:, 0]
+    excess_y = np.abs(local_y) - half_sizes[:, 1]
+    out_x, out_y = np.maximum(excess_x, 0.0), np.maximum(excess_y, 0.0)
+    outside = np.hypot(out_x, out_y)
+    is_outside = outside > 0.0
+    safe = np.where(is_outside, outside, 1.0)
+    x_face = excess_x >= excess_y
+    grad_x = np.where(is_outside, sign_x * out_x / safe, np.where(x_face, sign_x, 0.0))
+    grad_y = np.where(is_outside, sign_y * out_y / safe, np.where(x_face, 0.0, sign_y))
+    # back to the world frame: rotate by +yaw
+    return np.stack([cos_yaw * grad_x - sin_yaw * grad_y, sin_yaw * grad_x + cos_yaw * grad_y], axis=-1)
+
+
 def _disc_sdf(points, centers, radii) -> np.ndarray:
     """Exact signed distance from points [n, 2] to discs [m] -> [n, m]."""
     offset = points[:, None, :] - centers[None]
@@ -383,6 +407,66 @@ class ObstacleMap:
             disc_distance = _disc_sdf(points, self._cylinder_centers, self._cylinder_radii)
             distance = np.minimum(distance, disc_distance.min(axis=1))
         return distance
+
+    def signed_distance_gradient(self, points: np.ndarray) -> np.ndarray:
+        """Unit gradient of :meth:`signed_distance` at each point: the direction in which the distance
+        to the nearest obstacle grows fastest (the contact normal, pointing away from that obstacle).
+
+        Exact (analytic) gradient of the obstacle attaining the minimum in :meth:`signed_distance`;
+        ties go to the first in the order bounds, boxes, cylinders (deterministic). Per obstacle:
+
+        * a box, outside it: ``R(yaw) (sign(x) max(q_x, 0), sign(y) max(q_y, 0)) / |.|`` with ``q`` the
+          box-frame excess of :func:`_box_sdf` (the direction from the nearest boundary point); inside it:
+          the outward normal of the nearest face (``x`` when ``q_x >= q_y``);
+        * a cylinder: ``(p - c) / |p - c|``;
+        * the bounds (their outside is occupied): the inward normal of the nearest edge (the negated box
+          gradient).
+
+        Where the gradient is not defined (a disc's centre, a point equidistant from two faces, the
+        ridge between two obstacles) this returns one of the one-sided gradients, always unit length;
+        ``sign(0)`` counts as ``+1``.
+
+        Args:
+            points: query points, shape [..., 2], metres.
+
+        Returns:
+            Unit vectors, shape [..., 2], float64.
+
+        Raises:
+            ValueError: when ``points`` is not a finite array of shape [..., 2].
+
+        Example:
+            >>> walls = ObstacleMap(boxes=[Box((0.0, 0.0), (1.0, 1.0))], bounds=(-5, -5, 5, 5))
+            >>> walls.signed_distance_gradient([[2.0, 0.5], [4.5, 0.0]]).tolist()
+            [[1.0, 0.0], [-1.0, 0.0]]
+        """
+        points = _as_points(points, "points")
+        flat = points.reshape(-1, 2)
+        out = np.empty(flat.shape)
+        chunk = _chunk_size(len(self._boxes) + len(self._cylinders) + 1)
+        for first in range(0, flat.shape[0], chunk):
+            out[first : first + chunk] = self._gradient_flat(flat[first : first + chunk])
+        return out.reshape(points.shape)
+
+    def _gradient_flat(self, points: np.ndarray) -> np.ndarray:
+        """:meth:`signed_distance_gradient` of points [n, 2] -> [n, 2] (no validation, no chunking)."""
+        one = np.ones(1)
+        distances = [-_box_sdf(points, self._bounds_center, one, 0.0 * one, self._bounds_half_size)]
+        gradients = [-_box_sdf_gradient(points, self._bounds_center, one, 0.0 * one, self._bounds_half_size)]
+        if self._boxes:
+            distances.append(_box_sdf(points, self._box_centers, self._box_cos, self._box_sin, self._box_half_sizes))
+            gradients.append(_box_sdf_gradient(points, self._box_centers, self._box_cos, self._box_sin,
+                                               self._box_half_sizes))
+        if self._cylinders:
+            offset = points[:, None, :] - self._cylinder_centers[None]
+            norm = np.hypot(offset[..., 0], offset[..., 1])
+            distances.append(norm - self._cylinder_radii)
+            safe = np.where(norm > 0.0, norm, 1.0)[..., None]
+            gradients.append(np.where((norm > 0.0)[..., None], offset / safe, np.array([1.0, 0.0])))
+        distance = np.concatenate(distances, axis=1)     # [n, 1 + boxes + cylinders]
+        gradient = np.concatenate(gradients, axis=1)     # [n, 1 + boxes + cylinders, 2]
+        nearest = np.argmin(distance, axis=1)            # first minimum: bounds, boxes, cylinders
+        return gradient[np.arange(points.shape[0]), nearest] + 0.0  # + 0.0: no negative zeros
 
     def collides(self, points: np.ndarray, radius: float) -> np.ndarray:
         """Whether a disc of ``radius`` centred at each point overlaps an obstacle or leaves the bounds.

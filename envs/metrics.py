@@ -25,8 +25,12 @@ Conventions
 
 Per-episode metric keys returned by :func:`episode_metrics`::
 
-    SR, TR, CR, CR_contact, CR_any, F, DRS, ES,
+    SR, TR, CR, CR_contact, CR_any, contact_rate, F, DRS, ES,
     Re-acq, TTR, Post-F, Rec-ES, length, lost, collision
+
+CR is EVT-Bench's (the robot came within 0.5 m of the target), CR_contact flags an episode with
+any blocked move, contact_rate is the share of its steps with a blocked move (in the task's
+``contact="slide"`` semantics an episode goes on after a contact, so it can have many).
 
 Undefined values are ``NaN`` (e.g. recovery metrics of an episode without any
 loss event or protocol window); :func:`aggregate` ignores them.
@@ -60,6 +64,7 @@ __all__ = [
     "evt_tracking_rate",
     "distance_collision",
     "contact_collision",
+    "contact_rate",
     "following_rate",
     "distance_in_range_rate",
     "episode_success",
@@ -78,6 +83,7 @@ METRIC_NAMES = (
     "CR",
     "CR_contact",
     "CR_any",
+    "contact_rate",
     "F",
     "DRS",
     "ES",
@@ -516,6 +522,13 @@ def contact_collision(log: EpisodeLog, thresholds: MetricThresholds = MetricThre
     return float(log.contact.any())
 
 
+def contact_rate(log: EpisodeLog, thresholds: MetricThresholds = MetricThresholds()) -> float:
+    """Contact rate = ``mean_t contact_t``: the share of the executed steps whose move was blocked
+    (the contact steps / ``L``). 0 or ``1 / L`` in the task's ``contact="stop"`` semantics, where the
+    first contact ends the episode."""
+    return float(log.contact.mean())
+
+
 def following_rate(log: EpisodeLog, thresholds: MetricThresholds = MetricThresholds(), start: int = 0) -> float:
     """Habitat-style F = ``mean_t [visible_t AND range_min <= distance_t <= range_max]`` over the
     executed steps ``t = start..L-1`` (``visible_t``: pixel fraction in ``[0.0098, 0.30]``, range
@@ -596,8 +609,8 @@ def recovery_metrics(log: EpisodeLog, thresholds: MetricThresholds = MetricThres
 def episode_metrics(log: EpisodeLog, thresholds: MetricThresholds = MetricThresholds()) -> dict[str, float]:
     """All per-episode metrics (keys: :data:`METRIC_NAMES`), as floats; undefined ones are ``NaN``.
 
-    ``CR_any = max(CR, CR_contact)``; ``length = L``; ``lost`` / ``collision`` = 1 if the episode
-    was terminated by that reason.
+    ``CR_any = max(CR, CR_contact)``; ``contact_rate`` = contact steps / ``L``; ``length = L``;
+    ``lost`` / ``collision`` = 1 if the episode was terminated by that reason.
     """
     cr = distance_collision(log, thresholds)
     cr_contact = contact_collision(log, thresholds)
@@ -607,6 +620,7 @@ def episode_metrics(log: EpisodeLog, thresholds: MetricThresholds = MetricThresh
         "CR": cr,
         "CR_contact": cr_contact,
         "CR_any": max(cr, cr_contact),
+        "contact_rate": contact_rate(log, thresholds),
         "F": following_rate(log, thresholds),
         "DRS": distance_in_range_rate(log, thresholds),
         "ES": episode_success(log, thresholds),

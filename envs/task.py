@@ -14,23 +14,33 @@ Action: float32 [1, 3] (vx, vy, omega) in the robot frame. The platform executes
 command limited to ``RobotConfig`` (|v|_inf <= v_max, |omega| <= omega_max, per-step
 change <= delta_max) and flags any limiting in ``info["action_limited"]``; a NaN, infinite,
 mis-shaped or non-real (complex, bool, string, object) action raises (:func:`check_action`).
-A move whose robot disc would overlap an obstacle or a human is blocked (the translation is
-not executed, the rotation is) and flagged as ``info["contact"]``.
+A move whose robot disc would overlap an obstacle or a human is blocked and flagged as
+``info["contact"]``; the rotation is executed, and the task option ``contact`` says what of
+the translation is: ``"stop"`` (the default, for now: none of it, and the episode ends) or
+``"slide"`` (EVT-Bench's semantics, Habitat's navmesh sliding: the part along the obstacle
+or person, and the episode goes on; the target is no obstacle there, see below;
+:meth:`~cstwm_envs.world.PlanarWorld.step`).
 
 Privileged values, in ``info`` only (labels, metrics and the expert): ``distance`` and
 ``bearing`` of the target in the robot frame, ``target_pixel_fraction``,
 ``distractor_pixel_fraction``, the evidence labels ``evidence_any`` / ``box_any`` (top
 humanoid box, as a "humanoid" prompt gives) and ``evidence_target`` / ``box_target``
 (see :mod:`cstwm_envs.evidence`), ``contact``, ``distance_collision`` (< 0.5 m),
+``ended_by_collision`` (this step ends the episode by the contact mode's collision rule, below),
 ``lost_steps``, ``target_finished``, the protocol ``event_windows`` [E, 2] and
 ``in_event``.
 
-Episodes end (``terminated``) on contact or when the target has been beyond 4 m for more
-than 20 consecutive steps (lost); they are ``truncated`` at ``max_episode_steps``, the task's
-own option: ``gym.make(ENV_ID, max_episode_steps=n)`` hands ``n`` to the task (gymnasium takes
-that keyword for its ``TimeLimit``; :class:`TaskStepLimit`, the wrapper this id is registered
-with, moves it to the task and removes that ``TimeLimit``), so the episode is generated for
-``n`` steps and ``n`` is checked by :class:`TaskConfig`.
+Episodes end (``terminated``) by collision, or when the target has been beyond 4 m for more
+than 20 consecutive steps (lost). Collision is the contact mode's: in ``"stop"`` a blocked move
+(``contact``), in ``"slide"`` the robot within 0.5 m of the target (``distance_collision``,
+EVT-Bench's CR; contact neither ends nor names the end there); either way
+``info["ended_by_collision"]`` says so, and ``info["fail"]`` is it or lost. (A robot disc and a
+person's touch at exactly 0.5 m, so in ``"slide"`` the target does not block: a move toward it is
+executed and ends the episode when it lands within 0.5 m.) Episodes are ``truncated`` at
+``max_episode_steps``, the task's own option: ``gym.make(ENV_ID, max_episode_steps=n)`` hands
+``n`` to the task (gymnasium takes that keyword for its ``TimeLimit``; :class:`TaskStepLimit`,
+the wrapper this id is registered with, moves it to the task and removes that ``TimeLimit``),
+so the episode is generated for ``n`` steps and ``n`` is checked by :class:`TaskConfig`.
 
 Seeding: ``reset(seed=s)`` picks the scene ``SPLITS[split][s % n]`` of the family and
 generates the episode from ``s`` (a protocol maneuver that does not fit that scene moves
@@ -70,6 +80,7 @@ from cstwm_envs.protocols import (OCCLUDER_HEIGHT, OCCLUDERS, PROTOCOLS, STRIDE,
                                   EpisodeGenerator, EpisodeSpec)
 from cstwm_envs.robot import RobotConfig, relative_pose
 from cstwm_envs.scenes import FAMILIES, SPLITS, WALL_HEIGHT, Scene, make_scene, scene_seed_for
+from cstwm_envs.world import CONTACT_MODES
 
 ENV_ID = "CSTWM-Track-v0"
 _PARKED = sapien.Pose([0.0, 0.0, -20.0])  # unused occluders wait below the floor, out of every view
@@ -172,6 +183,13 @@ class TaskConfig:
             the paper uses 224).
         num_distractors: other humanoids, 0-3 (``distractor_crossing`` needs at least one).
         max_episode_steps: step limit (truncation), at least 10.
+        contact: what a blocked move does, one of :data:`~cstwm_envs.world.CONTACT_MODES`:
+            ``"stop"`` (default for now; the behaviour of every committed result: the translation
+            is not executed, the rotation is, and the episode ends, "collision") or ``"slide"``
+            (EVT-Bench: the part of the translation along the obstacle or person is executed, the
+            episode goes on, and it ends as "collision" when the robot comes within 0.5 m of the
+            target). ``info["contact"]`` flags every blocked move in both. The episodes themselves
+            (scene, paths, events) do not depend on it.
 
     Example:
         >>> TaskConfig(scene_family="hall", protocol="long_occlusion").image_size
@@ -187,6 +205,7 @@ class TaskConfig:
     image_size: int = 64
     num_distractors: int = 2
     max_episode_steps: int = 200
+    contact: str = "stop"
 
     def __post_init__(self):
         if self.scene_family not in FAMILIES:
@@ -203,6 +222,8 @@ class TaskConfig:
             raise ValueError("protocol 'distractor_crossing' needs num_distractors >= 1")
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 10):
             raise ValueError(f"max_episode_steps must be an int >= 10, got {self.max_episode_steps!r}")
+        if not (isinstance(self.contact, str) and self.contact in CONTACT_MODES):
+            raise ValueError(f"contact must be one of {CONTACT_MODES}, got {self.contact!r}")
 
     @classmethod
     def pop_from(cls, options: dict, config: "TaskConfig | None" = None) -> "TaskConfig":
@@ -261,7 +282,7 @@ class TrackingEnv(BaseEnv):
     Args:
         config: the task's :class:`TaskConfig`; its fields can also be given one by one as
             keyword options (``scene_family=``, ``split=``, ``protocol=``, ``image_size=``,
-            ``num_distractors=``, ``max_episode_steps=``), which replace the config's.
+            ``num_distractors=``, ``max_episode_steps=``, ``contact=``), which replace the config's.
             ``gym.make``'s own ``max_episode_steps=`` reaches the task too (:class:`TaskStepLimit`).
         robot: a :class:`RobotConfig` or a dict of its fields (v_max, omega_max, delta_max, dt, ...).
         expert_noise_std, expert_burst_prob: exploration noise of the privileged expert's
@@ -300,6 +321,7 @@ class TrackingEnv(BaseEnv):
         self.scene_family, self.split, self.protocol = self.config.scene_family, self.config.split, self.config.protocol
         self.image_size, self.num_distractors = self.config.image_size, self.config.num_distractors
         self.max_episode_steps = self.config.max_episode_steps
+        self.contact = self.config.contact
         self._urdf = decimated_g1_urdf(humanoid_triangles, mesh_cache_dir)
         self._scene_seed = scene_seed_for(self.split, 0)
         self.layout: Scene = make_scene(self.scene_family, self._scene_seed)
@@ -456,6 +478,7 @@ class TrackingEnv(BaseEnv):
             human.set_colors(track.shirt_rgb, track.trouser_rgb)
         self._events = np.array([[s, e] for _, s, e in spec.events], dtype=np.int64).reshape(-1, 2)
         self.world = spec.world(self.layout, self.robot_config, *self.expert_noise)
+        self.world.contact_mode = self.contact
         self._place_actors()
 
     def human_positions(self) -> np.ndarray:
@@ -500,15 +523,18 @@ class TrackingEnv(BaseEnv):
         distance, bearing = world.target_distance_bearing()
         lost = world.lost_steps > _THRESHOLDS.lost_steps
         in_event = bool(np.any((self._events[:, 0] <= t) & (t <= self._events[:, 1]))) if len(self._events) else False
+        distance_collision = distance < _THRESHOLDS.collision_distance  # EVT-Bench's CR rule, 0.5 m
+        collision = world.contact if self.contact == "stop" else distance_collision
         self._last_reading = reading
         f = torch.float32
         return {
-            "fail": torch.tensor([world.contact or lost]),
+            "fail": torch.tensor([collision or lost]),
             "lost": torch.tensor([lost]),
             "contact": torch.tensor([world.contact]),
+            "ended_by_collision": torch.tensor([collision]),
             "distance": torch.tensor([distance], dtype=f),
             "bearing": torch.tensor([bearing], dtype=f),
-            "distance_collision": torch.tensor([distance < _THRESHOLDS.collision_distance]),
+            "distance_collision": torch.tensor([distance_collision]),
             "target_pixel_fraction": torch.tensor([reading["pixel_fraction"][0]], dtype=f),
             "distractor_pixel_fraction": torch.tensor(reading["pixel_fraction"][1:][None], dtype=f),
             "evidence_any": torch.tensor(reading["evidence_any"][None], dtype=f),
@@ -553,7 +579,8 @@ class TrackingEnv(BaseEnv):
         numbers only (ManiSkill turns a task's state into tensors): ``scene_family_id`` and
         ``protocol_id`` (indices into :data:`~cstwm_envs.scenes.FAMILIES` and
         :data:`~cstwm_envs.protocols.PROTOCOLS`), ``num_humans`` (target + distractors),
-        ``max_episode_steps``, ``scene_seed``, ``episode_seed``.
+        ``max_episode_steps``, ``contact_id`` (index into :data:`~cstwm_envs.world.CONTACT_MODES`),
+        ``scene_seed``, ``episode_seed``.
         """
         state = dict(sim=self.scene.get_sim_state())
         state["task"] = {**self._identity(), "scene_seed": self._scene_seed, "episode_seed": self._task_seed,
@@ -561,9 +588,12 @@ class TrackingEnv(BaseEnv):
         return state
 
     def _identity(self) -> dict:
-        """What, besides the seeds, makes the episode of a state: the task options it is generated from."""
+        """What, besides the seeds, makes the episode of a state: the task options it is generated from,
+        and the contact mode it is stepped under (a slide-mode state may carry a contact that a
+        stop-mode episode would have ended at)."""
         return {"scene_family_id": FAMILIES.index(self.scene_family), "protocol_id": PROTOCOLS.index(self.protocol),
-                "num_humans": 1 + self.num_distractors, "max_episode_steps": self.max_episode_steps}
+                "num_humans": 1 + self.num_distractors, "max_episode_steps": self.max_episode_steps,
+                "contact_id": CONTACT_MODES.index(self.contact)}
 
     def set_state_dict(self, state: dict, env_idx=None):
         """Restore a state from :meth:`get_state_dict` of the same episode (same ``reset`` seed).
@@ -573,7 +603,8 @@ class TrackingEnv(BaseEnv):
 
         Args:
             state: a :meth:`get_state_dict` (states without the identity keys that this version adds,
-                ``scene_family_id``, ``protocol_id``, ``num_humans`` and ``max_episode_steps``, load too).
+                ``scene_family_id``, ``protocol_id``, ``num_humans``, ``max_episode_steps`` and
+                ``contact_id``, load too).
             env_idx: ManiSkill's; only the single env, None or [0].
         """
         if env_idx is not None:
@@ -589,7 +620,7 @@ class TrackingEnv(BaseEnv):
         tensors of the scene's dtypes and device) and its task part.
 
         Checks: ``sim`` and ``task`` parts; the episode's identity (scene family, protocol, number of
-        humans, step limit, scene and episode seed) is this env's; the world's state is whole, of the
+        humans, step limit, contact mode, scene and episode seed) is this env's; the world's state is whole, of the
         right shapes and finite (:meth:`~cstwm_envs.world.PlanarWorld.check_state`), its step within
         ``max_episode_steps``; the simulator state has the actors and articulations of
         ``scene.get_sim_state()`` with the same tensor shapes, finite.
@@ -611,7 +642,7 @@ class TrackingEnv(BaseEnv):
         missing = [k for k in ("scene_seed", "episode_seed") if k not in task]
         if missing:
             raise ValueError(f"state['task'] lacks {missing}")
-        names = {"scene_family_id": FAMILIES, "protocol_id": PROTOCOLS}
+        names = {"scene_family_id": FAMILIES, "protocol_id": PROTOCOLS, "contact_id": CONTACT_MODES}
         for key, value in self._identity().items():
             given = np.asarray(task[key]).tolist() if key in task else value  # older states lack these keys
             if given != value:

@@ -3,18 +3,22 @@
 :class:`PlanarWorld` is the one place where a control step is defined: the platform
 limits the command (:meth:`RobotConfig.saturate`), every human advances along its path
 unless that would bring it within ``HUMAN_YIELD`` of the robot, the robot's exact arc is
-executed unless its disc would overlap an obstacle or a human (then only the rotation
-is), and the lost counter is updated. The ManiSkill task holds one and renders its
-state; the episode generators run one without rendering to *rehearse* an episode with
-the noise-free expert, so that a protocol's event window is what that expert sees
-(:mod:`cstwm_envs.protocols`).
+executed unless its disc would overlap an obstacle or a human (a blocked move, ``contact``:
+then the rotation is executed and, by the world's ``contact_mode``, either none of the
+translation, ``"stop"``, or the part of it that runs along the obstacle or person,
+``"slide"``; see :meth:`PlanarWorld.step`), and the lost counter is updated. The
+ManiSkill task holds one and renders its state; the episode generators run one (in stop
+mode) without rendering to *rehearse* an episode with the noise-free expert, so that a
+protocol's event window is what that expert sees (:mod:`cstwm_envs.protocols`).
 
 State (numpy, world frame): ``step``, ``robot_pose`` [3], ``prev_action`` [3],
 ``human_progress`` [N] (arc length walked along each path), ``human_yaw`` [N],
-``lost_steps``, ``contact``, ``action_limited``, ``trail_arc`` (the robot's progress along
-the expert's trail: robot start -> target start -> the target's walked path, found each
-step near the previous value), ``noise`` (the expert's exploration noise state, ``{}``
-without noise). :meth:`state` / :meth:`load` copy it.
+``lost_steps``, ``contact`` (the last move was blocked: its translation cut),
+``action_limited``, ``trail_arc`` (the robot's progress along the expert's trail: robot
+start -> target start -> the target's walked path, found each step near the previous
+value), ``noise`` (the expert's exploration noise state, ``{}`` without noise).
+:meth:`state` / :meth:`load` copy it. The contact mode is a setting of the world, not
+state: sliding is a function of the state and the action.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from cstwm_envs.policies import ExplorationNoise, expert_command
 from cstwm_envs.robot import RobotConfig, integrate_pose, wrap_angle
 from cstwm_envs.scenes import EYE_LINE
 
+CONTACT_MODES = ("stop", "slide")  # what a blocked move executes (PlanarWorld.step)
 HUMAN_RADIUS = 0.25
 HUMAN_YIELD = 0.65     # a human waits rather than step closer than this to the robot (m)
 MAX_TURN_RATE = 3.0    # rad/s, how fast a walking human's body turns toward its path direction
@@ -43,6 +48,8 @@ _STATE_KEYS = ("step", "robot_pose", "prev_action", "human_progress", "human_yaw
                "action_limited", "trail_arc", "noise")
 TRAIL_SPACING = 0.05   # the expert's trail is resampled at this spacing (m)
 SHORTCUT = 2.0         # the expert skips a loop of the trail that comes back this close (m)
+# Slide mode's first-contact search: samples per level, two levels (a resolution of 1/4096 of the move).
+SLIDE_SAMPLES = 64
 
 
 def _check_array(value, name: str, shape: tuple, kinds: str, minimum=None, what: str = "") -> None:
@@ -89,6 +96,9 @@ class PlanarWorld:
         start_yaw: [N] the humans' headings at step 0.
         noise: optional exploration noise of the expert's command (advanced every step,
             part of the state).
+        contact: what a blocked move executes, one of :data:`CONTACT_MODES` (default ``"stop"``;
+            see :meth:`step`). A setting of the world, like its obstacles, not part of the state;
+            also the attribute ``contact_mode``.
 
     ``humans_held`` (default False) is an experiment switch, not part of the state: while it is
     True the humans stand where they are (their progress along the path, and so their gait
@@ -106,11 +116,12 @@ class PlanarWorld:
     """
 
     def __init__(self, robot: RobotConfig, obstacles: ObstacleMap, robot_start, paths, speeds, start_yaw,
-                 noise: ExplorationNoise | None = None):
+                 noise: ExplorationNoise | None = None, contact: str = "stop"):
         if len(paths) != len(speeds) or len(paths) != len(start_yaw) or len(paths) < 1:
             raise ValueError(f"need one path, speed array and start yaw per human (target first), got "
                              f"{len(paths)}, {len(speeds)}, {len(start_yaw)}")
         self.robot, self.obstacles, self.noise = robot, obstacles, noise
+        self.contact_mode = contact
         self.humans_held = False
         self.robot_start = np.asarray(robot_start, dtype=np.float64).reshape(3)
         self.paths = [np.asarray(p, dtype=np.float64) for p in paths]
@@ -125,6 +136,18 @@ class PlanarWorld:
                        human_progress=np.zeros(len(paths)), human_yaw=np.asarray(start_yaw, dtype=np.float64),
                        lost_steps=0, contact=False, action_limited=False, trail_arc=0.0,
                        noise={} if noise is None else noise.state()))
+
+    @property
+    def contact_mode(self) -> str:
+        """What a blocked move executes: ``"stop"`` (the rotation only) or ``"slide"`` (the rotation and
+        the part of the translation along the obstacle or person), see :meth:`step`."""
+        return self._contact_mode
+
+    @contact_mode.setter
+    def contact_mode(self, mode: str) -> None:
+        if not (isinstance(mode, str) and mode in CONTACT_MODES):
+            raise ValueError(f"contact must be one of {CONTACT_MODES}, got {mode!r}")
+        self._contact_mode = mode
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -257,11 +280,73 @@ class PlanarWorld:
                     self.trail_arc = float(self._trail_arcs[ahead[j]])
 
     def collides(self, xy, humans_xy) -> bool:
-        """Whether the robot disc at ``xy`` [2] overlaps an obstacle or a human."""
+        """Whether the robot disc at ``xy`` [2] overlaps an obstacle or a human (the test of every
+        executed position: a position where this is False is clear)."""
         r = self.robot.radius
         if self.obstacles.collides(np.asarray(xy)[None], r)[0]:
             return True
         return bool(np.any(np.linalg.norm(humans_xy - xy, axis=1) < r + HUMAN_RADIUS))
+
+    def _collides_many(self, xy, humans_xy) -> np.ndarray:
+        """:meth:`collides` of the robot disc at each of ``xy`` [n, 2] -> bool [n] (vectorised; the
+        executed position is still checked with :meth:`collides` itself)."""
+        r = self.robot.radius
+        near = np.linalg.norm(xy[:, None, :] - humans_xy[None], axis=2) < r + HUMAN_RADIUS
+        return self.obstacles.collides(xy, r) | near.any(axis=1)
+
+    def contact_normal(self, xy, humans_xy) -> np.ndarray:
+        """Unit normal [2] of the contact at ``xy`` [2]: the gradient of the robot disc's clearance
+        ``min(signed distance to the obstacles - radius, min_i |xy - human_i| - radius - HUMAN_RADIUS)``,
+        i.e. pointing away from the nearest obstacle (:meth:`ObstacleMap.signed_distance_gradient`) or,
+        when a person is nearer, from that person's centre (an obstacle wins a tie)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        normal = self.obstacles.signed_distance_gradient(xy[None])[0]
+        if len(humans_xy):
+            offset = xy - humans_xy
+            centre = np.linalg.norm(offset, axis=1)
+            gap = centre - self.robot.radius - HUMAN_RADIUS
+            i = int(np.argmin(gap))
+            if gap[i] < self.obstacles.signed_distance(xy[None])[0] - self.robot.radius and centre[i] > 0.0:
+                normal = offset[i] / centre[i]
+        return normal
+
+    def _first_contact(self, start, delta, humans_xy) -> tuple[float, float | None]:
+        """Where the disc moving from ``start`` (clear) by ``delta`` [2] first collides: ``(free, blocked)``,
+        fractions of ``delta`` with ``start + free * delta`` clear and ``start + blocked * delta`` the
+        first blocked sample, ``blocked - free <= 1 / SLIDE_SAMPLES**2``; ``(1.0, None)`` when no sample
+        of the move collides. Two levels of ``SLIDE_SAMPLES`` evenly spaced samples (the move's, then
+        those between the last clear one and the first blocked one), each level one vectorised test."""
+        fractions = np.arange(1, SLIDE_SAMPLES + 1) / SLIDE_SAMPLES
+        blocked = self._collides_many(start + fractions[:, None] * delta, humans_xy)
+        if not blocked.any():
+            return 1.0, None
+        k = int(np.argmax(blocked))
+        free, hit = (float(fractions[k - 1]) if k else 0.0), float(fractions[k])
+        inner = free + (hit - free) * np.arange(1, SLIDE_SAMPLES) / SLIDE_SAMPLES
+        blocked = self._collides_many(start + inner[:, None] * delta, humans_xy)
+        if blocked.any():
+            k = int(np.argmax(blocked))
+            return (float(inner[k - 1]) if k else free), float(inner[k])
+        return float(inner[-1]), hit
+
+    def _slide(self, start, end, humans_xy) -> np.ndarray:
+        """The position [2] a blocked translation ``start -> end`` reaches in slide mode (see :meth:`step`)."""
+        if self.collides(start, humans_xy):  # never the case (executed positions are clear): keep the place
+            return start.copy()
+        delta = end - start
+        free, hit = self._first_contact(start, delta, humans_xy)
+        touch = start + free * delta
+        if hit is None:  # every sample clear but the end blocked: a rounding-level graze, stay clear
+            return touch if not self.collides(touch, humans_xy) else start.copy()
+        normal = self.contact_normal(start + hit * delta, humans_xy)
+        rest = end - touch
+        into = float(rest @ normal)
+        tangent = rest - into * normal if into < 0.0 else rest
+        along, _ = self._first_contact(touch, tangent, humans_xy)
+        for candidate in (touch + along * tangent, touch):  # the exact test of every executed position
+            if not self.collides(candidate, humans_xy):
+                return candidate
+        return start.copy()
 
     # ------------------------------------------------------------------ dynamics
     def _walk_humans(self, t: int) -> None:
@@ -285,15 +370,50 @@ class PlanarWorld:
         self._positions = None
 
     def step(self, action) -> np.ndarray:
-        """One control step with the commanded ``action`` [3]; returns the executed action [3]."""
+        """One control step with the commanded ``action`` [3]; returns the executed action [3].
+
+        The platform limits the command (the returned action), the humans walk, and the robot's
+        exact arc (:func:`~cstwm_envs.robot.integrate_pose`) is executed when its disc ends clear of
+        the obstacles and the humans (:meth:`collides`; in slide mode the humans but the target).
+        Otherwise the move is blocked, ``contact`` is set, the rotation is executed, and of the
+        translation (the chord ``d`` of the arc):
+
+        * ``contact_mode == "stop"``: nothing (the robot turns in place);
+        * ``contact_mode == "slide"`` (Habitat's navmesh sliding, as EVT-Bench runs it): the part along
+          the obstacle or person. The target is no obstacle in this mode (EVT-Bench's navmesh has no
+          people; the robot's disc and a person's touch at 0.5 m, EVT-Bench's collision distance, so a
+          blocking target could never be reached): a move toward it is executed, and one that ends
+          within 0.5 m of it ends the episode (the task's ``distance_collision``); the other people
+          and the obstacles block. The robot moves to the first contact along ``d`` (the last clear of
+          two levels of ``SLIDE_SAMPLES`` samples, within ``|d| / 4096``, under 0.1 mm); the contact
+          normal ``n`` is the gradient of the disc's clearance at the first blocked sample
+          (:meth:`contact_normal`: the nearest obstacle's signed-distance gradient, or the direction
+          from the nearest person); the rest ``r`` of ``d`` loses its component into the contact,
+          ``r - min(r . n, 0) n``, and the longest clear part of that tangential move (the same
+          first-contact search) is executed as well. One projection per step: in an inside corner the
+          tangential move meets the other wall at once and the robot stays at the first contact. The
+          executed position is checked with :meth:`collides` (the test of every step), falling back to
+          the first contact and then to the start, so the robot never ends inside an obstacle or
+          person; deterministic (fixed samples, no randomness) and a function of the state, so a
+          restored state replays exactly.
+
+        Stop mode computes exactly what it always did (the slide code does not run there).
+        """
         executed, limited = self.robot.saturate(action, self.prev_action)
         t = self.step_count + 1
         self._walk_humans(t)
         proposed = integrate_pose(self.robot_pose, executed, self.robot.dt)
         humans_xy = self.human_positions()
-        blocked = self.collides(proposed[:2], humans_xy)
-        new_pose = proposed if not blocked else np.array([*self.robot_pose[:2], proposed[2]])
-        self.contact = bool(blocked)  # an unblocked move ends clear, by the test above
+        slide = self._contact_mode == "slide"
+        blocking = humans_xy[1:] if slide else humans_xy  # slide: the target is no obstacle (see above)
+        blocked = self.collides(proposed[:2], blocking)
+        if not blocked:
+            new_pose = proposed
+        elif slide:
+            new_pose = np.array([*self._slide(self.robot_pose[:2], proposed[:2], blocking), proposed[2]])
+        else:
+            new_pose = np.array([*self.robot_pose[:2], proposed[2]])
+        self.contact = bool(blocked)  # the move was cut; every executed position is clear (of `blocking`)
         self.step_count = t
         self.robot_pose, self.prev_action, self.action_limited = new_pose, executed, limited
         distance = float(np.linalg.norm(humans_xy[0] - new_pose[:2]))

@@ -70,6 +70,7 @@ def test_following_then_lost_ten_steps():
             "CR": 0.0,
             "CR_contact": 0.0,
             "CR_any": 0.0,
+            "contact_rate": 0.0,
             # loss event onset 6 (run 6..9, never re-acquired)
             "Re-acq": 0.0,
             "TTR": NAN,
@@ -126,6 +127,18 @@ def test_cr_threshold_is_strict():
     assert m["CR"] == 0.0 and m["CR_contact"] == 1.0 and m["CR_any"] == 1.0
     assert m["ES"] == 0.0  # contact forbids episode success
     assert m["SR"] == 1.0  # EVT-Bench SR does not look at contacts
+
+
+def test_contact_rate_counts_contact_steps():
+    # slide semantics: the episode goes on after a contact, so contact steps accumulate
+    slid = make_log([2.0] * 8, [V] * 8, contact=[False, True, True, False, False, True, False, False])
+    m = episode_metrics(slid)
+    assert m["contact_rate"] == pytest.approx(3 / 8)
+    assert m["CR_contact"] == 1.0 and m["CR"] == 0.0 and m["CR_any"] == 1.0 and m["collision"] == 0.0
+    # stop semantics: the first contact is the last step
+    stopped = make_log([2.0] * 4, [V] * 4, contact=[False, False, False, True], terminated_by="collision")
+    assert episode_metrics(stopped)["contact_rate"] == pytest.approx(1 / 4)
+    assert episode_metrics(make_log([2.0] * 4, [V] * 4))["contact_rate"] == 0.0
 
 
 def test_f_and_drs_differ_on_pixel_band():

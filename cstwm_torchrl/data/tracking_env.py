@@ -27,6 +27,9 @@ key                           shape, dtype     meaning
 ``lost``                      [1] bool         the task's lost counter ran out (termination)
 ``target_finished``           [1] bool         the target reached the end of its path
 ``action_limited``            [1] bool         the platform limited the command
+``ended_by_collision``        [1] bool         the step ends the episode by the task's collision
+                                               rule (``contact="stop"``: a blocked move;
+                                               ``"slide"``: within 0.5 m of the target)
 ``expert_action``             [3] float32      privileged follower's command (logging)
 ``scene_seed``                [1] int64        scene of the episode
 ``episode_seed``              [1] int64        seed the episode was generated from
@@ -65,6 +68,7 @@ INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info
     "lost": ((1,), torch.bool),
     "target_finished": ((1,), torch.bool),
     "action_limited": ((1,), torch.bool),
+    "ended_by_collision": ((1,), torch.bool),
     "expert_action": ((3,), torch.float32),
     "scene_seed": ((1,), torch.int64),
     "episode_seed": ((1,), torch.int64),

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from cstwm_envs import metrics
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
 from cstwm_torchrl.evaluation.methods import MethodSpec
 from cstwm_torchrl.files import load_tensors, read_json, write_json
@@ -103,7 +104,9 @@ def load_records(out: str | os.PathLike) -> list[dict]:
     """Every episode record under ``out/episodes`` (sorted by method, cell, seed).
 
     Each has ``method_spec``, the fields of its :class:`~cstwm_torchrl.evaluation.methods.MethodSpec`
-    (for a record written before records kept them: parsed from its ``method``, here and only here).
+    (for a record written before records kept them: parsed from its ``method``, here and only here),
+    and every metric of :data:`cstwm_envs.metrics.METRIC_NAMES` (one a record predates is computed
+    from its ``log``, here and only here, so that old and new records aggregate together).
 
     Raises:
         ValueError: two records of one label name other weights (their ``weights``, see
@@ -114,6 +117,8 @@ def load_records(out: str | os.PathLike) -> list[dict]:
     for r in records:
         if "method_spec" not in r:
             r["method_spec"] = MethodSpec.parse(r["method"]).to_dict()
+        if not set(metrics.METRIC_NAMES) <= set(r["metrics"]):
+            r["metrics"] = {**metrics.episode_metrics(metrics.EpisodeLog.from_dict(r["log"])), **r["metrics"]}
         if "weights" in r:
             seen = first.setdefault(r["label"], r)
             if r["weights"] != seen["weights"]:

@@ -95,8 +95,9 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
     keys = ("distance", "target_pixel_fraction", "contact", "target_finished")
     columns = {k: nxt[k].reshape(-1).tolist() for k in keys}
     steps = [{k: columns[k][t] for k in keys} for t in range(rollout.shape[0])]
-    contact, lost = bool(_item(nxt["contact"][-1])), bool(_item(nxt["lost"][-1]))
-    ended_by = "collision" if contact else ("lost" if lost else "step_limit")
+    # the task's collision rule: a blocked move with contact="stop", within 0.5 m of the target with "slide"
+    collision, lost = bool(_item(nxt["ended_by_collision"][-1])), bool(_item(nxt["lost"][-1]))
+    ended_by = "collision" if collision else ("lost" if lost else "step_limit")
     spec = task.spec_episode
     log = metrics.EpisodeLog.from_steps(steps, terminated_by=ended_by, reference_length=task.max_episode_steps,
                                         event_windows=list(spec.events))
