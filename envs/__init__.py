@@ -8,5 +8,6 @@ from cstwm_envs.protocols import PROTOCOLS
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.scenes import FAMILIES, SPLITS
 from cstwm_envs.task import ENV_ID, TaskConfig, TrackingEnv
+from cstwm_envs.world import CONTACT_MODES
 
-__all__ = ["ENV_ID", "FAMILIES", "PROTOCOLS", "SPLITS", "RobotConfig", "TaskConfig", "TrackingEnv"]
+__all__ = ["CONTACT_MODES", "ENV_ID", "FAMILIES", "PROTOCOLS", "SPLITS", "RobotConfig", "TaskConfig", "TrackingEnv"]

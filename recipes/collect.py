@@ -51,6 +51,8 @@ class Args:
     num_distractors: int = TaskConfig.num_distractors
     max_steps: int = TaskConfig.max_episode_steps
     """The episodes' step limit."""
+    contact: Literal[cstwm_envs.CONTACT_MODES] = TaskConfig.contact
+    """The episode semantics: a blocked move ends the episode (stop) or slides along (slide, EVT-Bench's)."""
 
     def configs(self) -> dict[str, CollectionConfig]:
         """What each split collects (checked on construction); splits with 0 episodes are left out."""
@@ -58,7 +60,8 @@ class Args:
                                         workers=min(self.workers, episodes), threads=self.threads,
                                         noise_std=self.noise_std,
                                         burst_prob=self.burst_prob, image_size=self.image_size,
-                                        num_distractors=self.num_distractors, max_episode_steps=self.max_steps)
+                                        num_distractors=self.num_distractors, max_episode_steps=self.max_steps,
+                                        contact=self.contact)
                 for split, episodes in (("train", self.train_episodes), ("val", self.val_episodes),
                                         ("test", self.test_episodes)) if episodes != 0}
 

@@ -68,6 +68,8 @@ class Args:
     """The episodes' step limit (the task's max_episode_steps)."""
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
+    contact: Literal[cstwm_envs.CONTACT_MODES] = TaskConfig.contact
+    """The episode semantics: a blocked move ends the episode (stop) or slides along (slide, EVT-Bench's)."""
     videos: int | None = None
     """Videos of the first K episodes (default: all)."""
     noise_std: float = 0.0
@@ -88,7 +90,8 @@ class Args:
     """Planners: the planner's and the imagination's seed."""
 
     def __post_init__(self):
-        TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors, self.max_steps)
+        TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors, self.max_steps,
+                   self.contact)
         check_options(self, at_least_one=("episodes",), seeds=("seed_start",))
         planner_options = {"covariance": self.covariance, "rate_limit": self.rate_limit, "seed": self.seed,
                            "target_scale": self.target_scale}
@@ -108,8 +111,8 @@ def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     env = make_env(args.family, args.split, args.protocol, image_size=args.image_size,
-                   num_distractors=args.num_distractors, max_episode_steps=args.max_steps, episode_seeds=seeds,
-                   expert_noise_std=args.noise_std, expert_burst_prob=args.burst_prob)
+                   num_distractors=args.num_distractors, max_episode_steps=args.max_steps, contact=args.contact,
+                   episode_seeds=seeds, expert_noise_std=args.noise_std, expert_burst_prob=args.burst_prob)
     policy = build_method(args.method, task_of(env).robot_config, args.detector, args.planner, args.target_scale)
     (args.out / "videos").mkdir(parents=True, exist_ok=True)
     videos = args.episodes if args.videos is None else args.videos

@@ -438,3 +438,19 @@ def test_shipped_world_model_loads_and_plans_within_the_limits():
     first = policy(td.exclude("action", "plan_actions", "plan_evidence", "plan_return"))["action"].clone()
     policy.reset(0)
     torch.testing.assert_close(policy(td.exclude("action", "plan_actions", "plan_evidence", "plan_return"))["action"], first)
+
+
+def test_a_directory_holds_one_episode_semantics(tmp_path):
+    """A directory of stop-mode episodes (every one written before the setting existed) refuses slide-mode ones."""
+    from cstwm_torchrl.evaluation.records import update_config
+
+    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {"pid": {}})
+    path = tmp_path / "config.json"
+    old = json.loads(path.read_text())
+    assert old.pop("contact") == "stop"
+    path.write_text(json.dumps(old))  # as written before the setting existed
+    update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"]), {"random": {}})
+    with pytest.raises(ValueError, match="contact: 'stop' -> 'slide'"):
+        update_config(tmp_path, BenchmarkConfig(methods=["expert"], families=["hall"], contact="slide"), {})
+    with pytest.raises(ValueError, match="contact"):
+        BenchmarkConfig(contact="bounce")

@@ -126,3 +126,9 @@ def test_latents_whose_record_or_rows_are_damaged_are_refused(dataset):
     record.write_text(record.read_text()[:10])
     with pytest.raises(ValueError, match=f"{record} is truncated"):
         read_latents(dataset, "fake", 12)
+
+
+def test_a_data_set_records_its_episode_semantics_and_refuses_another(dataset):
+    assert read_manifest(dataset)["settings"]["contact"] == "stop"
+    with pytest.raises(ValueError, match="contact: 'stop' -> 'slide'"):
+        collect(dataset, CollectionConfig(**TINY, episodes=3, contact="slide"), progress=False)

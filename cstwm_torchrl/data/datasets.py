@@ -113,7 +113,8 @@ class CollectionConfig:
             per process only contend with the other processes and the renderer).
         noise_std, burst_prob: exploration noise of the logging expert (task options
             ``expert_noise_std`` / ``expert_burst_prob``).
-        image_size, num_distractors, max_episode_steps: task options.
+        image_size, num_distractors, max_episode_steps, contact: task options (``contact``: the episode
+            semantics the data set is collected under, recorded in its settings).
     """
 
     family: str = TaskConfig.scene_family
@@ -128,6 +129,7 @@ class CollectionConfig:
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     max_episode_steps: int = TaskConfig.max_episode_steps
+    contact: str = TaskConfig.contact
 
     def __post_init__(self):
         self.task_config()  # raises on bad task options (checked where they are defined)
@@ -144,7 +146,7 @@ class CollectionConfig:
     def task_config(self) -> TaskConfig:
         """The options of the task the episodes run on."""
         return TaskConfig(self.family, self.split, self.protocol, self.image_size, self.num_distractors,
-                          self.max_episode_steps)
+                          self.max_episode_steps, self.contact)
 
     @property
     def seeds(self) -> list[int]:
@@ -166,9 +168,8 @@ def code_version() -> str:
 
 def _worker_env(config: CollectionConfig, seeds: list[int]):
     torch.set_num_threads(config.threads)  # in a spawned worker: this process's own setting
-    env = make_env(config.family, config.split, protocol=config.protocol, image_size=config.image_size,
-                   num_distractors=config.num_distractors, max_episode_steps=config.max_episode_steps,
-                   episode_seeds=seeds, expert_noise_std=config.noise_std, expert_burst_prob=config.burst_prob)
+    env = make_env(config=config.task_config(), episode_seeds=seeds, expert_noise_std=config.noise_std,
+                   expert_burst_prob=config.burst_prob)
     return TransformedEnv(env, StepCounter())  # the step index of each row
 
 

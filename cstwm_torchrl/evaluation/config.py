@@ -42,6 +42,9 @@ class BenchmarkConfig:
             the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
             A_valid penalty charges them; the setting of ``results/benchmark``).
         image_size, num_distractors: task options (:class:`cstwm_envs.TaskConfig`).
+        contact: the episode semantics (:class:`cstwm_envs.TaskConfig`): ``stop`` (a blocked move ends the
+            episode; every committed result) or ``slide`` (EVT-Bench's: the robot slides along, the episode
+            ends within 0.5 m of the target). A results directory holds one.
     """
 
     methods: list[MethodArg] = field(default_factory=lambda: [MethodSpec("cst-wm"), MethodSpec("pid")])
@@ -57,6 +60,7 @@ class BenchmarkConfig:
     rate_limit: Literal[RATE_LIMITS] = PlannerConfig.rate_limit
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
+    contact: Literal[cstwm_envs.CONTACT_MODES] = TaskConfig.contact
 
     def __post_init__(self):
         self.methods = [m if isinstance(m, MethodSpec) else MethodSpec.parse(str(m)) for m in self.methods]
@@ -81,7 +85,8 @@ class BenchmarkConfig:
 
     def task_config(self, family: str, protocol: str) -> TaskConfig:
         """The task options of the cell (``family``, ``protocol``)."""
-        return TaskConfig(family, self.split, protocol, self.image_size, self.num_distractors, self.max_steps)
+        return TaskConfig(family, self.split, protocol, self.image_size, self.num_distractors, self.max_steps,
+                          self.contact)
 
     def planner_config(self, method: MethodSpec | None = None) -> PlannerConfig:
         """How the planners plan: the rate limit and seed of this benchmark, the budget of ``method``."""

@@ -32,7 +32,7 @@ from cstwm_torchrl.files import load_tensors, read_json, write_json
 
 
 # settings added to BenchmarkConfig after directories were written without them: what those directories ran
-SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise"}
+SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise", "contact": "stop"}
 
 
 def cell_name(family: str, split: str, protocol: str) -> str:

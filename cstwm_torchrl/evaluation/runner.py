@@ -165,9 +165,7 @@ def _run_pending(config: BenchmarkConfig, out: Path, progress: bool, threads: in
     start, policies = time.perf_counter(), {}
     train_families = {m.label: method_train_families(m, config.detector) for m in config.methods}
     for (method, family, protocol), seeds in pending.items():
-        env = make_env(family, config.split, protocol, image_size=config.image_size,
-                       num_distractors=config.num_distractors, max_episode_steps=config.max_steps,
-                       episode_seeds=seeds)
+        env = make_env(config=config.task_config(family, protocol), episode_seeds=seeds)
         if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
             planner = config.planner_config(method) if method.plans else None
             policies = {method.label: build_method(method, task_of(env).robot_config, config.detector, planner)}
