@@ -29,7 +29,7 @@ from cstwm_torchrl.files import UNSEALED, atomic_directory, load_tensors, read_j
 SHIPPED_CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
 
-def replaceable(path: Path, files: tuple[str, ...]) -> None:
+def check_replaceable(path: Path, files: tuple[str, ...]) -> None:
     """Raise if the directory ``path`` holds anything but ``files`` and :data:`~cstwm_torchrl.files.UNSEALED`
     (a checkpoint is replaced whole, and that must never delete what is not part of one)."""
     others = sorted(f.name for f in path.iterdir() if f.name not in (*files, *UNSEALED)) if path.is_dir() else []
@@ -48,7 +48,7 @@ def save_checkpoint(path: str | os.PathLike, module: nn.Module, config: dict, ex
     it described the old weights). A directory that holds other files is refused.
     """
     path = Path(path)
-    replaceable(path, ("model.safetensors", "config.json"))
+    check_replaceable(path, ("model.safetensors", "config.json"))
     with atomic_directory(path) as tmp:
         save_tensors(module.state_dict(), tmp / "model.safetensors")
         write_json(tmp / "config.json", {"class": type(module).__name__, "config": config, **fields,

@@ -51,7 +51,6 @@ each difference. One diagnose run at a time writes a ``--out`` (a second is refu
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -71,7 +70,7 @@ from cstwm_torchrl.diagnostics import measures
 from cstwm_torchrl.diagnostics.interventions import (FORWARD_SPEEDS, HELD_OUT_SPLITS, TURN_RATES, InterventionConfig,
                                                     collect_held_still, collect_interventions)
 from cstwm_torchrl.evaluation import load_episode_states
-from cstwm_torchrl.files import WriterLock, read_json, write_bytes, write_json, write_text
+from cstwm_torchrl.files import WriterLock, atomic_path, read_json, write_json, write_text
 from cstwm_torchrl.options import check_options, differences, flag
 from cstwm_torchrl.planning.cem import PlannerBudget
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
@@ -437,10 +436,9 @@ def plot(results: list[dict], path: Path) -> None:
     axes[1].set(xlabel="horizon (steps)", ylabel="AUROC", title="visibility AUROC", ylim=(0.4, 1.0))
     axes[1].legend()
     fig.tight_layout()
-    image = io.BytesIO()
-    fig.savefig(image, format="png", dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    write_bytes(path, image.getvalue())
 
 
 def main(argv=None):

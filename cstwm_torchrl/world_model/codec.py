@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from cstwm_envs import TaskConfig
-from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, load_state, replaceable
+from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, check_replaceable, load_state
 from cstwm_torchrl.files import atomic_directory, load_tensors, read_json, seal, verify, write_json
 
 PRESETS = ("cpu", "paper")
@@ -174,7 +174,7 @@ class LatentCodec(nn.Module):
         ``codec.json`` (the :class:`CodecConfig` and ``extra``), written whole and sealed like every
         checkpoint (:func:`~cstwm_torchrl.checkpoint.save_checkpoint`)."""
         path = Path(path)
-        replaceable(path, CODEC_FILES)
+        check_replaceable(path, CODEC_FILES)
         with atomic_directory(path) as tmp:
             self.vae.save_pretrained(tmp, safe_serialization=True)
             write_json(tmp / "codec.json", {"config": asdict(self.config), "extra": extra or {}})
