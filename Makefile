@@ -4,7 +4,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data detector vae reactive latents world-model latent-head clean
+.PHONY: setup demo test test-slow bench data detector vae reactive latents world-model latent-head clearance-data \
+	clearance-head clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -27,12 +28,14 @@ bench: setup
 	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
 
 # The logged data sets the shipped models are trained on (about 25 minutes on 2 cores): per family,
-# 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert.
+# 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert, under the
+# strict episode semantics they were collected with (a blocked move ends the episode).
 data: setup
 	for f in apartment hall; do \
-	  $(PY) recipes/collect.py --family $$f --train-episodes 30 --val-episodes 6 --test-episodes 0 --out data/$$f && \
-	  $(PY) recipes/collect.py --family $$f --protocol long_occlusion --train-episodes 20 --val-episodes 6 \
-	    --test-episodes 0 --out data/$${f}_long_occlusion || exit 1; \
+	  $(PY) recipes/collect.py --family $$f --contact stop --train-episodes 30 --val-episodes 6 --test-episodes 0 \
+	    --out data/$$f && \
+	  $(PY) recipes/collect.py --family $$f --contact stop --protocol long_occlusion --train-episodes 20 \
+	    --val-episodes 6 --test-episodes 0 --out data/$${f}_long_occlusion || exit 1; \
 	done
 
 TRAIN_SETS := data/apartment/train data/hall/train data/apartment_long_occlusion/train data/hall_long_occlusion/train
@@ -73,6 +76,26 @@ world-model: latents
 latent-head: latents
 	OMP_NUM_THREADS=1 $(PY) recipes/train_latent_head.py --latents vae_cpu --train $(TRAIN_SETS) --val $(VAL_SETS) \
 	  --out cstwm_torchrl/checkpoints/latent_head_cpu
+
+# The clearance head's data (slide semantics, with the clearance label; about 25 minutes on one core): per
+# family, 20 train + 5 val standard episodes of the noisy expert, and 15 train + 5 val whose bursts run past the
+# expert's braking, into walls, furniture and people (raw bursts); then their latents.
+CLEARANCE_SETS := $(foreach f,apartment hall,data/evt/$(f) data/evt/$(f)_walls)
+clearance-data: setup
+	for f in apartment hall; do \
+	  $(PY) recipes/collect.py --family $$f --train-episodes 20 --val-episodes 5 --test-episodes 0 --workers 1 \
+	    --out data/evt/$$f && \
+	  $(PY) recipes/collect.py --family $$f --raw-bursts --burst-prob 0.15 --train-episodes 15 --val-episodes 5 \
+	    --test-episodes 0 --workers 1 --out data/evt/$${f}_walls || exit 1; \
+	done
+	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu \
+	  --data $(foreach d,$(CLEARANCE_SETS),$(d)/train $(d)/val)
+
+# Retrain the shipped clearance head (clearance and target offset from a latent, for the tracking objective).
+clearance-head: clearance-data
+	OMP_NUM_THREADS=1 $(PY) recipes/train_clearance_head.py --latents vae_cpu \
+	  --train $(foreach d,$(CLEARANCE_SETS),$(d)/train) --val $(foreach d,$(CLEARANCE_SETS),$(d)/val) \
+	  --out cstwm_torchrl/checkpoints/clearance_head_cpu
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -4,6 +4,7 @@
     cstwm model-info --preset paper --variant nwm    # the adapted NWM at CDiT-XL/2 size
     cstwm model-info --preset cpu --variant no_mask --json
     cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
+    cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
@@ -13,6 +14,11 @@ measured max |dE/da| and max |dE/dO . v| on a random input.
 ``seal`` writes ``digests.json`` into a checkpoint directory saved before digests were kept (or
 copied without it), so that it loads: every load checks a checkpoint's files against it
 (:func:`cstwm_torchrl.files.verify`). Seal only what you trust: it blesses the bytes as they are.
+
+``clearance-labels`` adds the ``clearance`` label (the robot disc's distance to the nearest obstacle
+or person) to data sets whose rows predate it, from the scene geometry, without rendering: each
+episode is replayed in the planar world and must retrace its logged odometry
+(:func:`cstwm_torchrl.data.datasets.add_clearance_labels`).
 """
 
 from __future__ import annotations
@@ -63,8 +69,25 @@ class Seal:
         return 0
 
 
+@dataclass
+class ClearanceLabels:
+    """Add the clearance label to data sets collected before their rows kept it."""
+
+    paths: tyro.conf.Positional[list[Path]]
+    """The data set directories."""
+
+    def run(self) -> int:
+        from cstwm_torchrl.data.datasets import add_clearance_labels
+
+        for path in self.paths:
+            record = add_clearance_labels(path)
+            print(f"{path}: {record['rows']} rows labelled (odometry retraced to {record['max_odometry_departure']:.2g})")
+        return 0
+
+
 def main(argv=None) -> int:
-    command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal}, args=argv, prog="cstwm",
+    command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
+                                                    "clearance-labels": ClearanceLabels}, args=argv, prog="cstwm",
                                                    description=__doc__)
     return command.run()
 

@@ -49,7 +49,7 @@ PERSON_RADIUS = 0.3  # a person's disc (0.25 m) plus a margin, for braking
 
 def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float, robot_arc: float,
                    robot: RobotConfig, others_xy=np.zeros((0, 2)), obstacles=None, keep_away: float = 1.3,
-                   pass_by: float = 0.9, prev_action=None, explore=None) -> np.ndarray:
+                   pass_by: float = 0.9, prev_action=None, explore=None, explore_raw: bool = False) -> np.ndarray:
     """The privileged follower's command [3] (vx, vy, omega), within the velocity limits.
 
     The robot walks the target's own trail (collision-free by construction) by pure
@@ -79,6 +79,8 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
         explore: optional map of the trail-following command [3] (body frame) to the one
             to pursue instead (:meth:`ExplorationNoise.perturb`), applied before the
             keep-away and braking rules.
+        explore_raw: the explored command is returned as it is (within the velocity box), past the
+            keep-away and braking rules (:attr:`ExplorationNoise.in_raw_burst`).
     """
     from cstwm_envs.geometry import point_along_path
 
@@ -97,6 +99,8 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
     if explore is not None:
         desired = np.asarray(explore(np.array([*(to_world.T @ v_world), omega])), dtype=np.float64)
         v_world, omega = to_world @ desired[:2], float(desired[2])
+        if explore_raw:
+            return np.clip(desired, -robot.action_high, robot.action_high)
     people = np.concatenate([np.asarray(target_xy, dtype=np.float64).reshape(1, 2),
                              np.asarray(others_xy, dtype=np.float64).reshape(-1, 2)])
     for i, h in enumerate(people):
@@ -146,16 +150,23 @@ class ExplorationNoise:
         burst_prob: per-step probability of starting a 3-8 step burst of one action drawn
             uniformly in the box (0 = none).
         seed: the noise seed (the task uses the episode seed).
+        raw_bursts: a burst's action is executed as drawn, past the expert's keep-away and braking
+            rules (:func:`expert_command`), so the robot runs into walls, furniture and people: the
+            near-contact views a clearance read-out learns from (collect them with the task's
+            ``contact="slide"``, where a contact does not end the episode). False: bursts obey the rules.
 
     :meth:`perturb` is a pure function of the state; :meth:`advance` moves to the next
     step; :meth:`state` / :meth:`load` copy the whole state, the RNG's included.
     """
 
-    def __init__(self, high, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0):
+    def __init__(self, high, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0,
+                 raw_bursts: bool = False):
         if not (np.isfinite(noise_std) and noise_std >= 0) or not 0 <= burst_prob <= 1:
             raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {noise_std}, {burst_prob}")
+        if not isinstance(raw_bursts, (bool, np.bool_)):
+            raise ValueError(f"raw_bursts must be a bool, got {raw_bursts!r}")
         self.high = np.asarray(high, dtype=np.float64).reshape(3)
-        self.noise_std, self.burst_prob = float(noise_std), float(burst_prob)
+        self.noise_std, self.burst_prob, self.raw_bursts = float(noise_std), float(burst_prob), bool(raw_bursts)
         self.rng = np.random.default_rng([int(seed), 101])
         self.ou, self.burst_left, self.burst_action = np.zeros(3), 0, np.zeros(3)
         self.advance()
@@ -165,6 +176,11 @@ class ExplorationNoise:
         if self.burst_left > 0:
             return self.burst_action.copy()
         return np.asarray(command, dtype=np.float64) + self.ou * self.high
+
+    @property
+    def in_raw_burst(self) -> bool:
+        """This step's command is a raw burst's (``raw_bursts``): executed past the expert's safety rules."""
+        return self.raw_bursts and self.burst_left > 0
 
     def advance(self) -> None:
         if self.burst_left > 0:

@@ -16,16 +16,18 @@ change <= delta_max) and flags any limiting in ``info["action_limited"]``; a NaN
 mis-shaped or non-real (complex, bool, string, object) action raises (:func:`check_action`).
 A move whose robot disc would overlap an obstacle or a human is blocked and flagged as
 ``info["contact"]``; the rotation is executed, and the task option ``contact`` says what of
-the translation is: ``"stop"`` (the default, for now: none of it, and the episode ends) or
-``"slide"`` (EVT-Bench's semantics, Habitat's navmesh sliding: the part along the obstacle
-or person, and the episode goes on; the target is no obstacle there, see below;
-:meth:`~cstwm_envs.world.PlanarWorld.step`).
+the translation is: ``"slide"`` (the default; EVT-Bench's semantics, Habitat's navmesh
+sliding: the part along the obstacle or person, and the episode goes on; the target is no
+obstacle there, see below; :meth:`~cstwm_envs.world.PlanarWorld.step`) or ``"stop"`` (the
+strict setting: none of it, and the episode ends).
 
 Privileged values, in ``info`` only (labels, metrics and the expert): ``distance`` and
 ``bearing`` of the target in the robot frame, ``target_pixel_fraction``,
 ``distractor_pixel_fraction``, the evidence labels ``evidence_any`` / ``box_any`` (top
 humanoid box, as a "humanoid" prompt gives) and ``evidence_target`` / ``box_target``
-(see :mod:`cstwm_envs.evidence`), ``contact``, ``distance_collision`` (< 0.5 m),
+(see :mod:`cstwm_envs.evidence`), ``contact``, ``distance_collision`` (< 0.5 m), ``clearance`` (the
+robot disc's signed distance to the nearest obstacle or person, m:
+:meth:`~cstwm_envs.world.PlanarWorld.clearance`),
 ``ended_by_collision`` (this step ends the episode by the contact mode's collision rule, below),
 ``lost_steps``, ``target_finished``, the protocol ``event_windows`` [E, 2] and
 ``in_event``.
@@ -184,12 +186,12 @@ class TaskConfig:
         num_distractors: other humanoids, 0-3 (``distractor_crossing`` needs at least one).
         max_episode_steps: step limit (truncation), at least 10.
         contact: what a blocked move does, one of :data:`~cstwm_envs.world.CONTACT_MODES`:
-            ``"stop"`` (default for now; the behaviour of every committed result: the translation
-            is not executed, the rotation is, and the episode ends, "collision") or ``"slide"``
-            (EVT-Bench: the part of the translation along the obstacle or person is executed, the
-            episode goes on, and it ends as "collision" when the robot comes within 0.5 m of the
-            target). ``info["contact"]`` flags every blocked move in both. The episodes themselves
-            (scene, paths, events) do not depend on it.
+            ``"slide"`` (default; EVT-Bench's semantics: the part of the translation along the
+            obstacle or person is executed, the episode goes on, and it ends as "collision" when the
+            robot comes within 0.5 m of the target) or ``"stop"`` (the strict setting, and that of
+            the results committed before slide existed: the translation is not executed, the rotation
+            is, and the episode ends, "collision"). ``info["contact"]`` flags every blocked move in
+            both. The episodes themselves (scene, paths, events) do not depend on it.
 
     Example:
         >>> TaskConfig(scene_family="hall", protocol="long_occlusion").image_size
@@ -205,7 +207,7 @@ class TaskConfig:
     image_size: int = 64
     num_distractors: int = 2
     max_episode_steps: int = 200
-    contact: str = "stop"
+    contact: str = "slide"
 
     def __post_init__(self):
         if self.scene_family not in FAMILIES:
@@ -245,7 +247,39 @@ class TaskConfig:
 
 _BASE_ENV_OPTIONS = tuple(name for name in inspect.signature(BaseEnv.__init__).parameters
                           if name not in ("self", "robot_uids"))  # robot_uids: the task sets it ("none")
-_OWN_OPTIONS = ("config", "robot", "expert_noise_std", "expert_burst_prob", "humanoid_triangles", "mesh_cache_dir")
+_OWN_OPTIONS = ("config", "robot", "expert_noise_std", "expert_burst_prob", "expert_raw_bursts", "humanoid_triangles",
+                "mesh_cache_dir")
+
+
+def generate_episode(config: TaskConfig, robot: RobotConfig, seed: int, scene_seed: int | None = None,
+                     scenes: dict | None = None) -> tuple[int, "Scene", EpisodeSpec]:
+    """The episode of ``seed`` under the task options ``config``: (its scene seed, the scene, its
+    :class:`~cstwm_envs.protocols.EpisodeSpec`), what :meth:`TrackingEnv.reset` starts, without a simulator.
+
+    The scene is ``scene_seed`` (of the split) or, by default, the seed's scene of the split; a protocol
+    whose maneuver does not fit a scene uses the next scene of the split that fits. ``scenes`` maps scene
+    seeds to scenes already built (reused instead of rebuilt).
+
+    Raises:
+        ValueError: ``scene_seed`` is not in the split. EpisodeGenerationError: no scene of the split fits.
+    """
+    seeds = SPLITS[config.split]
+    if scene_seed is not None:
+        if scene_seed not in seeds:
+            raise ValueError(f"scene_seed {scene_seed} is not in the {config.split} split {seeds}")
+        candidates = [scene_seed]
+    else:
+        first = seeds.index(scene_seed_for(config.split, seed))
+        candidates = [seeds[(first + k) % len(seeds)] for k in range(len(seeds))]
+    scenes = scenes or {}
+    for scene_seed in candidates:
+        layout = scenes[scene_seed] if scene_seed in scenes else make_scene(config.scene_family, scene_seed)
+        generator = EpisodeGenerator(layout, robot, config.max_episode_steps, config.num_distractors)
+        try:
+            return scene_seed, layout, generator.generate(config.protocol, seed)
+        except EpisodeGenerationError:
+            continue
+    raise EpisodeGenerationError(f"no {config.split} scene of {config.scene_family} fits protocol {config.protocol}")
 
 
 def _check_base_env_options(options: dict) -> None:
@@ -288,6 +322,8 @@ class TrackingEnv(BaseEnv):
         expert_noise_std, expert_burst_prob: exploration noise of the privileged expert's
             command ``info["expert_action"]`` (see :mod:`cstwm_envs.policies`); 0 (default)
             for the noise-free reference, e.g. 0.2 / 0.05 for logging.
+        expert_raw_bursts: the expert's bursts run past its keep-away and braking rules, into walls,
+            furniture and people (near-contact data; :class:`~cstwm_envs.policies.ExplorationNoise`).
         humanoid_triangles: requested triangle budget of each decimated G1 (see :mod:`cstwm_envs.humanoid`).
         mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
         **kwargs: ManiSkill's ``BaseEnv`` options (``obs_mode``, ``sim_backend``, ``render_backend``, ...;
@@ -309,15 +345,16 @@ class TrackingEnv(BaseEnv):
     SUPPORTED_REWARD_MODES = ("none",)
 
     def __init__(self, config: TaskConfig | None = None, robot: RobotConfig | dict | None = None,
-                 expert_noise_std: float = 0.0, expert_burst_prob: float = 0.0, humanoid_triangles: int = 12000,
-                 mesh_cache_dir: str | None = None, **kwargs):
+                 expert_noise_std: float = 0.0, expert_burst_prob: float = 0.0, expert_raw_bursts: bool = False,
+                 humanoid_triangles: int = 12000, mesh_cache_dir: str | None = None, **kwargs):
         self.config = TaskConfig.pop_from(kwargs, config)
         _check_base_env_options(kwargs)
         if not (robot is None or isinstance(robot, (RobotConfig, Mapping))):
             raise TypeError(f"robot must be a RobotConfig or a dict of its fields, got {type(robot).__name__}")
         self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
-        ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob)  # validates now
-        self.expert_noise = (float(expert_noise_std), float(expert_burst_prob))
+        ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob,
+                         raw_bursts=expert_raw_bursts)  # validates now
+        self.expert_noise = (float(expert_noise_std), float(expert_burst_prob), bool(expert_raw_bursts))
         self.scene_family, self.split, self.protocol = self.config.scene_family, self.config.split, self.config.protocol
         self.image_size, self.num_distractors = self.config.image_size, self.config.num_distractors
         self.max_episode_steps = self.config.max_episode_steps
@@ -425,25 +462,11 @@ class TrackingEnv(BaseEnv):
                 raise ValueError(f"{ENV_ID} runs one env: a seed list must hold exactly one seed, got {len(seed)}")
             seed = seed[0]
         seed = check_seed(seed)
+        scene_seed = None
         if "scene_seed" in options:
-            candidates = [check_seed(options.pop("scene_seed"), "options['scene_seed']")]
-            if candidates[0] not in SPLITS[self.split]:
-                raise ValueError(f"scene_seed {candidates[0]} is not in the {self.split} split {SPLITS[self.split]}")
-        else:
-            # A protocol whose maneuver does not fit the seed's scene uses the next scene that fits.
-            seeds = SPLITS[self.split]
-            first = seeds.index(scene_seed_for(self.split, seed))
-            candidates = [seeds[(first + k) % len(seeds)] for k in range(len(seeds))]
-        for scene_seed in candidates:
-            layout = self.layout if scene_seed == self._scene_seed else make_scene(self.scene_family, scene_seed)
-            generator = EpisodeGenerator(layout, self.robot_config, self.max_episode_steps, self.num_distractors)
-            try:
-                spec = generator.generate(self.protocol, seed)
-                break
-            except EpisodeGenerationError:
-                continue
-        else:
-            raise EpisodeGenerationError(f"no {self.split} scene of {self.scene_family} fits protocol {self.protocol}")
+            scene_seed = check_seed(options.pop("scene_seed"), "options['scene_seed']")
+        scene_seed, layout, spec = generate_episode(self.config, self.robot_config, seed, scene_seed,
+                                                    {self._scene_seed: self.layout})
         if scene_seed != self._scene_seed:
             self._scene_seed, self.layout = scene_seed, layout
             options["reconfigure"] = True
@@ -535,6 +558,7 @@ class TrackingEnv(BaseEnv):
             "distance": torch.tensor([distance], dtype=f),
             "bearing": torch.tensor([bearing], dtype=f),
             "distance_collision": torch.tensor([distance_collision]),
+            "clearance": torch.tensor([world.clearance()], dtype=f),
             "target_pixel_fraction": torch.tensor([reading["pixel_fraction"][0]], dtype=f),
             "distractor_pixel_fraction": torch.tensor(reading["pixel_fraction"][1:][None], dtype=f),
             "evidence_any": torch.tensor(reading["evidence_any"][None], dtype=f),

@@ -258,7 +258,8 @@ class PlanarWorld:
         return expert_command(self.robot_pose, target_xy, speed, trail, target_arc, self.trail_arc, self.robot,
                               others_xy=self.human_positions()[1:], obstacles=self.obstacles,
                               prev_action=self.prev_action,
-                              explore=None if self.noise is None else self.noise.perturb)
+                              explore=None if self.noise is None else self.noise.perturb,
+                              explore_raw=self.noise is not None and self.noise.in_raw_burst)
 
     def _update_trail_arc(self) -> None:
         """The robot's progress along the trail: its projection near the previous value (it moves
@@ -293,6 +294,23 @@ class PlanarWorld:
         r = self.robot.radius
         near = np.linalg.norm(xy[:, None, :] - humans_xy[None], axis=2) < r + HUMAN_RADIUS
         return self.obstacles.collides(xy, r) | near.any(axis=1)
+
+    def clearance(self, xy=None) -> np.ndarray:
+        """The robot disc's clearance (m) at ``xy`` [..., 2] (default: the robot's position) -> [...]:
+        ``min(signed distance to the obstacles - radius, min_i |xy - human_i| - radius - HUMAN_RADIUS)``
+        over every person at their current positions, the target included; <= 0 where the disc touches
+        or overlaps something. A touch of the target is the episode's 0.5 m collision rule in slide mode
+        (where the target does not block) and a contact in stop mode, so in both modes clearance > 0 is
+        the robot's safe set. The labels of the planner's clearance term and of the clearance head."""
+        xy = np.asarray(self.robot_pose[:2] if xy is None else xy, dtype=np.float64)
+        if xy.shape[-1:] != (2,):
+            raise ValueError(f"xy must be [..., 2] metres, got shape {xy.shape}")
+        gap = self.obstacles.signed_distance(xy) - self.robot.radius
+        humans_xy = self.human_positions()
+        if len(humans_xy):
+            centre = np.linalg.norm(xy[..., None, :] - humans_xy, axis=-1).min(-1)
+            gap = np.minimum(gap, centre - self.robot.radius - HUMAN_RADIUS)
+        return gap
 
     def contact_normal(self, xy, humans_xy) -> np.ndarray:
         """Unit normal [2] of the contact at ``xy`` [2]: the gradient of the robot disc's clearance

@@ -47,6 +47,9 @@ class Args:
     """Torch threads of each simulator process."""
     noise_std: float = CollectionConfig.noise_std
     burst_prob: float = CollectionConfig.burst_prob
+    raw_bursts: bool = CollectionConfig.raw_bursts
+    """The expert's bursts run past its keep-away and braking rules, into walls, furniture and people
+    (near-contact views for the clearance head; with --contact slide a contact does not end the episode)."""
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     max_steps: int = TaskConfig.max_episode_steps
@@ -59,7 +62,8 @@ class Args:
         return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes,
                                         workers=min(self.workers, episodes), threads=self.threads,
                                         noise_std=self.noise_std,
-                                        burst_prob=self.burst_prob, image_size=self.image_size,
+                                        burst_prob=self.burst_prob, raw_bursts=self.raw_bursts,
+                                        image_size=self.image_size,
                                         num_distractors=self.num_distractors, max_episode_steps=self.max_steps,
                                         contact=self.contact)
                 for split, episodes in (("train", self.train_episodes), ("val", self.val_episodes),

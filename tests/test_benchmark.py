@@ -109,7 +109,8 @@ def _record(label, family, protocol, seed, passes=0, name=None, budget="cpu", tr
     label, ``budget`` and ``training_seed``)."""
     m = {k: math.nan for k in METRIC_NAMES}
     m.update(values)
-    spec = {"name": name or label, "checkpoint": None, "budget": budget, "latent_head": None, "seed": training_seed}
+    spec = {"name": name or label, "checkpoint": None, "budget": budget, "latent_head": None, "seed": training_seed,
+            "objective": "paper"}
     return {"label": label, "method": label, "method_spec": spec, "family": family, "split": "test",
             "protocol": protocol, "seed": seed, "denoising_passes": passes, "steps": 10, "wall_s": 2.0,
             "terminated_by": "step_limit", "metrics": m}
@@ -444,13 +445,14 @@ def test_a_directory_holds_one_episode_semantics(tmp_path):
     """A directory of stop-mode episodes (every one written before the setting existed) refuses slide-mode ones."""
     from cstwm_torchrl.evaluation.records import update_config
 
-    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {"pid": {}})
+    assert BenchmarkConfig().contact == "slide"  # the task's default, EVT-Bench's
+    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"], contact="stop"), {"pid": {}})
     path = tmp_path / "config.json"
     old = json.loads(path.read_text())
     assert old.pop("contact") == "stop"
     path.write_text(json.dumps(old))  # as written before the setting existed
-    update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"]), {"random": {}})
+    update_config(tmp_path, BenchmarkConfig(methods=["random"], families=["hall"], contact="stop"), {"random": {}})
     with pytest.raises(ValueError, match="contact: 'stop' -> 'slide'"):
-        update_config(tmp_path, BenchmarkConfig(methods=["expert"], families=["hall"], contact="slide"), {})
+        update_config(tmp_path, BenchmarkConfig(methods=["expert"], families=["hall"]), {})
     with pytest.raises(ValueError, match="contact"):
         BenchmarkConfig(contact="bounce")

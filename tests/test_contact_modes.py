@@ -1,6 +1,6 @@
-"""The task option ``contact``: ``"stop"`` (a blocked move is not translated and ends the episode, the
-default) and ``"slide"`` (EVT-Bench: the robot slides along the obstacle or person and goes on; the
-episode ends within 0.5 m of the target). Hand-built planar worlds for the geometry, the rendered task
+"""The task option ``contact``: ``"slide"`` (the default, EVT-Bench: the robot slides along the obstacle or
+person and goes on; the episode ends within 0.5 m of the target) and ``"stop"`` (a blocked move is not
+translated and ends the episode). Hand-built planar worlds for the geometry, the rendered task
 for the episode semantics and the exact restore."""
 
 import math
@@ -22,9 +22,9 @@ TOUCH = R + HUMAN_RADIUS   # robot-person centre distance at contact (m)
 
 
 # --------------------------------------------------------------------------- the option
-def test_contact_option_is_checked_and_stop_is_the_default():
+def test_contact_option_is_checked_and_slide_is_the_default():
     assert CONTACT_MODES == ("stop", "slide")
-    assert TaskConfig().contact == "stop"
+    assert TaskConfig().contact == "slide"
     assert TaskConfig(contact="slide").contact == "slide"
     # the last field: positional constructions of the other options keep working
     assert TaskConfig("hall", "val", "standard", 32, 1, 50) == TaskConfig("hall", "val", max_episode_steps=50,
@@ -144,7 +144,7 @@ def test_world_random_pushes_never_end_inside_and_replay_exactly(family):
 
 # --------------------------------------------------------------------------- the rendered task
 def _envs(make_task):
-    return {mode: make_task(**HALL, contact=mode) if mode == "slide" else make_task(**HALL) for mode in CONTACT_MODES}
+    return {mode: make_task(**HALL, contact=mode) for mode in CONTACT_MODES}
 
 
 def _wall_spot(world, distance=0.36):

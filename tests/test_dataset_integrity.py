@@ -129,6 +129,11 @@ def test_latents_whose_record_or_rows_are_damaged_are_refused(dataset):
 
 
 def test_a_data_set_records_its_episode_semantics_and_refuses_another(dataset):
-    assert read_manifest(dataset)["settings"]["contact"] == "stop"
+    assert read_manifest(dataset)["settings"]["contact"] == "slide" == CollectionConfig().contact  # the default
+    with pytest.raises(ValueError, match="contact: 'slide' -> 'stop'"):
+        collect(dataset, CollectionConfig(**TINY, episodes=3, contact="stop"), progress=False)
+    # a manifest written before data sets kept the setting (or raw_bursts) was collected under "stop"
+    _edit_manifest(dataset, lambda m: [m["settings"].pop(k) for k in ("contact", "raw_bursts")])
+    assert CollectionConfig.of_manifest(read_manifest(dataset)["settings"]).contact == "stop"
     with pytest.raises(ValueError, match="contact: 'stop' -> 'slide'"):
-        collect(dataset, CollectionConfig(**TINY, episodes=3, contact="slide"), progress=False)
+        collect(dataset, CollectionConfig(**TINY, episodes=3), progress=False)

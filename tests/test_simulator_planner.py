@@ -9,7 +9,7 @@ from cstwm_torchrl.data.detectors import load_detector
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
 from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig
-from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
+from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, box_offset
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner, SimulatorRollout
 from cstwm_torchrl.planning.world_model_env import start_state
 
@@ -53,13 +53,16 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
             seen = step(twin, seen, actions[index, t])
             torch.testing.assert_close(out["evidence"][index, t], seen["evidence_any"], rtol=0, atol=0)
             torch.testing.assert_close(out["pose"][index, t], seen["pose"], rtol=0, atol=0)
+            # the privileged clearance and the box offset of the objective's extra terms, as the task reports them
+            assert out["clearance"][index, t].item() == seen["clearance"].item() > 0
+            assert out["target_offset"][index, t].item() == box_offset(seen["box_any"]).item()
     with pytest.raises(ValueError, match=r"\[N, T, 3\]"):
         rollout(actions[0])
 
 
 def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=10)).robot_config
-    reward = TrackingReward(RewardConfig(target_scale=TASK_TARGET_SCALE), robot)
+    reward = TrackingReward(RewardConfig.preset("tracking", clearance_margin=2.0), robot)  # every term counts
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
     assert planner.denoising_passes == 0
@@ -72,15 +75,19 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     assert plan.shape == (3, 3) and out["plan_evidence"].shape == (3, 2)
 
     # execute the plan in the (restored) episode and score it with the same objective by hand
-    evidence, poses, seen = [], [td["pose"]], td
+    evidence, poses, clearance, offset, seen = [], [td["pose"]], [], [], td
     for t in range(3):
         seen = step(env, seen, plan[t])
         evidence.append(seen["evidence_any"])
         poses.append(seen["pose"])
+        clearance.append(seen["clearance"].reshape(()))
+        offset.append(box_offset(seen["box_any"]))
     poses = torch.stack(poses)
     displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
     previous = torch.cat([td["prev_action"][None], plan[:-1]])
-    expected = reward(torch.stack(evidence), plan, previous, displacement).sum()
+    expected = reward(torch.stack(evidence), plan, previous, displacement, torch.stack(clearance),
+                      torch.stack(offset)).sum()
+    assert 0 < min(clearance) < 2.0  # within the (widened) margin: the clearance term is part of the return
     torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)
     torch.testing.assert_close(out["plan_evidence"], torch.stack(evidence), rtol=0, atol=0)
     # projected samples are executed as planned: no step of the plan breaks the rate limit

@@ -104,7 +104,7 @@ def test_state_of_another_episode_is_refused(make_task):
 
 
 def test_collision_blocks_translation_and_is_flagged(make_task):
-    env = make_task(scene_family="hall", split="val", num_distractors=0)
+    env = make_task(scene_family="hall", split="val", num_distractors=0, contact="stop")
     env.reset(seed=0)
     task = env.unwrapped
     x0, y0, x1, y1 = task.layout.bounds

@@ -42,6 +42,8 @@ key                    shape, dtype     meaning
 ``distance``           [1] float32      robot-target distance (privileged)
 ``in_range``           [1] bool         training-only label: 1 m <= distance <= 3 m
 ``contact``            [1] bool         the move of step t was blocked (collision)
+``clearance``          [1] float32      the robot disc's clearance at x_t, m (privileged, training-only
+                                        label: :meth:`cstwm_envs.world.PlanarWorld.clearance`)
 ``done``,              [1] bool         the episode ended with step t (as TorchRL's
 ``terminated``,                         ``("next", ...)`` flags)
 ``truncated``
@@ -73,6 +75,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -82,7 +85,8 @@ from tqdm import tqdm
 
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS, TaskConfig
 from cstwm_envs.evidence import VISIBILITY_THRESHOLD
-from cstwm_envs.robot import RobotConfig
+from cstwm_envs.robot import RobotConfig, relative_pose
+from cstwm_envs.task import check_action, generate_episode
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.files import WriterLock, atomic_directory, read_json, write_json
@@ -95,6 +99,8 @@ OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "ev
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads")
+# What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
+SETTINGS_BEFORE_THEY_WERE_KEPT = {"contact": "stop", "raw_bursts": False}
 
 
 @dataclass
@@ -113,6 +119,9 @@ class CollectionConfig:
             per process only contend with the other processes and the renderer).
         noise_std, burst_prob: exploration noise of the logging expert (task options
             ``expert_noise_std`` / ``expert_burst_prob``).
+        raw_bursts: the expert's bursts run past its keep-away and braking rules, into walls,
+            furniture and people (task option ``expert_raw_bursts``): near-contact views for the
+            clearance head; collect them under ``contact="slide"``.
         image_size, num_distractors, max_episode_steps, contact: task options (``contact``: the episode
             semantics the data set is collected under, recorded in its settings).
     """
@@ -126,6 +135,7 @@ class CollectionConfig:
     threads: int = 1
     noise_std: float = 0.2
     burst_prob: float = 0.05
+    raw_bursts: bool = False
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     max_episode_steps: int = TaskConfig.max_episode_steps
@@ -142,6 +152,14 @@ class CollectionConfig:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
         if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:
             raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {self.noise_std}, {self.burst_prob}")
+        if not isinstance(self.raw_bursts, bool):
+            raise ValueError(f"raw_bursts must be a bool, got {self.raw_bursts!r}")
+
+    @classmethod
+    def of_manifest(cls, settings: dict) -> "CollectionConfig":
+        """The config a manifest's ``settings`` describe; a setting the manifest predates has the value
+        every collection had before it was kept (:data:`SETTINGS_BEFORE_THEY_WERE_KEPT`), not today's default."""
+        return cls(**{**SETTINGS_BEFORE_THEY_WERE_KEPT, **settings})
 
     def task_config(self) -> TaskConfig:
         """The options of the task the episodes run on."""
@@ -169,7 +187,7 @@ def code_version() -> str:
 def _worker_env(config: CollectionConfig, seeds: list[int]):
     torch.set_num_threads(config.threads)  # in a spawned worker: this process's own setting
     env = make_env(config=config.task_config(), episode_seeds=seeds, expert_noise_std=config.noise_std,
-                   expert_burst_prob=config.burst_prob)
+                   expert_burst_prob=config.burst_prob, expert_raw_bursts=config.raw_bursts)
     return TransformedEnv(env, StepCounter())  # the step index of each row
 
 
@@ -257,7 +275,7 @@ def check_manifest(path: str | os.PathLike, manifest) -> None:
     if manifest["format"] != FORMAT:
         refuse(f"format {manifest['format']} is not {FORMAT}")
     try:
-        config = CollectionConfig(**manifest["settings"])
+        config = CollectionConfig.of_manifest(manifest["settings"])
     except (TypeError, ValueError) as error:
         refuse(f"its settings are not a CollectionConfig ({error})")
     if manifest["planned_seeds"] != config.seeds:
@@ -335,6 +353,7 @@ def episode_rows(episode: TensorDict, config: CollectionConfig, episode_id: int,
         "distance": distance,
         "in_range": (distance >= RANGE[0]) & (distance <= RANGE[1]),
         "contact": episode["next", "contact"].reshape(n, 1),
+        "clearance": episode["clearance"].reshape(n, 1),
         "done": episode["next", "done"].reshape(n, 1),
         "terminated": episode["next", "terminated"].reshape(n, 1),
         "truncated": episode["next", "truncated"].reshape(n, 1),
@@ -385,7 +404,7 @@ def _collect(path: Path, config: CollectionConfig, policy, progress: bool, max_n
                                        "settings": asdict(config), "planned_seeds": config.seeds, "shards": [],
                                        "episodes": [], "rows": 0, "segments": 0,
                                        "dropped": {"action_limited": 0, "unplanned_episodes": 0}}
-    theirs, ours = CollectionConfig(**manifest["settings"]).data_settings(), config.data_settings()
+    theirs, ours = CollectionConfig.of_manifest(manifest["settings"]).data_settings(), config.data_settings()
     if theirs != ours:
         changed = ", ".join(f"{k}: {theirs[k]!r} -> {ours[k]!r}" for k in ours if theirs[k] != ours[k])
         raise ValueError(f"{path} holds a data set with other settings ({changed}); collect into another directory")
@@ -460,10 +479,22 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     manifest = read_manifest(path)
     if manifest is None:
         raise FileNotFoundError(f"{path} has no manifest.json: not a data set")
-    parts = [load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in manifest["shards"] if s["rows"]]
+    shards = [s for s in manifest["shards"] if s["rows"]]
+    parts = [load_memmap(path / "shards" / s["dir"])[: s["rows"]] for s in shards]
     if not parts:
         raise ValueError(f"{path} holds no committed rows")
+    for shard, part in zip(shards, parts):
+        if set(part.keys()) != set(parts[0].keys()):
+            raise ValueError(f"{path}: shards {shards[0]['dir']} and {shard['dir']} differ in columns "
+                             f"{sorted(set(part.keys()) ^ set(parts[0].keys()))}: the data set was resumed by another "
+                             "version of this library; collect into a new directory")
     rows = torch.cat([p.to_tensordict() for p in parts])
+    labels = path / "labels" / "clearance.json"
+    if "clearance" not in rows.keys() and labels.is_file():  # the label added later (add_clearance_labels)
+        if read_json(labels).get("rows") != len(rows):
+            raise ValueError(f"{labels} covers {read_json(labels).get('rows')} rows but the data set has {len(rows)}: "
+                             f"run `cstwm clearance-labels {path}` again")
+        rows["clearance"] = load_memmap(path / "labels" / "clearance")["clearance"].clone()
     sampler = SliceSampler(slice_len=slice_len, traj_key="segment_id") if slice_len else None
     kwargs = {"sampler": sampler} if sampler is not None else {}
     return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
@@ -560,6 +591,64 @@ def _write_latents(path: Path, codec, name: str, batch_size: int, progress: bool
     return record
 
 
+def replay_episode(config: CollectionConfig, episode_seed: int, scene_seed: int, steps: int,
+                   robot: RobotConfig = RobotConfig()) -> dict[str, np.ndarray]:
+    """A logged episode replayed in the planar world, without rendering: the noisy expert's command is a
+    function of the world's state and its seeded noise, so the replay retraces the collection.
+
+    Returns ``clearance`` [steps] and ``pose`` [steps, 3] (the odometry) at each step t, before its action.
+    """
+    task = config.task_config()
+    _, layout, spec = generate_episode(task, robot, episode_seed, scene_seed)
+    world = spec.world(layout, robot, config.noise_std, config.burst_prob, config.raw_bursts)
+    world.contact_mode = task.contact
+    clearance, pose = np.zeros(steps), np.zeros((steps, 3), np.float32)
+    for t in range(steps):
+        clearance[t], pose[t] = world.clearance(), relative_pose(spec.robot_start, world.robot_pose)
+        # the expert's command reaches the task as float32 (info["expert_action"]), as in the collection
+        world.step(check_action(np.asarray(world.expert_action(), dtype=np.float32)))
+    return {"clearance": clearance, "pose": pose}
+
+
+def add_clearance_labels(path: str | os.PathLike, progress: bool = True, tolerance: float = 1e-4) -> dict:
+    """The ``clearance`` label of every committed row of a data set collected before rows kept it, from the
+    scene geometry (:func:`replay_episode`), written to ``path/labels/clearance/`` (a TensorDict memmap,
+    ``clearance`` [N, 1] in the rows' order) and ``path/labels/clearance.json``; :func:`open_dataset` then
+    reads it as the rows' column. Each replay must retrace its episode's logged odometry to within
+    ``tolerance`` (m, rad), or nothing is written. Returns the JSON record.
+
+    Raises:
+        ValueError: the rows already have the label, or a replay departs from its logged episode.
+    """
+    path = Path(path)
+    with WriterLock(path, "data set"):
+        buffer, manifest = open_dataset(path)
+        rows = buffer[:]
+        if "clearance" in rows.keys():
+            raise ValueError(f"{path} already has the clearance label")
+        config = CollectionConfig.of_manifest(manifest["settings"])
+        label = torch.zeros(len(rows), 1)
+        error = 0.0
+        for episode in tqdm(manifest["episodes"], desc=f"clearance {path}", disable=not progress, unit="episode"):
+            index = torch.nonzero(rows["episode_id"] == episode["episode_id"]).reshape(-1)
+            replay = replay_episode(config, episode["episode_seed"], episode["scene_seed"], episode["steps"])
+            step = rows["step"][index]
+            departure = float((torch.as_tensor(replay["pose"])[step] - rows["pose"][index]).abs().max()) if len(index) else 0.0
+            if not departure <= tolerance:
+                raise ValueError(f"{path}: the replay of episode seed {episode['episode_seed']} departs from its logged "
+                                 f"odometry by {departure:.3g} (more than {tolerance}): the data set was collected by "
+                                 "another version of the task; nothing was written")
+            error = max(error, departure)
+            label[index, 0] = torch.as_tensor(replay["clearance"], dtype=torch.float32)[step]
+        record_path = path / "labels" / "clearance.json"
+        record_path.unlink(missing_ok=True)  # the record goes last: labels without it are never read
+        with atomic_directory(path / "labels" / "clearance") as tmp:
+            TensorDict({"clearance": label}, batch_size=[len(label)]).memmap(tmp)
+        record = {"rows": len(label), "max_odometry_departure": error, "code_version": code_version()}
+        write_json(record_path, record)
+        return record
+
+
 def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
     """The ``latent`` rows [rows, C, h, w] written by :func:`write_latents`, or a clear error."""
     path = Path(path)
@@ -579,7 +668,8 @@ def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
 
 def summarise(path: str | os.PathLike) -> dict:
     """Counts and distributions of a data set: rows, episodes, scenes, the fraction of rows with the
-    target visible (label H_vis >= the visibility threshold), in-range and contact fractions, and a
+    target visible (label H_vis >= the visibility threshold), in-range, contact and near (clearance < 0.3 m;
+    None for a data set without the clearance label) fractions, and a
     10-bin histogram of each action component over its limits.
 
     Example:
@@ -599,5 +689,7 @@ def summarise(path: str | os.PathLike) -> dict:
         "any_humanoid_visible_fraction": float((rows["evidence_any"][:, 0] >= VISIBILITY_THRESHOLD).float().mean()),
         "in_range_fraction": float(rows["in_range"].float().mean()),
         "contact_fraction": float(rows["contact"].float().mean()),
+        # rows within the tracking objective's clearance margin (0.3 m) of an obstacle or person
+        "near_fraction": float((rows["clearance"] < 0.3).float().mean()) if "clearance" in rows.keys() else None,
         "action_histograms": histograms,
     }

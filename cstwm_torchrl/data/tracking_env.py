@@ -24,6 +24,8 @@ key                           shape, dtype     meaning
 ``evidence_target``           [2] float32      label from the target's pixels only
 ``box_target``                [4] float32      its box
 ``contact``                   [1] bool         the move was blocked (collision)
+``clearance``                 [1] float32      the robot disc's clearance to the nearest obstacle or
+                                               person, m (``PlanarWorld.clearance``)
 ``lost``                      [1] bool         the task's lost counter ran out (termination)
 ``target_finished``           [1] bool         the target reached the end of its path
 ``action_limited``            [1] bool         the platform limited the command
@@ -65,6 +67,7 @@ INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info
     "evidence_target": ((2,), torch.float32),
     "box_target": ((4,), torch.float32),
     "contact": ((1,), torch.bool),
+    "clearance": ((1,), torch.float32),
     "lost": ((1,), torch.bool),
     "target_finished": ((1,), torch.bool),
     "action_limited": ((1,), torch.bool),

@@ -42,9 +42,10 @@ class BenchmarkConfig:
             the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
             A_valid penalty charges them; the setting of ``results/benchmark``).
         image_size, num_distractors: task options (:class:`cstwm_envs.TaskConfig`).
-        contact: the episode semantics (:class:`cstwm_envs.TaskConfig`): ``stop`` (a blocked move ends the
-            episode; every committed result) or ``slide`` (EVT-Bench's: the robot slides along, the episode
-            ends within 0.5 m of the target). A results directory holds one.
+        contact: the episode semantics (:class:`cstwm_envs.TaskConfig`): ``slide`` (the default,
+            EVT-Bench's: the robot slides along, the episode ends within 0.5 m of the target;
+            ``results/benchmark_evt``) or ``stop`` (a blocked move ends the episode; ``results/benchmark``
+            and ``results/benchmark_projected``). A results directory holds one.
     """
 
     methods: list[MethodArg] = field(default_factory=lambda: [MethodSpec("cst-wm"), MethodSpec("pid")])

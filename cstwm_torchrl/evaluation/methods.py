@@ -1,7 +1,7 @@
 """The methods of the closed-loop benchmark, and how each is built as a TorchRL policy module.
 
-A method is a :class:`MethodSpec` (name, checkpoints, budget, training seed), written
-``name[.seedK][=checkpoint[+latent_head]][@budget]`` on the command line:
+A method is a :class:`MethodSpec` (name, checkpoints, budget, objective, training seed), written
+``name[.seedK][=checkpoint[+latent_head]][@budget][:objective]`` on the command line:
 
 ==================  ===========================================================================
 ``cst-wm``          CST-WM + CEM (:class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), the shipped ``cpu`` checkpoint
@@ -15,7 +15,10 @@ A method is a :class:`MethodSpec` (name, checkpoints, budget, training seed), wr
 ``random``          uniform actions in the velocity box (lower bound)
 ==================  ===========================================================================
 
-``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``. Labels
+``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``, and
+``:objective`` its objective (:data:`~cstwm_torchrl.planning.objective.OBJECTIVES`; default ``paper``,
+the paper's Eq.), e.g. ``sim-cem:tracking`` (clearance and centring terms), with fields replaced as
+``:tracking,centring_weight=0`` (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse`). Labels
 ``NAME.seedK`` are training seeds of ``NAME`` (the report's spread over seeds). Each record names the
 scene families its learned part was trained on (:func:`method_train_families`) and the weights it came
 from (:func:`method_weights`: a digest per checkpoint the method loads).
@@ -23,6 +26,8 @@ from (:func:`method_weights`: a digest per checkpoint the method loads).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -39,8 +44,9 @@ from cstwm_torchrl.data.detectors import detector_checkpoint, load_detector
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
-from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig
+from cstwm_torchrl.planning.objective import DEFAULT_OBJECTIVE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
+from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 
@@ -48,16 +54,19 @@ BUILTIN_METHODS = ("cst-wm", "sim-cem", "pid", "bc", "expert", "random")
 SEED_SUFFIX = ".seed"  # "cst-wm.seed1=DIR": another training seed of cst-wm (the report's spread over seeds)
 
 
-def method_label(name: str, budget: str = DEFAULT_BUDGET, seed: int | None = None) -> str:
+def method_label(name: str, budget: str = DEFAULT_BUDGET, seed: int | None = None,
+                 objective: str = DEFAULT_OBJECTIVE) -> str:
     """The label of a method in records, directories and tables: ``name``, ``.seedK`` for training
-    seed K, ``@budget`` for a budget other than ``cpu`` (e.g. ``cst-wm.seed1@robot``)."""
-    return name + ("" if seed is None else f"{SEED_SUFFIX}{seed}") + ("" if budget == DEFAULT_BUDGET else f"@{budget}")
+    seed K, ``@budget`` for a budget other than ``cpu``, ``:objective`` for an objective other than
+    ``paper`` (e.g. ``cst-wm.seed1@robot:tracking``)."""
+    return (name + ("" if seed is None else f"{SEED_SUFFIX}{seed}") + ("" if budget == DEFAULT_BUDGET else f"@{budget}")
+            + ("" if objective == DEFAULT_OBJECTIVE else f":{objective}"))
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """One method of the benchmark; written ``name[.seedK][=checkpoint[+latent_head]][@budget]`` on the
-    command line (:meth:`parse`), stored as its fields in every record (:meth:`to_dict`).
+    """One method of the benchmark; written ``name[.seedK][=checkpoint[+latent_head]][@budget][:objective]``
+    on the command line (:meth:`parse`), stored as its fields in every record (:meth:`to_dict`).
 
     Args:
         name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
@@ -71,10 +80,16 @@ class MethodSpec:
             so its records never mix with those of the same transition read by its head.
         seed: the training seed of ``checkpoint`` when it is another seed of method ``name``
             (label ``name.seedK``; the report's spread over seeds); None for the method itself.
+        objective: a planner's objective, ``NAME[,FIELD=VALUE...]``: a name of
+            :data:`~cstwm_torchrl.planning.objective.OBJECTIVES` (``paper``: the paper's Eq.; ``tracking``: with
+            the clearance and centring terms), optionally with fields of its
+            :class:`~cstwm_torchrl.planning.objective.RewardConfig` replaced.
 
     Example:
         >>> MethodSpec.parse("nwm=runs/cpu_nwm/best@robot")
-        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None, seed=None)
+        MethodSpec(name='nwm', checkpoint='runs/cpu_nwm/best', budget='robot', latent_head=None, seed=None, objective='paper')
+        >>> MethodSpec.parse("sim-cem:tracking").label
+        'sim-cem:tracking'
         >>> MethodSpec.parse("cst-wm.seed1=runs/cpu_full_seed1/best").label
         'cst-wm.seed1'
         >>> MethodSpec.parse("cst-wm-lh=cstwm_torchrl/checkpoints/cstwm_cpu+runs/latent_head").latent_head
@@ -86,6 +101,7 @@ class MethodSpec:
     budget: str = DEFAULT_BUDGET
     latent_head: str | None = None
     seed: int | None = None
+    objective: str = DEFAULT_OBJECTIVE
 
     def __post_init__(self):
         if not re.fullmatch(r"[A-Za-z0-9._-]+", self.name) or re.search(rf"{re.escape(SEED_SUFFIX)}\d+$", self.name):
@@ -105,10 +121,16 @@ class MethodSpec:
         if self.budget != DEFAULT_BUDGET and not self.plans:
             raise ValueError(f"method {self.name!r} does not plan; '@{self.budget}' applies to planners only")
         PlannerConfig(self.budget)  # an unknown budget fails here, before any episode runs
+        if self.objective != DEFAULT_OBJECTIVE and not self.plans:
+            raise ValueError(f"method {self.name!r} does not plan; ':{self.objective}' applies to planners only")
+        RewardConfig.parse(self.objective)  # an unknown objective or field fails here
 
     @classmethod
     def parse(cls, text: str) -> "MethodSpec":
-        """The method written ``name[.seedK][=checkpoint[+latent_head]][@budget]`` (the one parser)."""
+        """The method written ``name[.seedK][=checkpoint[+latent_head]][@budget][:objective]`` (the one parser)."""
+        text, colon, objective = text.rpartition(":") if ":" in text else (text, "", "")
+        if colon and not objective:
+            raise ValueError(f"{text + colon!r}: ':' must be followed by an objective name")
         rest, _, budget = text.partition("@")
         name, equals, checkpoint = rest.partition("=")
         if equals:
@@ -119,7 +141,8 @@ class MethodSpec:
             raise ValueError(f"{text!r}: '+' must be followed by a latent-head directory")
         seeded = re.fullmatch(rf"(.+){re.escape(SEED_SUFFIX)}(\d+)", name)
         name, seed = (seeded.group(1), int(seeded.group(2))) if seeded else (name, None)
-        return cls(name, checkpoint or None, budget or DEFAULT_BUDGET, latent_head or None, seed)
+        return cls(name, checkpoint or None, budget or DEFAULT_BUDGET, latent_head or None, seed,
+                   objective or DEFAULT_OBJECTIVE)
 
     @property
     def is_world_model(self) -> bool:
@@ -138,9 +161,16 @@ class MethodSpec:
         return SHIPPED_WORLD_MODEL if self.checkpoint is None else Path(self.checkpoint)
 
     @property
+    def clearance_head(self) -> Path | None:
+        """The clearance head a world-model method reads its objective's clearance and target offset with:
+        the shipped one when its objective has those terms (:data:`SHIPPED_CLEARANCE_HEAD`), else None."""
+        needs = set(RewardConfig.parse(self.objective).inputs) & {"clearance", "target_offset"}
+        return SHIPPED_CLEARANCE_HEAD if self.is_world_model and needs else None
+
+    @property
     def label(self) -> str:
         """The directory and table name (:func:`method_label`)."""
-        return method_label(self.name, self.budget, self.seed)
+        return method_label(self.name, self.budget, self.seed, self.objective)
 
     @property
     def denoising_passes(self) -> int:
@@ -156,12 +186,13 @@ class MethodSpec:
         text = method_label(self.name, seed=self.seed)
         text += "" if self.checkpoint is None else f"={self.checkpoint}"
         text += "" if self.latent_head is None else f"+{self.latent_head}"
-        return text if self.budget == DEFAULT_BUDGET else f"{text}@{self.budget}"
+        text += "" if self.budget == DEFAULT_BUDGET else f"@{self.budget}"
+        return text if self.objective == DEFAULT_OBJECTIVE else f"{text}:{self.objective}"
 
 
 # A MethodSpec on the command line (tyro): written as MethodSpec.parse reads it
 MethodArg = Annotated[MethodSpec, tyro.constructors.PrimitiveConstructorSpec(
-    nargs=1, metavar="NAME[.seedK][=DIR[+HEAD]][@BUDGET]", instance_from_str=lambda args: MethodSpec.parse(args[0]),
+    nargs=1, metavar="NAME[.seedK][=DIR[+HEAD]][@BUDGET][:OBJECTIVE]", instance_from_str=lambda args: MethodSpec.parse(args[0]),
     is_instance=lambda value: isinstance(value, MethodSpec), str_from_instance=lambda spec: [str(spec)])]
 
 
@@ -175,15 +206,16 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
         detector: evidence detector of the PID tracker and of the planners.
         planner: how a planner plans (:class:`~cstwm_torchrl.planning.cem.PlannerConfig`: rate limit,
             covariance, seed ...); its budget is the method's (``spec.budget``). Default: the defaults.
-        target_scale: a planner's alpha (default: the task's,
+        target_scale: a planner's alpha (default: its objective's, the task's
             :data:`~cstwm_torchrl.planning.objective.TASK_TARGET_SCALE`).
     """
     if spec.plans:
         planner = replace(planner or PlannerConfig(), budget=spec.budget)
-        reward = RewardConfig(target_scale=TASK_TARGET_SCALE if target_scale is None else target_scale)
+        reward = RewardConfig.parse(spec.objective)
+        reward = reward if target_scale is None else replace(reward, target_scale=target_scale)
         if spec.is_world_model:
             return MPCPolicy.from_checkpoint(spec.transition, planner, detector, reward=reward,
-                                             latent_head=spec.latent_head)
+                                             latent_head=spec.latent_head, clearance_head=spec.clearance_head)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
         return MPCPolicy.on_simulator(robot, planner, detector, reward=reward)
@@ -201,8 +233,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
 
 
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
-    """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector`` and
-    ``latent_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
+    """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
+    ``clearance_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
     and ``detector`` of ``sim-cem``; none
     for the expert, random and the privileged ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
@@ -210,7 +242,8 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
     if spec.is_world_model:
         parts = {"transition": spec.transition,
                  "codec": SHIPPED_CODEC, "detector": detector_path,
-                 "latent_head": None if spec.latent_head is None else Path(spec.latent_head)}
+                 "latent_head": None if spec.latent_head is None else Path(spec.latent_head),
+                 "clearance_head": spec.clearance_head}
     elif spec.name == "bc":
         parts = {"policy": SHIPPED_POLICY}
     elif spec.name == "pid":
@@ -221,8 +254,15 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
 
 
 def method_weights(spec: MethodSpec, detector: str = "learned") -> dict[str, str]:
-    """``{role: checkpoint_digest}`` of :func:`method_checkpoints`: which weights a record came from."""
-    return {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
+    """``{role: checkpoint_digest}`` of :func:`method_checkpoints`: which weights a record came from; for a
+    planner whose objective is not the paper's, also ``objective``: a digest of its resolved
+    :class:`~cstwm_torchrl.planning.objective.RewardConfig`, so that records of one label planned with a
+    preset whose weights were since changed are refused like records of other weights."""
+    weights = {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
+    if spec.plans and spec.objective != DEFAULT_OBJECTIVE:
+        settings = json.dumps(RewardConfig.parse(spec.objective).to_dict(), sort_keys=True)
+        weights["objective"] = hashlib.sha256(settings.encode()).hexdigest()[:16]
+    return weights
 
 
 def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[str] | None:
@@ -238,7 +278,7 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     parts = method_checkpoints(spec, detector)
     if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
         parts.pop("detector", None)
-    roles = ("transition", "latent_head") if spec.is_world_model else ("policy", "detector")
+    roles = ("transition", "latent_head", "clearance_head") if spec.is_world_model else ("policy", "detector")
     families: set[str] = set()
     for role in roles:
         if role in parts:

@@ -19,6 +19,7 @@ cells is refused.
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import os
 from pathlib import Path
@@ -33,6 +34,8 @@ from cstwm_torchrl.files import load_tensors, read_json, write_json
 
 # settings added to BenchmarkConfig after directories were written without them: what those directories ran
 SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise", "contact": "stop"}
+# the MethodSpec fields a record's method_spec may predate, with their values then (their defaults)
+SPEC_DEFAULTS = {f.name: f.default for f in dataclasses.fields(MethodSpec) if f.default is not dataclasses.MISSING}
 
 
 def cell_name(family: str, split: str, protocol: str) -> str:
@@ -104,7 +107,8 @@ def load_records(out: str | os.PathLike) -> list[dict]:
     """Every episode record under ``out/episodes`` (sorted by method, cell, seed).
 
     Each has ``method_spec``, the fields of its :class:`~cstwm_torchrl.evaluation.methods.MethodSpec`
-    (for a record written before records kept them: parsed from its ``method``, here and only here),
+    (for a record written before records kept them: parsed from its ``method``; a field it predates
+    takes its default; here and only here),
     and every metric of :data:`cstwm_envs.metrics.METRIC_NAMES` (one a record predates is computed
     from its ``log``, here and only here, so that old and new records aggregate together).
 
@@ -115,8 +119,10 @@ def load_records(out: str | os.PathLike) -> list[dict]:
     records = [read_json(p) for p in sorted((Path(out) / "episodes").glob("*/*/seed_*.json"))]
     first: dict[str, dict] = {}
     for r in records:
+        # a record written before records kept the spec, or before one of its fields: the field's default
         if "method_spec" not in r:
             r["method_spec"] = MethodSpec.parse(r["method"]).to_dict()
+        r["method_spec"] = {**SPEC_DEFAULTS, **r["method_spec"]}
         if not set(metrics.METRIC_NAMES) <= set(r["metrics"]):
             r["metrics"] = {**metrics.episode_metrics(metrics.EpisodeLog.from_dict(r["log"])), **r["metrics"]}
         if "weights" in r:

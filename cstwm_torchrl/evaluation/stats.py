@@ -74,15 +74,15 @@ def _groups_of(records: list[dict], key) -> dict[str, list[str]]:
 
 
 def seed_groups(records: list[dict]) -> dict[str, list[str]]:
-    """Labels that are training seeds of one method (the same name and budget; ``NAME`` and
+    """Labels that are training seeds of one method (the same name, budget and objective; ``NAME`` and
     ``NAME.seedK`` form group ``NAME``), only groups of two or more."""
-    return _groups_of(records, lambda spec: method_label(spec["name"], spec["budget"]))
+    return _groups_of(records, lambda spec: method_label(spec["name"], spec["budget"], objective=spec["objective"]))
 
 
 def budget_groups(records: list[dict]) -> dict[str, list[str]]:
-    """Labels that plan one transition with other budgets (the same name and training seed; ``NAME``
-    and ``NAME@BUDGET`` form group ``NAME``), only groups of two or more."""
-    return _groups_of(records, lambda spec: method_label(spec["name"], seed=spec["seed"]))
+    """Labels that plan one transition with other budgets (the same name, training seed and objective;
+    ``NAME`` and ``NAME@BUDGET`` form group ``NAME``), only groups of two or more."""
+    return _groups_of(records, lambda spec: method_label(spec["name"], seed=spec["seed"], objective=spec["objective"]))
 
 
 def _common_episodes(records: list[dict], members: list[str]) -> list[list[dict]]:

@@ -36,10 +36,10 @@ from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
-from cstwm_torchrl.planning.world_model_env import LatentHeadEvidence, ViewEncoder
+from cstwm_torchrl.planning.world_model_env import HeadEvidence, LatentClearance, LatentHeadEvidence, ViewEncoder
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
-from cstwm_torchrl.world_model.latent_head import LatentEvidenceHead
+from cstwm_torchrl.world_model.latent_head import LatentClearanceHead, LatentEvidenceHead
 from cstwm_torchrl.world_model.transition import load_transition
 
 
@@ -66,7 +66,8 @@ class MPCPolicy(TensorDictSequential):
     def from_checkpoint(cls, world_model: str | os.PathLike, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                         detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                         reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
-                        latent_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
+                        latent_head: str | os.PathLike | None = None,
+                        clearance_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
@@ -81,6 +82,10 @@ class MPCPolicy(TensorDictSequential):
                 this codec's latents: it reads the evidence of every imagined future from the imagined
                 latent (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`); default (None): the
                 transition's own evidence head.
+            clearance_head: directory of a :class:`~cstwm_torchrl.world_model.latent_head.LatentClearanceHead`
+                trained on this codec's latents: it reads ``clearance`` and ``target_offset`` of every imagined
+                future (:class:`~cstwm_torchrl.planning.world_model_env.LatentClearance`), which an objective with
+                the clearance or centring term needs (such an objective without it is refused).
             **planner_options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace
                 ``planner``'s (``seed=``, ``rate_limit=``, ``covariance=`` ...).
         """
@@ -93,6 +98,14 @@ class MPCPolicy(TensorDictSequential):
                 raise ValueError(f"the latent head {latent_head} reads latents {head.config.latent_shape} but the world model "
                                  f"imagines {tuple(transition.config.latent_shape)}")
             readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
+        if clearance_head is not None:
+            head = LatentClearanceHead.load(clearance_head).to(device).eval()
+            if head.config.latent_shape != tuple(transition.config.latent_shape):
+                raise ValueError(f"the clearance head {clearance_head} reads latents {head.config.latent_shape} but the "
+                                 f"world model imagines {tuple(transition.config.latent_shape)}")
+            evidence = readout or TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"])
+            readout = TensorDictSequential(evidence, TensorDictModule(
+                LatentClearance(head), in_keys=["latent"], out_keys=["clearance", "target_offset"]))
         cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector

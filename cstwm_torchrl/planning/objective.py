@@ -14,16 +14,34 @@ wording "the proxy is not a distance to obstacles"). Summed over t = 0..T-1 this
 paper's score of a candidate sequence. The limits come from the task's
 :class:`~cstwm_envs.robot.RobotConfig`; the weights and alpha default to the paper's.
 
+Two terms beyond the paper, each zero unless its weight is set (neither is in the ``paper``
+objective, :data:`OBJECTIVES`):
+
+    - lambda_clr max(0, d_margin - c_{t+1}) / d_margin        (clearance)
+    - beta_ctr H_vis |u_{t+1}|                                 (centring)
+
+c_{t+1} is the robot disc's clearance (m) in the next state, its signed distance to the nearest
+obstacle or person (:meth:`cstwm_envs.world.PlanarWorld.clearance`): the term is lambda_clr at a
+touch and falls linearly to zero at d_margin. A simulator planner reads it from the scene (its
+privileged ceiling), a world-model planner from a clearance head on the imagined state. u_{t+1} in
+[-1, 1] is the horizontal offset of the target's box centre from the image centre (:func:`box_offset`;
+0 without a box): a target drifting to an image edge costs up to beta_ctr, so candidates that turn
+toward it win before it leaves the view. The reward module's :attr:`TrackingReward.in_keys` name the
+state entries an objective reads, so a world model that cannot supply one is refused up front.
+
 Example:
     >>> from cstwm_envs.robot import RobotConfig
     >>> reward = TrackingReward(RewardConfig(), RobotConfig())
     >>> r = reward(evidence, action, prev_action, displacement)   # [N, 2], [N, 3], [N, 3], [N] -> [N, 1]
+    >>> tracking = TrackingReward(RewardConfig.preset("tracking"), RobotConfig())
+    >>> tracking.in_keys
+    ['evidence', 'action', 'prev_action', 'displacement', 'clearance', 'target_offset']
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import nn
@@ -48,6 +66,16 @@ class RewardConfig:
         invalid_action_penalty: lambda_valid, per action outside A_valid.
         unsafe_state_penalty: lambda_safe, per predicted state outside O_safe.
         safety_margin: d_safe in metres.
+        clearance_weight: lambda_clr, the clearance term at a touch (beyond the paper; 0: off).
+        clearance_margin: d_margin in metres, the clearance from which the term is zero.
+        centring_weight: beta_ctr, the centring term for a visible target at an image edge
+            (beyond the paper; 0: off).
+
+    Example:
+        >>> RewardConfig.preset("paper").clearance_weight
+        0.0
+        >>> RewardConfig.preset("tracking", centring_weight=0.0).inputs
+        ('evidence', 'action', 'prev_action', 'displacement', 'clearance')
     """
 
     vis_weight: float = 1.0
@@ -56,17 +84,78 @@ class RewardConfig:
     invalid_action_penalty: float = 1.0
     unsafe_state_penalty: float = 1.0
     safety_margin: float = 0.20
+    clearance_weight: float = 0.0
+    clearance_margin: float = 0.30
+    centring_weight: float = 0.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
-            if not (math.isfinite(value) and value >= 0):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                    and value >= 0):
                 raise ValueError(f"RewardConfig.{name} must be a finite number >= 0, got {value!r}")
         if not self.target_scale <= 1:
             raise ValueError(f"RewardConfig.target_scale (alpha, a sqrt area fraction) must lie in [0, 1], "
                              f"got {self.target_scale!r}")
+        if not self.clearance_margin > 0:
+            raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "RewardConfig":
+        """The named objective (:data:`OBJECTIVES`), optionally with fields replaced."""
+        if name not in OBJECTIVES:
+            raise ValueError(f"unknown objective {name!r}; choose one of {sorted(OBJECTIVES)}")
+        return replace(OBJECTIVES[name], **overrides)
+
+    @classmethod
+    def parse(cls, text: str) -> "RewardConfig":
+        """The objective written ``NAME[,FIELD=VALUE...]``: a preset with fields replaced (a benchmark
+        method's ``:objective``, e.g. ``tracking,centring_weight=0``; the val sweeps' settings)."""
+        name, *assignments = text.split(",")
+        overrides = {}
+        for assignment in assignments:
+            field, equals, value = assignment.partition("=")
+            if not equals or field not in cls.__dataclass_fields__:
+                raise ValueError(f"objective {text!r}: {assignment!r} is not FIELD=VALUE with a field of RewardConfig "
+                                 f"({', '.join(cls.__dataclass_fields__)})")
+            try:
+                overrides[field] = float(value)
+            except ValueError:
+                raise ValueError(f"objective {text!r}: {field} must be a number, got {value!r}") from None
+        return cls.preset(name, **overrides)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The state entries this objective reads: the paper's four, then ``clearance`` and
+        ``target_offset`` when their terms are on."""
+        extra = (("clearance",) if self.clearance_weight > 0 else ()) + \
+                (("target_offset",) if self.centring_weight > 0 else ())
+        return REWARD_INPUTS + extra
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
+
+# The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
+# Eq. (reward) exactly; "tracking" adds the clearance and centring terms (weights: docs/planning.md,
+# chosen on the val split).
+OBJECTIVES = {
+    "paper": RewardConfig(target_scale=TASK_TARGET_SCALE),
+    "tracking": RewardConfig(target_scale=TASK_TARGET_SCALE, clearance_weight=2.0, clearance_margin=0.30,
+                             centring_weight=0.5),
+}
+DEFAULT_OBJECTIVE = "paper"
+
+
+def box_offset(box: torch.Tensor) -> torch.Tensor:
+    """u: the horizontal offset of a box's centre from the image centre, in [-1, 1] (left edge -1),
+    for boxes [..., 4] = (x0, y0, x1, y1) in [0, 1] image coordinates -> [...]; 0 where there is no
+    box (the detectors' -1 entries)."""
+    if box.shape[-1] != 4:
+        raise ValueError(f"box must be [..., 4] = (x0, y0, x1, y1), got {tuple(box.shape)}")
+    centre = box[..., 0] + box[..., 2] - 1.0
+    return torch.where(box[..., 0] >= 0, centre.clamp(-1.0, 1.0), torch.zeros_like(centre))
 
 
 def invalid_actions(action: torch.Tensor, prev_action: torch.Tensor, robot: RobotConfig) -> torch.Tensor:
@@ -94,8 +183,9 @@ class TrackingReward(nn.Module):
         robot: the platform limits of the task (A_valid, v_max dt).
 
     Inputs (module call): ``evidence`` [..., 2] = (H_vis, H_area) of the imagined next view,
-    ``action`` [..., 3] a_t, ``prev_action`` [..., 3] a_{t-1}, ``displacement`` [...] |p_{t+1} - p_t| (m).
-    Output: reward [..., 1].
+    ``action`` [..., 3] a_t, ``prev_action`` [..., 3] a_{t-1}, ``displacement`` [...] |p_{t+1} - p_t| (m),
+    and, when their terms are on (:attr:`in_keys`), ``clearance`` [...] c_{t+1} (m) and ``target_offset``
+    [...] u_{t+1} in [-1, 1]. Output: reward [..., 1].
 
     Example:
         >>> reward = TrackingReward(RewardConfig(), RobotConfig())
@@ -107,8 +197,14 @@ class TrackingReward(nn.Module):
         super().__init__()
         self.config, self.robot = config, robot
 
+    @property
+    def in_keys(self) -> list[str]:
+        """The state entries this objective reads, in the order of :meth:`forward`'s arguments."""
+        return list(self.config.inputs)
+
     def forward(self, evidence: torch.Tensor, action: torch.Tensor, prev_action: torch.Tensor,
-                displacement: torch.Tensor) -> torch.Tensor:
+                displacement: torch.Tensor, clearance: torch.Tensor | None = None,
+                target_offset: torch.Tensor | None = None) -> torch.Tensor:
         if evidence.shape[-1] != 2 or evidence.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"evidence must be [..., 2] = (H_vis, H_area) with the action's batch shape "
                              f"{tuple(action.shape[:-1])}, got {tuple(evidence.shape)}")
@@ -119,4 +215,19 @@ class TrackingReward(nn.Module):
         r = c.vis_weight * evidence[..., 0] - c.scale_weight * (scale - c.target_scale).abs()
         r = r - c.invalid_action_penalty * invalid_actions(action, prev_action, self.robot).to(r.dtype)
         r = r - c.unsafe_state_penalty * unsafe_states(displacement, self.robot, c.safety_margin).to(r.dtype)
+        if c.clearance_weight > 0:
+            clearance = self._term_input("clearance", clearance, action)
+            r = r - c.clearance_weight * (c.clearance_margin - clearance).clamp_min(0) / c.clearance_margin
+        if c.centring_weight > 0:
+            target_offset = self._term_input("target_offset", target_offset, action)
+            r = r - c.centring_weight * evidence[..., 0] * target_offset.abs()
         return r.unsqueeze(-1)
+
+    @staticmethod
+    def _term_input(name: str, value: torch.Tensor | None, action: torch.Tensor) -> torch.Tensor:
+        if value is None:
+            raise ValueError(f"this objective's {name} term is on but no {name} was given: the planner's world "
+                             f"model must read it out of the imagined state (or turn the term's weight to 0)")
+        if value.shape != action.shape[:-1]:
+            raise ValueError(f"{name} must be [...] = {tuple(action.shape[:-1])}, got {tuple(value.shape)}")
+        return value

@@ -12,7 +12,9 @@ the simulated displacement instead of the imagined ones.
 So it answers one question for any learned transition: how well would this planner, budget
 and objective track if the world model imagined exactly what the simulator renders? The
 gap between it and a world-model planner is what the transition costs; what it still
-misses is the objective's (it has no obstacle term, as in the paper) or the budget's.
+misses is the objective's or the budget's. An objective's clearance term reads the true
+clearance of every simulated state (privileged: the ceiling of a learned clearance head), its
+centring term the detected box of every simulated view.
 
 It is privileged (it reads and rewinds the simulator) and slow (N M T simulator steps per
 planning step: 256 at the ``cpu`` budget), a reference, not a deployable method. The
@@ -42,7 +44,7 @@ from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
-from cstwm_torchrl.planning.objective import TrackingReward
+from cstwm_torchrl.planning.objective import TrackingReward, box_offset
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
 
 
@@ -85,7 +87,10 @@ class SimulatorRollout:
 
         Returns:
             ``evidence`` [N, T, 2] (the detector's reading of each simulated view), ``pose`` [N, T, 3]
-            (odometry after each step), ``contact`` [N, T] bool, and ``steps``: how many of the T steps
+            (odometry after each step), ``contact`` [N, T] bool, ``clearance`` [N, T] (the robot disc's
+            true clearance after each step, m: :meth:`cstwm_envs.world.PlanarWorld.clearance`),
+            ``target_offset`` [N, T] (the detected box's horizontal offset,
+            :func:`~cstwm_torchrl.planning.objective.box_offset`), and ``steps``: how many of the T steps
             were simulated (fewer near the episode's step limit; later entries repeat the last one).
         """
         if self.task is None:
@@ -99,7 +104,7 @@ class SimulatorRollout:
             raise RuntimeError("the episode is over: nothing left to simulate")
         commands = actions.detach().cpu().numpy().astype(np.float32)
         state = task.get_state_dict()
-        frames, poses, contacts, labels = [], [], [], {k: [] for k in self.INFO_KEYS}
+        frames, poses, contacts, clearances, labels = [], [], [], [], {k: [] for k in self.INFO_KEYS}
         try:
             for sequence in commands:
                 task.set_state_dict(state)
@@ -108,15 +113,18 @@ class SimulatorRollout:
                     frames.append(obs["rgb"][0].cpu())
                     poses.append(obs["pose"][0].cpu())
                     contacts.append(bool(info["contact"].reshape(-1)[0]))
+                    clearances.append(float(info["clearance"].reshape(-1)[0]))
                     for key in self.INFO_KEYS:
                         labels[key].append(info[key].reshape(-1).cpu())
         finally:
             task.set_state_dict(state)
         views = TensorDict({"rgb": torch.stack(frames), **{k: torch.stack(v) for k, v in labels.items()}},
                            batch_size=[n * steps])
-        evidence, _ = self.detector.read(views)
+        evidence, box = self.detector.read(views)
         out = {"evidence": evidence.reshape(n, steps, 2).float(), "pose": torch.stack(poses).reshape(n, steps, 3),
-               "contact": torch.tensor(contacts).reshape(n, steps)}
+               "contact": torch.tensor(contacts).reshape(n, steps),
+               "clearance": torch.tensor(clearances, dtype=torch.float32).reshape(n, steps),
+               "target_offset": box_offset(box.float()).reshape(n, steps)}
         if steps < t:  # past the step limit: repeat the last simulated step
             out = {k: torch.cat([v, v[:, -1:].expand(n, t - steps, *v.shape[2:])], 1) for k, v in out.items()}
         out["steps"] = steps
@@ -178,6 +186,7 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
         poses = torch.cat([start_pose, sim["pose"]], 1)
         displacement = (poses[:, 1:, :2] - poses[:, :-1, :2]).norm(dim=-1)
         previous = torch.cat([state.get("prev_action")[0].to(candidates).expand(n, 1, 3), candidates[:, :-1]], 1)
-        reward = self.reward(sim["evidence"], candidates, previous, displacement)[..., 0]  # [N, T]
+        reward = self.reward(sim["evidence"], candidates, previous, displacement, sim["clearance"],
+                             sim["target_offset"])[..., 0]  # [N, T]
         reward[:, sim["steps"]:] = 0.0  # unsimulated steps past the episode's limit score alike
         return reward.sum(1)[None], sim["evidence"][None]

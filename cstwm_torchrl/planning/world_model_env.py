@@ -64,7 +64,7 @@ from torchrl.modules import WorldModel
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import load_detector
-from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
+from cstwm_torchrl.planning.objective import REWARD_INPUTS, RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
@@ -174,6 +174,26 @@ class LatentHeadEvidence(nn.Module):
         return evidence_from_head(reading).to(latent.dtype).reshape(*batch, 2)
 
 
+class LatentClearance(nn.Module):
+    """The clearance and target-offset read-out of the objective's extra terms: a
+    :class:`~cstwm_torchrl.world_model.latent_head.LatentClearanceHead` on the imagined latent.
+
+    Args:
+        head: latents [B, C, h, w] -> (clearance m, target offset in [-1, 1]) [B, 2].
+
+    Input ``latent`` [..., C, h, w]; outputs ``clearance`` [...] (m) and ``target_offset`` [...].
+    """
+
+    def __init__(self, head: nn.Module):
+        super().__init__()
+        self.head = head
+
+    def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        batch = latent.shape[:-3]
+        reading = self.head(latent.reshape(-1, *latent.shape[-3:])).to(latent.dtype)
+        return reading[:, 0].reshape(batch), reading[:, 1].reshape(batch)
+
+
 class Kinematics(nn.Module):
     """x_{t+1} = f_x(x_t, a_t) (exact arc integration over dt) and the planar displacement |p_{t+1} - p_t|.
 
@@ -224,16 +244,32 @@ def world_model_modules(world_model: DiffusionTransition, sampling_steps: int = 
         >>> out = imagine_candidates(step, start, actions)     # start batch [B], actions [B, N, T, 3]
     """
     transition = transition_modules(world_model, sampling_steps, use_cache, readout, seed, common_noise)
-    return TensorDictSequential(*transition, *objective_modules(world_model.transition.robot, reward))
+    objective = objective_modules(world_model.transition.robot, reward)
+    check_objective_inputs(transition, objective)
+    return TensorDictSequential(*transition, *objective)
+
+
+def check_objective_inputs(transition: list[TensorDictModule], objective: list[TensorDictModule]) -> None:
+    """Raise unless every entry the reward module (``objective[1]``, of :func:`objective_modules`) reads is
+    a start-state key, the action, or written by the ``transition`` modules or the kinematics, naming the
+    missing ones: an objective whose clearance or centring term is on needs a world model that reads that
+    value out of the imagined state."""
+    available = {*STATE_KEYS, "action", *(k for m in (*transition, objective[0]) for k in m.out_keys)}
+    missing = [key for key in objective[1].in_keys if key not in available]
+    if missing:
+        raise ValueError(f"the objective reads {missing}, which this world model's imagined state does not "
+                         f"have (it has {sorted(available)}); plan with an objective without those "
+                         f"terms (RewardConfig.preset('paper')) or add a read-out that writes them")
 
 
 def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> list[TensorDictModule]:
     """Steps 3-5 of the module docstring, after the evidence of the next view is known: kinematics,
-    reward (default :class:`TrackingReward` with the paper's weights) and ``action -> prev_action``."""
+    reward (default :class:`TrackingReward` with the paper's weights; it reads its ``in_keys``, by
+    default the paper's four) and ``action -> prev_action``."""
+    reward = reward if reward is not None else TrackingReward(RewardConfig(), robot)
     return [
         TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"]),
-        TensorDictModule(reward if reward is not None else TrackingReward(RewardConfig(), robot),
-                         in_keys=["evidence", "action", "prev_action", "displacement"], out_keys=["reward"]),
+        TensorDictModule(reward, in_keys=list(getattr(reward, "in_keys", REWARD_INPUTS)), out_keys=["reward"]),
         TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["prev_action"]),
     ]
 
@@ -407,9 +443,11 @@ def tracking_world_model(transition: DiffusionTransition, codec=None, detector=N
                          f"imagines {latent_shape}")
     if decoder and codec is None:
         raise ValueError("decoder=True needs the codec")
-    kinematics, reward_module, carry = objective_modules(transition.transition.robot, reward)
-    dynamics = TensorDictSequential(
-        *transition_modules(transition, sampling_steps, use_cache, readout, seed, common_noise), kinematics)
+    objective = objective_modules(transition.transition.robot, reward)
+    steps = transition_modules(transition, sampling_steps, use_cache, readout, seed, common_noise)
+    check_objective_inputs(steps, objective)
+    kinematics, reward_module, carry = objective
+    dynamics = TensorDictSequential(*steps, kinematics)
     view_decoder = TensorDictModule(ViewDecoder(codec), in_keys=["latent"], out_keys=["rgb"]) if decoder else None
     return WorldModel(tracking_encoder(codec, detector), dynamics, TensorDictSequential(reward_module, carry),
                       decoder=view_decoder)

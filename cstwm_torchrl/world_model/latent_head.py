@@ -1,4 +1,5 @@
-"""A separately trained latent evidence head: H from a VAE latent alone (the paper's App. D baseline).
+"""Heads trained on their own on VAE latents: the latent evidence head (the paper's App. D baseline) and
+the clearance head (beyond the paper).
 
 The world model's own evidence head is trained jointly with the transition, so its loss
 also shapes the dynamics. The paper's tab:evidence_readout compares it with a head trained
@@ -11,9 +12,19 @@ It reads ``latent`` [B, C, h, w] (scaled VAE latents, :class:`~cstwm_torchrl.wor
 and returns a reading in the evidence head's format [B, 2] = (H_vis, sqrt(H_area))
 (:func:`~cstwm_torchrl.world_model.diffusion.head_target`), both in [0, 1].
 
+:class:`LatentClearanceHead` has the same network and reads the two values of the tracking objective's
+extra terms (:mod:`cstwm_torchrl.planning.objective`) that no map or depth sensor gives at test time:
+[B, 2] = (c, u), the robot disc's clearance c in metres (its signed distance to the nearest obstacle or
+person, :meth:`cstwm_envs.world.PlanarWorld.clearance`) and the target box's horizontal offset u in
+[-1, 1] (:func:`~cstwm_torchrl.planning.objective.box_offset`). Its labels come from the scene geometry
+and the detector's labels at training time only (``recipes/train_clearance_head.py``); a planner reads it
+on the imagined latents (:class:`~cstwm_torchrl.planning.world_model_env.LatentClearance`).
+
 Example:
     >>> head = LatentEvidenceHead(LatentHeadConfig(latent_channels=4, latent_size=16))
     >>> head(torch.zeros(8, 4, 16, 16)).shape
+    torch.Size([8, 2])
+    >>> LatentClearanceHead()(torch.zeros(8, 4, 16, 16)).shape     # (clearance m, target offset)
     torch.Size([8, 2])
 """
 
@@ -70,6 +81,7 @@ class LatentEvidenceHead(CheckpointMixin, nn.Module):
     """
 
     config_class = LatentHeadConfig
+    outputs = 2
 
     def __init__(self, config: LatentHeadConfig = LatentHeadConfig()):
         super().__init__()
@@ -80,10 +92,10 @@ class LatentEvidenceHead(CheckpointMixin, nn.Module):
                        nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
             previous = c
         self.features = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
-        self.mlp = nn.Sequential(nn.Linear(previous, config.hidden), nn.SiLU(), nn.Linear(config.hidden, 2))
+        self.mlp = nn.Sequential(nn.Linear(previous, config.hidden), nn.SiLU(), nn.Linear(config.hidden, self.outputs))
 
     def logits(self, latent: torch.Tensor) -> torch.Tensor:
-        """The two pre-sigmoid outputs [B, 2] (for training)."""
+        """The raw outputs [B, 2] before the output map (for training)."""
         c, s = self.config.latent_channels, self.config.latent_size
         if latent.ndim != 4 or tuple(latent.shape[1:]) != (c, s, s):
             raise ValueError(f"latent must be [B, {c}, {s}, {s}], got {tuple(latent.shape)}")
@@ -93,4 +105,21 @@ class LatentEvidenceHead(CheckpointMixin, nn.Module):
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
         return self.logits(latent).sigmoid()
+
+
+# the clearance head on the shipped cpu VAE's latents (`make clearance-head`); provenance.json beside it
+SHIPPED_CLEARANCE_HEAD = SHIPPED_CHECKPOINTS / "clearance_head_cpu"
+
+
+class LatentClearanceHead(LatentEvidenceHead):
+    """(clearance c in metres, target offset u in [-1, 1]) [B, 2] from latents [B, C, h, w]: the network of
+    :class:`LatentEvidenceHead`, its outputs mapped by identity (c) and tanh (u); see the module docstring.
+
+    Args:
+        config: :class:`LatentHeadConfig`.
+    """
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        raw = self.logits(latent)
+        return torch.stack([raw[:, 0], raw[:, 1].tanh()], 1)
 

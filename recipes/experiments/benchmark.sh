@@ -10,11 +10,12 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                                 # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 BASE_METHODS=${BASE_METHODS:-pid bc expert random cst-wm}  # the methods every run of this table has
 WM_METHODS=${WM_METHODS:-}                                 # trained transitions planned the same way (label=run/best ...)
 PAPER_PLANNER=${PAPER_PLANNER:---rate-limit penalise}      # the paper's A_valid penalty; everything in results/benchmark keeps it
 BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}          # the record store and report
 
 make setup
-$PY recipes/benchmark.py --preset full --methods $BASE_METHODS $WM_METHODS $PAPER_PLANNER \
+$PY recipes/benchmark.py --preset full --methods $BASE_METHODS $WM_METHODS $PAPER_PLANNER $STOP_SEMANTICS \
   --out "$BENCHMARK_OUT"

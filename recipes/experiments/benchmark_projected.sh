@@ -10,6 +10,7 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                                   # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 PROJECTED_OUT=${PROJECTED_OUT:-results/benchmark_projected}  # this table's record store and report
 BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}            # the paper-planner store that sim-cem is added to
 PAPER_PLANNER=${PAPER_PLANNER:---rate-limit penalise}        # the paper's A_valid penalty, for the run into BENCHMARK_OUT only
@@ -17,10 +18,10 @@ RECOVERY_PROTOCOLS=${RECOVERY_PROTOCOLS:-short_occlusion long_occlusion out_of_v
 SEED_METHODS=${SEED_METHODS:-cst-wm.seed1=runs/cpu_full_seed1/best cst-wm.seed2=runs/cpu_full_seed2/best}  # from seeds.sh
 
 make setup
-$PY recipes/benchmark.py --preset full --methods sim-cem cst-wm pid --protocols standard --out "$PROJECTED_OUT"
+$PY recipes/benchmark.py --preset full --methods sim-cem cst-wm pid --protocols standard $STOP_SEMANTICS --out "$PROJECTED_OUT"
 $PY recipes/benchmark.py --preset full --methods cst-wm pid \
-  --protocols $RECOVERY_PROTOCOLS --out "$PROJECTED_OUT"
-$PY recipes/benchmark.py --preset full --methods sim-cem --protocols long_occlusion --out "$PROJECTED_OUT"
-$PY recipes/benchmark.py --preset full --methods sim-cem --protocols standard $PAPER_PLANNER --out "$BENCHMARK_OUT"
+  --protocols $RECOVERY_PROTOCOLS $STOP_SEMANTICS --out "$PROJECTED_OUT"
+$PY recipes/benchmark.py --preset full --methods sim-cem --protocols long_occlusion $STOP_SEMANTICS --out "$PROJECTED_OUT"
+$PY recipes/benchmark.py --preset full --methods sim-cem --protocols standard $PAPER_PLANNER $STOP_SEMANTICS --out "$BENCHMARK_OUT"
 $PY recipes/benchmark.py --preset full --methods $SEED_METHODS \
-  --protocols standard --out "$PROJECTED_OUT"
+  --protocols standard $STOP_SEMANTICS --out "$PROJECTED_OUT"

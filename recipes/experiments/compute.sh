@@ -9,6 +9,7 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                             # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 COMPUTE_METHOD=${COMPUTE_METHOD:-cst-wm@robot}         # the shipped cst-wm at the robot planner budget
 PROTOCOLS=${PROTOCOLS:-short_occlusion long_occlusion out_of_view distractor_crossing}  # the recovery protocols
 PAPER_PLANNER=${PAPER_PLANNER:---rate-limit penalise}  # the paper's A_valid penalty; everything in results/benchmark keeps it
@@ -16,4 +17,4 @@ BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}      # the record store and re
 
 make setup
 $PY recipes/benchmark.py --preset full --methods "$COMPUTE_METHOD" \
-  --protocols $PROTOCOLS $PAPER_PLANNER --out "$BENCHMARK_OUT"
+  --protocols $PROTOCOLS $PAPER_PLANNER $STOP_SEMANTICS --out "$BENCHMARK_OUT"

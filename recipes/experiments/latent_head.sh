@@ -8,6 +8,7 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                             # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 WORLD_MODEL=${WORLD_MODEL:-cstwm_torchrl/checkpoints/cstwm_cpu}  # the transition that imagines
 LATENT_HEAD=${LATENT_HEAD:-cstwm_torchrl/checkpoints/latent_head_cpu}  # the head that reads its latents
 PAPER_PLANNER=${PAPER_PLANNER:---rate-limit penalise}  # the paper's A_valid penalty; everything in results/benchmark keeps it
@@ -16,4 +17,4 @@ BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}      # the record store and re
 make setup
 $PY recipes/benchmark.py --preset full \
   --methods "cst-wm-latent-head=$WORLD_MODEL+$LATENT_HEAD" \
-  $PAPER_PLANNER --out "$BENCHMARK_OUT"
+  $PAPER_PLANNER $STOP_SEMANTICS --out "$BENCHMARK_OUT"

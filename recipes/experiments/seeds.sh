@@ -10,6 +10,7 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                             # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 SEEDS=${SEEDS:-1 2}                                    # training seeds; run k goes to runs/cpu_full_seedk
 SEED_STEPS=${SEED_STEPS:-4000}                         # training steps of each
 PAPER_PLANNER=${PAPER_PLANNER:---rate-limit penalise}  # the paper's A_valid penalty; everything in results/benchmark keeps it
@@ -22,4 +23,4 @@ for s in $SEEDS; do
   methods+=("cst-wm.seed$s=runs/cpu_full_seed$s/best")
 done
 $PY recipes/benchmark.py --preset full --methods "${methods[@]}" \
-  $PAPER_PLANNER --out "$BENCHMARK_OUT"
+  $PAPER_PLANNER $STOP_SEMANTICS --out "$BENCHMARK_OUT"

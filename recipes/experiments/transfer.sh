@@ -9,6 +9,7 @@ set -f  # the settings below are split into words; never expand them as file pat
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}                                 # the project's interpreter
+STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 TRAIN_FAMILY=${TRAIN_FAMILY:-apartment}                    # the one scene family it is trained on
 TRANSFER_RUN=${TRANSFER_RUN:-runs/cpu_full_$TRAIN_FAMILY}  # its training run
 TEST_FAMILIES=${TEST_FAMILIES:-hall}                       # the unseen families it is planned on
@@ -18,4 +19,4 @@ BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}          # the record store an
 make latents
 [ -f "$TRANSFER_RUN/provenance.json" ] || make world-model FAMILIES="$TRAIN_FAMILY" RUN="$TRANSFER_RUN"
 $PY recipes/benchmark.py --preset full --methods "transfer_$TRAIN_FAMILY=$TRANSFER_RUN/best" --families $TEST_FAMILIES \
-  $PAPER_PLANNER --out "$BENCHMARK_OUT"
+  $PAPER_PLANNER $STOP_SEMANTICS --out "$BENCHMARK_OUT"

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The closed-loop benchmark under EVT-Bench's episode semantics (the task default, contact="slide": the robot
+# slides along obstacles, an episode ends within 0.5 m of the target, when the target is lost, or at the step
+# limit): results/benchmark_evt/report.md, on the 50 test episodes (5 protocols x 2 families x 5).
+# The non-planning methods first (minutes), then CST-WM with the tracking objective (its clearance head reading
+# the imagined latents) and with the paper's, on the standard and long-occlusion cells, then CEM on the
+# simulator with the tracking objective (privileged clearance: the ceiling), then everything on the rest.
+# Needs: `make setup` (run here); the adapted NWM and w/o masking need their runs (WM_METHODS).
+# Takes: minutes for the first command; about 9 minutes per CST-WM episode and 18 per sim-cem episode on one
+# core after that. Resumable; start several at once on other methods or cells, they share the directory.
+set -euo pipefail
+set -f  # the settings below are split into words; never expand them as file patterns
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+
+PY=${PY:-.venv/bin/python}                                   # the project's interpreter
+EVT_OUT=${EVT_OUT:-results/benchmark_evt}                    # the record store and report
+BASE_METHODS=${BASE_METHODS:-expert pid bc random}           # the methods that do not plan
+PLANNERS=${PLANNERS:-cst-wm:tracking cst-wm}                 # CST-WM with the tracking and with the paper's objective
+CEILING=${CEILING:-sim-cem:tracking}                         # CEM on the simulator, privileged clearance
+WM_METHODS=${WM_METHODS:-}                                   # e.g. "nwm=runs/cpu_nwm/best:tracking no_mask=runs/cpu_no_mask/best:tracking"
+FIRST_PROTOCOLS=${FIRST_PROTOCOLS:-standard long_occlusion}  # the planners' cells run first
+
+make setup
+$PY recipes/benchmark.py --preset full --methods $BASE_METHODS --out "$EVT_OUT"
+$PY recipes/benchmark.py --preset full --methods $PLANNERS $WM_METHODS --protocols $FIRST_PROTOCOLS --out "$EVT_OUT"
+$PY recipes/benchmark.py --preset full --methods $CEILING --protocols standard --out "$EVT_OUT"
+$PY recipes/benchmark.py --preset full --methods $PLANNERS $WM_METHODS $CEILING --out "$EVT_OUT"
