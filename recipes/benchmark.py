@@ -2,7 +2,7 @@
 
 Usage (from the repository root):
 
-    python recipes/benchmark.py --preset demo --out results/demo            # make demo, about 10 min
+    python recipes/benchmark.py --preset demo --out results/demo            # make demo, about 30 min
     python recipes/benchmark.py --preset full --out results/benchmark \
         --methods cst-wm pid bc expert random nwm=runs/cpu_nwm/best no_mask=runs/cpu_no_mask/best
     python recipes/benchmark.py --preset quick --methods cst-wm pid --out /tmp/smoke   # minutes
@@ -17,12 +17,12 @@ preset     methods               protocols                split  families    eps
 =========  ====================  =======================  =====  ==========  =====  =========
 ``quick``  cst-wm, pid           standard,                val    hall        1      20
                                  distractor_crossing
-``demo``   cst-wm, pid           standard, long_occlusion test   apartment   3      200
+``demo``   cst-wm, pid           standard, long_occlusion test   apartment   2      200
 ``full``   cst-wm, pid, bc,      all five                 test   both        5      200
            expert, random
 =========  ====================  =======================  =====  ==========  =====  =========
 
-Methods are written ``name[.seedK][=checkpoint[+latent_head]][@budget]`` (see
+Methods are written ``name[.seedK][=checkpoint[+latent_head]][@budget][:objective]`` (see
 :mod:`cstwm_torchrl.evaluation.methods`): ``cst-wm`` is the shipped cpu checkpoint, ``NAME=DIR`` any
 other transition checkpoint planned the same way, ``@robot`` another planner budget. A directory is
 resumable: rerun the same command and only the missing episodes run; ``--report-only`` rewrites the

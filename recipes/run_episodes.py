@@ -11,7 +11,7 @@ Usage (from the repository root):
 
 One method on one cell; ``recipes/benchmark.py`` runs many methods and cells with the same
 episode loop (:func:`cstwm_torchrl.evaluation.run_episode`), the same methods (written as there:
-``cst-wm``, ``sim-cem``, ``pid``, ``bc``, ``expert``, ``random`` or ``NAME=DIR[+HEAD][@BUDGET]``,
+``cst-wm``, ``sim-cem``, ``pid``, ``bc``, ``expert``, ``random`` or ``NAME=DIR[+HEAD][@BUDGET][:OBJECTIVE]``,
 :class:`~cstwm_torchrl.evaluation.methods.MethodSpec`) and the same policies
 (:func:`cstwm_torchrl.evaluation.build_method`). Writes ``OUT/episodes.json`` (per-episode
 metrics and settings), ``OUT/summary.json`` (means with 95% bootstrap intervals), ``OUT/summary.md``
@@ -58,7 +58,7 @@ class Args:
     out: Path
     """The output directory."""
     method: MethodArg = MethodSpec("expert")
-    """The method, written as the benchmark's (name[.seedK][=DIR[+HEAD]][@BUDGET])."""
+    """The method, written as the benchmark's (name[.seedK][=DIR[+HEAD]][@BUDGET][:OBJECTIVE])."""
     family: Literal[cstwm_envs.FAMILIES] = TaskConfig.scene_family
     split: Literal[tuple(cstwm_envs.SPLITS)] = "val"
     protocol: Literal[cstwm_envs.PROTOCOLS] = TaskConfig.protocol

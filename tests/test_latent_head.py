@@ -68,3 +68,56 @@ def test_training_learns_a_latent_signal(recipe):
     assert recipe("train_latent_head").evaluate(head, vz, vy) == {k: v for k, v in best.items() if k != "epoch"}
     with pytest.raises(ValueError, match=r"\[N, 2\]"):
         recipe("train_latent_head").train(z, y * 2, vz, vy, TINY, 1, 64, 1e-3, 0, progress=False)
+
+
+# --------------------------------------------------------------------------- the clearance head
+def test_clearance_head_outputs_metres_and_a_bounded_offset_and_loads_as_itself(tmp_path):
+    from cstwm_torchrl.world_model.latent_head import LatentClearanceHead
+
+    head = LatentClearanceHead(TINY).eval()
+    reading = head(5 * torch.randn(6, 4, 8, 8))
+    assert reading.shape == (6, 2) and (reading[:, 1].abs() <= 1).all()
+    head.save(tmp_path / "clearance")
+    assert torch.equal(LatentClearanceHead.load(tmp_path / "clearance")(torch.ones(1, 4, 8, 8)),
+                       head(torch.ones(1, 4, 8, 8)))
+    with pytest.raises(ValueError, match="not a LatentEvidenceHead"):  # the two heads never load as each other
+        LatentEvidenceHead.load(tmp_path / "clearance")
+
+
+def test_the_shipped_clearance_head_and_its_val_figures():
+    import json
+
+    from cstwm_torchrl.data.datasets import trained_families
+    from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD, LatentClearanceHead
+
+    head = LatentClearanceHead.load(SHIPPED_CLEARANCE_HEAD)
+    assert head(torch.zeros(2, *head.config.latent_shape)).shape == (2, 2)
+    provenance = json.loads((SHIPPED_CLEARANCE_HEAD / "provenance.json").read_text())
+    for figures in (provenance["val"], provenance["val_imagined"]):  # better than chance at telling contacts
+        assert figures["auroc_contact"] > 0.7 and figures["mae_clearance"] < 0.3 and figures["contact_rows"] > 50
+    assert trained_families(SHIPPED_CLEARANCE_HEAD) == ["apartment", "hall"]
+
+
+def test_clearance_training_learns_a_latent_signal_and_flips_the_offset(recipe):
+    train_clearance = recipe("train_clearance_head")
+
+    def synthetic(n, seed):  # channel 0 says how near a wall is, channel 1's left/right balance where the target is
+        g = torch.Generator().manual_seed(seed)
+        clearance, offset = torch.rand(n, generator=g), 2 * torch.rand(n, generator=g) - 1
+        z = 0.3 * torch.randn(n, 4, 8, 8, generator=g)
+        z[:, 0] += 3 * clearance[:, None, None]
+        z[:, 1, :, :4] += 2 * offset[:, None, None]
+        z[:, 1, :, 4:] -= 2 * offset[:, None, None]
+        return z, torch.stack([clearance, offset, torch.ones(n)], 1)
+
+    z, y = synthetic(512, 0)
+    vz, vy = synthetic(256, 1)
+    flipped_z, flipped_y = train_clearance.augment(z, y, torch.Generator().manual_seed(0), noise=0.0)
+    flips = (flipped_y[:, 1] != y[:, 1])
+    assert 0.3 < flips.float().mean() < 0.7 and torch.equal(flipped_y[flips, 1], -y[flips, 1])
+    assert torch.equal(flipped_y[:, 0], y[:, 0])  # a mirrored view is as far from the walls
+    head, history = train_clearance.train(z, y, vz, vy, TINY, epochs=8, batch_size=32, lr=1e-2, seed=0, progress=False)
+    best = min(history, key=lambda h: h["loss"])
+    assert best["mae_clearance"] < 0.1 and best["mae_offset_visible"] < 0.2, best
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        train_clearance.train(z, y[:, :2], vz, vy, TINY, 1, 64, 1e-3, 0, progress=False)

@@ -178,3 +178,22 @@ def test_an_objective_is_written_as_a_preset_with_fields_replaced():
                          ("tracking,centring_weight=-1", "must be a finite number >= 0")):
         with pytest.raises(ValueError, match=message):
             RewardConfig.parse(bad)
+
+
+def test_the_reward_module_reads_its_in_keys_in_order_whichever_terms_are_on():
+    """Positional inputs follow in_keys, as a TensorDictModule passes them: with only the centring term on,
+    the fifth input is the target offset, not a clearance."""
+    from tensordict import TensorDict
+
+    n = 4
+    state = TensorDict(evidence=torch.tensor([[1.0, TASK_TARGET_SCALE ** 2]]).expand(n, 2), action=torch.zeros(n, 3),
+                       prev_action=torch.zeros(n, 3), displacement=torch.zeros(n), clearance=torch.zeros(n),
+                       target_offset=torch.tensor([0.0, 0.5, -1.0, 1.0]), batch_size=[n])
+    for overrides, expected in ((dict(clearance_weight=0.0), 1 - 0.5 * state["target_offset"].abs()),
+                                (dict(centring_weight=0.0), torch.full((n,), 1 - 2.0)),
+                                ({}, 1 - 2.0 - 0.5 * state["target_offset"].abs())):
+        reward = TrackingReward(RewardConfig.preset("tracking", **overrides), ROBOT)
+        module = TensorDictModule(reward, in_keys=reward.in_keys, out_keys=["reward"])
+        torch.testing.assert_close(module(state.clone())["reward"][:, 0], expected)
+    with pytest.raises(ValueError, match="6 inputs were given"):
+        TrackingReward(RewardConfig.preset("tracking", centring_weight=0.0))(*[state[k] for k in reward.in_keys])

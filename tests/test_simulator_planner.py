@@ -85,8 +85,8 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     poses = torch.stack(poses)
     displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
     previous = torch.cat([td["prev_action"][None], plan[:-1]])
-    expected = reward(torch.stack(evidence), plan, previous, displacement, torch.stack(clearance),
-                      torch.stack(offset)).sum()
+    expected = reward(torch.stack(evidence), plan, previous, displacement, clearance=torch.stack(clearance),
+                      target_offset=torch.stack(offset)).sum()
     assert 0 < min(clearance) < 2.0  # within the (widened) margin: the clearance term is part of the return
     torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)
     torch.testing.assert_close(out["plan_evidence"], torch.stack(evidence), rtol=0, atol=0)

@@ -24,7 +24,7 @@ class BenchmarkConfig:
     :mod:`cstwm_envs.scenes`), so every method sees the same scenes, humanoid paths and events.
 
     Args:
-        methods: the methods (:class:`MethodSpec`; strings ``name[.seedK][=checkpoint[+latent_head]][@budget]``
+        methods: the methods (:class:`MethodSpec`; strings ``name[.seedK][=checkpoint[+latent_head]][@budget][:objective]``
             are parsed).
         protocols: of :data:`cstwm_envs.PROTOCOLS`.
         families: scene families (of :data:`cstwm_envs.FAMILIES`).
@@ -109,8 +109,9 @@ PRESETS = {
     # 20 steps: the shortest episode a recovery protocol's event fits in (distractor_crossing's)
     "quick": BenchmarkConfig(protocols=["standard", "distractor_crossing"], families=["hall"], split="val", episodes=1,
                              max_steps=20),
+    # 2 episodes: under the slide semantics a planner's episode runs its 200 steps (about 30 minutes in all)
     "demo": BenchmarkConfig(protocols=["standard", "long_occlusion"], families=["apartment"], split="test",
-                            episodes=3),
+                            episodes=2),
     "full": BenchmarkConfig(methods=[MethodSpec(m) for m in ("cst-wm", "pid", "bc", "expert", "random")],
                             protocols=list(cstwm_envs.PROTOCOLS), families=list(cstwm_envs.FAMILIES), split="test",
                             episodes=5),

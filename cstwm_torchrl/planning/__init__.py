@@ -1,6 +1,7 @@
 """Planning with the world model (the paper's Figure 2c): imagine N candidates, score, refit, act.
 
-- :mod:`~cstwm_torchrl.planning.objective`: :class:`TrackingReward`, the paper's objective (Eq. reward).
+- :mod:`~cstwm_torchrl.planning.objective`: :class:`TrackingReward`, the paper's objective (Eq. reward) and
+  its clearance and centring terms; :class:`RewardConfig` and the named objectives.
 - :mod:`~cstwm_torchrl.planning.world_model_env`: :func:`tracking_world_model`, CST-WM as a
   ``torchrl.modules.WorldModel``; :class:`ImaginedTrackingEnv`, its TorchRL ``WorldModelEnv`` (its
   key/shape table); and the evidence read-outs of imagined steps.

@@ -138,8 +138,9 @@ class RewardConfig:
 REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
-# Eq. (reward) exactly; "tracking" adds the clearance and centring terms (weights: docs/planning.md,
-# chosen on the val split).
+# Eq. (reward) exactly; "tracking" adds the clearance and centring terms, at weights set by hand (one
+# touch costs two steps of a seen target; an edge-of-image target half of one). The val sweep
+# (results/objective_sweep) measured them against their terms switched off: docs/planning.md.
 OBJECTIVES = {
     "paper": RewardConfig(target_scale=TASK_TARGET_SCALE),
     "tracking": RewardConfig(target_scale=TASK_TARGET_SCALE, clearance_weight=2.0, clearance_margin=0.30,
@@ -185,7 +186,8 @@ class TrackingReward(nn.Module):
     Inputs (module call): ``evidence`` [..., 2] = (H_vis, H_area) of the imagined next view,
     ``action`` [..., 3] a_t, ``prev_action`` [..., 3] a_{t-1}, ``displacement`` [...] |p_{t+1} - p_t| (m),
     and, when their terms are on (:attr:`in_keys`), ``clearance`` [...] c_{t+1} (m) and ``target_offset``
-    [...] u_{t+1} in [-1, 1]. Output: reward [..., 1].
+    [...] u_{t+1} in [-1, 1], by keyword or positionally in the order of :attr:`in_keys` (as a
+    ``TensorDictModule`` passes them). Output: reward [..., 1].
 
     Example:
         >>> reward = TrackingReward(RewardConfig(), RobotConfig())
@@ -203,8 +205,15 @@ class TrackingReward(nn.Module):
         return list(self.config.inputs)
 
     def forward(self, evidence: torch.Tensor, action: torch.Tensor, prev_action: torch.Tensor,
-                displacement: torch.Tensor, clearance: torch.Tensor | None = None,
+                displacement: torch.Tensor, *terms: torch.Tensor, clearance: torch.Tensor | None = None,
                 target_offset: torch.Tensor | None = None) -> torch.Tensor:
+        # positional inputs after the paper's four are those of in_keys (a TensorDictModule passes them so)
+        extra = self.config.inputs[len(REWARD_INPUTS):]
+        if len(terms) > len(extra):
+            raise ValueError(f"this objective reads {list(self.config.inputs)}: {len(REWARD_INPUTS) + len(terms)} "
+                             f"inputs were given")
+        given = dict(zip(extra, terms))
+        clearance, target_offset = given.get("clearance", clearance), given.get("target_offset", target_offset)
         if evidence.shape[-1] != 2 or evidence.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"evidence must be [..., 2] = (H_vis, H_area) with the action's batch shape "
                              f"{tuple(action.shape[:-1])}, got {tuple(evidence.shape)}")

@@ -186,7 +186,7 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
         poses = torch.cat([start_pose, sim["pose"]], 1)
         displacement = (poses[:, 1:, :2] - poses[:, :-1, :2]).norm(dim=-1)
         previous = torch.cat([state.get("prev_action")[0].to(candidates).expand(n, 1, 3), candidates[:, :-1]], 1)
-        reward = self.reward(sim["evidence"], candidates, previous, displacement, sim["clearance"],
-                             sim["target_offset"])[..., 0]  # [N, T]
+        reward = self.reward(sim["evidence"], candidates, previous, displacement, clearance=sim["clearance"],
+                             target_offset=sim["target_offset"])[..., 0]  # [N, T]
         reward[:, sim["steps"]:] = 0.0  # unsimulated steps past the episode's limit score alike
         return reward.sum(1)[None], sim["evidence"][None]

@@ -18,6 +18,8 @@ key                shape                 meaning
 ``prev_action``    [*N, 3] float         a_{t-1}, the previous (for t = 0: last executed) action
 ``action``         [*N, 3] float         a_t = (vx, vy, omega), bounded by the robot's box
 ``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
+``clearance``      [*N] float            c_{t+1}, the robot's clearance (m; only with a clearance read-out)
+``target_offset``  [*N] float            u_{t+1}, the target box's offset in [-1, 1] (the same)
 ``rgb``            [*N, S, S, 3] uint8   the decoded view (only with a decoder)
 =================  ====================  ===============================================
 
@@ -29,7 +31,9 @@ next one (no ``("next", ...)`` sub-tensordict to move back):
    head_evidence``, S DDIM passes with the step context cached;
 2. evidence read-out (:class:`HeadEvidence`): ``head_evidence -> evidence``, the head's
    (H_vis, sqrt(H_area)) back in detector format; :class:`DecodedViewEvidence` instead
-   decodes the latent and runs a detector on the view (App. D "decode and detect");
+   decodes the latent and runs a detector on the view (App. D "decode and detect"); an
+   objective with the clearance or centring term adds :class:`LatentClearance`
+   (``latent -> clearance, target_offset``) after it;
 3. kinematics (:class:`Kinematics`): ``pose, action -> pose, displacement``, x_{t+1} = f_x(x_t, a_t);
 4. reward (:class:`~cstwm_torchrl.planning.objective.TrackingReward`): ``evidence, action, prev_action,
    displacement -> reward``;
