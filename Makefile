@@ -12,8 +12,8 @@ STAMP := $(VENV)/.cstwm-setup
 setup:
 	@VENV=$(VENV) bash scripts/setup.sh
 
-# The main job: CST-WM (the shipped cpu checkpoint, CEM at the cpu budget) and the PID tracker on the first three
-# held-out apartment test scenes, standard and long-occlusion protocols; prints the tables, writes results/demo (about 10 min).
+# The main job: CST-WM (the shipped cpu checkpoint, CEM at the cpu budget) and the PID tracker on the first two
+# held-out apartment test scenes, standard and long-occlusion protocols; prints the tables, writes results/demo (about 10 min; at most 30).
 demo: setup
 	$(PY) recipes/benchmark.py --preset demo --out results/demo
 
@@ -77,7 +77,7 @@ latent-head: latents
 	OMP_NUM_THREADS=1 $(PY) recipes/train_latent_head.py --latents vae_cpu --train $(TRAIN_SETS) --val $(VAL_SETS) \
 	  --out cstwm_torchrl/checkpoints/latent_head_cpu
 
-# The clearance head's data (slide semantics, with the clearance label; about 25 minutes on one core): per
+# The clearance head's data (slide semantics, with the clearance label; about 10 minutes, one worker): per
 # family, 20 train + 5 val standard episodes of the noisy expert, and 15 train + 5 val whose bursts run past the
 # expert's braking, into walls, furniture and people (raw bursts); then their latents.
 CLEARANCE_SETS := $(foreach f,apartment hall,data/evt/$(f) data/evt/$(f)_walls)

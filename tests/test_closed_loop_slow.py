@@ -10,7 +10,8 @@ pytestmark = pytest.mark.slow
 
 
 def mean_metric(policy_name, protocol, family, episodes, key):
-    env = make_env(family, "val", protocol, max_episode_steps=200, episode_seeds=range(episodes))
+    # the strict semantics of the table these episodes are in (docs/benchmark.md#episodes-you-can-look-at)
+    env = make_env(family, "val", protocol, max_episode_steps=200, episode_seeds=range(episodes), contact="stop")
     # the PID tracker reads the shipped RGB detector, as in the benchmark
     policy = build_method(MethodSpec(policy_name), task_of(env).robot_config)
     values = [run_episode(env, policy, 200)["metrics"][key] for _ in range(episodes)]

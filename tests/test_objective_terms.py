@@ -61,11 +61,13 @@ def test_task_reports_the_clearance_of_every_step(make_task):
 def test_named_objectives_paper_is_the_papers_equation_and_tracking_adds_the_terms():
     assert RewardConfig.preset("paper") == RewardConfig(target_scale=TASK_TARGET_SCALE)
     assert RewardConfig.preset("paper").inputs == ("evidence", "action", "prev_action", "displacement")
-    tracking = RewardConfig.preset("tracking")
-    assert tracking.clearance_weight > 0 and tracking.centring_weight > 0
-    assert TrackingReward(tracking).in_keys == ["evidence", "action", "prev_action", "displacement", "clearance",
-                                                "target_offset"]
-    assert RewardConfig.preset("tracking", centring_weight=0).inputs[-1] == "clearance"
+    tracking = RewardConfig.preset("tracking")  # the val sweep's choice: the centring term, the clearance term off
+    assert tracking.clearance_weight == 0 and tracking.centring_weight > 0 and tracking.clearance_margin > 0
+    assert TrackingReward(tracking).in_keys == ["evidence", "action", "prev_action", "displacement", "target_offset"]
+    both = RewardConfig.preset("tracking", clearance_weight=2.0)
+    assert TrackingReward(both).in_keys == ["evidence", "action", "prev_action", "displacement", "clearance",
+                                            "target_offset"]
+    assert RewardConfig.preset("tracking", clearance_weight=2.0, centring_weight=0).inputs[-1] == "clearance"
     assert set(OBJECTIVES) == {"paper", "tracking"}
     with pytest.raises(ValueError, match="unknown objective 'nice'; choose one of"):
         RewardConfig.preset("nice")
@@ -145,7 +147,8 @@ def tiny_world_model():
 def test_a_world_model_without_the_read_outs_is_refused_the_extra_terms():
     with pytest.raises(ValueError, match=r"the objective reads \['clearance', 'target_offset'\], which this world "
                                          r"model's imagined state does not have"):
-        world_model_modules(tiny_world_model(), 2, reward=TrackingReward(RewardConfig.preset("tracking"), ROBOT))
+        world_model_modules(tiny_world_model(), 2, reward=TrackingReward(
+            RewardConfig.preset("tracking", clearance_weight=2.0), ROBOT))
     with pytest.raises(ValueError, match=r"reads \['clearance'\]"):
         ImaginedTrackingEnv.from_world_model(tiny_world_model(), 2, reward=TrackingReward(
             RewardConfig.preset("paper", clearance_weight=1.0), ROBOT))
@@ -169,9 +172,11 @@ def test_an_objective_is_written_as_a_preset_with_fields_replaced():
     assert RewardConfig.parse("tracking") == RewardConfig.preset("tracking")
     assert RewardConfig.parse("tracking,centring_weight=0,clearance_margin=0.5") == RewardConfig.preset(
         "tracking", centring_weight=0.0, clearance_margin=0.5)
-    spec = MethodSpec.parse("cst-wm:tracking,centring_weight=0")
-    assert spec.label == "cst-wm:tracking,centring_weight=0" and spec.clearance_head is not None  # clearance still on
-    assert MethodSpec.parse("cst-wm:paper,clearance_weight=0").clearance_head is None
+    spec = MethodSpec.parse("cst-wm:tracking,centring_weight=0,clearance_weight=2")
+    assert spec.label == "cst-wm:tracking,centring_weight=0,clearance_weight=2" and spec.clearance_head is not None
+    assert MethodSpec.parse("cst-wm:tracking").clearance_head is not None  # the centring term's offset
+    assert MethodSpec.parse("cst-wm:tracking,centring_weight=0").clearance_head is None  # no term left to read
+    assert MethodSpec.parse("sim-cem:tracking").clearance_head is None  # the simulator reads both itself
     for bad, message in (("tracking,speed=1", "'speed=1' is not FIELD=VALUE with a field of RewardConfig"),
                          ("tracking,centring_weight", "is not FIELD=VALUE"),
                          ("tracking,centring_weight=lots", "centring_weight must be a number, got 'lots'"),
@@ -189,11 +194,11 @@ def test_the_reward_module_reads_its_in_keys_in_order_whichever_terms_are_on():
     state = TensorDict(evidence=torch.tensor([[1.0, TASK_TARGET_SCALE ** 2]]).expand(n, 2), action=torch.zeros(n, 3),
                        prev_action=torch.zeros(n, 3), displacement=torch.zeros(n), clearance=torch.zeros(n),
                        target_offset=torch.tensor([0.0, 0.5, -1.0, 1.0]), batch_size=[n])
-    for overrides, expected in ((dict(clearance_weight=0.0), 1 - 0.5 * state["target_offset"].abs()),
-                                (dict(centring_weight=0.0), torch.full((n,), 1 - 2.0)),
-                                ({}, 1 - 2.0 - 0.5 * state["target_offset"].abs())):
+    for overrides, expected in (({}, 1 - 0.5 * state["target_offset"].abs()),
+                                (dict(clearance_weight=2.0, centring_weight=0.0), torch.full((n,), 1 - 2.0)),
+                                (dict(clearance_weight=2.0), 1 - 2.0 - 0.5 * state["target_offset"].abs())):
         reward = TrackingReward(RewardConfig.preset("tracking", **overrides), ROBOT)
         module = TensorDictModule(reward, in_keys=reward.in_keys, out_keys=["reward"])
         torch.testing.assert_close(module(state.clone())["reward"][:, 0], expected)
     with pytest.raises(ValueError, match="6 inputs were given"):
-        TrackingReward(RewardConfig.preset("tracking", centring_weight=0.0))(*[state[k] for k in reward.in_keys])
+        TrackingReward(RewardConfig.preset("tracking"))(*[state[k] for k in reward.in_keys])

@@ -62,7 +62,7 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
 
 def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=10)).robot_config
-    reward = TrackingReward(RewardConfig.preset("tracking", clearance_margin=2.0), robot)  # every term counts
+    reward = TrackingReward(RewardConfig.preset("tracking", clearance_weight=2.0, clearance_margin=2.0), robot)  # every term counts
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
     assert planner.denoising_passes == 0

@@ -17,8 +17,8 @@ A method is a :class:`MethodSpec` (name, checkpoints, budget, objective, trainin
 
 ``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``, and
 ``:objective`` its objective (:data:`~cstwm_torchrl.planning.objective.OBJECTIVES`; default ``paper``,
-the paper's Eq.), e.g. ``sim-cem:tracking`` (clearance and centring terms), with fields replaced as
-``:tracking,centring_weight=0`` (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse`). Labels
+the paper's Eq.), e.g. ``cst-wm:tracking`` (the centring term), with fields replaced as
+``:tracking,clearance_weight=2`` (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse`). Labels
 ``NAME.seedK`` are training seeds of ``NAME`` (the report's spread over seeds). Each record names the
 scene families its learned part was trained on (:func:`method_train_families`) and the weights it came
 from (:func:`method_weights`: a digest per checkpoint the method loads).
@@ -82,7 +82,7 @@ class MethodSpec:
             (label ``name.seedK``; the report's spread over seeds); None for the method itself.
         objective: a planner's objective, ``NAME[,FIELD=VALUE...]``: a name of
             :data:`~cstwm_torchrl.planning.objective.OBJECTIVES` (``paper``: the paper's Eq.; ``tracking``: with
-            the clearance and centring terms), optionally with fields of its
+            the centring term, the val sweep's choice), optionally with fields of its
             :class:`~cstwm_torchrl.planning.objective.RewardConfig` replaced.
 
     Example:

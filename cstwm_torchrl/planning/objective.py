@@ -33,8 +33,7 @@ Example:
     >>> from cstwm_envs.robot import RobotConfig
     >>> reward = TrackingReward(RewardConfig(), RobotConfig())
     >>> r = reward(evidence, action, prev_action, displacement)   # [N, 2], [N, 3], [N, 3], [N] -> [N, 1]
-    >>> tracking = TrackingReward(RewardConfig.preset("tracking"), RobotConfig())
-    >>> tracking.in_keys
+    >>> TrackingReward(RewardConfig.parse("tracking,clearance_weight=2"), RobotConfig()).in_keys
     ['evidence', 'action', 'prev_action', 'displacement', 'clearance', 'target_offset']
 """
 
@@ -74,8 +73,8 @@ class RewardConfig:
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
         0.0
-        >>> RewardConfig.preset("tracking", centring_weight=0.0).inputs
-        ('evidence', 'action', 'prev_action', 'displacement', 'clearance')
+        >>> RewardConfig.preset("tracking").inputs
+        ('evidence', 'action', 'prev_action', 'displacement', 'target_offset')
     """
 
     vis_weight: float = 1.0
@@ -138,12 +137,13 @@ class RewardConfig:
 REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
-# Eq. (reward) exactly; "tracking" adds the clearance and centring terms, at weights set by hand (one
-# touch costs two steps of a seen target; an edge-of-image target half of one). The val sweep
-# (results/objective_sweep) measured them against their terms switched off: docs/planning.md.
+# Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
+# docs/planning.md): the centring term (an edge-of-image target costs half a step of a seen one). The
+# clearance term, read by the shipped clearance head, did not help there, so it is off; its margin is
+# set and ":tracking,clearance_weight=2" turns it on (a touch then costs two steps of a seen target).
 OBJECTIVES = {
     "paper": RewardConfig(target_scale=TASK_TARGET_SCALE),
-    "tracking": RewardConfig(target_scale=TASK_TARGET_SCALE, clearance_weight=2.0, clearance_margin=0.30,
+    "tracking": RewardConfig(target_scale=TASK_TARGET_SCALE, clearance_weight=0.0, clearance_margin=0.30,
                              centring_weight=0.5),
 }
 DEFAULT_OBJECTIVE = "paper"

@@ -16,7 +16,7 @@ PY=${PY:-.venv/bin/python}                                   # the project's int
 EVT_OUT=${EVT_OUT:-results/benchmark_evt}                    # the record store and report
 BASE_METHODS=${BASE_METHODS:-expert pid bc random}           # the methods that do not plan
 PLANNERS=${PLANNERS:-cst-wm:tracking cst-wm}                 # CST-WM with the tracking and with the paper's objective
-CEILING=${CEILING:-sim-cem:tracking}                         # CEM on the simulator, privileged clearance
+CEILING=${CEILING:-sim-cem:tracking,clearance_weight=2}      # CEM on the simulator, privileged clearance and centring
 WM_METHODS=${WM_METHODS:-}                                   # e.g. "nwm=runs/cpu_nwm/best:tracking no_mask=runs/cpu_no_mask/best:tracking"
 FIRST_PROTOCOLS=${FIRST_PROTOCOLS:-standard long_occlusion}  # the planners' cells run first
 
