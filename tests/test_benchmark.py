@@ -169,8 +169,9 @@ def test_paired_differences_on_hand_made_records():
         paired_differences(ours + theirs, theirs)
     config = {"methods": ["a", "pid"], "families": ["hall"], "protocols": ["standard"], "split": "test",
               "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
-    md = report_markdown(summarise(ours + theirs, n_resamples=50), config, paired=both)
+    md = report_markdown(summarise(ours + theirs, n_resamples=50), config, paired={"pid": both, "bc": {}})
     assert "## Paired with pid on the same episodes" in md and "| a | 3 | 0.13 [" in md and "(n=3; 2 / 1)" in md
+    assert "Paired with bc" not in md  # a reference without records has no table
 
 
 def test_spread_over_training_seeds_on_hand_made_records():

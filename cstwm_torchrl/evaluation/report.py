@@ -12,7 +12,7 @@ from cstwm_envs.metrics import table
 from cstwm_torchrl.evaluation.methods import SEED_SUFFIX
 from cstwm_torchrl.evaluation.plots import plot_report
 from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, config_labels, load_records
-from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCE, RECOVERY_PROTOCOLS,
+from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCES, RECOVERY_PROTOCOLS,
                                             SPREAD_METRICS, _pooled_means, compute_curves, paired_with_reference,
                                             seed_spread, summarise)
 from cstwm_torchrl.files import read_json, write_json, write_text
@@ -41,7 +41,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                     paired: dict | None = None) -> str:
     """The report's tables (mean [95% bootstrap CI] over episodes; ``n`` = episodes), with the spread
     over training seeds of :func:`seed_spread`, the budgets of :func:`compute_curves` and the
-    differences of :func:`paired_with_reference` where given."""
+    differences of :func:`paired_with_reference` where given (``{reference: {label: ...}}``)."""
     labels = list(summary)
     families = config["families"]
     split = config["split"]
@@ -113,14 +113,16 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                   "per step as measured, on a shared machine.\n",
                   table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
                           "Re-acq"], rows), ""]
-    if paired:
-        parts.append(f"## Paired with {PAIRED_REFERENCE} on the same episodes\n")
+    for reference, pairs in (paired or {}).items():
+        if not pairs:
+            continue
+        parts.append(f"## Paired with {reference} on the same episodes\n")
         rows = []
-        for label, p in paired.items():
+        for label, p in pairs.items():
             rows.append([label, str(p["episodes"])] + [
                 f"{_cell(p['metrics'], m)} (n={p['metrics'][m]['count']}; {p['better'][m]} / {p['worse'][m]})"
                 if p["metrics"] else "n/a" for m in PAIRED_METRICS])
-        parts += [f"Per-episode difference method minus {PAIRED_REFERENCE} on the episodes both ran, mean [95% "
+        parts += [f"Per-episode difference method minus {reference} on the episodes both ran, mean [95% "
                   "bootstrap interval]; n = episodes where the metric is defined for both (Re-acq: a loss event "
                   "in both), then how many of them the method scored higher / lower.\n",
                   table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows), ""]
@@ -200,7 +202,8 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
     config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
-    spread, curves, paired = seed_spread(records), compute_curves(records), paired_with_reference(records)
+    spread, curves = seed_spread(records), compute_curves(records)
+    paired = {reference: paired_with_reference(records, reference) for reference in PAIRED_REFERENCES}
     write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread,
                                       "compute_curves": curves, "paired_with_reference": paired})
     write_text(out / "report.md", report_markdown(summary, config, spread, curves, paired))

@@ -98,6 +98,7 @@ def _common_episodes(records: list[dict], members: list[str]) -> list[list[dict]
 
 PAIRED_METRICS = ("TR", "F", "Re-acq")
 PAIRED_REFERENCE = "pid"  # the report pairs every other method with the deployable non-learned tracker
+PAIRED_REFERENCES = (PAIRED_REFERENCE, "bc")  # ... and with the learned reactive baseline
 
 
 def paired_differences(records: list[dict], reference: list[dict], names: tuple[str, ...] = PAIRED_METRICS,
