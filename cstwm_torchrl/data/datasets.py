@@ -491,8 +491,9 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
     rows = torch.cat([p.to_tensordict() for p in parts])
     labels = path / "labels" / "clearance.json"
     if "clearance" not in rows.keys() and labels.is_file():  # the label added later (add_clearance_labels)
-        if read_json(labels).get("rows") != len(rows):
-            raise ValueError(f"{labels} covers {read_json(labels).get('rows')} rows but the data set has {len(rows)}: "
+        covered = read_json(labels).get("rows")
+        if covered != len(rows):
+            raise ValueError(f"{labels} covers {covered} rows but the data set has {len(rows)}: "
                              f"run `cstwm clearance-labels {path}` again")
         rows["clearance"] = load_memmap(path / "labels" / "clearance")["clearance"].clone()
     sampler = SliceSampler(slice_len=slice_len, traj_key="segment_id") if slice_len else None

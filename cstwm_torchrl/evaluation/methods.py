@@ -123,7 +123,7 @@ class MethodSpec:
         PlannerConfig(self.budget)  # an unknown budget fails here, before any episode runs
         if self.objective != DEFAULT_OBJECTIVE and not self.plans:
             raise ValueError(f"method {self.name!r} does not plan; ':{self.objective}' applies to planners only")
-        RewardConfig.parse(self.objective)  # an unknown objective or field fails here
+        self.reward  # an unknown objective or field fails here
 
     @classmethod
     def parse(cls, text: str) -> "MethodSpec":
@@ -161,10 +161,15 @@ class MethodSpec:
         return SHIPPED_WORLD_MODEL if self.checkpoint is None else Path(self.checkpoint)
 
     @property
+    def reward(self) -> RewardConfig:
+        """The resolved objective (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse` of ``objective``)."""
+        return RewardConfig.parse(self.objective)
+
+    @property
     def clearance_head(self) -> Path | None:
         """The clearance head a world-model method reads its objective's clearance and target offset with:
         the shipped one when its objective has those terms (:data:`SHIPPED_CLEARANCE_HEAD`), else None."""
-        needs = set(RewardConfig.parse(self.objective).inputs) & {"clearance", "target_offset"}
+        needs = set(self.reward.inputs) & {"clearance", "target_offset"}
         return SHIPPED_CLEARANCE_HEAD if self.is_world_model and needs else None
 
     @property
@@ -211,7 +216,7 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
     """
     if spec.plans:
         planner = replace(planner or PlannerConfig(), budget=spec.budget)
-        reward = RewardConfig.parse(spec.objective)
+        reward = spec.reward
         reward = reward if target_scale is None else replace(reward, target_scale=target_scale)
         if spec.is_world_model:
             return MPCPolicy.from_checkpoint(spec.transition, planner, detector, reward=reward,
@@ -260,7 +265,7 @@ def method_weights(spec: MethodSpec, detector: str = "learned") -> dict[str, str
     preset whose weights were since changed are refused like records of other weights."""
     weights = {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
     if spec.plans and spec.objective != DEFAULT_OBJECTIVE:
-        settings = json.dumps(RewardConfig.parse(spec.objective).to_dict(), sort_keys=True)
+        settings = json.dumps(spec.reward.to_dict(), sort_keys=True)
         weights["objective"] = hashlib.sha256(settings.encode()).hexdigest()[:16]
     return weights
 
