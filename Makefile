@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
 .PHONY: setup demo test test-slow bench data detector vae reactive latents world-model latent-head clearance-data \
-	clearance-head clean
+	clearance-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -96,6 +96,12 @@ clearance-head: clearance-data
 	OMP_NUM_THREADS=1 $(PY) recipes/train_clearance_head.py --latents vae_cpu \
 	  --train $(foreach d,$(CLEARANCE_SETS),$(d)/train) --val $(foreach d,$(CLEARANCE_SETS),$(d)/val) \
 	  --out cstwm_torchrl/checkpoints/clearance_head_cpu
+
+# Retrain the shipped tracking detector ("learned-track": the target's labels, the previous box as a prior).
+detector-track: clearance-data
+	OMP_NUM_THREADS=1 $(PY) recipes/train_detector.py --prior-box --epochs 20 \
+	  --train $(foreach d,$(CLEARANCE_SETS),$(d)/train) --val $(foreach d,$(CLEARANCE_SETS),$(d)/val) \
+	  --out cstwm_torchrl/checkpoints/evidence_cnn_track
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

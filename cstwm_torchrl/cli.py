@@ -5,6 +5,7 @@
     cstwm model-info --preset cpu --variant no_mask --json
     cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
     cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
+    cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
@@ -19,6 +20,12 @@ copied without it), so that it loads: every load checks a checkpoint's files aga
 or person) to data sets whose rows predate it, from the scene geometry, without rendering: each
 episode is replayed in the planar world and must retrace its logged odometry
 (:func:`cstwm_torchrl.data.datasets.add_clearance_labels`).
+
+``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
+method they share, its per-episode TR, F and Re-acq in the first minus in the second, on the episodes
+both ran (:func:`cstwm_torchrl.evaluation.stats.paired_differences`), over all its episodes and, where it ran
+several protocols, per protocol, after the settings that differ.
+``--out FILE.md`` also writes the table there and the numbers to ``FILE.json``.
 """
 
 from __future__ import annotations
@@ -85,10 +92,61 @@ class ClearanceLabels:
         return 0
 
 
+@dataclass
+class Paired:
+    """Each method of two benchmark directories, one run minus the other on the episodes both ran."""
+
+    changed: tyro.conf.Positional[Path]
+    """The benchmark directory of the changed setting."""
+    reference: tyro.conf.Positional[Path]
+    """The benchmark directory it is compared with."""
+    out: Path | None = None
+    """Also write the markdown here (and the numbers beside it, as .json)."""
+
+    def comparison(self) -> tuple[str, dict]:
+        """(the markdown, the numbers) of the comparison."""
+        from cstwm_torchrl.evaluation import load_records, paired_differences
+        from cstwm_torchrl.evaluation.report import paired_table
+        from cstwm_torchrl.files import read_json
+        from cstwm_torchrl.options import differences
+
+        configs = [read_json(path / "config.json") for path in (self.reference, self.changed)]
+        ignored = ("methods", "weights", "videos")  # what a run may add without changing its episodes
+        settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs))
+        records = [load_records(path) for path in (self.changed, self.reference)]
+        labels = [label for label in dict.fromkeys(r["label"] for r in records[0])
+                  if any(r["label"] == label for r in records[1])]
+        if not labels:
+            raise SystemExit(f"cstwm paired: {self.changed} and {self.reference} share no method")
+        pairs = {}
+        for label in labels:
+            mine = [[r for r in rs if r["label"] == label] for rs in records]
+            pairs[label] = paired_differences(*mine)
+            protocols = list(dict.fromkeys(r["protocol"] for r in mine[0]))
+            for protocol in protocols if len(protocols) > 1 else ():  # and per protocol, where there are several
+                pairs[f"{label}, {protocol}"] = paired_differences(*([r for r in rs if r["protocol"] == protocol]
+                                                                     for rs in mine))
+        text = (f"# {self.changed} paired with {self.reference}\n\nSettings that differ (reference -> changed): "
+                f"{'; '.join(settings) or 'none'}.\n\n" + paired_table(pairs, f"the same method in {self.reference}")
+                + "\n")
+        return text, {"changed": str(self.changed), "reference": str(self.reference), "settings": settings,
+                      "paired": pairs}
+
+    def run(self) -> int:
+        text, numbers = self.comparison()
+        print(text)
+        if self.out is not None:
+            from cstwm_torchrl.files import write_json, write_text
+
+            write_text(self.out, text)
+            write_json(self.out.with_suffix(".json"), numbers)
+        return 0
+
+
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
-                                                    "clearance-labels": ClearanceLabels}, args=argv, prog="cstwm",
-                                                   description=__doc__)
+                                                    "clearance-labels": ClearanceLabels, "paired": Paired},
+                                                   args=argv, prog="cstwm", description=__doc__)
     return command.run()
 
 

@@ -47,6 +47,37 @@ def check_options(options, at_least_one: tuple[str, ...] = (), positive: tuple[s
             raise ValueError(f"{flag(name)} must be an integer >= 0, got {value!r}")
 
 
+def parse_preset(text: str, config_class: type, convert: type, what: str) -> tuple[str, dict]:
+    """``NAME[,FIELD=VALUE...]`` -> ``(NAME, {FIELD: VALUE})``: how a named preset of a config dataclass with
+    fields replaced is written on a command line (a benchmark method's ``@budget`` and ``:objective``).
+
+    Args:
+        text: the written setting.
+        config_class: the dataclass whose fields may be replaced.
+        convert: ``float`` or ``int``, the type of every such field.
+        what: the setting's name in the errors (``objective``).
+
+    Example:
+        >>> from cstwm_torchrl.planning.cem import PlannerBudget
+        >>> parse_preset("cpu,horizon=6", PlannerBudget, int, "budget")
+        ('cpu', {'horizon': 6})
+    """
+    fields = config_class.__dataclass_fields__
+    name, *assignments = text.split(",")
+    overrides = {}
+    for assignment in assignments:
+        field, equals, value = assignment.partition("=")
+        if not equals or field not in fields:
+            raise ValueError(f"{what} {text!r}: {assignment!r} is not FIELD=VALUE with a field of "
+                             f"{config_class.__name__} ({', '.join(fields)})")
+        try:
+            overrides[field] = convert(value)
+        except ValueError:
+            kind = "a number" if convert is float else "an integer"
+            raise ValueError(f"{what} {text!r}: {field} must be {kind}, got {value!r}") from None
+    return name, overrides
+
+
 def differences(old, new, prefix: str = "") -> list[str]:
     """``"name: old -> new"`` for every field where the JSON values ``old`` and ``new`` differ: how a
     resume names the settings that make it refuse (nested dicts by dotted name; a field only one of

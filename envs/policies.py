@@ -240,7 +240,9 @@ class PIDPolicy:
         dead_band: |sqrt-area error| below which forward speed is zero.
         coast_steps: steps to keep the last command after losing the box.
         detector: ``frame -> (evidence [2], box [4])`` on the view; None reads the
-            segmentation labels from ``info`` (privileged reference).
+            segmentation labels from ``info`` (privileged reference). If it (or, for a bound
+            method, its object) has ``reset()``, :meth:`reset` calls it: a tracking detector's track
+            starts with the episode.
     """
 
     name = "pid"
@@ -253,6 +255,10 @@ class PIDPolicy:
         self.reset()
 
     def reset(self, seed: int = 0):
+        # a tracking detector (or its bound read_frame) keeps the episode's last box: start it afresh too
+        owner = getattr(self.detector, "__self__", self.detector)
+        if callable(getattr(owner, "reset", None)):
+            owner.reset()
         self.integral = np.zeros(2)
         self.prev_error = None
         self.last_command = np.zeros(3)

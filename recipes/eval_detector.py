@@ -5,24 +5,31 @@ Usage (from the repository root):
     python recipes/eval_detector.py --detector learned \
         --data data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
 
-``--detector`` is ``learned`` (the shipped CNN), a CNN checkpoint directory, or
-``grounding-dino:PATH`` (a local GroundingDINO checkpoint). Prints a markdown table, one
-row per data set and one for all of them together (:func:`cstwm_torchrl.data.detectors.evaluate_detector`:
-MAE of H_vis, sqrt(H_area) and the scalar input, visibility AUROC and accuracy at 0.35,
-box-centre error), and writes it as JSON with ``--out``.
+``--detector`` is ``learned`` (the shipped CNN), ``learned-track`` (the shipped tracking detector), a
+CNN checkpoint directory, or ``grounding-dino:PATH`` (a local GroundingDINO checkpoint). Prints a
+markdown table, one row per data set and one for all of them together
+(:func:`cstwm_torchrl.data.detectors.evaluate_detector`: MAE of H_vis, sqrt(H_area) and the scalar input,
+visibility AUROC and accuracy at 0.35, box-centre error), and writes it as JSON with ``--out``.
+``--labels target`` scores against the target's own labels instead of the top humanoid's: whether the
+reading is of the target. A tracking detector is run along each logged segment as in closed loop
+(:func:`~cstwm_torchrl.data.detectors.track_readings`: each view read with its own last box).
+
+    python recipes/eval_detector.py --detector learned-track --labels target --data data/evt/hall/val
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
 
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
-from cstwm_torchrl.data.detectors import ImageEvidenceDetector, detector_checkpoint, evaluate_detector, load_detector
+from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, TrackingEvidenceDetector, detector_checkpoint,
+                                          evaluate_detector, load_detector, reading_scores, track_readings)
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
 
@@ -35,7 +42,9 @@ class Args:
     """An evidence detector scored on logged data sets (recipes/eval_detector.py)."""
 
     detector: str = "learned"
-    """'learned' (the shipped CNN), a CNN checkpoint directory or 'grounding-dino:PATH'."""
+    """'learned' (the shipped CNN), 'learned-track', a CNN checkpoint directory or 'grounding-dino:PATH'."""
+    labels: Literal["any", "target"] = "any"
+    """The labels scored against: the top humanoid's ('any', what 'learned' learns) or the target's own."""
     data: list[Path]
     """Data set directories."""
     out: Path | None = None
@@ -52,18 +61,26 @@ def main(argv=None):
     detector = load_detector(args.detector)
     if not isinstance(detector, ImageEvidenceDetector):
         raise ValueError(f"--detector {args.detector} does not read images")
+    evidence_key, box_key = f"evidence_{args.labels}", f"box_{args.labels}"
+
+    def score(rows):
+        if isinstance(detector, TrackingEvidenceDetector):
+            return reading_scores(*track_readings(detector, rows["rgb"], rows["segment_id"]), rows[evidence_key],
+                                  rows[box_key])
+        return evaluate_detector(detector, rows["rgb"], rows[evidence_key], rows[box_key])
+
     results, everything = {}, []
-    for path in args.data:
-        rows = read_rows([path], ["rgb", "evidence_any", "box_any"])[0]
+    for i, path in enumerate(args.data):
+        rows = read_rows([path], ["rgb", evidence_key, box_key, "segment_id"])[0]
+        rows["segment_id"] = rows["segment_id"] + 10 ** 6 * i  # segments of different sets never join
         everything.append(rows)
-        results[str(path)] = evaluate_detector(detector, rows["rgb"], rows["evidence_any"], rows["box_any"])
+        results[str(path)] = score(rows)
     if len(args.data) > 1:
-        rows = torch.cat(everything)
-        results["all"] = evaluate_detector(detector, rows["rgb"], rows["evidence_any"], rows["box_any"])
+        results["all"] = score(torch.cat(everything))
     print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
                                      for name, r in results.items()]))
     if args.out is not None:
-        write_json(args.out, {"detector": args.detector, "results": results})
+        write_json(args.out, {"detector": args.detector, "labels": args.labels, "results": results})
     return results
 
 

@@ -9,7 +9,17 @@ The detector (:class:`cstwm_torchrl.data.detectors.CNNEvidenceDetector`) reads t
 learns the "any humanoid" label (``evidence_any``, ``box_any``): the visibility logit
 with binary cross-entropy against the label's confidence H_vis, the box with an L1 loss
 on views that have a labelled box. Augmentation: horizontal flips (box mirrored) and a
-brightness scale. Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
+brightness scale.
+
+``--prior-box`` trains the tracking detector (``load_detector("learned-track")``,
+:class:`~cstwm_torchrl.data.detectors.TrackingEvidenceDetector`) instead: the target's own label
+(``evidence_target``, ``box_target``), and as a fourth input the target box of the previous row of the
+same segment, jittered by up to ``--prior-jitter`` of its size and dropped (no prior, as at an episode's
+first step) with probability ``--prior-dropout``. Its val figures read each row with the previous row's
+label box as the prior (the same dropout is not applied there).
+
+    python recipes/train_detector.py --prior-box --train data/evt/apartment/train data/evt/hall/train \
+        --val data/evt/apartment/val data/evt/hall/val --out cstwm_torchrl/checkpoints/evidence_cnn_track Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
 ``OUT/provenance.json`` (command, data manifests, seed, code version, training time and
 the val figures of :func:`cstwm_torchrl.data.detectors.evaluate_detector`), and prints the
 val figures (MAE of H_vis, sqrt(H_area) and the scalar input; visibility AUROC).
@@ -39,27 +49,67 @@ class Args(TrainingConfig):
     epochs: int = 20
     box_weight: float = 4.0
     """Weight of the box L1 loss."""
+    prior_box: bool = False
+    """Train the tracking detector: the target's labels, the previous row's target box as a prior."""
+    prior_jitter: float = 0.1
+    """The prior box's random shift and resize, as a fraction of its width and height."""
+    prior_dropout: float = 0.2
+    """The probability that a training row is read without its prior."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not (0 <= self.prior_jitter <= 1 and 0 <= self.prior_dropout <= 1):
+            raise ValueError(f"--prior-jitter and --prior-dropout must lie in [0, 1], got {self.prior_jitter} and "
+                             f"{self.prior_dropout}")
 
 
-def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator):
-    """Random horizontal flip (box mirrored; -1 boxes stay -1) and brightness scale in [0.7, 1.3]."""
+def mirrored(box: torch.Tensor, flip: torch.Tensor) -> torch.Tensor:
+    """Boxes [B, 4] mirrored left-right where ``flip`` [B] (-1 boxes stay -1)."""
+    mirror = torch.stack([1 - box[:, 2], box[:, 1], 1 - box[:, 0], box[:, 3]], dim=-1)
+    return torch.where((flip & (box[:, 0] >= 0))[:, None], mirror, box)
+
+
+def augment(rgb: torch.Tensor, box: torch.Tensor, generator: torch.Generator, prior: torch.Tensor | None = None):
+    """Random horizontal flip (boxes mirrored; -1 boxes stay -1) and brightness scale in [0.7, 1.3];
+    a prior box [B, 4] is flipped with its view."""
     flip = torch.rand(len(rgb), generator=generator) < 0.5
     rgb = torch.where(flip[:, None, None, None], rgb.flip(2), rgb)
-    mirrored = torch.stack([1 - box[:, 2], box[:, 1], 1 - box[:, 0], box[:, 3]], dim=-1)
-    box = torch.where((flip & (box[:, 0] >= 0))[:, None], mirrored, box)
     scale = 0.7 + 0.6 * torch.rand(len(rgb), 1, 1, 1, generator=generator)
-    return (rgb.float() * scale).clamp(0, 255).to(torch.uint8), box
+    rgb = (rgb.float() * scale).clamp(0, 255).to(torch.uint8)
+    return rgb, mirrored(box, flip), None if prior is None else mirrored(prior, flip)
+
+
+def previous_boxes(box: torch.Tensor, segment_id: torch.Tensor) -> torch.Tensor:
+    """Per row, the box [4] of the row before it in the same segment (-1 at a segment's first row)."""
+    previous = torch.cat([box.new_full((1, 4), -1.0), box[:-1]])
+    first = torch.cat([torch.ones(1, dtype=torch.bool), segment_id[1:] != segment_id[:-1]])
+    return torch.where(first[:, None], box.new_full((1, 4), -1.0), previous)
+
+
+def perturbed_prior(prior: torch.Tensor, jitter: float, dropout: float, generator: torch.Generator) -> torch.Tensor:
+    """Prior boxes [B, 4] shifted and resized by up to ``jitter`` of their size, clipped to the image, and
+    dropped (-1) with probability ``dropout``; -1 priors stay -1."""
+    size = (prior[:, 2:] - prior[:, :2]).clamp_min(0)
+    centre = (prior[:, 2:] + prior[:, :2]) / 2 + jitter * size * (2 * torch.rand(len(prior), 2, generator=generator) - 1)
+    size = size * (1 + jitter * (2 * torch.rand(len(prior), 2, generator=generator) - 1))
+    moved = torch.cat([centre - size / 2, centre + size / 2], dim=-1).clamp(0, 1)
+    keep = (prior[:, 0] >= 0) & (torch.rand(len(prior), generator=generator) >= dropout)
+    return torch.where(keep[:, None], moved, prior.new_full((1, 4), -1.0))
 
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
     torch.manual_seed(args.seed)
 
-    # the "any humanoid" labels, as a "humanoid" prompt reads
-    rows, train_manifests = read_rows(args.train, ["rgb", "evidence_any", "box_any"])
-    rgb, evidence, box = rows["rgb"], rows["evidence_any"], rows["box_any"]
-    rows, val_manifests = read_rows(args.val, ["rgb", "evidence_any", "box_any"])
-    val_rgb, val_evidence, val_box = rows["rgb"], rows["evidence_any"], rows["box_any"]
+    # the "any humanoid" labels, as a "humanoid" prompt reads; the tracking detector's: the target's own
+    labels = "target" if args.prior_box else "any"
+    keys = ["rgb", f"evidence_{labels}", f"box_{labels}", "segment_id"]
+    rows, train_manifests = read_rows(args.train, keys)
+    rgb, evidence, box = rows["rgb"], rows[keys[1]], rows[keys[2]]
+    prior = previous_boxes(box, rows["segment_id"]) if args.prior_box else None
+    rows, val_manifests = read_rows(args.val, keys)
+    val_rgb, val_evidence, val_box = rows["rgb"], rows[keys[1]], rows[keys[2]]
+    val_prior = previous_boxes(val_box, rows["segment_id"]) if args.prior_box else None
     image_size = rgb.shape[1]
     if val_rgb.shape[1:] != rgb.shape[1:]:
         raise ValueError(f"train views are {tuple(rgb.shape[1:])} but val views are {tuple(val_rgb.shape[1:])}")
@@ -67,18 +117,22 @@ def main(argv=None):
     print(f"[train_detector] {len(rgb)} train rows ({sorted(train_scenes)}), {len(val_rgb)} val rows, "
           f"{image_size} px", flush=True)
 
-    detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size))
+    detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size, prior_box=args.prior_box))
 
     def batch_loss(index, generator):
-        images, target_box = augment(rgb[index], box[index], generator)
-        logit, predicted_box = detector.outputs(images)
+        images, target_box, prior_box = augment(rgb[index], box[index], generator,
+                                                None if prior is None else prior[index])
+        if prior_box is not None:
+            prior_box = perturbed_prior(prior_box, args.prior_jitter, args.prior_dropout, generator)
+        logit, predicted_box = detector.outputs(images, prior_box)
         has_box = target_box[:, 0] >= 0
         visibility_loss = F.binary_cross_entropy_with_logits(logit, evidence[index, 0])
         box_loss = F.l1_loss(predicted_box[has_box], target_box[has_box]) if has_box.any() else predicted_box.sum() * 0
         return visibility_loss + args.box_weight * box_loss
 
     def validate():
-        val = {k: round(v, 4) for k, v in evaluate_detector(detector, val_rgb, val_evidence, val_box).items()}
+        val = {k: round(v, 4) for k, v in evaluate_detector(detector, val_rgb, val_evidence, val_box,
+                                                            prior_box=val_prior).items()}
         return -val["auroc_visibility"], val
 
     def describe(val):
@@ -93,7 +147,9 @@ def main(argv=None):
 
     record = provenance("recipes/train_detector.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
                         train_data=train_manifests, val_data=val_manifests, train_rows=len(rgb), val=history[-1], history=history)
-    detector.save(args.out, extra={"labels": "evidence_any / box_any (any humanoid)", "val": history[-1]})
+    described = ("evidence_target / box_target (the target), the previous row's target box as the prior"
+                 if args.prior_box else "evidence_any / box_any (any humanoid)")
+    detector.save(args.out, extra={"labels": described, "val": history[-1]})
     write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": history[-1], "train_seconds": round(seconds, 1)}, indent=1))
     return record

@@ -116,6 +116,40 @@ def _record(label, family, protocol, seed, passes=0, name=None, budget="cpu", tr
             "terminated_by": "step_limit", "metrics": m}
 
 
+def test_cstwm_paired_compares_two_directories_method_by_method(tmp_path, capsys):
+    """``cstwm paired``: each method both directories ran, changed minus reference on common episodes, after
+    the settings that differ (a method only one directory ran is left out)."""
+    from cstwm_torchrl.cli import main
+    from cstwm_torchrl.evaluation.records import episode_path
+    from cstwm_torchrl.files import read_json, write_json
+
+    config = {"methods": ["a", "pid"], "split": "test", "num_distractors": 2, "weights": {}, "videos": 1}
+    runs = {"with": ([0.2, 0.1, 0.4], [0.1, 0.1]), "without": ([0.6, 0.5, 0.4], [0.1, 0.2, 0.9])}
+    for run, (a_tr, pid_tr) in runs.items():
+        out = tmp_path / run
+        write_json(out / "config.json", dict(config, num_distractors=2 if run == "with" else 0,
+                                             videos=0 if run == "without" else 1))
+        for label, trs in (("a", a_tr), ("pid", pid_tr)):
+            for seed, tr in enumerate(trs):
+                write_json(episode_path(out, label, "hall", "test", "standard", seed),
+                           _record(label, "hall", "standard", seed, TR=tr, F=tr))
+    write_json(episode_path(tmp_path / "without", "bc", "hall", "test", "standard", 0),
+               _record("bc", "hall", "standard", 0, TR=1.0, F=1.0))  # only in one directory
+    for run, tr in (("with", 0.5), ("without", 0.3)):  # pid on a second protocol: a row per protocol too
+        write_json(episode_path(tmp_path / run, "pid", "hall", "test", "long_occlusion", 0),
+                   _record("pid", "hall", "long_occlusion", 0, TR=tr, F=tr))
+    assert main(["paired", str(tmp_path / "without"), str(tmp_path / "with"), "--out", str(tmp_path / "p.md")]) == 0
+    printed = capsys.readouterr().out
+    assert "Settings that differ (reference -> changed): num_distractors: 2 -> 0." in printed  # videos ignored
+    assert "| a | 3 | 0.27 [" in printed and "(n=3; 2 / 0)" in printed  # +0.4, +0.4, 0.0
+    assert "| pid, standard | 2 | 0.05 [" in printed and "| bc |" not in printed  # pid's seed 2 is in one run only
+    assert "| pid | 3 | -0.03 [" in printed and "| pid, long_occlusion | 1 | -0.20 [" in printed
+    assert "| a, standard |" not in printed  # a method of one protocol has no per-protocol rows
+    numbers = read_json(tmp_path / "p.json")
+    assert numbers["paired"]["a"]["metrics"]["TR"]["mean"] == pytest.approx(0.8 / 3)
+    assert (tmp_path / "p.md").read_text() == printed[:-1]  # the printed table, as written
+
+
 def test_summary_and_tables_on_hand_made_records():
     records = [_record("a", "hall", "standard", s, passes=24, F=f, TR=f, DRS=1.0, CR_any=0.0)
                for s, f in enumerate([0.2, 0.4, 0.6])]

@@ -177,6 +177,9 @@ def test_an_objective_is_written_as_a_preset_with_fields_replaced():
     assert MethodSpec.parse("cst-wm:tracking").clearance_head is not None  # the centring term's offset
     assert MethodSpec.parse("cst-wm:tracking,centring_weight=0").clearance_head is None  # no term left to read
     assert MethodSpec.parse("sim-cem:tracking").clearance_head is None  # the simulator reads both itself
+    spec = MethodSpec.parse("cst-wm@cpu,horizon=6:tracking,scale_weight=3")  # a budget written the same way
+    assert (spec.budget, spec.objective, spec.denoising_passes) == ("cpu,horizon=6", "tracking,scale_weight=3", 36)
+    assert spec.label == "cst-wm@cpu,horizon=6:tracking,scale_weight=3"
     for bad, message in (("tracking,speed=1", "'speed=1' is not FIELD=VALUE with a field of RewardConfig"),
                          ("tracking,centring_weight", "is not FIELD=VALUE"),
                          ("tracking,centring_weight=lots", "centring_weight must be a number, got 'lots'"),

@@ -1,5 +1,7 @@
 """The planning objective, the world-model env and the CEM planner (paper Sec. 3.3, App. A, Algorithm 2)."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -8,7 +10,7 @@ from torch import nn
 from torchrl.envs.utils import check_env_specs
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
+from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
@@ -245,6 +247,14 @@ def test_planner_outputs_bounds_seeding_and_budget_checks():
         PlannerBudget(candidates=8, elites=1)
     with pytest.raises(ValueError, match="unknown planner budget"):
         PlannerBudget.preset("gpu")
+    # a written budget: a preset with fields replaced (a method's @budget, the val sweeps' horizons)
+    assert PlannerBudget.parse("cpu,horizon=6,candidates=48") == replace(PlannerBudget(), horizon=6, candidates=48)
+    assert PlannerConfig("robot,horizon=6").planner_budget == PlannerBudget(6, 24, 8, 2, 10)
+    for bad, message in (("cpu,horizn=6", "'horizn=6' is not FIELD=VALUE with a field of PlannerBudget"),
+                         ("cpu,horizon=6.5", "horizon must be an integer, got '6.5'"),
+                         ("cpu,horizon=0", "horizon must be an integer >= 1"), ("gpu,horizon=6", "unknown planner")):
+        with pytest.raises(ValueError, match=message):
+            PlannerConfig(bad)
     env = ImaginedTrackingEnv.from_world_model(model, sampling_steps=4)
     with pytest.raises(ValueError, match="samples 4 DDIM steps"):
         TrackingCEMPlanner(env, budget)

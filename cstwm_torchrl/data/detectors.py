@@ -24,6 +24,10 @@ in [0, 1] image coordinates, so a TorchRL policy can put one in front of a plann
   GroundingDINO, whose weights cannot be downloaded here.
 - :class:`GroundingDinoDetector`: GroundingDINO through transformers, loaded from a
   local directory (prompt "humanoid.", box and text thresholds 0.20, 800x800 input).
+- :class:`TrackingEvidenceDetector` (``"learned-track"``, beyond the paper): a CNN that also reads
+  the box it reported on the previous view and is trained on the target's own labels, run along an
+  episode, so that its reading keeps to the person it followed instead of jumping to the most salient
+  humanoid (a distractor). It keeps that box between calls; ``reset()`` starts a new episode.
 
 Example:
     >>> from cstwm_torchrl.data.detectors import load_detector
@@ -53,10 +57,12 @@ from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
     "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
-    "detector_checkpoint", "is_visible", "load_detector", "SHIPPED_DETECTOR", "view_features", "view_input",
+    "SHIPPED_TRACK_DETECTOR", "TrackingEvidenceDetector", "box_mask", "detector_checkpoint", "is_visible",
+    "load_detector", "reading_scores", "SHIPPED_DETECTOR", "track_readings", "view_features", "view_input",
 ]
 
 SHIPPED_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn"
+SHIPPED_TRACK_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn_track"  # "learned-track"
 NO_BOX = (-1.0, -1.0, -1.0, -1.0)
 
 
@@ -206,6 +212,9 @@ class CNNDetectorConfig:
     image_size: int = TaskConfig.image_size
     channels: tuple[int, ...] = (32, 64, 96, 128)
     hidden: int = 256
+    prior_box: bool = False
+    """Also read a prior box (the box reported on the previous view) as a fourth input channel, 1 on the
+    pixels inside it: :class:`TrackingEvidenceDetector`'s network."""
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -218,15 +227,28 @@ class CNNDetectorConfig:
             raise ValueError(f"hidden must be >= 1, got {self.hidden}")
 
 
-def view_features(config: CNNDetectorConfig) -> nn.Sequential:
+def view_features(config: CNNDetectorConfig, in_channels: int = 3) -> nn.Sequential:
     """The image encoder of the learned detector (and of the reactive baseline): stride-2 3x3 conv stages
-    (GroupNorm, SiLU), then a fully connected layer; [B, 3, S, S] (:func:`view_input`) -> [B, hidden]."""
-    layers, previous = [], 3
+    (GroupNorm, SiLU), then a fully connected layer; [B, in_channels, S, S] (:func:`view_input`, then a
+    prior-box mask, :func:`box_mask`) -> [B, hidden]."""
+    layers, previous = [], in_channels
     for c in config.channels:
         layers += [nn.Conv2d(previous, c, 3, stride=2, padding=1), nn.GroupNorm(8 if c % 8 == 0 else 1, c), nn.SiLU()]
         previous = c
     side = config.image_size // 2 ** len(config.channels)
     return nn.Sequential(*layers, nn.Flatten(), nn.Linear(previous * side * side, config.hidden), nn.SiLU())
+
+
+def box_mask(box: torch.Tensor, size: int) -> torch.Tensor:
+    """Boxes [B, 4] = (x0, y0, x1, y1) in [0, 1] (-1: none) -> [B, 1, size, size] float, 1 on the pixels whose
+    centres lie inside the box, 0 elsewhere and everywhere for no box (rows are y, columns x, as in the views)."""
+    if box.ndim != 2 or box.shape[1] != 4:
+        raise ValueError(f"box must be [B, 4] = (x0, y0, x1, y1), got {tuple(box.shape)}")
+    centres = (torch.arange(size, dtype=torch.float32, device=box.device) + 0.5) / size
+    x, y = centres[None, None, :], centres[None, :, None]
+    x0, y0, x1, y1 = (box[:, i, None, None] for i in range(4))
+    inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (x0 >= 0)
+    return inside[:, None].float()
 
 
 def view_input(images: torch.Tensor, device: str | torch.device) -> torch.Tensor:
@@ -256,24 +278,98 @@ class CNNEvidenceDetector(CheckpointMixin, ImageEvidenceDetector):
     def __init__(self, config: CNNDetectorConfig = CNNDetectorConfig()):
         super().__init__()
         self.config = config
-        self.features = view_features(config)
+        self.features = view_features(config, 4 if config.prior_box else 3)
         self.head = nn.Linear(config.hidden, 5)  # visibility logit, box (x0, y0, width, height) logits
 
-    def outputs(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(visibility logit [B], box [B, 4] corners in [0, 1]) before thresholding (for training)."""
+    def outputs(self, images: torch.Tensor, prior_box: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(visibility logit [B], box [B, 4] corners in [0, 1]) before thresholding (for training).
+        ``prior_box`` [B, 4] (-1 rows: none; None: none for all) only for a ``prior_box`` network."""
         images = self.check_images(images)
         s = self.config.image_size
         if images.shape[1:3] != (s, s):
             raise ValueError(f"images must be {s}x{s} (the detector's image_size), got {tuple(images.shape[1:3])}")
-        out = self.head(self.features(view_input(images, self.head.weight.device)))
+        device = self.head.weight.device
+        x = view_input(images, device)
+        if self.config.prior_box:
+            if prior_box is None:
+                prior_box = torch.full((len(images), 4), -1.0)
+            if prior_box.shape != (len(images), 4):
+                raise ValueError(f"prior_box must be [B={len(images)}, 4], got {tuple(prior_box.shape)}")
+            x = torch.cat([x, box_mask(prior_box.to(device, torch.float32), s)], dim=1)
+        elif prior_box is not None:
+            raise ValueError("this detector reads no prior box (CNNDetectorConfig.prior_box is False)")
+        out = self.head(self.features(x))
         x0y0, size = out[:, 1:3].sigmoid(), out[:, 3:5].sigmoid()
         return out[:, 0], torch.cat([x0y0, x0y0 + size * (1 - x0y0)], dim=-1)
 
-    def detect(self, images):
-        logit, box = self.outputs(images)
+    def detect(self, images, prior_box: torch.Tensor | None = None):
+        logit, box = self.outputs(images, prior_box)
         h_vis = logit.sigmoid()
         return _reading(h_vis, box, h_vis >= BOX_THRESHOLD)
 
+
+
+class TrackingEvidenceDetector(ImageEvidenceDetector):
+    """A prior-box CNN run along an episode: each observed view is read with the box reported on the
+    previous one (none after :meth:`reset`), so the reading keeps to the person it has been following.
+
+    The paper's evidence keeps no target identity (its detector reports the top "humanoid" box, which a
+    distractor in view can take); this detector is trained on the target's own labels with the previous
+    step's target box as its prior (``recipes/train_detector.py --prior-box``).
+
+    The module call (``rgb`` of one observation, batch () or [1]) and :meth:`read_frame` are the episode's
+    readings: each stores its box as the next prior. :meth:`read` and :meth:`detect` read any batch with the
+    stored prior and store nothing (a simulator planner's views of its candidates, every step of them read
+    with the episode's last box).
+
+    Args:
+        network: a :class:`CNNEvidenceDetector` with ``config.prior_box``.
+
+    Example:
+        >>> detector = load_detector("learned-track")
+        >>> detector.reset()                             # an episode starts: no prior
+        >>> td = detector(env.reset())                   # H_0 of the person the robot faces
+        >>> td = detector(env.rand_step(td)["next"])     # the next view, read with the box of the last
+    """
+
+    def __init__(self, network: CNNEvidenceDetector):
+        super().__init__()
+        if not network.config.prior_box:
+            raise ValueError("TrackingEvidenceDetector needs a prior-box network (CNNDetectorConfig.prior_box)")
+        self.network = network
+        self.previous_box: torch.Tensor | None = None  # [1, 4], the episode's last reading
+
+    def reset(self) -> None:
+        """A new episode: the next view is read without a prior."""
+        self.previous_box = None
+
+    def detect(self, images, prior_box: torch.Tensor | None = None):
+        images = self.check_images(images)
+        if prior_box is None and self.previous_box is not None:
+            prior_box = self.previous_box.expand(len(images), 4)
+        return self.network.detect(images, prior_box)
+
+    def _observe(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if len(images) != 1:
+            raise ValueError(f"a tracking detector follows one episode: it observes one view at a time, got "
+                             f"{len(images)} (use detect() for other batches)")
+        evidence, box = self.detect(images)
+        self.previous_box = box.detach().cpu()
+        return evidence, box
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rgb = tensordict.get("rgb")
+        batch = rgb.shape[:-3]
+        evidence, box = self._observe(self.check_images(rgb.reshape(-1, *rgb.shape[-3:])))
+        tensordict.set("evidence", evidence.reshape(*batch, 2).to(rgb.device))
+        tensordict.set("evidence_box", box.reshape(*batch, 4).to(rgb.device))
+        return tensordict
+
+    def read_frame(self, frame) -> tuple[np.ndarray, np.ndarray]:
+        frame = torch.as_tensor(np.asarray(frame.cpu() if isinstance(frame, torch.Tensor) else frame))
+        with torch.no_grad():
+            evidence, box = self._observe(frame[None] if frame.ndim == 3 else frame)
+        return evidence[0].numpy(), box[0].numpy()
 
 
 class GroundingDinoDetector(ImageEvidenceDetector):
@@ -339,22 +435,24 @@ class GroundingDinoDetector(ImageEvidenceDetector):
         return _reading(h_vis, box, seen)
 
 
-DETECTOR_NAMES = ("learned", "segmentation")  # the detectors load_detector knows by name
+DETECTOR_NAMES = ("learned", "learned-track", "segmentation")  # the detectors load_detector knows by name
 
 
 def load_detector(name_or_path: str | os.PathLike = "learned", device: str | torch.device = "cpu") -> EvidenceDetector:
-    """A detector by name: ``"learned"`` (the shipped CNN), ``"segmentation"`` (privileged
-    reference), a directory saved by :meth:`CNNEvidenceDetector.save`, or
+    """A detector by name: ``"learned"`` (the shipped CNN), ``"learned-track"`` (the shipped prior-box CNN
+    as a :class:`TrackingEvidenceDetector`), ``"segmentation"`` (privileged reference), a directory saved by
+    :meth:`CNNEvidenceDetector.save` (a prior-box one as a :class:`TrackingEvidenceDetector`), or
     ``"grounding-dino:PATH"`` (a local GroundingDINO checkpoint)."""
     name = str(name_or_path)
     if name == "segmentation":
         return SegmentationEvidence("any")
     if name.startswith("grounding-dino:"):
         return GroundingDinoDetector(detector_checkpoint(name), device=device)
-    if name != "learned" and not Path(name).is_dir():
+    if name not in DETECTOR_NAMES and not Path(name).is_dir():
         raise ValueError(f"unknown detector {name!r}: give one of {DETECTOR_NAMES}, a CNN checkpoint directory "
                          "(CNNEvidenceDetector.save) or 'grounding-dino:PATH'")
-    return CNNEvidenceDetector.load(detector_checkpoint(name), device)
+    network = CNNEvidenceDetector.load(detector_checkpoint(name), device)
+    return TrackingEvidenceDetector(network) if network.config.prior_box else network
 
 
 def detector_checkpoint(name_or_path: str | os.PathLike) -> Path | None:
@@ -366,12 +464,12 @@ def detector_checkpoint(name_or_path: str | os.PathLike) -> Path | None:
         return None
     if name.startswith("grounding-dino:"):
         return Path(name.split(":", 1)[1])
-    return SHIPPED_DETECTOR if name == "learned" else Path(name)
+    return {"learned": SHIPPED_DETECTOR, "learned-track": SHIPPED_TRACK_DETECTOR}.get(name, Path(name))
 
 
 @torch.no_grad()
 def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evidence: torch.Tensor,
-                      box: torch.Tensor, batch_size: int = 512) -> dict[str, float]:
+                      box: torch.Tensor, batch_size: int = 512, prior_box: torch.Tensor | None = None) -> dict[str, float]:
     """Accuracy of a detector against evidence labels.
 
     Args:
@@ -379,6 +477,7 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
         images: [N, H, W, 3] uint8 views.
         evidence: [N, 2] label (H_vis, H_area); box: [N, 4] label box (-1 where none).
         batch_size: views per detector call.
+        prior_box: [N, 4] prior boxes for a prior-box network (:attr:`CNNDetectorConfig.prior_box`).
 
     Returns:
         ``mae_h_vis``, ``mae_sqrt_area``, ``mae_scalar`` (of 0.4 H_vis + 0.6 sqrt(H_area)):
@@ -390,9 +489,35 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
     if images.shape[0] != evidence.shape[0] or evidence.shape[1:] != (2,) or box.shape[1:] != (4,):
         raise ValueError(f"expected images [N, H, W, 3], evidence [N, 2], box [N, 4]; got "
                          f"{tuple(images.shape)}, {tuple(evidence.shape)}, {tuple(box.shape)}")
-    readings = [detector.detect(images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
-    predicted = torch.cat([r[0] for r in readings]).cpu().double()
-    predicted_box = torch.cat([r[1] for r in readings]).cpu().double()
+    if prior_box is not None and prior_box.shape != box.shape:
+        raise ValueError(f"prior_box must be [N, 4] like box, got {tuple(prior_box.shape)}")
+    priors = [None if prior_box is None else prior_box[i:i + batch_size] for i in range(0, len(images), batch_size)]
+    readings = [detector.detect(images[i:i + batch_size], *([] if p is None else [p]))
+                for i, p in zip(range(0, len(images), batch_size), priors)]
+    return reading_scores(torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings]), evidence, box)
+
+
+@torch.no_grad()
+def track_readings(detector: TrackingEvidenceDetector, images: torch.Tensor,
+                   segment_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A tracking detector run along logged segments as in closed loop: its track reset at each segment's
+    first row, then every view read with its own last box. Views [N, H, W, 3], segment ids [N] ->
+    (evidence [N, 2], box [N, 4])."""
+    evidence, box = [], []
+    for i in range(len(images)):
+        if i == 0 or segment_id[i] != segment_id[i - 1]:
+            detector.reset()
+        e, b = detector.read_frame(images[i])
+        evidence.append(torch.as_tensor(e))
+        box.append(torch.as_tensor(b))
+    detector.reset()
+    return torch.stack(evidence), torch.stack(box)
+
+
+def reading_scores(predicted: torch.Tensor, predicted_box: torch.Tensor, evidence: torch.Tensor,
+                   box: torch.Tensor) -> dict[str, float]:
+    """The figures of :func:`evaluate_detector` for readings (evidence [N, 2], box [N, 4]) against labels."""
+    predicted, predicted_box = predicted.cpu().double(), predicted_box.cpu().double()
     evidence, box = evidence.cpu().double(), box.cpu().double()
     visible = is_visible(evidence[:, 0])
     both = (predicted_box[:, 0] >= 0) & (box[:, 0] >= 0)
@@ -401,7 +526,7 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
         return torch.stack([b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]], dim=-1) / 2
 
     return {
-        "rows": int(len(images)),
+        "rows": int(len(predicted)),
         "visible": int(visible.sum()),
         "mae_h_vis": float((predicted[:, 0] - evidence[:, 0]).abs().mean()),
         "mae_sqrt_area": float((predicted[:, 1].sqrt() - evidence[:, 1].sqrt()).abs().mean()),

@@ -15,7 +15,8 @@ A method is a :class:`MethodSpec` (name, checkpoints, budget, objective, trainin
 ``random``          uniform actions in the velocity box (lower bound)
 ==================  ===========================================================================
 
-``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``, and
+``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``, with fields
+replaced as ``@cpu,horizon=6`` (:meth:`~cstwm_torchrl.planning.cem.PlannerBudget.parse`), and
 ``:objective`` its objective (:data:`~cstwm_torchrl.planning.objective.OBJECTIVES`; default ``paper``,
 the paper's Eq.), e.g. ``cst-wm:tracking`` (the centring term), with fields replaced as
 ``:tracking,clearance_weight=2`` (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse`). Labels
@@ -72,7 +73,8 @@ class MethodSpec:
         name: a built-in method (:data:`BUILTIN_METHODS`) or, with ``checkpoint``, any
             name of a world-model method (letters, digits, ``-``, ``_``, ``.``).
         checkpoint: a transition checkpoint directory (planned with CEM like ``cst-wm``).
-        budget: the planner budget of a world-model method (``cpu``, ``robot``, ``fast``, ``paper``).
+        budget: the planner budget of a planner (``cpu``, ``robot``, ``fast``, ``paper``), optionally with
+            fields of its :class:`~cstwm_torchrl.planning.cem.PlannerBudget` replaced (``cpu,horizon=6``).
         latent_head: a :class:`~cstwm_torchrl.world_model.latent_head.LatentEvidenceHead` directory: the planner
             reads the evidence of the imagined futures with it from the imagined latents
             (:class:`~cstwm_torchrl.planning.world_model_env.LatentHeadEvidence`) instead of with the

@@ -46,8 +46,12 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
     families = config["families"]
     split = config["split"]
     rate_limit = {**SETTINGS_BEFORE_THEY_WERE_KEPT, **config}["rate_limit"]
+    recorded = [label in summary for label in config_labels(config)]
+    methods = ", ".join(m for m, r in zip(config["methods"], recorded) if r)
+    waiting = [m for m, r in zip(config["methods"], recorded) if not r]  # asked for, no episode recorded yet
+    methods += f" (no records yet: {', '.join(waiting)})" if waiting else ""
     parts = [f"# Closed-loop benchmark ({split} split)\n",
-             f"Methods: {', '.join(config['methods'])}. Episode seeds {config['seed_start']}.."
+             f"Methods: {methods}. Episode seeds {config['seed_start']}.."
              f"{config['seed_start'] + config['episodes'] - 1} per cell, max {config['max_steps']} steps, "
              f"{config['detector']} detector, planners' samples {RATE_LIMIT_WORDS[rate_limit]}. "
              "Cells: mean [95% bootstrap interval over episodes]. "
@@ -114,18 +118,8 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                   table(["Method", "passes/step (M T S)", "x candidates (M T S N)", "wall s/step", "episodes",
                           "Re-acq"], rows), ""]
     for reference, pairs in (paired or {}).items():
-        if not pairs:
-            continue
-        parts.append(f"## Paired with {reference} on the same episodes\n")
-        rows = []
-        for label, p in pairs.items():
-            rows.append([label, str(p["episodes"])] + [
-                f"{_cell(p['metrics'], m)} (n={p['metrics'][m]['count']}; {p['better'][m]} / {p['worse'][m]})"
-                if p["metrics"] else "n/a" for m in PAIRED_METRICS])
-        parts += [f"Per-episode difference method minus {reference} on the episodes both ran, mean [95% "
-                  "bootstrap interval]; n = episodes where the metric is defined for both (Re-acq: a loss event "
-                  "in both), then how many of them the method scored higher / lower.\n",
-                  table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows), ""]
+        if pairs:
+            parts += [f"## Paired with {reference} on the same episodes\n", paired_table(pairs, reference), ""]
     parts.append("## Episode endings and compute\n")
     rows = []
     for label in labels:
@@ -135,6 +129,18 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
                          f"{c['wall_s_per_step']:.3f}"])
     parts += [table(["Method", "cell", "episodes", "collision", "lost", "step limit", "wall s/step"], rows), ""]
     return "\n".join(parts)
+
+
+def paired_table(pairs: dict, reference: str) -> str:
+    """The markdown of paired differences ``{label: paired_differences(...)}`` against ``reference`` (a
+    method, or another run of each method), with the sentence that says how to read it."""
+    rows = [[label, str(p["episodes"])] + [
+        f"{_cell(p['metrics'], m)} (n={p['metrics'][m]['count']}; {p['better'][m]} / {p['worse'][m]})"
+        if p["metrics"] else "n/a" for m in PAIRED_METRICS] for label, p in pairs.items()]
+    return (f"Per-episode difference method minus {reference} on the episodes both ran, mean [95% bootstrap "
+            "interval]; n = episodes where the metric is defined for both (Re-acq: a loss event in both), then how "
+            "many of them the method scored higher / lower.\n\n"
+            + table(["Method", "common episodes", *(f"{m} difference" for m in PAIRED_METRICS)], rows))
 
 
 def _headline_section(summary: dict, families: list[str], split: str) -> list[str]:

@@ -45,6 +45,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
+from cstwm_torchrl.options import parse_preset
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, check_start_state, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # TrackingCEMPlanner's rate_limit modes, the default first
@@ -97,6 +98,13 @@ class PlannerBudget:
             raise ValueError(f"unknown planner budget {name!r}; choose one of {sorted(presets)}")
         return replace(presets[name], **overrides)
 
+    @classmethod
+    def parse(cls, text: str) -> "PlannerBudget":
+        """The budget written ``NAME[,FIELD=VALUE...]``: a preset with fields replaced (a benchmark method's
+        ``@budget``, e.g. ``cpu,horizon=6``; the val sweeps' settings)."""
+        name, overrides = parse_preset(text, cls, int, "budget")
+        return cls.preset(name, **overrides)
+
     @property
     def denoising_passes(self) -> int:
         """M T S, the sequential denoising passes of one planning step (each over N candidates)."""
@@ -111,7 +119,8 @@ class PlannerConfig:
     """How a CEM planner plans: its budget and sampling options, checked once, here.
 
     Args:
-        budget: a :class:`PlannerBudget` or a preset name (``cpu``, ``robot``, ``fast``, ``paper``).
+        budget: a :class:`PlannerBudget`, a preset name (``cpu``, ``robot``, ``fast``, ``paper``) or a
+            preset with fields replaced (``cpu,horizon=6``, :meth:`PlannerBudget.parse`).
         rate_limit: ``"project"`` (default): each sampled sequence is passed through the platform's
             rate limiter from a_{-1} (a_t <- a_{t-1} + clip(a_t - a_{t-1}, +-delta_max)), what the
             platform would execute anyway, as the samples are clamped to the velocity box; every
@@ -147,7 +156,7 @@ class PlannerConfig:
 
     def __post_init__(self):
         if isinstance(self.budget, str):
-            PlannerBudget.preset(self.budget)  # an unknown name raises here, before any planning
+            PlannerBudget.parse(self.budget)  # an unknown name or field raises here, before any planning
         if self.rate_limit not in RATE_LIMITS:
             raise ValueError(f"rate_limit must be one of {list(RATE_LIMITS)}, got {self.rate_limit!r}")
         if self.covariance not in ("diagonal", "full"):
@@ -166,8 +175,8 @@ class PlannerConfig:
 
     @property
     def planner_budget(self) -> PlannerBudget:
-        """The budget as a :class:`PlannerBudget` (a preset name resolved)."""
-        return PlannerBudget.preset(self.budget) if isinstance(self.budget, str) else self.budget
+        """The budget as a :class:`PlannerBudget` (a written budget resolved)."""
+        return PlannerBudget.parse(self.budget) if isinstance(self.budget, str) else self.budget
 
 
 class TrackingCEMPlanner(MPCPlannerBase):

@@ -135,8 +135,12 @@ class MPCPolicy(TensorDictSequential):
         return policy
 
     def reset(self, seed: int | None = None) -> None:
-        """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given)."""
+        """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given); a tracking
+        detector (:class:`~cstwm_torchrl.data.detectors.TrackingEvidenceDetector`) drops its track."""
         self.planner.reset(seed)
+        detector_reset = getattr(self.module[0], "reset", None)
+        if detector_reset is not None:
+            detector_reset()
         self.plan_evidence = None
 
     @torch.no_grad()

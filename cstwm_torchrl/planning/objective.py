@@ -46,6 +46,7 @@ import torch
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.options import parse_preset
 
 # alpha for this project's task (64 px, 90 degree FOV): the median sqrt(H_area) of a visible
 # target at 1.5-2 m in the val data sets is 0.225 (0.293 at 1-1.5 m); the paper's 0.5 would
@@ -109,17 +110,7 @@ class RewardConfig:
     def parse(cls, text: str) -> "RewardConfig":
         """The objective written ``NAME[,FIELD=VALUE...]``: a preset with fields replaced (a benchmark
         method's ``:objective``, e.g. ``tracking,centring_weight=0``; the val sweeps' settings)."""
-        name, *assignments = text.split(",")
-        overrides = {}
-        for assignment in assignments:
-            field, equals, value = assignment.partition("=")
-            if not equals or field not in cls.__dataclass_fields__:
-                raise ValueError(f"objective {text!r}: {assignment!r} is not FIELD=VALUE with a field of RewardConfig "
-                                 f"({', '.join(cls.__dataclass_fields__)})")
-            try:
-                overrides[field] = float(value)
-            except ValueError:
-                raise ValueError(f"objective {text!r}: {field} must be a number, got {value!r}") from None
+        name, overrides = parse_preset(text, cls, float, "objective")
         return cls.preset(name, **overrides)
 
     @property
