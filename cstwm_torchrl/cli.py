@@ -111,7 +111,8 @@ class Paired:
         from cstwm_torchrl.options import differences
 
         configs = [read_json(path / "config.json") for path in (self.reference, self.changed)]
-        ignored = ("methods", "weights", "videos")  # what a run may add without changing its episodes
+        # which methods and episodes each ran (the pairing matches episodes), and what is written beside them
+        ignored = ("methods", "weights", "videos", "protocols", "families", "episodes", "seed_start")
         settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs))
         records = [load_records(path) for path in (self.changed, self.reference)]
         labels = [label for label in dict.fromkeys(r["label"] for r in records[0])

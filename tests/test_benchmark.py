@@ -166,7 +166,7 @@ def test_summary_and_tables_on_hand_made_records():
     assert recovery["Re-acq"]["count"] == 2 and recovery["Re-acq"]["mean"] == pytest.approx(0.5)
     assert recovery["TTR"]["count"] == 1 and recovery["TTR"]["mean"] == 4.0
     assert summary["b"]["recovery"] is None and summary["b"]["denoising_passes"] == 0
-    config = {"methods": ["a", "b"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
+    config = {"methods": ["a=runs/a", "b=runs/b"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
               "split": "test", "seed_start": 0, "episodes": 3, "max_steps": 10, "detector": "learned"}
     md = report_markdown(summary, config)
     assert "| b | 1 | n/a | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] | 1.00 [1.00, 1.00] |" in md
@@ -201,11 +201,14 @@ def test_paired_differences_on_hand_made_records():
     assert paired_with_reference(ours) == {}
     with pytest.raises(ValueError, match="one method"):
         paired_differences(ours + theirs, theirs)
-    config = {"methods": ["a", "pid"], "families": ["hall"], "protocols": ["standard"], "split": "test",
+    config = {"methods": ["a=runs/a", "pid"], "families": ["hall"], "protocols": ["standard"], "split": "test",
               "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
     md = report_markdown(summarise(ours + theirs, n_resamples=50), config, paired={"pid": both, "bc": {}})
     assert "## Paired with pid on the same episodes" in md and "| a | 3 | 0.13 [" in md and "(n=3; 2 / 1)" in md
     assert "Paired with bc" not in md  # a reference without records has no table
+    assert "Methods: a=runs/a, pid. " in md  # a method asked for that has no record yet is named as such
+    md = report_markdown(summarise(ours + theirs, n_resamples=50), dict(config, methods=["a=runs/a", "bc", "pid"]))
+    assert "Methods: a=runs/a, pid (no records yet: bc). " in md
 
 
 def test_spread_over_training_seeds_on_hand_made_records():
@@ -235,7 +238,7 @@ def test_spread_over_training_seeds_on_hand_made_records():
     assert g["per_seed"]["m"]["CR_any"] == pytest.approx(0.5)
     assert g["mean"]["TR"] == pytest.approx(0.2) and g["std"]["TR"] == pytest.approx(0.1)   # population std
     assert g["mean"]["Re-acq"] == pytest.approx(0.5) and g["std"]["Re-acq"] == pytest.approx(0.5)
-    config = {"methods": ["m", "m.seed1", "pid"], "families": ["apartment", "hall"],
+    config = {"methods": ["m=runs/m", "m.seed1=runs/m1", "pid"], "families": ["apartment", "hall"],
               "protocols": ["standard", "long_occlusion"], "split": "test",
               "seed_start": 0, "episodes": 3, "max_steps": 10, "detector": "learned"}
     md = report_markdown(summarise(records, n_resamples=50), config, spread)
@@ -268,7 +271,7 @@ def test_compute_curves_compare_budgets_on_common_episodes(tmp_path):
     assert (low["sample_passes"], high["sample_passes"]) == (24 * 32, 80 * 24)  # x the budgets' candidates N
     assert low["Re-acq"]["mean"] == pytest.approx(0.5) and low["Re-acq"]["count"] == 2  # seed 2 left out
     assert high["Re-acq"]["mean"] == 1.0 and high["Re-acq"]["count"] == 3
-    config = {"methods": ["m", "m@robot", "n"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
+    config = {"methods": ["m=runs/m", "m=runs/m@robot", "n=runs/n"], "families": ["hall"], "protocols": ["standard", "long_occlusion"],
               "split": "test", "seed_start": 0, "episodes": 4, "max_steps": 10, "detector": "learned"}
     summary = summarise(records, n_resamples=50)
     section = report_markdown(summary, config, curves=curves).split("## Re-acquisition against planning compute")[1]
@@ -313,7 +316,7 @@ def test_transfer_table_on_hand_made_records(tmp_path):
     summary = summarise(records, n_resamples=50)
     assert summary["t"]["recovery_by_family"]["hall"]["Re-acq"]["mean"] == 1.0
     assert summary["t"]["recovery"]["Re-acq"]["mean"] == 0.5
-    config = {"methods": ["cst-wm", "t", "random"], "families": ["apartment", "hall"],
+    config = {"methods": ["cst-wm", "t=runs/t", "random"], "families": ["apartment", "hall"],
               "protocols": ["standard", "long_occlusion"], "split": "test", "seed_start": 0, "episodes": 2,
               "max_steps": 10, "detector": "learned"}
     md = report_markdown(summary, config)

@@ -308,7 +308,6 @@ class CNNEvidenceDetector(CheckpointMixin, ImageEvidenceDetector):
         return _reading(h_vis, box, h_vis >= BOX_THRESHOLD)
 
 
-
 class TrackingEvidenceDetector(ImageEvidenceDetector):
     """A prior-box CNN run along an episode: each observed view is read with the box reported on the
     previous one (none after :meth:`reset`), so the reading keeps to the person it has been following.
