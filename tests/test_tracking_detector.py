@@ -143,3 +143,20 @@ def test_the_shipped_tracking_detector_reads_the_person_its_prior_points_at(make
         plain = load_detector("learned").detect(frame)[1]
     assert abs(centre(on_target) - centre(target)) < 0.1 and abs(centre(on_top) - centre(top)) < 0.1
     assert abs(centre(plain) - centre(target)) > 0.15  # 0.24 when written: its box reaches over to the distractor
+
+
+def test_the_recipe_trains_a_tracking_detector_on_the_targets_labels(tmp_path, recipe, tiny_data):
+    out = tmp_path / "track"
+    provenance = recipe("train_detector").main(["--prior-box", "--train", str(tiny_data / "train"), "--val",
+                                                str(tiny_data / "val"), "--epochs", "1", "--batch-size", "8",
+                                                "--out", str(out)])
+    detector = load_detector(out)
+    assert isinstance(detector, TrackingEvidenceDetector) and detector.network.config.prior_box
+    assert provenance["settings"]["prior_box"] is True and provenance["val"]["rows"] > 0
+    import json
+
+    assert "the target" in json.loads((out / "config.json").read_text())["extra"]["labels"]
+    # eval_detector runs it along the logged segments against the target's labels
+    table = recipe("eval_detector").main(["--detector", str(out), "--labels", "target", "--data",
+                                          str(tiny_data / "val")])
+    assert table[str(tiny_data / "val")]["rows"] == provenance["val"]["rows"]
