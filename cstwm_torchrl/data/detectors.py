@@ -348,27 +348,19 @@ class TrackingEvidenceDetector(ImageEvidenceDetector):
             prior_box = self.previous_box.expand(len(images), 4)
         return self.network.detect(images, prior_box)
 
-    def _observe(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if len(images) != 1:
-            raise ValueError(f"a tracking detector follows one episode: it observes one view at a time, got "
-                             f"{len(images)} (use detect() for other batches)")
-        evidence, box = self.detect(images)
-        self.previous_box = box.detach().cpu()
-        return evidence, box
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        rgb = tensordict.get("rgb")
-        batch = rgb.shape[:-3]
-        evidence, box = self._observe(self.check_images(rgb.reshape(-1, *rgb.shape[-3:])))
-        tensordict.set("evidence", evidence.reshape(*batch, 2).to(rgb.device))
-        tensordict.set("evidence_box", box.reshape(*batch, 4).to(rgb.device))
+        views = tensordict.get("rgb").shape[:-3].numel()
+        if views != 1:
+            raise ValueError(f"a tracking detector follows one episode: it observes one view at a time, got "
+                             f"{views} (use detect() for other batches)")
+        tensordict = super().forward(tensordict)
+        self.previous_box = tensordict.get("evidence_box").detach().reshape(1, 4).cpu()
         return tensordict
 
     def read_frame(self, frame) -> tuple[np.ndarray, np.ndarray]:
-        frame = torch.as_tensor(np.asarray(frame.cpu() if isinstance(frame, torch.Tensor) else frame))
-        with torch.no_grad():
-            evidence, box = self._observe(frame[None] if frame.ndim == 3 else frame)
-        return evidence[0].numpy(), box[0].numpy()
+        evidence, box = super().read_frame(frame)  # one view, read with the stored prior
+        self.previous_box = torch.as_tensor(box).reshape(1, 4)
+        return evidence, box
 
 
 class GroundingDinoDetector(ImageEvidenceDetector):
