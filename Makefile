@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data detector vae reactive latents world-model latent-head clearance-data \
+.PHONY: setup demo test test-slow bench data data-shipped detector vae reactive latents world-model latent-head clearance-data \
 	clearance-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
@@ -27,10 +27,30 @@ bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
 	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
 
-# The logged data sets the shipped models are trained on (about 25 minutes on 2 cores): per family,
+# The world model's logged data at scale (docs/data.md; about 80 minutes on one core, resumable: run it again
+# after an interruption). Per family: 200 train + 40 val standard episodes, 50 + 10 of each recovery protocol,
+# and 40 + 8 standard episodes whose bursts and walks run past the expert's safety rules (near-contact views),
+# all under slide semantics and with random-walk segments of the expert's command (drawn independently of the
+# target: they break the confounding of action and next evidence); then their latents.
+WM_PROTOCOLS := standard short_occlusion long_occlusion out_of_view distractor_crossing
+WM_SETS := $(foreach f,apartment hall,$(foreach p,$(WM_PROTOCOLS) walls,data/wm/$(f)_$(p)))
+WALK_PROB := 0.02
+data: setup
+	for p in $(WM_PROTOCOLS); do for f in apartment hall; do \
+	  if [ $$p = standard ]; then n=200; v=40; else n=50; v=10; fi; \
+	  $(PY) recipes/collect.py --family $$f --protocol $$p --walk-prob $(WALK_PROB) --train-episodes $$n \
+	    --val-episodes $$v --test-episodes 0 --workers 1 --out data/wm/$${f}_$$p || exit 1; \
+	done; done
+	for f in apartment hall; do \
+	  $(PY) recipes/collect.py --family $$f --raw-bursts --burst-prob 0.15 --walk-prob $(WALK_PROB) --seed-start 200 \
+	    --train-episodes 40 --val-episodes 8 --test-episodes 0 --workers 1 --out data/wm/$${f}_walls || exit 1; \
+	done
+	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(foreach d,$(WM_SETS),$(d)/train $(d)/val)
+
+# The logged data sets the shipped models were trained on (about 25 minutes on 2 cores): per family,
 # 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert, under the
 # strict episode semantics they were collected with (a blocked move ends the episode).
-data: setup
+data-shipped: setup
 	for f in apartment hall; do \
 	  $(PY) recipes/collect.py --family $$f --contact stop --train-episodes 30 --val-episodes 6 --test-episodes 0 \
 	    --out data/$$f && \
@@ -42,17 +62,17 @@ TRAIN_SETS := data/apartment/train data/hall/train data/apartment_long_occlusion
 VAL_SETS := data/apartment/val data/hall/val data/apartment_long_occlusion/val data/hall_long_occlusion/val
 
 # Retrain the shipped RGB evidence detector (about 3 minutes) and score it on the val scenes.
-detector: data
+detector: data-shipped
 	$(PY) recipes/train_detector.py --train $(TRAIN_SETS) --val $(VAL_SETS) --epochs 20 \
 	  --out cstwm_torchrl/checkpoints/evidence_cnn
 	$(PY) recipes/eval_detector.py --detector learned --data $(VAL_SETS) --out results/detector_eval_val.json
 
 # Retrain the shipped cpu VAE (about 25 minutes); `make latents` then precomputes the latents of every data set.
-vae: data
+vae: data-shipped
 	$(PY) recipes/train_vae.py --train $(TRAIN_SETS) --val $(VAL_SETS) --out cstwm_torchrl/checkpoints/vae_cpu
 
 # Retrain the shipped behaviour-cloned reactive baseline (about 2.5 minutes).
-reactive: data
+reactive: data-shipped
 	OMP_NUM_THREADS=1 $(PY) recipes/train_bc.py --train $(TRAIN_SETS) --val $(VAL_SETS) --out cstwm_torchrl/checkpoints/bc_cpu
 
 latents: setup

@@ -10,15 +10,17 @@ All take ``act(obs, info) -> action [3]`` on the raw (batch-1) gymnasium outputs
   from people and obstacles. With the task options ``expert_noise_std`` /
   ``expert_burst_prob`` the command carries exploration noise
   (:class:`ExplorationNoise`): an Ornstein-Uhlenbeck perturbation (a fraction of each
-  limit) and random bursts (probability per step) of 3-8 steps of one uniformly drawn
-  action. The noise perturbs the trail-following command *before* the keep-away and
+  limit), random bursts (probability per step) of 3-8 steps of one uniformly drawn
+  action, and random-walk segments (``expert_walk_prob``) of 10-30 steps whose action starts
+  uniform in the box and then walks by at most ``WALK_STEP`` of each limit per step. The noise perturbs the trail-following command *before* the keep-away and
   braking rules, so that exploration does not drive the robot into furniture, and its
   state is part of the task state (seeded by the episode seed, restored exactly).
   :class:`ExpertPolicy` returns that command. Because the expert turns toward a target drifting out of
   view and slows near it, its action and the next target evidence share a cause (the
   target's position): this is the confounding of the logged data that the paper's
   masked transition is built against. The bursts make forward speed independent of the
-  target's distance for part of the data. No noise (the default) gives the
+  target's distance for part of the data; the walks do the same for every component over longer
+  stretches, with actions that change within a segment (``info["exploring"]`` marks both). No noise (the default) gives the
   upper-bound reference used in evaluation.
 - ``pid`` (reactive, reads only the current frame's evidence box, no privileged state):
   EVT-Bench GT-box / OA-VAT style PID. The box comes from ``detector`` (a callable from the
@@ -45,6 +47,8 @@ from cstwm_envs.robot import RobotConfig, integrate_pose
 FOLLOW_LAG = 2.0   # gap along the trail the expert holds (m)
 LOOK_AHEAD = 0.6  # pure-pursuit look-ahead along the trail (m)
 PERSON_RADIUS = 0.3  # a person's disc (0.25 m) plus a margin, for braking
+WALK_STEP = 0.2  # a random walk's largest change per step, as a fraction of each limit (within delta_max)
+WALK_STEPS = (10, 30)  # a random-walk segment's length range (steps, inclusive)
 
 
 def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray, target_arc: float, robot_arc: float,
@@ -142,7 +146,7 @@ def expert_command(robot_pose, target_xy, target_speed: float, trail: np.ndarray
 
 
 class ExplorationNoise:
-    """The logging expert's exploration noise: OU perturbation and random-action bursts.
+    """The logging expert's exploration noise: OU perturbation, random-action bursts and random walks.
 
     Args:
         high: [3] the action limits (the noise is a fraction of each).
@@ -154,40 +158,65 @@ class ExplorationNoise:
             rules (:func:`expert_command`), so the robot runs into walls, furniture and people: the
             near-contact views a clearance read-out learns from (collect them with the task's
             ``contact="slide"``, where a contact does not end the episode). False: bursts obey the rules.
+            The walks follow the same setting.
+        walk_prob: per-step probability (outside a burst or walk) of starting a random-walk segment of
+            ``WALK_STEPS`` steps: its first action is drawn uniformly in the box, each next one moves by
+            a uniform step of at most ``WALK_STEP`` of each limit, reflected at the box (0 = none; no
+            random numbers are drawn for walks then, so older collections replay exactly).
 
     :meth:`perturb` is a pure function of the state; :meth:`advance` moves to the next
     step; :meth:`state` / :meth:`load` copy the whole state, the RNG's included.
     """
 
     def __init__(self, high, noise_std: float = 0.0, burst_prob: float = 0.0, seed: int = 0,
-                 raw_bursts: bool = False):
+                 raw_bursts: bool = False, walk_prob: float = 0.0):
         if not (np.isfinite(noise_std) and noise_std >= 0) or not 0 <= burst_prob <= 1:
             raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {noise_std}, {burst_prob}")
+        if not 0 <= walk_prob <= 1:
+            raise ValueError(f"need walk_prob in [0, 1], got {walk_prob}")
         if not isinstance(raw_bursts, (bool, np.bool_)):
             raise ValueError(f"raw_bursts must be a bool, got {raw_bursts!r}")
         self.high = np.asarray(high, dtype=np.float64).reshape(3)
         self.noise_std, self.burst_prob, self.raw_bursts = float(noise_std), float(burst_prob), bool(raw_bursts)
+        self.walk_prob = float(walk_prob)
         self.rng = np.random.default_rng([int(seed), 101])
         self.ou, self.burst_left, self.burst_action = np.zeros(3), 0, np.zeros(3)
+        self.walk_left, self.walk_action = 0, np.zeros(3)
         self.advance()
 
     def perturb(self, command: np.ndarray) -> np.ndarray:
         """The command [3] to pursue this step instead of ``command`` [3]."""
         if self.burst_left > 0:
             return self.burst_action.copy()
+        if self.walk_left > 0:
+            return self.walk_action.copy()
         return np.asarray(command, dtype=np.float64) + self.ou * self.high
 
     @property
+    def exploring(self) -> bool:
+        """This step's command is a burst's or a walk's: drawn independently of the target."""
+        return self.burst_left > 0 or self.walk_left > 0
+
+    @property
     def in_raw_burst(self) -> bool:
-        """This step's command is a raw burst's (``raw_bursts``): executed past the expert's safety rules."""
-        return self.raw_bursts and self.burst_left > 0
+        """This step's command is a raw burst's or walk's (``raw_bursts``): executed past the expert's safety rules."""
+        return self.raw_bursts and self.exploring
 
     def advance(self) -> None:
         if self.burst_left > 0:
             self.burst_left -= 1
-        if self.burst_left == 0 and self.rng.random() < self.burst_prob:
-            self.burst_left = int(self.rng.integers(3, 9))
-            self.burst_action = self.rng.uniform(-self.high, self.high)
+        if self.walk_left > 0:
+            self.walk_left -= 1
+            step = self.walk_action + self.rng.uniform(-WALK_STEP, WALK_STEP, 3) * self.high
+            self.walk_action = np.where(step > self.high, 2 * self.high - step,
+                                        np.where(step < -self.high, -2 * self.high - step, step))
+        if self.burst_left == 0 and self.walk_left == 0:
+            if self.rng.random() < self.burst_prob:
+                self.burst_left = int(self.rng.integers(3, 9))
+                self.burst_action = self.rng.uniform(-self.high, self.high)
+            elif self.walk_prob > 0 and self.rng.random() < self.walk_prob:  # no draw without walks: older data replays
+                self.walk_left = int(self.rng.integers(WALK_STEPS[0], WALK_STEPS[1] + 1))
+                self.walk_action = self.rng.uniform(-self.high, self.high)
         self.ou = self.ou - 0.3 * self.ou + self.noise_std * np.sqrt(0.6) * self.rng.normal(size=3)
 
     def state(self) -> dict:
@@ -196,11 +225,13 @@ class ExplorationNoise:
         rng = self.rng.bit_generator.state
         halves = [v >> shift & (2**64 - 1) for v in (rng["state"]["state"], rng["state"]["inc"]) for shift in (0, 64)]
         return {"ou": self.ou.copy(), "burst_left": np.array(self.burst_left), "burst_action": self.burst_action.copy(),
+                "walk_left": np.array(self.walk_left), "walk_action": self.walk_action.copy(),
                 "rng": np.array(halves + [rng["has_uint32"], rng["uinteger"]], dtype=np.uint64)}
 
     def load(self, state: dict) -> None:
         self.ou, self.burst_action = np.array(state["ou"], dtype=np.float64), np.array(state["burst_action"], dtype=np.float64)
         self.burst_left = int(state["burst_left"])
+        self.walk_left, self.walk_action = int(state["walk_left"]), np.array(state["walk_action"], dtype=np.float64)
         r = [int(v) for v in np.asarray(state["rng"], dtype=np.uint64)]
         self.rng.bit_generator.state = {"bit_generator": "PCG64", "state": {"state": r[0] | r[1] << 64, "inc": r[2] | r[3] << 64},
                                         "has_uint32": r[4], "uinteger": r[5]}

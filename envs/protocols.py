@@ -125,15 +125,15 @@ class EpisodeSpec:
         return with_occluders(scene.obstacle_map, self.occluders)
 
     def world(self, scene: Scene, robot: RobotConfig, noise_std: float = 0.0, burst_prob: float = 0.0,
-              raw_bursts: bool = False) -> PlanarWorld:
+              raw_bursts: bool = False, walk_prob: float = 0.0) -> PlanarWorld:
         """The episode's planar world at step 0 (what the task steps and renders); with
-        exploration noise of the expert seeded by the episode seed if ``noise_std`` or
-        ``burst_prob`` is set (``raw_bursts``: of :class:`~cstwm_envs.policies.ExplorationNoise`)."""
+        exploration noise of the expert seeded by the episode seed if ``noise_std``, ``burst_prob``
+        or ``walk_prob`` is set (``raw_bursts``, ``walk_prob``: of :class:`~cstwm_envs.policies.ExplorationNoise`)."""
         tracks = self.tracks
         noise = None
-        if noise_std > 0 or burst_prob > 0:
+        if noise_std > 0 or burst_prob > 0 or walk_prob > 0:
             noise = ExplorationNoise(robot.action_high, noise_std, burst_prob, seed=self.episode_seed,
-                                     raw_bursts=raw_bursts)
+                                     raw_bursts=raw_bursts, walk_prob=walk_prob)
         return PlanarWorld(robot, self.obstacle_map(scene), self.robot_start, [t.path for t in tracks],
                            [t.speeds for t in tracks], [t.yaw[0] for t in tracks], noise=noise)
 

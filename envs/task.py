@@ -247,7 +247,7 @@ class TaskConfig:
 
 _BASE_ENV_OPTIONS = tuple(name for name in inspect.signature(BaseEnv.__init__).parameters
                           if name not in ("self", "robot_uids"))  # robot_uids: the task sets it ("none")
-_OWN_OPTIONS = ("config", "robot", "expert_noise_std", "expert_burst_prob", "expert_raw_bursts", "humanoid_triangles",
+_OWN_OPTIONS = ("config", "robot", "expert_noise_std", "expert_burst_prob", "expert_raw_bursts", "expert_walk_prob", "humanoid_triangles",
                 "mesh_cache_dir")
 
 
@@ -324,6 +324,8 @@ class TrackingEnv(BaseEnv):
             for the noise-free reference, e.g. 0.2 / 0.05 for logging.
         expert_raw_bursts: the expert's bursts run past its keep-away and braking rules, into walls,
             furniture and people (near-contact data; :class:`~cstwm_envs.policies.ExplorationNoise`).
+        expert_walk_prob: per-step probability of a random-walk segment of the expert's command (actions
+            drawn independently of the target; :class:`~cstwm_envs.policies.ExplorationNoise`); 0 (default): none.
         humanoid_triangles: requested triangle budget of each decimated G1 (see :mod:`cstwm_envs.humanoid`).
         mesh_cache_dir: where decimated meshes are cached (default ``~/.cache/cstwm_torchrl``).
         **kwargs: ManiSkill's ``BaseEnv`` options (``obs_mode``, ``sim_backend``, ``render_backend``, ...;
@@ -346,15 +348,16 @@ class TrackingEnv(BaseEnv):
 
     def __init__(self, config: TaskConfig | None = None, robot: RobotConfig | dict | None = None,
                  expert_noise_std: float = 0.0, expert_burst_prob: float = 0.0, expert_raw_bursts: bool = False,
-                 humanoid_triangles: int = 12000, mesh_cache_dir: str | None = None, **kwargs):
+                 expert_walk_prob: float = 0.0, humanoid_triangles: int = 12000, mesh_cache_dir: str | None = None, **kwargs):
         self.config = TaskConfig.pop_from(kwargs, config)
         _check_base_env_options(kwargs)
         if not (robot is None or isinstance(robot, (RobotConfig, Mapping))):
             raise TypeError(f"robot must be a RobotConfig or a dict of its fields, got {type(robot).__name__}")
         self.robot_config = robot if isinstance(robot, RobotConfig) else RobotConfig(**(robot or {}))
         ExplorationNoise(self.robot_config.action_high, expert_noise_std, expert_burst_prob,
-                         raw_bursts=expert_raw_bursts)  # validates now
-        self.expert_noise = (float(expert_noise_std), float(expert_burst_prob), bool(expert_raw_bursts))
+                         raw_bursts=expert_raw_bursts, walk_prob=expert_walk_prob)  # validates now
+        self.expert_noise = (float(expert_noise_std), float(expert_burst_prob), bool(expert_raw_bursts),
+                             float(expert_walk_prob))
         self.scene_family, self.split, self.protocol = self.config.scene_family, self.config.split, self.config.protocol
         self.image_size, self.num_distractors = self.config.image_size, self.config.num_distractors
         self.max_episode_steps = self.config.max_episode_steps
@@ -571,6 +574,7 @@ class TrackingEnv(BaseEnv):
             "in_event": torch.tensor([in_event]),
             "event_windows": torch.tensor(self._events[None]),
             "expert_action": torch.tensor(world.expert_action()[None], dtype=f),
+            "exploring": torch.tensor([world.noise is not None and world.noise.exploring]),
             "scene_seed": torch.tensor([self._scene_seed]),
             "episode_seed": torch.tensor([self._task_seed]),
         }

@@ -41,6 +41,8 @@ class Args:
     """val episodes (0: skip the split)."""
     test_episodes: int = 8
     """test episodes (0: skip the split)."""
+    seed_start: int = CollectionConfig.seed_start
+    """First episode seed of every split (a second data set of the same scenes on other episodes: a later start)."""
     workers: int = 2
     """Simulator processes (at most the episodes of a split)."""
     threads: int = CollectionConfig.threads
@@ -50,6 +52,8 @@ class Args:
     raw_bursts: bool = CollectionConfig.raw_bursts
     """The expert's bursts run past its keep-away and braking rules, into walls, furniture and people
     (near-contact views for the clearance head; with --contact slide a contact does not end the episode)."""
+    walk_prob: float = CollectionConfig.walk_prob
+    """Per-step probability of a 10-30 step random walk of the expert's command, drawn independently of the target."""
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     max_steps: int = TaskConfig.max_episode_steps
@@ -59,10 +63,10 @@ class Args:
 
     def configs(self) -> dict[str, CollectionConfig]:
         """What each split collects (checked on construction); splits with 0 episodes are left out."""
-        return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes,
+        return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes, seed_start=self.seed_start,
                                         workers=min(self.workers, episodes), threads=self.threads,
                                         noise_std=self.noise_std,
-                                        burst_prob=self.burst_prob, raw_bursts=self.raw_bursts,
+                                        burst_prob=self.burst_prob, raw_bursts=self.raw_bursts, walk_prob=self.walk_prob,
                                         image_size=self.image_size,
                                         num_distractors=self.num_distractors, max_episode_steps=self.max_steps,
                                         contact=self.contact)

@@ -21,6 +21,7 @@ def fake_episode(n=6, limited_at=(2,)):
         "rgb": torch.zeros(n, 4, 4, 3, dtype=torch.uint8), "pose": f(3), "prev_action": f(3),
         "evidence_any": f(2), "box_any": f(4), "evidence_target": f(2), "box_target": f(4),
         "distance": torch.tensor([[0.5], [1.0], [2.0], [3.0], [3.5], [2.5]])[:n], "clearance": f(1),
+        "exploring": torch.zeros(n, 1, dtype=torch.bool),
         "step_count": torch.arange(n).reshape(n, 1), "episode_seed": torch.full((n, 1), 7),
         "scene_seed": torch.full((n, 1), 1007),
         "next": {"prev_action": f(3), "action_limited": limited, "contact": torch.zeros(n, 1, dtype=torch.bool),

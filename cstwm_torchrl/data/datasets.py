@@ -44,6 +44,8 @@ key                    shape, dtype     meaning
 ``contact``            [1] bool         the move of step t was blocked (collision)
 ``clearance``          [1] float32      the robot disc's clearance at x_t, m (privileged, training-only
                                         label: :meth:`cstwm_envs.world.PlanarWorld.clearance`)
+``exploring``          [1] bool         the logging expert's command of step t was an exploration
+                                        burst's or walk's (drawn independently of the target)
 ``done``,              [1] bool         the episode ended with step t (as TorchRL's
 ``terminated``,                         ``("next", ...)`` flags)
 ``truncated``
@@ -85,6 +87,7 @@ from tqdm import tqdm
 
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS, TaskConfig
 from cstwm_envs.evidence import VISIBILITY_THRESHOLD
+from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.robot import RobotConfig, relative_pose
 from cstwm_envs.task import check_action, generate_episode
 from cstwm_torchrl.data.expert import ExpertActor
@@ -100,7 +103,7 @@ RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distan
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
-SETTINGS_BEFORE_THEY_WERE_KEPT = {"contact": "stop", "raw_bursts": False}
+SETTINGS_BEFORE_THEY_WERE_KEPT = {"contact": "stop", "raw_bursts": False, "walk_prob": 0.0}
 
 
 @dataclass
@@ -122,6 +125,9 @@ class CollectionConfig:
         raw_bursts: the expert's bursts run past its keep-away and braking rules, into walls,
             furniture and people (task option ``expert_raw_bursts``): near-contact views for the
             clearance head; collect them under ``contact="slide"``.
+        walk_prob: per-step probability of a random-walk segment of the logging expert (task option
+            ``expert_walk_prob``): actions drawn independently of the target, to break the confounding
+            of action and next evidence (:func:`action_evidence_correlation` measures it).
         image_size, num_distractors, max_episode_steps, contact: task options (``contact``: the episode
             semantics the data set is collected under, recorded in its settings).
     """
@@ -136,6 +142,7 @@ class CollectionConfig:
     noise_std: float = 0.2
     burst_prob: float = 0.05
     raw_bursts: bool = False
+    walk_prob: float = 0.0
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     max_episode_steps: int = TaskConfig.max_episode_steps
@@ -150,10 +157,8 @@ class CollectionConfig:
             raise ValueError(f"seed_start must be an integer >= 0, got {self.seed_start!r}")
         if self.workers > self.episodes:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
-        if self.noise_std < 0 or not 0 <= self.burst_prob <= 1:
-            raise ValueError(f"need noise_std >= 0 and burst_prob in [0, 1], got {self.noise_std}, {self.burst_prob}")
-        if not isinstance(self.raw_bursts, bool):
-            raise ValueError(f"raw_bursts must be a bool, got {self.raw_bursts!r}")
+        ExplorationNoise(RobotConfig().action_high, self.noise_std, self.burst_prob, raw_bursts=self.raw_bursts,
+                         walk_prob=self.walk_prob)  # raises on bad noise settings (checked where they are defined)
 
     @classmethod
     def of_manifest(cls, settings: dict) -> "CollectionConfig":
@@ -187,7 +192,8 @@ def code_version() -> str:
 def _worker_env(config: CollectionConfig, seeds: list[int]):
     torch.set_num_threads(config.threads)  # in a spawned worker: this process's own setting
     env = make_env(config=config.task_config(), episode_seeds=seeds, expert_noise_std=config.noise_std,
-                   expert_burst_prob=config.burst_prob, expert_raw_bursts=config.raw_bursts)
+                   expert_burst_prob=config.burst_prob, expert_raw_bursts=config.raw_bursts,
+                   expert_walk_prob=config.walk_prob)
     return TransformedEnv(env, StepCounter())  # the step index of each row
 
 
@@ -354,6 +360,7 @@ def episode_rows(episode: TensorDict, config: CollectionConfig, episode_id: int,
         "in_range": (distance >= RANGE[0]) & (distance <= RANGE[1]),
         "contact": episode["next", "contact"].reshape(n, 1),
         "clearance": episode["clearance"].reshape(n, 1),
+        "exploring": episode["exploring"].reshape(n, 1),
         "done": episode["next", "done"].reshape(n, 1),
         "terminated": episode["next", "terminated"].reshape(n, 1),
         "truncated": episode["next", "truncated"].reshape(n, 1),
@@ -601,7 +608,7 @@ def replay_episode(config: CollectionConfig, episode_seed: int, scene_seed: int,
     """
     task = config.task_config()
     _, layout, spec = generate_episode(task, robot, episode_seed, scene_seed)
-    world = spec.world(layout, robot, config.noise_std, config.burst_prob, config.raw_bursts)
+    world = spec.world(layout, robot, config.noise_std, config.burst_prob, config.raw_bursts, config.walk_prob)
     world.contact_mode = task.contact
     clearance, pose = np.zeros(steps), np.zeros((steps, 3), np.float32)
     for t in range(steps):
@@ -667,11 +674,49 @@ def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:
     return latent.clone()
 
 
+def action_evidence_correlation(rows: TensorDict) -> dict:
+    """Pearson correlation of the executed action a_t with the target's next evidence, over the consecutive
+    row pairs (t, t+1) of each segment: the confounding of logged data that the paper's mask is built
+    against (the expert turns toward the target and slows near it, so a_t and H_{t+1} share a cause).
+
+    Args:
+        rows: data-set rows [N] in their stored order (``action`` [N, 3], ``evidence_target`` [N, 2],
+            ``box_target`` [N, 4], ``segment_id`` [N]).
+
+    Returns ``{component: {"vis": r, "area": r, "offset": r}}`` for ``vx``, ``vy``, ``omega``, where vis and
+    area are H_{t+1} and offset is the next box's horizontal centre minus 0.5 (pairs where the target has a
+    box at t+1); ``max_abs`` is the largest |r| and ``pairs`` the number of pairs. A correlation of a
+    constant column is None.
+
+    Example:
+        >>> rows, _ = read_rows(["data/evt/hall/train"], ["action", "evidence_target", "box_target", "segment_id"])
+        >>> action_evidence_correlation(rows)["omega"]["offset"]
+    """
+    same = rows["segment_id"][1:] == rows["segment_id"][:-1]
+    action = rows["action"][:-1][same].double()
+    evidence = rows["evidence_target"][1:][same].double()
+    box = rows["box_target"][1:][same].double()
+    boxed = box[:, 0] >= 0
+    offset = (box[:, 0] + box[:, 2]) / 2 - 0.5
+
+    def pearson(x, y):
+        if len(x) < 2 or x.std() == 0 or y.std() == 0:
+            return None
+        return float(torch.corrcoef(torch.stack([x, y]))[0, 1])
+
+    table = {name: {"vis": pearson(action[:, i], evidence[:, 0]), "area": pearson(action[:, i], evidence[:, 1]),
+                    "offset": pearson(action[boxed, i], offset[boxed])}
+             for i, name in enumerate(("vx", "vy", "omega"))}
+    values = [abs(r) for cells in table.values() for r in cells.values() if r is not None]
+    return {**table, "max_abs": max(values) if values else None, "pairs": int(same.sum())}
+
+
 def summarise(path: str | os.PathLike) -> dict:
     """Counts and distributions of a data set: rows, episodes, scenes, the fraction of rows with the
     target visible (label H_vis >= the visibility threshold), in-range, contact and near (clearance < 0.3 m;
-    None for a data set without the clearance label) fractions, and a
-    10-bin histogram of each action component over its limits.
+    None for a data set without the clearance label) fractions, the fraction of rows whose command was an
+    exploration burst's or walk's (None for a data set that predates the ``exploring`` column), a
+    10-bin histogram of each action component over its limits, and :func:`action_evidence_correlation`.
 
     Example:
         >>> print(json.dumps(summarise("data/apartment/train"), indent=1))
@@ -692,5 +737,7 @@ def summarise(path: str | os.PathLike) -> dict:
         "contact_fraction": float(rows["contact"].float().mean()),
         # rows within the tracking objective's clearance margin (0.3 m) of an obstacle or person
         "near_fraction": float((rows["clearance"] < 0.3).float().mean()) if "clearance" in rows.keys() else None,
+        "exploring_fraction": float(rows["exploring"].float().mean()) if "exploring" in rows.keys() else None,
         "action_histograms": histograms,
+        "action_evidence_correlation": action_evidence_correlation(rows),
     }

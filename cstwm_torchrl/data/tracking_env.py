@@ -33,6 +33,8 @@ key                           shape, dtype     meaning
                                                rule (``contact="stop"``: a blocked move;
                                                ``"slide"``: within 0.5 m of the target)
 ``expert_action``             [3] float32      privileged follower's command (logging)
+``exploring``                 [1] bool         that command is an exploration burst's or walk's (drawn
+                                               independently of the target)
 ``scene_seed``                [1] int64        scene of the episode
 ``episode_seed``              [1] int64        seed the episode was generated from
 ============================  ===============  ======================================
@@ -73,6 +75,7 @@ INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info
     "action_limited": ((1,), torch.bool),
     "ended_by_collision": ((1,), torch.bool),
     "expert_action": ((3,), torch.float32),
+    "exploring": ((1,), torch.bool),
     "scene_seed": ((1,), torch.int64),
     "episode_seed": ((1,), torch.int64),
 }
