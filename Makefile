@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data data-shipped detector vae reactive latents world-model latent-head clearance-data \
+.PHONY: setup demo test test-slow bench data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
 	clearance-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
@@ -80,16 +80,35 @@ latents: setup
 
 # Train one transition variant at the cpu preset: make world-model VARIANT=no_mask STEPS=4000
 # FAMILIES picks the scene families of the training (and val) data, SEED the training seed, RUN the directory;
-# STEPS and SEED default to the recipe's own defaults (recipes/train_world_model.py --help).
+# STEPS and SEED default to the recipe's own defaults (recipes/train_world_model.py --help), TRAIN_ARGS adds
+# other options of the recipe. TRAIN_DATA=wm trains on the data of `make data` (run it first) instead of the shipped
+# models' sets: make world-model TRAIN_DATA=wm STEPS=40000 TRAIN_ARGS="--schedule cosine" RUN=runs/wm_full
 VARIANT ?= full
 STEPS ?=
 SEED ?=
+TRAIN_ARGS ?=
 FAMILIES ?= apartment hall
+TRAIN_DATA ?= shipped
 RUN ?= runs/cpu_$(VARIANT)
-world-model: latents
+ifeq ($(TRAIN_DATA),wm)
+WM_DIRS = $(filter $(foreach f,$(FAMILIES),data/wm/$(f)_%),$(WM_SETS))
+WORLD_MODEL_DATA = --train $(addsuffix /train,$(WM_DIRS)) --val $(addsuffix /val,$(WM_DIRS))
+WORLD_MODEL_NEEDS = setup
+else ifeq ($(TRAIN_DATA),shipped)
+WORLD_MODEL_DATA = --train $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(TRAIN_SETS)) \
+	--val $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(VAL_SETS))
+WORLD_MODEL_NEEDS = latents
+else
+$(error TRAIN_DATA must be shipped or wm, got $(TRAIN_DATA))
+endif
+world-model: $(WORLD_MODEL_NEEDS)
 	$(PY) recipes/train_world_model.py --preset cpu --variant $(VARIANT) --latents vae_cpu $(if $(STEPS),--steps $(STEPS)) $(if $(SEED),--seed $(SEED)) \
-	  --train $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(TRAIN_SETS)) \
-	  --val $(filter $(foreach f,$(FAMILIES),data/$(f)/% data/$(f)_long_occlusion/%),$(VAL_SETS)) --out $(RUN)
+	  $(TRAIN_ARGS) $(WORLD_MODEL_DATA) --out $(RUN)
+
+# The mask verdict over training seeds (results/diagnostics/report.md) from the runs of
+# recipes/experiments/world_model_scale.sh (STAGE=train first; days on 2 cores): their diagnostics on both families.
+diagnostics: setup
+	STAGE=diagnose bash recipes/experiments/world_model_scale.sh
 
 # Retrain the shipped latent evidence head (about 6 minutes on one thread): the read-out table of the
 # diagnostics, and the planner's read-out of recipes/experiments/latent_head.sh.

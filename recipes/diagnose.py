@@ -218,6 +218,9 @@ def cached_result(cache: Path, made_from: dict) -> dict | None:
     if not RESULT_KEYS <= set(cached):  # a cache from before a measure was added
         print(f"[diagnose] {cache} lacks {sorted(RESULT_KEYS - set(cached))}; computing it again", flush=True)
         return None
+    if "per_state_spearman" not in cached["ranking"]:  # kept since the mask verdict (recipes/mask_verdict.py)
+        print(f"[diagnose] {cache} lacks the per-state ranking; computing it again", flush=True)
+        return None
     return cached
 
 
@@ -288,7 +291,7 @@ def diagnose_model(name: str, path: Path, transition, bank: dict, reward: Tracki
                                                starts["action"], args.sampling_steps, codec, detector, args.seed,
                                                latent_head=latent_head)
     return {"readout": readout, "model": name, "checkpoint": str(path), "variant": transition.config.variant,
-            "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded")},
+            "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded", "per_state_spearman")},
             "regret": mean_interval(regret.numpy()),
             "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),
             "fidelity": fidelity, "view_sensitivity": views,

@@ -1,6 +1,6 @@
 """Train a world-model transition (any variant) on logged data with precomputed latents.
 
-Usage (from the repository root; data from ``make data``, latents from ``recipes/encode_latents.py``):
+Usage (from the repository root; data from ``make data-shipped``, latents from ``recipes/encode_latents.py``):
 
     python recipes/train_world_model.py --preset cpu --variant full --latents vae_cpu \
         --train data/apartment/train data/hall/train --val data/apartment/val data/hall/val \
@@ -49,7 +49,7 @@ from typing import Annotated, Literal
 
 import torch
 import tyro
-from diffusers.optimization import get_constant_schedule_with_warmup
+from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
@@ -93,6 +93,9 @@ class Args:
     """Diffusion-only steps before the heads join."""
     batch_size: int = 64
     lr: float = 3e-4
+    schedule: Literal["constant_with_warmup", "cosine", "linear"] = "constant_with_warmup"
+    """The learning-rate schedule (diffusers' ``get_scheduler``): a linear warm-up over min(500, steps / 10) steps,
+    then constant, or a decay to 0 at --steps (cosine or linear; for long runs at scale)."""
     ema_decay: float = 0.999
     val_every: int = 500
     val_starts: int = 128
@@ -322,7 +325,8 @@ def train_run(args: Args, argv=None) -> dict:
 
     model = DiffusionTransition(CausalTransition(config)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
-    schedule = get_constant_schedule_with_warmup(optimizer, num_warmup_steps=min(500, args.steps // 10))
+    schedule = get_scheduler(args.schedule, optimizer, num_warmup_steps=min(500, args.steps // 10),
+                             num_training_steps=args.steps)
     ema = EMAModel(model.parameters(), decay=args.ema_decay, foreach=True)
     last, best_dir = args.out / "last", args.out / "best"
     step, best, history, seconds = 0, float("inf"), [], 0.0

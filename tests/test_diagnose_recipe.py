@@ -165,9 +165,15 @@ def test_a_model_cache_is_reused_only_for_the_weights_and_settings_it_was_comput
     config, used = args.interventions(), diagnose.instruments(args)
     made_from = diagnose.computed_from(two_models["full"], args, config, used)
     cache = tmp_path / "models" / "full.json"
-    result = {**{key: {} for key in diagnose.RESULT_KEYS}, "model": "full", "computed_from": made_from}
+    result = {**{key: {} for key in diagnose.RESULT_KEYS}, "ranking": {"per_state_spearman": [0.5]}, "model": "full",
+              "computed_from": made_from}
     write_json(cache, result)
     assert diagnose.cached_result(cache, made_from) == result
+    # one without the per-state ranking (written before the mask verdict read it) is computed again
+    write_json(cache, {**result, "ranking": {}})
+    assert diagnose.cached_result(cache, made_from) is None
+    assert "lacks the per-state ranking" in capsys.readouterr().out
+    write_json(cache, result)
     # other settings, or other weights under the same name: computed again, saying what differs
     other = diagnose.Args(models=[f"full={two_models['full']}"], out=tmp_path, family="hall", quick=True,
                           sampling_steps=5)

@@ -225,3 +225,55 @@ def test_evidence_readout_on_logged_style_rollouts():
                                        latent_head=constant_head)
     assert seen == [(k * 8, 4, 16, 16)] and out["latent_head"]["auroc"] == {1: 0.5, 8: 0.5}
     assert out["latent_head"]["mae_1"] == pytest.approx(0.25)
+
+
+def _diagnostics_dir(path, family, models):
+    """A recipes/diagnose.py output holding only what the mask verdict reads: name -> per-state rho."""
+    from cstwm_torchrl.files import write_json
+
+    write_json(path / "diagnostics.json", {"interventions": {"family": family}, "results": [
+        {"model": name, "ranking": {"per_state_spearman": rho}} for name, rho in models.items()]})
+    return path
+
+
+def test_seed_state_difference_pools_seeds_and_states_and_skips_excluded_states():
+    from cstwm_torchrl.diagnostics.measures import seed_state_difference
+
+    nan = float("nan")
+    d = seed_state_difference([[0.6, 0.4, nan], [0.4, 0.6, nan]], [[0.3, 0.3, 0.9]], n_resamples=200)
+    assert d["mean"] == pytest.approx(0.2) and d["states"] == 2 and (d["seeds_a"], d["seeds_b"]) == (2, 1)
+    assert d["a"] == pytest.approx(0.5) and d["b"] == pytest.approx(0.3)
+    assert d["lo"] <= d["mean"] <= d["hi"] and d["lo"] >= 0.0   # every resample of these rows is >= 0
+    assert seed_state_difference([[nan]], [[0.1]]) is None
+    with pytest.raises(ValueError, match=r"\[R_a, K\]"):
+        seed_state_difference([[0.1, 0.2]], [[0.1]])
+
+
+def test_mask_verdict_on_hand_built_diagnostics(tmp_path, recipe):
+    rng = np.random.default_rng(0)
+    states = 40
+    base = rng.uniform(0.0, 0.6, states)
+    series = lambda label, shift, seeds=(0, 1, 2): {  # noqa: E731
+        f"{label}_s{s}": (base + shift + rng.normal(0, 0.02, states)).tolist() for s in seeds}
+    apartment = _diagnostics_dir(tmp_path / "a", "apartment", {
+        **series("full", 0.2), **series("no_mask", 0.0), **series("nwm", 0.2), "cst-wm": base.tolist()})
+    hall = _diagnostics_dir(tmp_path / "h", "hall", {**series("full", 0.2), **series("no_mask", 0.0),
+                                                      **series("nwm", 0.2)})
+    verdict = recipe("mask_verdict")
+    report = verdict.main(["--diagnostics", str(apartment), str(hall), "--out", str(tmp_path / "out"),
+                           "--resamples", "300"])
+    against_no_mask, against_nwm = report["comparisons"]["no_mask"], report["comparisons"]["nwm"]
+    assert [row["families"] for row in against_no_mask] == [["apartment"], ["hall"], ["apartment", "hall"]]
+    pooled = against_no_mask[-1]["difference"]
+    assert pooled["mean"] == pytest.approx(0.2, abs=0.02) and pooled["lo"] > 0.15 and pooled["states"] == 2 * states
+    assert against_no_mask[-1]["verdict"].startswith("full ranks better")
+    assert against_nwm[-1]["verdict"].startswith("not resolved")   # the same rho up to noise
+    assert (tmp_path / "out" / "report.md").read_text().count("full - no_mask") == 3
+    # a label missing from one family, or other seeds in another family, is refused
+    with pytest.raises(ValueError, match="no nwm_sSEED"):
+        verdict.main(["--diagnostics", str(_diagnostics_dir(tmp_path / "x", "hall", series("full", 0.2) | series(
+            "no_mask", 0.0))), "--out", str(tmp_path / "out2")])
+    fewer = _diagnostics_dir(tmp_path / "y", "hall", {**series("full", 0.2, seeds=(0, 1)), **series("no_mask", 0.0),
+                                                      **series("nwm", 0.2)})
+    with pytest.raises(ValueError, match="cannot be pooled"):
+        verdict.main(["--diagnostics", str(apartment), str(fewer), "--out", str(tmp_path / "out3")])

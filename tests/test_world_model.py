@@ -104,6 +104,13 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     assert json.dumps(second["history"]) == json.dumps(first["history"])  # as text: NaN figures compare equal
     with pytest.raises(ValueError, match=r"steps: 4 -> 6"):
         recipe("train_world_model").main(common + ["--steps", "6"])
+    with pytest.raises(ValueError, match=r"schedule: \"constant_with_warmup\" -> \"cosine\""):
+        recipe("train_world_model").main(common + ["--steps", "4", "--schedule", "cosine"])
+    # the learning rate after the last step: held by the default schedule, decayed to 0 by cosine
+    lr_at_end = lambda run: json.loads((run / "last" / "state.json").read_text())["optimizer"]["param_groups"][0]["lr"]  # noqa: E731
+    assert lr_at_end(tmp_path / "wm") == pytest.approx(3e-4)
+    recipe("train_world_model").main([*common[:-1], str(tmp_path / "wm_cosine"), "--steps", "4", "--schedule", "cosine"])
+    assert lr_at_end(tmp_path / "wm_cosine") == pytest.approx(0.0, abs=1e-12)
     assert set(second["history"][-1]) >= {"val_diffusion", "evidence_mae_1", "evidence_mae_8", "visibility_auroc_8"}
     from cstwm_torchrl.world_model.transition import load_transition
 

@@ -11,6 +11,7 @@ executing candidates happen elsewhere. Means come with a 95% percentile-bootstra
 measure                               feeds
 ====================================  ====================================================================
 :func:`ranking_agreement`             tab:structural (ranking rows), the Plan. rho of the ablations
+:func:`seed_state_difference`         the mask verdict (full minus w/o masking, over training seeds and states)
 :func:`rollout_fidelity`              fig:offline_rollout_vis (latent error, visibility AUROC)
 :func:`view_sensitivity`              tab:structural (view-sensitivity row)
 :func:`evidence_action_sensitivity`   tab:structural |dE/da| row, tab:jacobian_distribution, tab causal
@@ -29,6 +30,7 @@ omega), H_vis the visibility confidence.
 
 from __future__ import annotations
 
+import warnings
 from itertools import combinations
 
 import numpy as np
@@ -42,7 +44,8 @@ from cstwm_torchrl.world_model.transition import CausalTransition
 
 __all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
            "jacobian_distribution",
-           "pearson_correlation", "ranking_agreement", "rollout_fidelity", "turn_reversal_gap", "view_sensitivity"]
+           "pearson_correlation", "ranking_agreement", "rollout_fidelity", "seed_state_difference", "turn_reversal_gap",
+           "view_sensitivity"]
 
 
 def _array(x, name: str, ndim: int) -> np.ndarray:
@@ -104,6 +107,56 @@ def ranking_agreement(model_scores, simulator_scores) -> dict:
     return {"spearman": _summary(included), "kendall": _summary([t for t in tau if t is not None]),
             "per_state_spearman": rho, "per_state_kendall": tau,
             "states": len(included), "excluded": len(rho) - len(included)}
+
+
+def seed_state_difference(a, b, n_resamples: int = 2000, seed: int = 0, confidence: float = 0.95) -> dict | None:
+    """Mean difference of a per-state measure between two models, each trained with several seeds, on the same
+    states, with an interval over both seeds and states: the mask verdict (full minus w/o masking).
+
+    The estimate is the mean over states k of ``mean_r a[r, k] - mean_r b[r, k]``. The interval is a percentile
+    bootstrap that resamples, with replacement and ``n_resamples`` times, the seeds of ``a`` and of ``b``
+    (independently: seed r of one model is not paired with seed r of the other) and the states (shared:
+    every model saw the same states). NaN marks an excluded state of one seed (e.g. a constant score row);
+    a state no seed of ``a`` or of ``b`` scored is left out.
+
+    Args:
+        a, b: [R_a, K] and [R_b, K] per-state values (e.g. ``per_state_spearman``) of each training seed.
+        n_resamples, seed, confidence: of the bootstrap (``np.random.default_rng(seed)``).
+
+    Returns:
+        ``{"mean", "lo", "hi", "a", "b", "states", "seeds_a", "seeds_b"}`` (``a``, ``b``: the models' own means
+        over the states kept), or None when no state is kept.
+
+    Example:
+        >>> seed_state_difference([[0.6, 0.4], [0.5, 0.5]], [[0.3, 0.2]])["mean"]
+        0.25
+    """
+    a = np.array(a, dtype=np.float64)
+    b = np.array(b, dtype=np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or 0 in a.shape or 0 in b.shape:
+        raise ValueError(f"need a [R_a, K] and b [R_b, K] over the same K states, got {list(a.shape)} and {list(b.shape)}")
+    kept = ~np.all(np.isnan(a), 0) & ~np.all(np.isnan(b), 0)
+    if not kept.any():
+        return None
+    a, b = a[:, kept], b[:, kept]
+
+    def estimate(ra, rb, states):
+        with warnings.catch_warnings():  # a resample may hold only NaN for a state: that state drops out
+            warnings.simplefilter("ignore", RuntimeWarning)
+            d = np.nanmean(ra[:, states], 0) - np.nanmean(rb[:, states], 0)
+        return float(np.nanmean(d))
+
+    k = a.shape[1]
+    rng = np.random.default_rng(seed)
+    draws = [estimate(a[rng.integers(0, len(a), len(a))], b[rng.integers(0, len(b), len(b))], rng.integers(0, k, k))
+             for _ in range(n_resamples)]
+    lo, hi = np.nanpercentile(draws, [50 * (1 - confidence), 50 * (1 + confidence)])
+    every = np.arange(k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        means = float(np.nanmean(np.nanmean(a, 0))), float(np.nanmean(np.nanmean(b, 0)))
+    return {"mean": estimate(a, b, every), "lo": float(lo), "hi": float(hi), "a": means[0], "b": means[1],
+            "states": int(k), "seeds_a": len(a), "seeds_b": len(b)}
 
 
 def rollout_fidelity(predicted_latents, simulated_latents, predicted_visibility, simulated_visibility,

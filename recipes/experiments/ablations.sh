@@ -4,7 +4,7 @@
 # provenance.json) is skipped, a killed one resumes from its last checkpoint. Benchmark them afterwards with
 #   WM_METHODS="single_branch=runs/cpu_single_branch/best deterministic=runs/cpu_deterministic/best ..." \
 #     bash recipes/experiments/benchmark.sh
-# Needs: `make latents` (run here; it needs the data sets of `make data`).
+# Needs: `make latents` (run here; it needs the data sets of `make data-shipped`).
 # Takes: about 25 to 60 minutes per ablation on one thread (4000 steps each), several hours in all.
 set -euo pipefail
 set -f  # the settings below are split into words; never expand them as file patterns

@@ -3,7 +3,7 @@
 # results/diagnostics_apartment/diagnostics.md (and diagnostics.json, fidelity.png).
 # Needs: `make setup` (run here); the runs of `make world-model VARIANT=no_mask STEPS=4000`, VARIANT=nwm,
 #   VARIANT=trackvla and VARIANT=single_branch (each STEPS=4000); the shipped cst-wm (`make world-model`) and
-#   latent head (`make latent-head`); the val data of `make data`; for |dE/da| on closed-loop episodes,
+#   latent head (`make latent-head`); the val data of `make data-shipped`; for |dE/da| on closed-loop episodes,
 #   benchmark.sh run first.
 # Takes: about 3 minutes per model on one thread at the default size (16 states), five models, plus the
 #   intervention banks (made once); banks and finished models are cached, so a rerun only adds what is missing.

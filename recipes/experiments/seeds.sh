@@ -3,7 +3,7 @@
 # results/benchmark/report.md (with the shipped seed 0). 4000 steps: the learning rate is constant after a
 # 500-step warm-up, so these are the first 4000 steps of the shipped model's 6000-step recipe, and the shipped
 # seed 0 kept its step-3500 checkpoint. A finished run (with its provenance.json) is not retrained.
-# Needs: `make latents` (run here; it needs `make data`). benchmark_projected.sh needs these runs.
+# Needs: `make latents` (run here; it needs `make data-shipped`). benchmark_projected.sh needs these runs.
 # Takes: about 85 minutes per seed to train (one thread), then the benchmark episodes of two methods (hours).
 set -euo pipefail
 set -f  # the settings below are split into words; never expand them as file patterns

@@ -2,7 +2,7 @@
 # Transfer (the paper's EVT-Bench -> Habitat column): the transfer table of results/benchmark/report.md. The full
 # model trained on the apartment family alone, at the shipped model's budget (skipped when its provenance.json
 # exists), then planned on the hall test episodes; the report sets it beside cst-wm.
-# Needs: `make latents` (run here; it needs `make data`). Best after benchmark.sh, whose cst-wm rows it sits beside.
+# Needs: `make latents` (run here; it needs `make data-shipped`). Best after benchmark.sh, whose cst-wm rows it sits beside.
 # Takes: about an hour to train (6000 steps, one thread), then the 25 hall episodes of one method.
 set -euo pipefail
 set -f  # the settings below are split into words; never expand them as file patterns

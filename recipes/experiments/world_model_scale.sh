@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The world model at ten times the data, and the mask verdict over training seeds (issue 23):
+# runs/wm_VARIANT_sSEED (full, w/o masking and the adapted NWM, three seeds each, the same budget), the
+# diagnostics of every run on a 64-state paired-intervention bank per family (results/diagnostics/FAMILY),
+# and the verdict table results/diagnostics/report.md (recipes/mask_verdict.py).
+# Needs: `make data` (the data and its latents). The shipped cst-wm is diagnosed beside the runs, as a reference.
+# Takes: on one core, about 0.5 s per training step (2 h 15 min per run at the default budget, nine runs);
+#   the banks about 35 minutes per family; about 12 minutes per model and family for the diagnostics.
+#   Resumable at every stage: a killed training resumes from its last validation, banks and finished models are
+#   cached. Seeds run in order, every variant of a seed before the next seed, so one seed of each comes first.
+set -euo pipefail
+set -f  # the settings below are split into words; never expand them as file patterns
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+
+PY=${PY:-.venv/bin/python}                       # the project's interpreter
+VARIANTS=${VARIANTS:-full no_mask nwm}           # the transition variants (the verdict compares full with the others)
+SEEDS=${SEEDS:-0 1 2}                            # training seeds
+STEPS=${STEPS:-16000}                            # the budget of every run (steps of batch 64)
+SCHEDULE=${SCHEDULE:-cosine}                     # the learning-rate schedule of recipes/train_world_model.py
+BANK=${BANK:---episodes 16 --states-per-episode 4}  # 64 val states per family
+DIAGNOSTICS_OUT=${DIAGNOSTICS_OUT:-results/diagnostics}
+STAGE=${STAGE:-all}                              # train, diagnose or all
+
+if [ "$STAGE" != diagnose ]; then
+  for seed in $SEEDS; do
+    for variant in $VARIANTS; do
+      OMP_NUM_THREADS=1 make world-model TRAIN_DATA=wm VARIANT="$variant" SEED="$seed" STEPS="$STEPS" \
+        TRAIN_ARGS="--schedule $SCHEDULE" RUN="runs/wm_${variant}_s${seed}"
+    done
+  done
+fi
+[ "$STAGE" = train ] && exit 0
+
+models="cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu"
+for seed in $SEEDS; do
+  for variant in $VARIANTS; do
+    models="$models ${variant}_s${seed}=runs/wm_${variant}_s${seed}/best"
+  done
+done
+for family in apartment hall; do
+  OMP_NUM_THREADS=1 $PY recipes/diagnose.py --models $models --family "$family" --split val $BANK \
+    --out "$DIAGNOSTICS_OUT/$family"
+done
+against=""
+for variant in $VARIANTS; do [ "$variant" = full ] || against="$against $variant"; done
+$PY recipes/mask_verdict.py --diagnostics "$DIAGNOSTICS_OUT/apartment" "$DIAGNOSTICS_OUT/hall" --against $against \
+  --out "$DIAGNOSTICS_OUT"
