@@ -419,6 +419,12 @@ def markdown(results: list[dict], settings: dict, states: int, reference: dict, 
         text += ["\nEvidence read-out on logged 8-step val rollouts (like tab:evidence_readout):\n", tab,
                  f"\nDelta_turn (change of the head's H_vis after 8 steps with every turn reversed, same noise): "
                  f"{turns}\n"]
+        kept = [r for r in readouts if (r["readout"].get("person_kept") or {}).get("kept") is not None]
+        if kept:
+            text += ["\nA person kept in the decoded imagined views (the detector reads the target visible after 3 "
+                     "imagined steps of a 0.3 rad/s turn either way, from the starts where it is visible; goal >= "
+                     "0.80): " + ", ".join(f"{r['model']} {r['readout']['person_kept']['kept']:.2f} "
+                                           f"({r['readout']['person_kept']['rollouts']} rollouts)" for r in kept) + "\n"]
     return "\n".join(text)
 
 

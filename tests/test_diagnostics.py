@@ -205,7 +205,8 @@ def test_evidence_readout_on_logged_style_rollouts():
     actions[..., 2] = 0.0  # no turns: reversing every turn changes nothing (same noise)
     out = measures.evidence_readout(model, latent, evidence, pose, actions, sampling_steps=2,
                                        codec=LatentCodec.load(SHIPPED_CODEC), detector=load_detector("learned"))
-    assert set(out) == {"copy", "head", "head_first_pass", "decode_and_detect", "delta_turn"}
+    assert set(out) == {"copy", "head", "head_first_pass", "decode_and_detect", "delta_turn", "person_kept"}
+    assert out["person_kept"]["starts"] == 3 and 0 <= out["person_kept"]["kept"] <= 1
     # copying the start's reading is exact here: every start's future keeps its start's label
     assert out["copy"]["auroc"] == {1: 1.0, 8: 1.0} and out["copy"]["mae_1"] == pytest.approx(0.0, abs=1e-7)
     assert out["delta_turn"]["mean"] == 0.0
@@ -225,6 +226,34 @@ def test_evidence_readout_on_logged_style_rollouts():
                                        latent_head=constant_head)
     assert seen == [(k * 8, 4, 16, 16)] and out["latent_head"]["auroc"] == {1: 0.5, 8: 0.5}
     assert out["latent_head"]["mae_1"] == pytest.approx(0.25)
+
+
+def test_decoded_person_kept_on_a_hand_built_model_codec_and_detector():
+    from cstwm_torchrl.diagnostics.measures import decoded_person_kept
+
+    class HoldStill:  # imagines the start latent at every step, and records the actions it was given
+        def imagine(self, latent, evidence, pose, actions, sampling_steps, generator):
+            self.actions = actions
+            return {"latent": latent[:, None].expand(-1, actions.shape[1], *latent.shape[1:])}
+
+    class Identity:
+        def decode(self, latent):
+            return latent
+
+    class SignDetector:  # "visible" where the view's mean is positive
+        def detect(self, views):
+            visible = (views.mean((1, 2, 3)) > 0).float()
+            return torch.stack([visible, 0.1 * visible], 1), None
+
+    latent = torch.stack([torch.full((4, 2, 2), v) for v in (1.0, -1.0, 1.0, 1.0)])
+    evidence = torch.tensor([[0.9, 0.1], [0.9, 0.1], [0.9, 0.1], [0.0, 0.0]])   # the last start sees nobody
+    model = HoldStill()
+    out = decoded_person_kept(model, latent, evidence, torch.zeros(4, 3), Identity(), SignDetector(), steps=3)
+    assert out == {"kept": pytest.approx(2 / 3), "starts": 3, "rollouts": 6}
+    assert model.actions.shape == (6, 3, 3) and model.actions[:3, :, 2].eq(0.3).all() and model.actions[3:, :, 2].eq(-0.3).all()
+    assert model.actions[..., :2].abs().sum() == 0   # a turn on the spot
+    nobody = decoded_person_kept(model, latent, torch.zeros(4, 2), torch.zeros(4, 3), Identity(), SignDetector())
+    assert nobody == {"kept": None, "starts": 0, "rollouts": 0}
 
 
 def _diagnostics_dir(path, family, models):

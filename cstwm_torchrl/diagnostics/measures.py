@@ -21,6 +21,7 @@ measure                               feeds
 :func:`evidence_stability`            tab:structural (stability of E with the humanoid held still)
 :func:`turn_reversal_gap`             tab:evidence_readout (Delta_turn)
 :func:`evidence_readout`              tab:evidence_readout (read-outs of imagined views, logged rollouts)
+:func:`decoded_person_kept`           whether decoded imagined views keep a person who is there (issue 23's bar)
 ====================================  ====================================================================
 
 E is the target representation ``model.evidence_representation(out)`` [B, F] (the final E tokens,
@@ -42,7 +43,7 @@ from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.world_model.diffusion import head_target
 from cstwm_torchrl.world_model.transition import CausalTransition
 
-__all__ = ["action_swap_invariance", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
+__all__ = ["action_swap_invariance", "decoded_person_kept", "evidence_readout", "evidence_action_sensitivity", "evidence_stability",
            "jacobian_distribution",
            "pearson_correlation", "ranking_agreement", "rollout_fidelity", "seed_state_difference", "turn_reversal_gap",
            "view_sensitivity"]
@@ -455,6 +456,40 @@ def turn_reversal_gap(readings_forward, readings_reversed) -> dict:
 
 
 @torch.no_grad()
+def decoded_person_kept(world_model, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor, codec, detector,
+                        turn_rate: float = 0.3, steps: int = 3, sampling_steps: int = 3, seed: int = 0) -> dict:
+    """Whether the decoded imagined views keep a person who is there: from the starts where the detector sees
+    the target, the model imagines ``steps`` steps of a small turn on the spot (omega = +turn_rate and, from
+    the same start and noise, -turn_rate), and the detector reads the decoded view of the last step.
+
+    Args:
+        world_model: a :class:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition`.
+        latent: [K, C, h, w] start latents; evidence: [K, 2] the detector's readings of the start frames;
+            pose: [K, 3] (the imagined pose starts there; a turn moves it only in yaw).
+        codec, detector: decode the imagined latent, read the view (:meth:`detect`, visibility by
+            :func:`~cstwm_torchrl.data.detectors.is_visible`).
+        turn_rate: |omega| of the turn (rad/s; 0.3 is a quarter of the platform's limit: the target stays in
+            the 90-degree view of a start where it is near the centre).
+        steps, sampling_steps, seed: imagined steps, DDIM steps per step, imagination noise.
+
+    Returns:
+        ``{"kept": fraction of the rollouts whose last decoded view is read visible (None without visible
+        starts), "starts": visible starts, "rollouts": 2 * starts}``.
+    """
+    visible = is_visible(evidence[:, 0])
+    n = int(visible.sum())
+    if n == 0:
+        return {"kept": None, "starts": 0, "rollouts": 0}
+    turns = torch.zeros(2 * n, steps, 3)
+    turns[:n, :, 2], turns[n:, :, 2] = turn_rate, -turn_rate
+    twice = lambda x: torch.cat([x[visible], x[visible]])  # noqa: E731
+    out = world_model.imagine(twice(latent), twice(evidence), twice(pose), turns, sampling_steps=sampling_steps,
+                              generator=torch.Generator().manual_seed(seed))
+    read, _ = detector.detect(codec.decode(out["latent"][:, -1]))
+    return {"kept": float(is_visible(read[:, 0]).float().mean()), "starts": n, "rollouts": 2 * n}
+
+
+@torch.no_grad()
 def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, pose: torch.Tensor,
                      actions: torch.Tensor, sampling_steps: int = 3, codec=None, detector=None, seed: int = 0,
                      horizons=(1, 8), latent_head=None) -> dict:
@@ -484,7 +519,8 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
         horizons: steps h <= L at which AUROC is reported.
 
     Returns:
-        ``{reader: {"auroc": {h: float | None}, "mae_1": float}}`` and ``delta_turn``.
+        ``{reader: {"auroc": {h: float | None}, "mae_1": float}}``, ``delta_turn`` and, with a codec and a
+        detector, ``person_kept`` (:func:`decoded_person_kept` from the same starts).
     """
     k, length = latent.shape[0], latent.shape[1] - 1
     if max(horizons) > length:
@@ -508,6 +544,8 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
         views = codec.decode(out["latent"].reshape(k * steps, *out["latent"].shape[2:]))
         read, _ = detector.detect(views)
         readers["decode_and_detect"] = head_target(read).reshape(k, steps, 2)
+        kept = decoded_person_kept(world_model, latent[:, 0], evidence[:, 0], pose[:, 0], codec, detector,
+                                   sampling_steps=sampling_steps, seed=seed)
     if latent_head is not None:
         readers["latent_head"] = latent_head(out["latent"].reshape(k * steps, *out["latent"].shape[2:])).reshape(k, steps, 2)
     label = head_target(evidence[:, 1:])
@@ -520,4 +558,6 @@ def evidence_readout(world_model, latent: torch.Tensor, evidence: torch.Tensor, 
             scores[int(h)] = None if np.isnan(area) else float(area)
         result[name] = {"auroc": scores, "mae_1": float((reading[:, 0] - label[:, 0]).abs().mean())}
     result["delta_turn"] = turn_reversal_gap(out["evidence"][..., 0], turned["evidence"][..., 0])["delta_turn"]
+    if codec is not None:
+        result["person_kept"] = kept
     return result
