@@ -6,6 +6,15 @@ Usage (from the repository root; data from ``make data-shipped``, latents from `
         --train data/apartment/train data/hall/train --val data/apartment/val data/hall/val \
         --out runs/cstwm_cpu_full
 
+Data-parallel over N processes (gloo on CPU, NCCL with one GPU per process) with torchrun:
+
+    torchrun --nproc-per-node 2 recipes/train_world_model.py ...   # the same options
+
+Every rank draws the same batch of ``--batch-size`` pairs and the same noise (one torch RNG, seeded alike),
+trains on its 1/N share of them in ``DistributedDataParallel``, and the averaged gradient is the gradient of
+the whole batch: N processes train the weights one process would (to float tolerance), and resume the same
+way. Rank 0 alone validates and writes ``OUT``.
+
 ``--set FIELD=VALUE`` overrides a field of the preset's ``TransitionConfig`` (e.g.
 ``--set depth=6``); the variant is applied first. ``--evaluate OUT/best`` (with the same
 ``--latents``, ``--val``, ``--train``) only validates a saved transition on the same fixed
@@ -41,6 +50,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -48,7 +58,9 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import torch
+import torch.distributed as dist
 import tyro
+from torch.nn.parallel import DistributedDataParallel
 from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from torchrl.record.loggers import CSVLogger
@@ -140,6 +152,23 @@ class Args:
         base = load_transition(self.evaluate).config if self.evaluate is not None else \
             TransitionConfig.preset(self.preset, self.variant)
         return TransitionConfig.from_dict({**base.to_dict(), **self.overrides()})
+
+
+def process_group() -> tuple[int, int, int]:
+    """(rank, world size, local rank) of this process under torchrun; (0, 1, 0) when run alone."""
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+class TrainingLoss(torch.nn.Module):
+    """:meth:`DiffusionTransition.loss` as a module's forward, for ``DistributedDataParallel`` (which prepares
+    its gradient reduction in ``forward``)."""
+
+    def __init__(self, model: DiffusionTransition):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict, heads: bool, noise: torch.Tensor, timestep: torch.Tensor) -> dict:
+        return self.model.loss(batch, heads=heads, noise=noise, timestep=timestep)
 
 
 def pairs(sample, batch_size: int) -> dict:
@@ -308,22 +337,55 @@ def main(argv=None):
         figures = validate(DiffusionTransition(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
         print(json.dumps(figures, indent=1))
         return figures
-    with WriterLock(args.out, "training run"):
+    rank, world, local_rank = process_group()
+    if world == 1:
+        with WriterLock(args.out, "training run"):
+            return train_run(args, argv)
+    if args.batch_size % world:
+        raise ValueError(f"--batch-size {args.batch_size} must be a multiple of the {world} processes")
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.set_device(local_rank)
+    dist.init_process_group("nccl" if cuda else "gloo")
+    try:
+        if rank == 0:  # rank 0 alone writes OUT, so it alone holds the lock
+            with WriterLock(args.out, "training run"):
+                return train_run(args, argv)
         return train_run(args, argv)
+    finally:
+        dist.destroy_process_group()
 
 
 def train_run(args: Args, argv=None) -> dict:
-    """Train (or resume) the run of ``args`` in ``args.out``; returns its provenance record."""
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """Train (or resume) the run of ``args`` in ``args.out``; returns its provenance record (on every rank of a
+    data-parallel run; rank 0 writes it)."""
+    rank, world, local_rank = process_group()
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(args.seed)
     config = args.transition_config()
     rows, train_sources, val_rows, val_sources, train, val_pairs, starts = material(args, config)
     command = provenance("recipes/train_world_model.py", argv, args)["command"]
-    open_run(args.out, run_settings(args, config, {"train": train_sources, "val": val_sources}, device), command)
-    for stale in args.out.glob(".*.tmp"):  # what a killed run was writing (this process holds the run's lock)
-        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+    refused = None
+    if rank == 0:
+        try:
+            open_run(args.out, run_settings(args, config, {"train": train_sources, "val": val_sources}, device),
+                     command)
+        except ValueError as error:
+            refused = str(error)
+        for stale in args.out.glob(".*.tmp"):  # what a killed run was writing (this process holds the run's lock)
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+    if world > 1:  # every rank stops if rank 0 refused the run, and reads OUT/last only once it is clean
+        message = [refused]
+        dist.broadcast_object_list(message, src=0)
+        refused = message[0]
+    if refused is not None:
+        raise ValueError(refused)
 
     model = DiffusionTransition(CausalTransition(config)).to(device)
+    # unused parameters: the heads sit out the diffusion-only warm start
+    trained = TrainingLoss(model) if world == 1 else DistributedDataParallel(
+        TrainingLoss(model), device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)
+    share = slice(rank * args.batch_size // world, (rank + 1) * args.batch_size // world)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
     schedule = get_scheduler(args.schedule, optimizer, num_warmup_steps=min(500, args.steps // 10),
                              num_training_steps=args.steps)
@@ -333,19 +395,23 @@ def train_run(args: Args, argv=None) -> dict:
     if last.exists():  # resume after an interruption (a kill leaves the last complete one: it is written whole)
         step, best, history, seconds = load_last(last, model, ema, optimizer, schedule, device)
         print(f"[train_world_model] resumed from {last} at step {step}", flush=True)
-    logger = CSVLogger(exp_name=f"{args.preset}_{args.variant}", log_dir=str(args.out / "logs"))
-    print(f"[train_world_model] {config.variant}: {sum(q.numel() for q in model.parameters()) / 1e6:.2f}M parameters, "
+    writer = rank == 0
+    logger = CSVLogger(exp_name=f"{args.preset}_{args.variant}", log_dir=str(args.out / "logs")) if writer else None
+    print(f"[train_world_model] rank {rank} of {world}: " if world > 1 else "[train_world_model] ", end="")
+    print(f"{config.variant}: {sum(q.numel() for q in model.parameters()) / 1e6:.2f}M parameters, "
           f"{len(rows)} train rows, {len(val_rows)} val rows", flush=True)
 
-    bar = tqdm(total=args.steps, initial=step, desc=f"{args.preset}/{args.variant}", unit="step")
+    bar = tqdm(total=args.steps, initial=step, desc=f"{args.preset}/{args.variant}", unit="step", disable=not writer)
     started = time.time() - seconds
     model.train()
     while step < args.steps:
         # the sampler and the noise draw from the torch RNG (restored on resume): the steps after a resume are
-        # those of an uninterrupted run
-        batch = {k: v.to(device) for k, v in pairs(train.sample(), args.batch_size).items()}
+        # those of an uninterrupted run. Every rank draws the whole batch and its noise, and trains on its share.
+        batch = {k: v[share].to(device) for k, v in pairs(train.sample(), args.batch_size).items()}
+        noise, timestep = (None, None) if config.deterministic else (
+            x[share].to(device) for x in model.draw_noise(args.batch_size))
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            losses = model.loss(batch, heads=step >= args.warmup_steps)
+            losses = trained(batch, step >= args.warmup_steps, noise, timestep)
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -355,6 +421,8 @@ def train_run(args: Args, argv=None) -> dict:
         step += 1
         bar.update()
         bar.set_postfix({k: f"{v.item():.4f}" for k, v in losses.items()})
+        if not writer:
+            continue
         if step % 50 == 0:
             for k, v in losses.items():
                 logger.log_scalar(f"train/{k}", v.item(), step=step)
@@ -373,12 +441,17 @@ def train_run(args: Args, argv=None) -> dict:
             bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))
             save_last(last, model, ema, optimizer, schedule, step, best, history, time.time() - started)
     bar.close()
+    if not writer:
+        dist.barrier()  # rank 0 writes the last validation and the provenance
+        return read_json(args.out / "provenance.json")
     seconds = time.time() - started
     record = provenance(
         "recipes/train_world_model.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
         config=config.to_dict(), train_data=train_sources, val_data=val_sources, train_rows=len(rows),
         best=min(history, key=lambda h: h["evidence_mae_8"]), history=history)
     write_json(args.out / "provenance.json", record)
+    if world > 1:
+        dist.barrier()
     print(json.dumps({"best": record["best"], "train_seconds": record["train_seconds"]}, indent=1))
     return record
 

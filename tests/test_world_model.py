@@ -21,6 +21,20 @@ def batch(b=8, seed=0):
             "next_in_range": torch.rand(b, generator=g) > 0.5}
 
 
+def test_noise_drawn_beforehand_gives_the_loss_of_the_same_draws_inside():
+    model = DiffusionTransition(CausalTransition(tiny()))
+    data = batch()
+    inside = model.loss(data, generator=torch.Generator().manual_seed(3))
+    noise, timestep = model.draw_noise(8, torch.Generator().manual_seed(3))
+    halves = [model.loss({k: v[s] for k, v in data.items()}, noise=noise[s], timestep=timestep[s])["loss"]
+              for s in (slice(0, 4), slice(4, 8))]
+    torch.testing.assert_close((halves[0] + halves[1]) / 2, inside["loss"])   # a data-parallel rank's share
+    with pytest.raises(ValueError, match="both noise and timestep"):
+        model.loss(data, noise=noise)
+    with pytest.raises(ValueError, match=r"noise must be \[8, 4, 8, 8\]"):
+        model.loss(data, noise=noise[:4], timestep=timestep[:4])
+
+
 @pytest.mark.parametrize("variant", ["full", "deterministic", "nwm"])
 def test_a_few_training_steps_on_a_fixed_batch_reduce_the_loss(variant):
     torch.manual_seed(0)

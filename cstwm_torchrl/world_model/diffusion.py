@@ -76,7 +76,17 @@ class DiffusionTransition(nn.Module):
     def config(self):
         return self.transition.config
 
-    def loss(self, batch: dict, heads: bool = True, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The training noise [B, C, h, w] and diffusion steps [B] of a batch, drawn as :meth:`loss` draws them
+        (a data-parallel rank draws the whole batch's and passes its part to :meth:`loss`)."""
+        noise = torch.randn((batch_size, *self.config.latent_shape), generator=generator, device=device)
+        timestep = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (batch_size,),
+                                 generator=generator, device=device)
+        return noise, timestep
+
+    def loss(self, batch: dict, heads: bool = True, generator: torch.Generator | None = None,
+             noise: torch.Tensor | None = None, timestep: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Training losses on a batch of one-step transitions.
 
         Args:
@@ -84,7 +94,8 @@ class DiffusionTransition(nn.Module):
                 ``evidence`` [B, 2] label H_l = (H_vis, H_area), ``next_evidence`` [B, 2] label
                 H_{l+1}, ``pose`` [B, 3], ``action`` [B, 3], ``next_in_range`` [B] bool.
             heads: add L_ev and L_dist (False during the diffusion-only warm start).
-            generator: for the noise and the diffusion steps.
+            generator: for the noise and the diffusion steps (:meth:`draw_noise`).
+            noise, timestep: [B, C, h, w] and [B] drawn beforehand instead (both or neither).
 
         Returns:
             ``loss`` (the total), ``diffusion``, ``evidence``, ``distance`` (the last two 0 without heads).
@@ -98,9 +109,13 @@ class DiffusionTransition(nn.Module):
             out = self.transition(z, timestep, z, h, batch["pose"], batch["action"])
             diffusion = F.mse_loss(out.prediction, target_latent)
         else:
-            noise = torch.randn(target_latent.shape, generator=generator, device=z.device)
-            timestep = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (b,), generator=generator,
-                                     device=z.device)
+            if (noise is None) != (timestep is None):
+                raise ValueError("give both noise and timestep, or neither")
+            if noise is None:
+                noise, timestep = self.draw_noise(b, generator, z.device)
+            if noise.shape != target_latent.shape or timestep.shape != (b,):
+                raise ValueError(f"noise must be {list(target_latent.shape)} and timestep [{b}], got "
+                                 f"{list(noise.shape)} and {list(timestep.shape)}")
             noisy = self.noise_scheduler.add_noise(target_latent, noise, timestep)
             target = {"epsilon": noise, "sample": target_latent,
                       "v_prediction": None}[c.prediction_type]
