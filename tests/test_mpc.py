@@ -50,6 +50,28 @@ def test_mpc_policy_runs_inside_a_torchrl_collector_on_the_simulator(cpu_checkpo
     env.close()
 
 
+def test_a_budget_with_prior_candidates_adds_the_bc_prior_and_plans_around_it(cpu_checkpoint):
+    from dataclasses import replace
+
+    from cstwm_torchrl import make_env
+    from cstwm_torchrl.baselines.reactive import ReactivePolicy
+    from cstwm_torchrl.evaluation.methods import MethodSpec, method_checkpoints
+    from cstwm_torchrl.planning.mpc import MPCPolicy
+
+    budget = replace(TINY_BUDGET, candidates=6, prior_candidates=2)
+    policy = MPCPolicy.from_checkpoint(cpu_checkpoint, budget)
+    env = make_env("hall", "val", episode_seeds=[0], max_episode_steps=10)
+    td = env.rollout(3, policy)
+    bc = ReactivePolicy.load()
+    expected = bc.actions(td["rgb"], td["prev_action"])
+    torch.testing.assert_close(td["prior_action"], expected)   # the shipped BC baseline's executed action
+    env.close()
+    with pytest.raises(ValueError, match="needs a budget with prior candidates"):
+        MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, prior="cstwm_torchrl/checkpoints/bc_cpu")
+    assert "prior" in method_checkpoints(MethodSpec.parse("cst-wm@cpu,prior_candidates=8"))
+    assert "prior" not in method_checkpoints(MethodSpec.parse("cst-wm"))
+
+
 def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "mpc"
     monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", f"tiny={cpu_checkpoint}@cpu", "--family", "hall", "--split", "val", "--episodes", "1",

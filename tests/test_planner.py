@@ -122,6 +122,35 @@ def test_warm_start_shifts_the_previous_mean_and_resets_at_an_episode_start():
     assert torch.equal(TrackingCEMPlanner(env, budget, warm_start=False).warm_start_mean(1), torch.zeros(1, 3, 3))
 
 
+def test_prior_candidates_put_the_prior_plan_among_the_samples_and_start_the_mean_there():
+    # a constant optimum: the prior at it is returned exactly (the prior plan is a candidate), in one iteration
+    # with a spread that would leave the plain planner far from it
+    constant = torch.tensor([0.7, -0.4, 0.9])
+    env = stub_env(PeakedReward(constant.expand(3, 3)), ["latent", "action"])
+    budget = PlannerBudget(horizon=3, candidates=16, elites=4, iterations=1, sampling_steps=1, prior_candidates=4)
+    planner = TrackingCEMPlanner(env, budget, seed=0, rate_limit="penalise", init_std=0.05, min_std=0.01)
+    state = stub_state()
+    state["prior_action"] = constant
+    out = planner(state)
+    assert torch.equal(out["plan_actions"], constant.expand(3, 3)) and out["plan_return"].item() == 0.0
+    plain = TrackingCEMPlanner(env, replace(budget, prior_candidates=0), seed=0, rate_limit="penalise", init_std=0.05,
+                               min_std=0.01)(stub_state())
+    assert (plain["action"] - constant).abs().max() > 0.3          # from the zero mean, a small spread stays near 0
+    # at an episode start the sampling mean is the prior plan; later the warm start takes over
+    torch.testing.assert_close(planner.warm_start_mean(1, prior_plan=constant.expand(1, 3, 3)),
+                               planner._previous_mean[:, [1, 2, 2]])
+    planner.reset()
+    assert torch.equal(planner.warm_start_mean(1, prior_plan=constant.expand(1, 3, 3)), constant.expand(1, 3, 3))
+    # the budget needs the prior action, a budget without prior candidates refuses one, and P <= N
+    with pytest.raises(KeyError, match="prior_action"):
+        planner(stub_state())
+    with pytest.raises(ValueError, match="prior_action is not used"):
+        TrackingCEMPlanner(env, replace(budget, prior_candidates=0)).plan(stub_state((1,)), prior_action=torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="prior_candidates must be at most"):
+        PlannerBudget(candidates=8, elites=4, prior_candidates=9)
+    assert PlannerBudget.parse("cpu,prior_candidates=8").prior_candidates == 8
+
+
 # ------------------------------------------------------------------------------------------ objective
 # a_{-1} = 0; commands: valid, valid, |vx| > v_max, |omega| > omega_max, |omega| at the limit, a jump > delta_max
 ACTIONS = torch.tensor([[0.4, 0.0, 0.0], [0.8, 0.0, 0.0], [1.4, 0.0, 0.0], [1.0, 0.0, 1.3], [1.0, 0.0, 1.2],

@@ -16,7 +16,8 @@ A method is a :class:`MethodSpec` (name, checkpoints, budget, objective, trainin
 ==================  ===========================================================================
 
 ``@budget`` picks the planner budget of a planner (default ``cpu``), e.g. ``cst-wm@robot``, with fields
-replaced as ``@cpu,horizon=6`` (:meth:`~cstwm_torchrl.planning.cem.PlannerBudget.parse`), and
+replaced as ``@cpu,horizon=6`` (:meth:`~cstwm_torchrl.planning.cem.PlannerBudget.parse`;
+``@cpu,prior_candidates=8`` samples 8 of the candidates around the shipped BC baseline's action), and
 ``:objective`` its objective (:data:`~cstwm_torchrl.planning.objective.OBJECTIVES`; default ``paper``,
 the paper's Eq.), e.g. ``cst-wm:tracking`` (the centring term), with fields replaced as
 ``:tracking,clearance_weight=2`` (:meth:`~cstwm_torchrl.planning.objective.RewardConfig.parse`). Labels
@@ -242,8 +243,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
     ``clearance_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
-    and ``detector`` of ``sim-cem``; none
-    for the expert, random and the privileged ``segmentation`` detector."""
+    and ``detector`` of ``sim-cem``, and ``prior`` (the shipped BC policy) of a planner whose budget has
+    prior candidates; none for the expert, random and the privileged ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
     parts: dict[str, Path | None] = {}
     if spec.is_world_model:
@@ -257,6 +258,8 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
         parts = {"detector": detector_path}
     elif spec.name == "sim-cem":
         parts = {"codec": SHIPPED_CODEC, "detector": detector_path}
+    if spec.plans and PlannerConfig(spec.budget).planner_budget.prior_candidates:
+        parts["prior"] = SHIPPED_POLICY
     return {role: path for role, path in parts.items() if path is not None}
 
 
@@ -285,7 +288,7 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     parts = method_checkpoints(spec, detector)
     if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
         parts.pop("detector", None)
-    roles = ("transition", "latent_head", "clearance_head") if spec.is_world_model else ("policy", "detector")
+    roles = ("transition", "latent_head", "clearance_head", "prior") if spec.is_world_model else ("policy", "detector", "prior")
     families: set[str] = set()
     for role in roles:
         if role in parts:

@@ -62,6 +62,11 @@ class PlannerBudget:
         elites: K, top sequences the distribution is refit to (>= 2 to estimate a spread).
         iterations: M, CEM iterations.
         sampling_steps: S, DDIM passes per imagined step.
+        prior_candidates: P of the N candidates of every iteration are drawn around a prior policy's plan
+            (beyond the paper, as TD-MPC2 mixes its policy's trajectories into MPPI): the state's
+            ``prior_action`` [3] held over the horizon is the first, the other P - 1 add the iteration's
+            sampling noise to it; at an episode start the sampling mean starts at that plan instead of 0.
+            0 (every preset): no prior, the paper's planner.
 
     A planning step runs M T S denoising passes over N candidates. The defaults are the ``cpu``
     budget (:data:`DEFAULT_BUDGET`), chosen for the ``cpu`` model on 2 CPU cores.
@@ -76,13 +81,18 @@ class PlannerBudget:
     elites: int = 8
     iterations: int = 2
     sampling_steps: int = 3
+    prior_candidates: int = 0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"PlannerBudget.{name} must be an integer >= 1, got {value!r}")
+            least = 0 if name == "prior_candidates" else 1
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):
+                raise ValueError(f"PlannerBudget.{name} must be an integer >= {least}, got {value!r}")
         if not 2 <= self.elites <= self.candidates:
             raise ValueError(f"PlannerBudget.elites must lie in [2, candidates={self.candidates}], got {self.elites}")
+        if self.prior_candidates > self.candidates:
+            raise ValueError(f"PlannerBudget.prior_candidates must be at most candidates={self.candidates}, got "
+                             f"{self.prior_candidates}")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PlannerBudget":
@@ -194,7 +204,9 @@ class TrackingCEMPlanner(MPCPlannerBase):
         **options: :class:`PlannerConfig` fields that replace ``config``'s (``rate_limit=``, ``seed=`` ...).
 
     Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
-    [B]) and, if present, ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
+    [B]), with a budget of prior candidates ``prior_action`` [*B, 3] (a prior policy's action, e.g. the
+    BC baseline's, written by :class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), and, if present,
+    ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
     for that element; add TorchRL's ``InitTracker`` to a collector's env). Writes
     ``action`` [*B, 3], ``plan_actions`` [*B, T, 3] (the best sequence), ``plan_evidence``
     [*B, T, 2] (its imagined evidence, H_vis and H_area) and ``plan_return`` [*B, 1].
@@ -266,17 +278,19 @@ class TrackingCEMPlanner(MPCPlannerBase):
         return self.generator
 
     def warm_start_mean(self, batch: int, is_init: torch.Tensor | None = None,
-                        device: str | torch.device = "cpu") -> torch.Tensor:
+                        device: str | torch.device = "cpu", prior_plan: torch.Tensor | None = None) -> torch.Tensor:
         """The sampling mean a planning call starts from, [batch, T, 3]: the previous call's final mean
-        shifted by one step (its last step repeated), or zeros at an episode start (``reset``,
-        ``is_init`` [batch] true, no previous call, another batch size or ``warm_start=False``)."""
+        shifted by one step (its last step repeated), or at an episode start (``reset``, ``is_init``
+        [batch] true, no previous call, another batch size or ``warm_start=False``) zeros, or
+        ``prior_plan`` [batch, T, 3] when given."""
         t = self.budget.horizon
-        mean = torch.zeros(batch, t, 3, device=device)
+        fresh = torch.zeros(batch, t, 3, device=device) if prior_plan is None else prior_plan.to(device)
+        mean = fresh
         previous = self._previous_mean
         if self.warm_start and previous is not None and previous.shape[0] == batch:
             mean = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1).to(device)
             if is_init is not None:
-                mean = torch.where(is_init.reshape(batch, 1, 1), torch.zeros_like(mean), mean)
+                mean = torch.where(is_init.reshape(batch, 1, 1), fresh, mean)
         return mean
 
     def rate_limited(self, actions: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
@@ -307,8 +321,10 @@ class TrackingCEMPlanner(MPCPlannerBase):
         return out["reward"].sum((2, 3)), out[self.evidence_key]
 
     @torch.no_grad()
-    def plan(self, state: TensorDictBase, is_init: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """One CEM planning step from start states of batch [B] (see the class docstring).
+    def plan(self, state: TensorDictBase, is_init: torch.Tensor | None = None,
+             prior_action: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """One CEM planning step from start states of batch [B] (see the class docstring); ``prior_action``
+        [B, 3] is required when the budget has prior candidates (and refused otherwise).
 
         Returns:
             ``action`` [B, 3], ``plan_actions`` [B, T, 3], ``plan_evidence`` [B, T, ...],
@@ -319,7 +335,16 @@ class TrackingCEMPlanner(MPCPlannerBase):
         device = state.get("latent").device
         high = self.action_high.to(device)
         gen = self._generator(device)
-        mean = self.warm_start_mean(b, is_init, device)
+        p = bud.prior_candidates
+        if (prior_action is None) != (p == 0):
+            raise ValueError(f"the budget has {p} prior candidates: "
+                             + ("give prior_action [B, 3]" if p else "prior_action is not used, do not give one"))
+        prior_plan = None
+        if p:
+            if prior_action.shape != (b, 3) or not torch.isfinite(prior_action).all():
+                raise ValueError(f"prior_action must be finite [B={b}, 3], got {tuple(prior_action.shape)}")
+            prior_plan = prior_action.to(device)[:, None].expand(b, t, 3)
+        mean = self.warm_start_mean(b, is_init, device, prior_plan)
         if self.covariance == "diagonal":
             std = (self.init_std * high).expand(b, t, 3).clone()
         else:
@@ -335,6 +360,9 @@ class TrackingCEMPlanner(MPCPlannerBase):
             else:
                 chol = torch.linalg.cholesky(cov)
                 actions = mean[:, None] + (chol[:, None] @ noise.reshape(b, n, 3 * t, 1)).reshape(b, n, t, 3)
+            if p:  # the prior plan itself, and P - 1 samples around it with this iteration's spread
+                actions[:, :p] = prior_plan[:, None] + (actions[:, :p] - mean[:, None])
+                actions[:, 0] = prior_plan
             actions = torch.maximum(torch.minimum(actions, high), -high)
             if self.rate_limit == "project":
                 actions = self.rate_limited(actions, state.get("prev_action"))
@@ -372,7 +400,13 @@ class TrackingCEMPlanner(MPCPlannerBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
             is_init = is_init.reshape(state.shape[0])
-        out = self.plan(state, is_init)
+        prior_action = None
+        if self.budget.prior_candidates:
+            if "prior_action" not in tensordict.keys():
+                raise KeyError(f"the budget has {self.budget.prior_candidates} prior candidates but the input has no "
+                               "prior_action [*B, 3] (MPCPolicy writes it with its prior policy)")
+            prior_action = tensordict.get("prior_action").reshape(state.shape[0], 3)
+        out = self.plan(state, is_init, prior_action)
         if unbatched:
             out = {key: value[0] for key, value in out.items()}
         return out

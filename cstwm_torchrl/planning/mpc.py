@@ -6,7 +6,10 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 1. an evidence detector (default: the shipped RGB CNN) reads ``rgb`` and writes
    ``evidence`` (H_0 = (H_vis, H_area)) and ``evidence_box``;
 2. :class:`~cstwm_torchrl.planning.world_model_env.ViewEncoder` encodes ``rgb`` into ``latent`` (Z_0) with the model's VAE;
-3. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
+3. with a budget of prior candidates (``PlannerBudget.prior_candidates``), a prior policy (default: the
+   shipped BC baseline, :class:`~cstwm_torchrl.baselines.reactive.ReactivePolicy`) reads ``rgb`` and
+   ``prev_action`` and writes ``prior_action``, the plan the planner samples part of its candidates around;
+4. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
    and ``plan_return`` [*B, 1].
@@ -31,7 +34,9 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 
+from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
@@ -43,22 +48,53 @@ from cstwm_torchrl.world_model.latent_head import LatentClearanceHead, LatentEvi
 from cstwm_torchrl.world_model.transition import load_transition
 
 
+class PriorAction(nn.Module):
+    """A reactive policy's executed action as the planner's prior: ``rgb`` [*B, S, S, 3] uint8 and
+    ``prev_action`` [*B, 3] -> [*B, 3] (:meth:`~cstwm_torchrl.baselines.reactive.ReactivePolicy.actions`)."""
+
+    def __init__(self, policy: ReactivePolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, rgb: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        batch = rgb.shape[:-3]
+        return self.policy.actions(rgb.reshape(-1, *rgb.shape[-3:]), prev_action.reshape(-1, 3)).reshape(*batch, 3)
+
+
+def prior_module(planner: TrackingCEMPlanner, prior: str | os.PathLike | None, device) -> TensorDictModule | None:
+    """The module writing ``prior_action`` for a budget with prior candidates (``prior``: a ReactivePolicy
+    directory, default the shipped BC baseline); None for a budget without (a ``prior`` is then refused)."""
+    if not planner.budget.prior_candidates:
+        if prior is not None:
+            raise ValueError(f"a prior policy ({prior}) needs a budget with prior candidates (@cpu,prior_candidates=8)")
+        return None
+    policy = ReactivePolicy.load(SHIPPED_POLICY if prior is None else prior, device).eval()
+    return TensorDictModule(PriorAction(policy), in_keys=["rgb", "prev_action"], out_keys=["prior_action"])
+
+
 class MPCPolicy(TensorDictSequential):
-    """Detector, encoder and planner as one TorchRL policy module (see the module docstring).
+    """Detector, encoder, optional prior policy and planner as one TorchRL policy module (see the module docstring).
 
     Args:
         detector: an :class:`~cstwm_torchrl.data.detectors.EvidenceDetector` writing ``evidence``.
         codec: the VAE of the world model's latents.
         planner: the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` (on the world model's env).
+        prior: a module writing ``prior_action`` (:func:`prior_module`), required by a budget with prior
+            candidates and refused by one without.
     """
 
     name = "cst-wm"
 
-    def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: TrackingCEMPlanner):
+    def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: TrackingCEMPlanner,
+                 prior: TensorDictModule | None = None):
         if tuple(codec.config.latent_shape) != tuple(planner.env.latent_shape):
             raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
                              f"imagines {tuple(planner.env.latent_shape)}")
-        super().__init__(detector, TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"]), planner)
+        if (prior is None) != (planner.budget.prior_candidates == 0):
+            raise ValueError(f"the planner's budget has {planner.budget.prior_candidates} prior candidates: "
+                             + ("give a prior module" if prior is None else "a prior module is not used"))
+        encoder = TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"])
+        super().__init__(detector, encoder, *([] if prior is None else [prior]), planner)
         self.planner = planner
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
 
@@ -67,7 +103,8 @@ class MPCPolicy(TensorDictSequential):
                         detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                         reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                         latent_head: str | os.PathLike | None = None,
-                        clearance_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
+                        clearance_head: str | os.PathLike | None = None, prior: str | os.PathLike | None = None,
+                        **planner_options) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
@@ -86,6 +123,8 @@ class MPCPolicy(TensorDictSequential):
                 trained on this codec's latents: it reads ``clearance`` and ``target_offset`` of every imagined
                 future (:class:`~cstwm_torchrl.planning.world_model_env.LatentClearance`), which an objective with
                 the clearance or centring term needs (such an objective without it is refused).
+            prior: with a budget of prior candidates, the :class:`~cstwm_torchrl.baselines.reactive.ReactivePolicy`
+                directory of the prior policy (default: the shipped BC baseline).
             **planner_options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace
                 ``planner``'s (``seed=``, ``rate_limit=``, ``covariance=`` ...).
         """
@@ -109,13 +148,13 @@ class MPCPolicy(TensorDictSequential):
         cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
-        return cls(detector, LatentCodec.load(codec, device).eval(), cem)
+        return cls(detector, LatentCodec.load(codec, device).eval(), cem, prior_module(cem, prior, device))
 
     @classmethod
     def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                      detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                      reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
-                     **planner_options) -> "MPCPolicy":
+                     prior: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
         The planner is a :class:`~cstwm_torchrl.planning.simulator_cem.SimulatorCEMPlanner`: it executes its
@@ -124,13 +163,13 @@ class MPCPolicy(TensorDictSequential):
 
         Args:
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
-            planner, detector, codec, reward, device, **planner_options: as :meth:`from_checkpoint`.
+            planner, detector, codec, reward, device, prior, **planner_options: as :meth:`from_checkpoint`.
         """
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         codec = LatentCodec.load(codec, device).eval()
         cem = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), planner,
                                   latent_shape=codec.config.latent_shape, **planner_options)
-        policy = cls(detector, codec, cem)
+        policy = cls(detector, codec, cem, prior_module(cem, prior, device))
         policy.name = "sim-cem"
         return policy
 
