@@ -46,6 +46,8 @@ data: setup
 	    --train-episodes 40 --val-episodes 8 --test-episodes 0 --workers 1 --out data/wm/$${f}_walls || exit 1; \
 	done
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(foreach d,$(WM_SETS),$(d)/train $(d)/val)
+	$(VENV)/bin/cstwm data-summary $(addsuffix /train,$(WM_SETS)) --out results/data/wm_train.md
+	$(VENV)/bin/cstwm data-summary $(addsuffix /val,$(WM_SETS)) --out results/data/wm_val.md
 
 # The logged data sets the shipped models were trained on (about 25 minutes on 2 cores): per family,
 # 30 train + 6 val standard episodes and 20 train + 6 val long-occlusion episodes of the noisy expert, under the
@@ -129,6 +131,7 @@ clearance-data: setup
 	done
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu \
 	  --data $(foreach d,$(CLEARANCE_SETS),$(d)/train $(d)/val)
+	$(VENV)/bin/cstwm data-summary $(addsuffix /train,$(CLEARANCE_SETS)) --out results/data/evt_train.md
 
 # Retrain the shipped clearance head (clearance and target offset from a latent, for the tracking objective).
 clearance-head: clearance-data

@@ -6,6 +6,7 @@
     cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
     cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
+    cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
@@ -26,6 +27,13 @@ method they share, its per-episode TR, F and Re-acq in the first minus in the se
 both ran (:func:`cstwm_torchrl.evaluation.stats.paired_differences`), over all its episodes and, where it ran
 several protocols, per protocol, after the settings that differ.
 ``--out FILE.md`` also writes the table there and the numbers to ``FILE.json``.
+
+``data-summary`` tabulates :func:`cstwm_torchrl.data.datasets.summarise` of data sets, one row each and a
+row of their totals: rows, episodes, the fractions of rows with the target visible, exploring (the logging
+expert's command drawn independently of the target), in contact and near an obstacle, and the confounding
+of action and next evidence (:func:`~cstwm_torchrl.data.datasets.action_evidence_correlation`: its largest
+|r|, and r of omega with the next box's offset and of vx with the next H_area). ``--out FILE.md`` also
+writes it there, with every summary in ``FILE.json``.
 """
 
 from __future__ import annotations
@@ -144,9 +152,58 @@ class Paired:
         return 0
 
 
+@dataclass
+class DataSummary:
+    """A table of logged data sets: sizes, label fractions, exploration and the action-evidence confounding."""
+
+    paths: tyro.conf.Positional[list[Path]]
+    """The data set directories."""
+    out: Path | None = None
+    """Also write the markdown here (and every summary beside it, as .json)."""
+
+    def run(self) -> int:
+        import numpy as np
+
+        from cstwm_envs.metrics import table
+        from cstwm_torchrl.data.datasets import action_evidence_correlation, read_rows, summarise
+
+        if len(set(map(str, self.paths))) < len(self.paths):
+            raise SystemExit("cstwm data-summary: a data set is given twice")
+        summaries = {str(path): summarise(path) for path in self.paths}
+        # the totals: fractions weighted by rows, the correlation over every set's pairs at once
+        rows, _ = read_rows(self.paths, ["action", "evidence_target", "box_target", "segment_id"])
+        total = {"rows": sum(s["rows"] for s in summaries.values()),
+                 "episodes": sum(s["episodes"] for s in summaries.values()),
+                 "action_evidence_correlation": action_evidence_correlation(rows)}
+        for key in ("visible_fraction", "exploring_fraction", "contact_fraction", "near_fraction"):
+            known = [s for s in summaries.values() if s[key] is not None]
+            total[key] = (float(np.average([s[key] for s in known], weights=[s["rows"] for s in known]))
+                          if len(known) == len(summaries) else None)
+
+        def cells(name: str, s: dict) -> list[str]:
+            c = s["action_evidence_correlation"]
+            frac = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+            corr = lambda v: "n/a" if v is None else f"{v:+.2f}"  # noqa: E731
+            return [name, str(s["rows"]), str(s["episodes"]), frac(s["visible_fraction"]), frac(s["exploring_fraction"]),
+                    frac(s["contact_fraction"]), frac(s["near_fraction"]), frac(c["max_abs"]),
+                    corr(c["omega"]["offset"]), corr(c["vx"]["area"])]
+
+        text = table(["data set", "rows", "episodes", "visible", "exploring", "contact", "near (< 0.3 m)", "max abs r",
+                      "r(omega, next offset)", "r(vx, next area)"],
+                     [cells(name, s) for name, s in summaries.items()] + [cells("all", total)]) + "\n"
+        print(text)
+        if self.out is not None:
+            from cstwm_torchrl.files import write_json, write_text
+
+            write_text(self.out, text)
+            write_json(self.out.with_suffix(".json"), {"sets": summaries, "all": total})
+        return 0
+
+
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
-                                                    "clearance-labels": ClearanceLabels, "paired": Paired},
+                                                    "clearance-labels": ClearanceLabels, "paired": Paired,
+                                                    "data-summary": DataSummary},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()
 

@@ -1,5 +1,7 @@
 """The logging expert's exploration: random-walk segments, the exploring flag, and the confounding measure."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -87,3 +89,14 @@ def test_a_collection_with_walks_marks_its_exploring_rows(tmp_path):
     assert summary["settings"]["walk_prob"] == 0.05
     assert 0.2 < summary["exploring_fraction"] < 1.0
     assert summary["action_evidence_correlation"]["pairs"] == summary["rows"] - summary["segments"]
+    # the table of data sets: the set's row and the totals, which here are the set's
+    from cstwm_torchrl.cli import main
+
+    assert main(["data-summary", str(tmp_path), "--out", str(tmp_path / "summary.md")]) == 0
+    lines = (tmp_path / "summary.md").read_text().splitlines()
+    assert len(lines) == 4 and lines[-1].startswith(f"| all | {summary['rows']} | 1 |")
+    numbers = json.loads((tmp_path / "summary.json").read_text())
+    assert numbers["all"]["exploring_fraction"] == pytest.approx(summary["exploring_fraction"])
+    assert numbers["all"]["action_evidence_correlation"] == summary["action_evidence_correlation"]
+    with pytest.raises(SystemExit, match="given twice"):
+        main(["data-summary", str(tmp_path), str(tmp_path)])
