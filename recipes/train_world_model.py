@@ -24,7 +24,8 @@ What it does, top to bottom:
 
 1. Rows (with their latents) go into a ``TensorDictReplayBuffer`` whose ``SliceSampler``
    draws pairs of consecutive rows of one segment: (Z_l, H_l, x_l, a_l) -> (Z_{l+1}, H_{l+1},
-   in-range label). Evidence labels are the segmentation "any humanoid" readings.
+   in-range label). Evidence labels are the segmentation "any humanoid" readings (``--evidence-labels target``:
+   the target's own).
 2. Loss L = L_diff + 1.0 L_ev + 0.2 L_dist (:meth:`cstwm_torchrl.world_model.diffusion.DiffusionTransition.loss`),
    diffusion only for the first ``--warmup-steps`` (the paper's 12k-step warm start,
    scaled); AdamW without weight decay, gradient-norm clip 10, an EMA of the weights
@@ -76,7 +77,7 @@ from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
                                                   save_transition)
 
-KEYS = ["latent", "evidence_any", "pose", "action", "in_range", "segment_id"]
+KEYS = ["latent", "pose", "action", "in_range", "segment_id"]  # and the evidence labels, read as "evidence"
 LAST_FORMAT = 1  # of OUT/last (state.json's "format")
 # the Args fields that do not decide a run's result (all others are recorded in OUT/run.json)
 NOT_SETTINGS = ("out", "evaluate")
@@ -114,6 +115,10 @@ class Args:
     """9-row val slices for the 1- and 8-step evidence."""
     sampling_steps: int = 10
     """DDIM steps per imagined step in validation."""
+    evidence_labels: Literal["any", "target"] = "any"
+    """The evidence H the transition reads and its head learns: any humanoid's (the top box of the segmentation,
+    what the paper's "humanoid" prompt reads) or, beyond the paper, the target's own, so that with a tracking
+    detector (learned-track) the planner imagines the target's evidence and not a distractor's."""
     seed: int = 0
     val_seed: int = 1
     """Seed of the fixed validation material, independent of --seed so that every training seed is scored on
@@ -174,8 +179,8 @@ class TrainingLoss(torch.nn.Module):
 def pairs(sample, batch_size: int) -> dict:
     """A [2 * B] slice sample (B slices of 2 consecutive rows) as a batch of one-step transitions."""
     s = sample.reshape(batch_size, 2)
-    return {"latent": s["latent"][:, 0], "next_latent": s["latent"][:, 1], "evidence": s["evidence_any"][:, 0],
-            "next_evidence": s["evidence_any"][:, 1], "pose": s["pose"][:, 0], "action": s["action"][:, 0],
+    return {"latent": s["latent"][:, 0], "next_latent": s["latent"][:, 1], "evidence": s["evidence"][:, 0],
+            "next_evidence": s["evidence"][:, 1], "pose": s["pose"][:, 0], "action": s["action"][:, 0],
             "next_in_range": s["in_range"][:, 1].reshape(-1)}
 
 
@@ -187,16 +192,16 @@ def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling
               for i, b in enumerate(val_pairs)]
     figures = {"val_diffusion": sum(losses) / len(losses)}
     s = starts
-    out = model.imagine(s["latent"][:, 0], s["evidence_any"][:, 0], s["pose"][:, 0], s["action"][:, :8],
+    out = model.imagine(s["latent"][:, 0], s["evidence"][:, 0], s["pose"][:, 0], s["action"][:, :8],
                         sampling_steps=sampling_steps, generator=torch.Generator().manual_seed(0))
     for horizon in (1, 8):
-        label = s["evidence_any"][:, horizon]
+        label = s["evidence"][:, horizon]
         reading = out["evidence"][:, horizon - 1]
         target = head_target(label)
         figures[f"evidence_mae_{horizon}"] = float((reading - target).abs().mean())
         figures[f"visibility_auroc_{horizon}"] = auroc(reading[:, 0].numpy(), is_visible(label[:, 0]).numpy())
         # reference: copying the start's evidence (what a model that ignores the action and the view would say)
-        copied = head_target(s["evidence_any"][:, 0])
+        copied = head_target(s["evidence"][:, 0])
         figures[f"copy_evidence_mae_{horizon}"] = float((copied - target).abs().mean())
         figures[f"copy_visibility_auroc_{horizon}"] = auroc(copied[:, 0].numpy(), is_visible(label[:, 0]).numpy())
     model.train()
@@ -315,8 +320,11 @@ def load_last(path: Path, model, ema: EMAModel, optimizer, schedule, device: tor
 def material(args: Args, config: TransitionConfig):
     """The training rows and buffer, and the fixed validation material (drawn with --val-seed); leaves the
     torch RNG seeded with --seed."""
-    rows, train_sources = read_rows(args.train, KEYS, latents=args.latents)
-    val_rows, val_sources = read_rows(args.val, KEYS, latents=args.latents)
+    labels = f"evidence_{args.evidence_labels}"
+    rows, train_sources = read_rows(args.train, [*KEYS, labels], latents=args.latents)
+    val_rows, val_sources = read_rows(args.val, [*KEYS, labels], latents=args.latents)
+    rows.rename_key_(labels, "evidence")
+    val_rows.rename_key_(labels, "evidence")
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):
         raise ValueError(f"latents {args.latents!r} are {tuple(rows['latent'].shape[1:])}, the {args.preset} preset "
                          f"needs {(config.latent_channels, config.latent_size, config.latent_size)}")

@@ -121,6 +121,16 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     with pytest.raises(ValueError, match=r"schedule: \"constant_with_warmup\" -> \"cosine\""):
         recipe("train_world_model").main(common + ["--steps", "4", "--schedule", "cosine"])
     # the learning rate after the last step: held by the default schedule, decayed to 0 by cosine
+    # --evidence-labels picks the labels the head learns (and the transition reads): any humanoid's or the target's
+    from cstwm_torchrl.data.datasets import read_rows
+
+    module = recipe("train_world_model")
+    labels, _ = read_rows([tiny_data / "train"], ["evidence_any", "evidence_target"])
+    assert not torch.equal(labels["evidence_any"], labels["evidence_target"])   # the distractor: they differ here
+    for name in ("any", "target"):
+        args = module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "x",
+                           set=["latent_size=8"], evidence_labels=name)
+        assert torch.equal(module.material(args, args.transition_config())[0]["evidence"], labels[f"evidence_{name}"])
     lr_at_end = lambda run: json.loads((run / "last" / "state.json").read_text())["optimizer"]["param_groups"][0]["lr"]  # noqa: E731
     assert lr_at_end(tmp_path / "wm") == pytest.approx(3e-4)
     recipe("train_world_model").main([*common[:-1], str(tmp_path / "wm_cosine"), "--steps", "4", "--schedule", "cosine"])
