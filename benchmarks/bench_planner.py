@@ -15,7 +15,14 @@ For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one ru
   T, N, K, M and S (the same number of model evaluations; it calls ``env.rollout`` per
   iteration), and ``speedup_over_torchrl`` = torchrl_cem_s / step_s (goal >= 2);
 * ``no_cache_s``: our planner on an env built with ``use_cache=False`` (every pass
-  recomputes E, R_x and C), and ``cache_speedup`` = no_cache_s / step_s.
+  recomputes E, R_x and C), and ``cache_speedup`` = no_cache_s / step_s;
+* ``compiled_step_s``: the same planning step with the passes and contexts through ``torch.compile``
+  (``PlannerConfig(compile=True)``; compiled in the warm-up call), ``compile_speedup`` = step_s /
+  compiled_step_s;
+* ``step_gflop``: the floating-point work of one step's passes and contexts (``torch.utils.flop_counter``),
+  ``compute_bound_s`` = step_gflop over the machine's measured matmul rate (``matmul_gflops``: a
+  1024 x 1024 float32 matmul, same device and threads) and ``step_over_compute_bound`` = step_s /
+  compute_bound_s: how far a step is from what the hardware could do at its matmul rate.
 
 ``results["tiny"]`` repeats the ``cpu`` budget with a transition so small (hidden 32, one
 layer, patch 4) that a pass takes about a millisecond: there the fixed cost of the
@@ -42,6 +49,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import statistics
@@ -56,7 +64,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
 from cstwm_torchrl.files import write_json  # noqa: E402
-from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner  # noqa: E402
+from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig, TrackingCEMPlanner  # noqa: E402
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
 from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition  # noqa: E402
@@ -78,7 +86,32 @@ def interleaved_medians(fns: dict, repeats: int, device) -> dict:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int, device, autocast: bool) -> dict:
+def matmul_gflops(device, repeats: int = 20, size: int = 1024) -> float:
+    """The machine's float32 matmul rate (GFLOP/s) on ``device`` with the current torch threads."""
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    for _ in range(3):
+        a @ b  # warm-up
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return 2 * size ** 3 * repeats / (time.perf_counter() - start) / 1e9
+
+
+def flops(fn) -> int:
+    """The floating-point operations of one call (``torch.utils.flop_counter``: matmuls, convolutions, attention)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int, device, autocast: bool,
+                 machine_gflops: float) -> dict:
     from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
     c = model.config
@@ -91,6 +124,7 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
 
     ours = TrackingCEMPlanner.from_world_model(model, budget)
     no_cache = TrackingCEMPlanner.from_world_model(model, budget, use_cache=False)
+    compiled = TrackingCEMPlanner.from_world_model(copy.deepcopy(model), PlannerConfig(budget, compile=True))
     env = ImaginedTrackingEnv.from_world_model(model, budget.sampling_steps)
     theirs = TorchRLCEMPlanner(env, budget.horizon, budget.iterations, n, budget.elites)
 
@@ -110,10 +144,14 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
                 transition.context(z, h, x, a)
 
         fns = {"step": lambda: ours.plan(batched), "passes": passes, "contexts": contexts,
-               "torchrl_cem": lambda: theirs(state.clone()), "no_cache": lambda: no_cache.plan(batched)}
+               "torchrl_cem": lambda: theirs(state.clone()), "no_cache": lambda: no_cache.plan(batched),
+               "compiled_step": lambda: compiled.plan(batched)}
         for fn in fns.values():
-            fn()  # warm-up
+            fn()  # warm-up (and compilation)
         t = interleaved_medians(fns, repeats, device)
+        step_flops = (budget.denoising_passes * flops(lambda: transition.denoise(z, timestep, step_context))
+                      + imagined_steps * flops(lambda: transition.context(z, h, x, a)))
+    compute_bound = step_flops / 1e9 / machine_gflops
     return {"budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
             "step_s": round(t["step"], 4), "planning_steps_per_s": round(1 / t["step"], 3),
             "passes_s": round(t["passes"], 4), "pass_ms": round(t["passes"] / budget.denoising_passes * 1e3, 3),
@@ -121,7 +159,10 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
             "step_over_passes": round(t["step"] / t["passes"], 3),
             "step_over_passes_and_contexts": round(t["step"] / (t["passes"] + t["contexts"]), 3),
             "torchrl_cem_s": round(t["torchrl_cem"], 4), "speedup_over_torchrl": round(t["torchrl_cem"] / t["step"], 3),
-            "no_cache_s": round(t["no_cache"], 4), "cache_speedup": round(t["no_cache"] / t["step"], 3)}
+            "no_cache_s": round(t["no_cache"], 4), "cache_speedup": round(t["no_cache"] / t["step"], 3),
+            "compiled_step_s": round(t["compiled_step"], 4), "compile_speedup": round(t["step"] / t["compiled_step"], 3),
+            "step_gflop": round(step_flops / 1e9, 3), "matmul_gflops": round(machine_gflops, 1),
+            "compute_bound_s": round(compute_bound, 4), "step_over_compute_bound": round(t["step"] / compute_bound, 2)}
 
 
 def bench_threads(model: DiffusionTransition, budget: PlannerBudget, counts: list[int], repeats: int) -> dict:
@@ -178,16 +219,18 @@ def main(argv=None):
         for r in report["results"]:
             print(json.dumps(r))
         return report
-    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False) for b in budgets]}
+    cpu_gflops = matmul_gflops(device)
+    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False, cpu_gflops) for b in budgets]}
     # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
     tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
     results["tiny"] = [bench_budget(DiffusionTransition(CausalTransition(tiny).eval()), PlannerBudget.preset("cpu"), repeats,
-                                    device, False)]
+                                    device, False, cpu_gflops)]
     if args.paper:
         if torch.cuda.is_available():
             cuda = torch.device("cuda")
             paper = DiffusionTransition(CausalTransition(TransitionConfig.preset("paper")).to(cuda).eval())
-            results["paper_bf16"] = [bench_budget(paper, PlannerBudget.preset(b), repeats, cuda, True)
+            cuda_gflops = matmul_gflops(cuda)
+            results["paper_bf16"] = [bench_budget(paper, PlannerBudget.preset(b), repeats, cuda, True, cuda_gflops)
                                      for b in ("robot", "fast")]
         else:
             results["paper_bf16"] = "skipped: no CUDA device"
@@ -198,7 +241,9 @@ def main(argv=None):
     for r in results["cpu"] + results["tiny"]:
         print(f"{r['budget']}: step {r['step_s']:.3f} s ({r['planning_steps_per_s']:.2f}/s), "
               f"step/passes {r['step_over_passes']:.2f}, step/(passes+contexts) {r['step_over_passes_and_contexts']:.2f}, "
-              f"x{r['speedup_over_torchrl']:.2f} vs TorchRL CEMPlanner, cache x{r['cache_speedup']:.2f}")
+              f"x{r['speedup_over_torchrl']:.2f} vs TorchRL CEMPlanner, cache x{r['cache_speedup']:.2f}, "
+              f"compiled x{r['compile_speedup']:.2f}, {r['step_over_compute_bound']:.1f}x the compute bound "
+              f"({r['step_gflop']:.2f} GFLOP at {r['matmul_gflops']:.0f} GFLOP/s)")
     return report
 
 

@@ -151,6 +151,38 @@ def test_prior_candidates_put_the_prior_plan_among_the_samples_and_start_the_mea
     assert PlannerBudget.parse("cpu,prior_candidates=8").prior_candidates == 8
 
 
+def _tiny_plan(config):
+    torch.manual_seed(0)
+    tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
+    model = DiffusionTransition(CausalTransition(tiny).eval())
+    state = start_state(torch.randn(1, *tiny.latent_shape), torch.tensor([[0.8, 0.04]]), torch.zeros(1, 3),
+                        torch.zeros(1, 3))
+    return TrackingCEMPlanner.from_world_model(model, config).plan(state)
+
+
+def test_compiled_passes_fall_back_to_eager_with_a_warning_where_compilation_fails(monkeypatch):
+    eager = _tiny_plan(PlannerConfig("cpu", seed=1))
+
+    def failing_compile(fn, **options):
+        def compiled(*args, **kwargs):
+            raise RuntimeError("no C compiler found")
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", failing_compile)
+    with pytest.warns(RuntimeWarning, match=r"CausalTransition.denoise failed \(RuntimeError: no C compiler found\)"):
+        fallen_back = _tiny_plan(PlannerConfig("cpu", seed=1, compile=True))
+    for key in ("action", "plan_actions", "plan_return"):
+        assert torch.equal(fallen_back[key], eager[key])
+
+
+@pytest.mark.slow
+def test_compiled_passes_plan_what_the_eager_ones_do():
+    eager = _tiny_plan(PlannerConfig("cpu", seed=1))
+    compiled = _tiny_plan(PlannerConfig("cpu", seed=1, compile=True))   # inductor on this CPU (about a minute)
+    torch.testing.assert_close(compiled["plan_return"], eager["plan_return"], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(compiled["plan_actions"], eager["plan_actions"], rtol=1e-4, atol=1e-4)
+
+
 # ------------------------------------------------------------------------------------------ objective
 # a_{-1} = 0; commands: valid, valid, |vx| > v_max, |omega| > omega_max, |omega| at the limit, a jump > delta_max
 ACTIONS = torch.tensor([[0.4, 0.0, 0.0], [0.8, 0.0, 0.0], [1.4, 0.0, 0.0], [1.0, 0.0, 1.3], [1.0, 0.0, 1.2],

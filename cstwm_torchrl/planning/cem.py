@@ -148,6 +148,9 @@ class PlannerConfig:
         min_std: the floor of the standard deviation, as a fraction of each action bound.
         warm_start: start from the previous plan shifted by one step.
         seed: seeds the planner's candidate sampling (and a world-model env's imagined noise).
+        compile: run the world model's denoising passes and step contexts through ``torch.compile``
+            (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.compile_passes`, in place, eager
+            where compilation fails); :meth:`TrackingCEMPlanner.from_world_model` applies it.
 
     Example:
         >>> PlannerConfig("robot", rate_limit="penalise").planner_budget.denoising_passes
@@ -163,6 +166,7 @@ class PlannerConfig:
     min_std: float = 0.05
     warm_start: bool = True
     seed: int = 0
+    compile: bool = False
 
     def __post_init__(self):
         if isinstance(self.budget, str):
@@ -249,6 +253,8 @@ class TrackingCEMPlanner(MPCPlannerBase):
             **options: :class:`PlannerConfig` fields that replace ``config``'s.
         """
         config = PlannerConfig.of(config, **options)
+        if config.compile:
+            world_model.compile_passes()
         env = ImaginedTrackingEnv.from_world_model(world_model, config.planner_budget.sampling_steps, use_cache, reward,
                                                    readout, config.seed)
         return cls(env, config)

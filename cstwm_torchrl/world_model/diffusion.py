@@ -27,6 +27,8 @@ Example:
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -75,6 +77,16 @@ class DiffusionTransition(nn.Module):
     @property
     def config(self):
         return self.transition.config
+
+    def compile_passes(self, **options) -> None:
+        """Run the transition's denoising pass and step context through ``torch.compile`` (``options``: its
+        keyword arguments, e.g. ``mode="reduce-overhead"`` for CUDA graphs). Compilation happens at the first
+        call of each shape; where it fails (no C compiler, an unsupported backend) that function warns once,
+        naming the error, and runs eagerly from then on. The weights are the module's own (saving is unchanged).
+        """
+        for name in ("denoise", "context"):
+            eager = getattr(type(self.transition), name).__get__(self.transition)
+            setattr(self.transition, name, _compiled_or_eager(eager, torch.compile(eager, **options), name))
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -217,3 +229,20 @@ class DiffusionTransition(nn.Module):
         if first_step_evidence:
             result["first_step_evidence"] = torch.stack(firsts, 1)
         return result
+
+
+def _compiled_or_eager(eager, compiled, name: str):
+    """``compiled`` until a call of it raises, then ``eager`` (with one warning naming the error)."""
+    current = [compiled]
+
+    def call(*args, **kwargs):
+        if current[0] is compiled:
+            try:
+                return compiled(*args, **kwargs)
+            except Exception as error:  # torch.compile's failures have no common type (backend, compiler, graph)
+                warnings.warn(f"torch.compile of CausalTransition.{name} failed ({type(error).__name__}: {error}); "
+                              "running it eagerly", RuntimeWarning, stacklevel=2)
+                current[0] = eager
+        return eager(*args, **kwargs)
+
+    return call
