@@ -27,7 +27,7 @@ bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
 	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
 
-# The world model's logged data at scale (docs/data.md; about 80 minutes on one core, resumable: run it again
+# The world model's logged data at scale (docs/data.md; hours on one core, resumable: run it again
 # after an interruption). Per family: 200 train + 40 val standard episodes, 50 + 10 of each recovery protocol,
 # and 40 + 8 standard episodes whose bursts and walks run past the expert's safety rules (near-contact views),
 # all under slide semantics and with random-walk segments of the expert's command (drawn independently of the
