@@ -49,6 +49,7 @@ What it does, top to bottom:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -69,8 +70,8 @@ from tqdm import tqdm
 
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
-from cstwm_torchrl.files import (WriterLock, atomic_directory, load_tensors, read_json, save_tensors, seal, verify,
-                                 write_json)
+from cstwm_torchrl.files import (WriterBusyError, WriterLock, atomic_directory, load_tensors, read_json, save_tensors,
+                                 seal, verify, write_json)
 from cstwm_torchrl.options import check_options, differences
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
@@ -356,10 +357,18 @@ def main(argv=None):
         torch.cuda.set_device(local_rank)
     dist.init_process_group("nccl" if cuda else "gloo")
     try:
-        if rank == 0:  # rank 0 alone writes OUT, so it alone holds the lock
-            with WriterLock(args.out, "training run"):
-                return train_run(args, argv)
-        return train_run(args, argv)
+        with contextlib.ExitStack() as held:
+            busy = None
+            if rank == 0:  # rank 0 alone writes OUT, so it alone holds the lock
+                try:
+                    held.enter_context(WriterLock(args.out, "training run"))
+                except WriterBusyError as error:
+                    busy = str(error)
+            message = [busy]
+            dist.broadcast_object_list(message, src=0)  # every rank stops if another process writes OUT
+            if message[0] is not None:
+                raise WriterBusyError(message[0])
+            return train_run(args, argv)
     finally:
         dist.destroy_process_group()
 

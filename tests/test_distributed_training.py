@@ -14,7 +14,7 @@ from cstwm_torchrl.files import load_tensors
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_two_processes_train_the_weights_of_one_and_resume_alike(tmp_path, recipe, tiny_data):
+def test_two_processes_train_the_weights_of_one_and_resume_alike(tmp_path, recipe, tiny_data, lock_holder):
     recipe("train_vae").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"), "--steps", "2",
                               "--batch-size", "4", "--out", str(tmp_path / "vae_tiny")])
     recipe("encode_latents").main(["--codec", str(tmp_path / "vae_tiny"), "--data", str(tiny_data / "train"),
@@ -55,3 +55,7 @@ def test_two_processes_train_the_weights_of_one_and_resume_alike(tmp_path, recip
     # another budget is refused by rank 0's settings check, and every rank stops (no rank waits forever)
     refused = torchrun(6, tmp_path / "two")
     assert refused.returncode != 0 and "steps: 4 -> 6" in refused.stdout + refused.stderr
+    # and while another process writes the run, every rank stops too
+    with lock_holder(tmp_path / "two", "training run"):
+        busy = torchrun(4, tmp_path / "two")
+    assert busy.returncode != 0 and "is being written by another process" in busy.stdout + busy.stderr
