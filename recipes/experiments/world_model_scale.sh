@@ -4,8 +4,9 @@
 # diagnostics of every run on a 64-state paired-intervention bank per family (results/diagnostics/FAMILY),
 # and the verdict table results/diagnostics/report.md (recipes/mask_verdict.py).
 # Needs: `make data` (the data and its latents). The shipped cst-wm is diagnosed beside the runs, as a reference.
-# Takes: on one core, about 0.5 s per training step (2 h 15 min per run at the default budget, nine runs);
-#   the banks about 35 minutes per family; about 12 minutes per model and family for the diagnostics.
+# Takes: hours per run (the shipped model trained 6,000 steps in 45 minutes on 2 cores; these are 16,000 steps
+#   each, nine runs), not yet timed at this scale; the banks and the diagnostics (about 3 minutes per model at
+#   16 states on one thread) grow with the 64 states per family.
 #   Resumable at every stage: a killed training resumes from its last validation, banks and finished models are
 #   cached. Seeds run in order, every variant of a seed before the next seed, so one seed of each comes first.
 set -euo pipefail
