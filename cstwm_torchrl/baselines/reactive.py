@@ -164,14 +164,17 @@ class ReactivePolicy(CheckpointMixin, TensorDictModuleBase):
         limited = [self.config.robot.saturate(a, prev)[0] for a, prev in zip(commands, previous)]
         return torch.as_tensor(np.stack(limited).reshape(-1, 3), dtype=torch.float32, device=prev_action.device)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        rgb, prev_action = tensordict.get("rgb"), tensordict.get("prev_action")
+    def batched_actions(self, rgb: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """:meth:`actions` of ``rgb`` [*B, S, S, 3] and ``prev_action`` [*B, 3] -> [*B, 3] (any batch shape)."""
         if rgb.ndim < 3 or prev_action.shape[:-1] != rgb.shape[:-3]:
             raise ValueError(f"rgb must be [*B, S, S, 3] and prev_action [*B, 3] with the same *B, got "
                              f"{tuple(rgb.shape)} and {tuple(prev_action.shape)}")
         batch = rgb.shape[:-3]
         action = self.actions(rgb.reshape(-1, *rgb.shape[-3:]), prev_action.reshape(-1, *prev_action.shape[len(batch):]))
-        tensordict.set("action", action.reshape(*batch, 3))
+        return action.reshape(*batch, 3)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", self.batched_actions(tensordict.get("rgb"), tensordict.get("prev_action")))
         return tensordict
 
     @classmethod

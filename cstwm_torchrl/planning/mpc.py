@@ -50,15 +50,15 @@ from cstwm_torchrl.world_model.transition import load_transition
 
 class PriorAction(nn.Module):
     """A reactive policy's executed action as the planner's prior: ``rgb`` [*B, S, S, 3] uint8 and
-    ``prev_action`` [*B, 3] -> [*B, 3] (:meth:`~cstwm_torchrl.baselines.reactive.ReactivePolicy.actions`)."""
+    ``prev_action`` [*B, 3] -> [*B, 3] (:meth:`~cstwm_torchrl.baselines.reactive.ReactivePolicy.batched_actions`);
+    a module, so that the policy moves with the MPC policy."""
 
     def __init__(self, policy: ReactivePolicy):
         super().__init__()
         self.policy = policy
 
     def forward(self, rgb: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-        batch = rgb.shape[:-3]
-        return self.policy.actions(rgb.reshape(-1, *rgb.shape[-3:]), prev_action.reshape(-1, 3)).reshape(*batch, 3)
+        return self.policy.batched_actions(rgb, prev_action)
 
 
 def prior_module(planner: TrackingCEMPlanner, prior: str | os.PathLike | None, device) -> TensorDictModule | None:
