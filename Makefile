@@ -7,7 +7,7 @@ STAMP := $(VENV)/.cstwm-setup
 .PHONY: setup demo test test-slow bench data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
 	clearance-head detector-track clean
 
-# Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev]`,
+# Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev,ray]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
 setup:
 	@VENV=$(VENV) bash scripts/setup.sh

@@ -6,6 +6,8 @@ Usage (from the repository root):
     python recipes/benchmark.py --preset full --out results/benchmark \
         --methods cst-wm pid bc expert random nwm=runs/cpu_nwm/best no_mask=runs/cpu_no_mask/best
     python recipes/benchmark.py --preset quick --methods cst-wm pid --out /tmp/smoke   # minutes
+    RAY_ADDRESS=head:6379 python recipes/benchmark.py --preset full --out results/benchmark \
+        --backend ray --workers 50                                          # one episode per Ray worker
     python recipes/benchmark.py --help                                      # every option, with its default
 
 The options are the fields of :class:`~cstwm_torchrl.evaluation.config.BenchmarkConfig`; a preset
@@ -44,6 +46,7 @@ from typing import Literal
 
 import tyro
 
+from cstwm_torchrl.cluster import BACKENDS
 from cstwm_torchrl.evaluation import BenchmarkConfig, run_benchmark, write_report
 from cstwm_torchrl.evaluation.config import PRESETS
 
@@ -63,7 +66,13 @@ class Args:
     """Write the report's plots."""
     threads: int = 1
     """Torch threads of this process (recorded in each record). On 2 cores one is fastest when anything else
-    runs: benchmarks/bench_planner.py --threads 1 2 measured a planning step 2.5 times slower with two."""
+    runs: benchmarks/bench_planner.py --threads 1 2 measured a planning step 2.5 times slower with two.
+    With --backend ray, the threads of each worker (each reserves as many CPUs)."""
+    backend: Literal[BACKENDS] = "process"
+    """Where the episodes run: one after another in this process, or on Ray workers (the cluster at RAY_ADDRESS,
+    a local Ray instance when it is unset); this process writes every record either way (docs/scale.md)."""
+    workers: int = 1
+    """Ray workers (--backend ray)."""
 
 
 def main(argv=None):
@@ -75,7 +84,8 @@ def main(argv=None):
     default = Args(out=tyro.MISSING, benchmark=PRESETS[known.preset], preset=known.preset)
     args = tyro.cli(tyro.conf.OmitArgPrefixes[Args], args=argv, default=default, description=__doc__)
     if not args.report_only:
-        done = run_benchmark(args.benchmark, args.out, threads=args.threads)
+        done = run_benchmark(args.benchmark, args.out, threads=args.threads, backend=args.backend,
+                             workers=args.workers)
         print(f"{done['ran']} episodes run ({done['skipped']} already done) in {done['seconds']:.0f} s")
     write_report(args.out, plots=args.plots)
     print((args.out / "report.md").read_text())

@@ -4,6 +4,7 @@ Usage (from the repository root):
 
     python recipes/collect.py --family apartment --out data/apartment \
         --train-episodes 40 --val-episodes 8 --test-episodes 8 --workers 2
+    RAY_ADDRESS=head:6379 python recipes/collect.py ... --backend ray --workers 64   # on a Ray cluster
 
 Writes ``OUT/train``, ``OUT/val`` and ``OUT/test``, each a data set directory of
 :mod:`cstwm_torchrl.data.datasets` (manifest + memory-mapped shards), and prints each one's
@@ -23,6 +24,7 @@ import tyro
 
 import cstwm_envs
 from cstwm_envs import TaskConfig
+from cstwm_torchrl.cluster import BACKENDS
 from cstwm_torchrl.data.datasets import CollectionConfig, collect, summarise
 
 
@@ -46,7 +48,10 @@ class Args:
     workers: int = 2
     """Simulator processes (at most the episodes of a split)."""
     threads: int = CollectionConfig.threads
-    """Torch threads of each simulator process."""
+    """Torch threads of each simulator process (a Ray worker reserves as many CPUs)."""
+    backend: Literal[BACKENDS] = CollectionConfig.backend
+    """Where the workers run: spawned processes here, or Ray actors on the cluster at RAY_ADDRESS (a local Ray
+    instance when it is unset); the data set is the same either way (docs/scale.md)."""
     noise_std: float = CollectionConfig.noise_std
     burst_prob: float = CollectionConfig.burst_prob
     raw_bursts: bool = CollectionConfig.raw_bursts
@@ -65,6 +70,7 @@ class Args:
         """What each split collects (checked on construction); splits with 0 episodes are left out."""
         return {split: CollectionConfig(self.family, split, self.protocol, episodes=episodes, seed_start=self.seed_start,
                                         workers=min(self.workers, episodes), threads=self.threads,
+                                        backend=self.backend,
                                         noise_std=self.noise_std,
                                         burst_prob=self.burst_prob, raw_bursts=self.raw_bursts, walk_prob=self.walk_prob,
                                         image_size=self.image_size,

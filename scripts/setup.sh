@@ -4,7 +4,7 @@
 # 1. a virtual environment in the repository (.venv, or $VENV);
 # 2. PyTorch: the CPU build pinned below on machines without an NVIDIA driver (an
 #    unpinned torch pulls a multi-GB CUDA build); GPU users keep the torch they bring;
-# 3. `pip install -e .[dev]`;
+# 3. `pip install -e .[dev,ray]` (Ray: collection and evaluation on a cluster, and their tests);
 # 4. a Vulkan device for SAPIEN: if SAPIEN cannot find a rendering device and this is
 #    Debian bookworm, install Mesa's lavapipe from bookworm-backports (Mesa >= 24.3 has
 #    VK_KHR_external_semaphore_fd, which SAPIEN needs). Nothing is done when SAPIEN
@@ -39,8 +39,8 @@ fi
 
 # Reinstall the project only when its metadata changed since the last set-up.
 if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ]; then
-  log "pip install -e .[dev]"
-  "${PIP[@]}" install -q -e ".[dev]"
+  log "pip install -e .[dev,ray]"
+  "${PIP[@]}" install -q -e ".[dev,ray]"
   touch "$STAMP"
 fi
 

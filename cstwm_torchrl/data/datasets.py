@@ -8,7 +8,9 @@ A data set is a directory::
     shards/run_001/ ...  ``meta.json`` + one ``.memmap`` file per key), one per collection run
 
 :func:`collect` runs TorchRL's ``Collector`` (one worker) or ``MultiSyncCollector``
-(spawned workers, each visiting its own list of episode seeds) with any policy module
+(spawned workers, each visiting its own list of episode seeds), or with ``backend="ray"`` the
+same workers as Ray actors (``Collector(..., backend="ray")``, :mod:`cstwm_torchrl.cluster`),
+with any policy module
 (the logging :class:`~cstwm_torchrl.ExpertActor` by default) and receives *whole
 episodes only* (``trajs_per_batch``). Each episode is filtered, written to the run's
 ``TensorDictReplayBuffer`` over ``LazyMemmapStorage``, and only then recorded in the
@@ -23,7 +25,8 @@ refused with the holder's pid and command. Every reader checks the manifest agai
 shards on disk (:func:`check_manifest`: its fields, its row counts, each shard's episode ids,
 seeds and steps), so a manifest that was edited, replaced or cut short is refused with the
 path and the mismatch, never trusted and never overwritten. How a collection runs (``workers``,
-``threads``) does not change its data, so a rerun may change it.
+``threads``, ``backend``) does not change its data, so a rerun may change it: a set begun on one
+machine can be finished on a Ray cluster, and the other way round.
 
 Rows (one per executed step t; the next observation is the next row of the same
 segment, so ``("next", ...)`` entries are not stored):
@@ -69,11 +72,13 @@ go to the manifest.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -90,6 +95,7 @@ from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.robot import RobotConfig, relative_pose
 from cstwm_envs.task import check_action, generate_episode
+from cstwm_torchrl.cluster import check_backend, ray_runtime
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.files import WriterLock, atomic_directory, read_json, write_json
@@ -101,7 +107,7 @@ SPLIT_NAMES = tuple(sorted(SPLITS))
 OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "evidence_target", "box_target")
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
 # settings of how a collection runs, not of what it collects: a rerun may change them
-RUN_SETTINGS = ("workers", "threads")
+RUN_SETTINGS = ("workers", "threads", "backend")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
 SETTINGS_BEFORE_THEY_WERE_KEPT = {"contact": "stop", "raw_bursts": False, "walk_prob": 0.0}
 
@@ -117,9 +123,13 @@ class CollectionConfig:
         episodes: number of episodes; seeds ``seed_start .. seed_start + episodes - 1``.
         seed_start: first episode seed.
         workers: simulator processes (1: ``Collector`` in this process; more:
-            ``MultiSyncCollector`` with spawned workers).
+            ``MultiSyncCollector`` with spawned workers; with ``backend="ray"``: Ray actors).
         threads: torch threads of each simulator process (1: on a small machine more threads
-            per process only contend with the other processes and the renderer).
+            per process only contend with the other processes and the renderer); a Ray actor
+            reserves as many CPUs.
+        backend: ``process`` (this machine) or ``ray`` (the workers as Ray actors on the cluster
+            :func:`~cstwm_torchrl.cluster.ray_runtime` connects to; the episodes come back to this
+            process, the one writer).
         noise_std, burst_prob: exploration noise of the logging expert (task options
             ``expert_noise_std`` / ``expert_burst_prob``).
         raw_bursts: the expert's bursts run past its keep-away and braking rules, into walls,
@@ -139,6 +149,7 @@ class CollectionConfig:
     seed_start: int = 0
     workers: int = 1
     threads: int = 1
+    backend: str = "process"
     noise_std: float = 0.2
     burst_prob: float = 0.05
     raw_bursts: bool = False
@@ -157,6 +168,7 @@ class CollectionConfig:
             raise ValueError(f"seed_start must be an integer >= 0, got {self.seed_start!r}")
         if self.workers > self.episodes:
             raise ValueError(f"workers ({self.workers}) must not exceed episodes ({self.episodes})")
+        check_backend(self.backend)
         ExplorationNoise(RobotConfig().action_high, self.noise_std, self.burst_prob, raw_bursts=self.raw_bursts,
                          walk_prob=self.walk_prob)  # raises on bad noise settings (checked where they are defined)
 
@@ -426,16 +438,34 @@ def _collect(path: Path, config: CollectionConfig, policy, progress: bool, max_n
     workers = min(config.workers, len(todo))
     manifest["shards"].append({"dir": shard, "rows": 0, "code_version": code_version(),
                                "policy": "expert" if policy is None else type(policy).__name__,
-                               "workers": workers, "threads": config.threads})
+                               "workers": workers, "threads": config.threads, "backend": config.backend})
     policy = policy if policy is not None else ExpertActor(RobotConfig())
     env_fns = [functools.partial(_worker_env, config, todo[i::workers]) for i in range(workers)]
     frames = config.max_episode_steps
-    if workers == 1:
-        collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1, trajs_per_batch=1,
-                              traj_format="cat")
-    else:
-        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames * workers, total_frames=-1,
-                                       trajs_per_batch=1, traj_format="cat")
+    with contextlib.ExitStack() as runtime:
+        if config.backend == "ray":
+            runtime.enter_context(ray_runtime())
+            runtime.enter_context(warnings.catch_warnings())  # the policy travels whole: there are no weights to sync
+            warnings.filterwarnings("ignore", message="RayCollector iteration started before weight synchronization")
+            # RayCollector counts frames_per_batch per episode and stops at total_frames (-1 would stop at
+            # once): a bound no collection reaches; the loop below stops when the planned seeds are in
+            collector = Collector(env_fns, policy, backend="ray", sync=False, frames_per_batch=frames,
+                                  total_frames=frames * 2**40, trajs_per_batch=1,
+                                  backend_options={"remote_configs": {"num_cpus": config.threads},
+                                                   "collector_kwargs": {"traj_format": "cat"}})
+        elif workers == 1:
+            collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1, trajs_per_batch=1,
+                                  traj_format="cat")
+        else:
+            collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames * workers, total_frames=-1,
+                                           trajs_per_batch=1, traj_format="cat")
+        _commit_episodes(path, config, manifest, collector, shard, todo, progress)
+    return manifest
+
+
+def _commit_episodes(path: Path, config: CollectionConfig, manifest: dict, collector, shard: str, todo: list[int],
+                     progress: bool) -> None:
+    """Write each planned episode ``collector`` yields into the shard, then commit it in the manifest."""
     buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(
         len(todo) * config.max_episode_steps, scratch_dir=path / "shards" / shard, existsok=True))
     wanted, bar, start = set(todo), tqdm(total=len(todo), unit="episode", disable=not progress), time.time()
@@ -466,7 +496,6 @@ def _collect(path: Path, config: CollectionConfig, policy, progress: bool, max_n
     finally:
         bar.close()
         collector.shutdown()
-    return manifest
 
 
 def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_size: int | None = None

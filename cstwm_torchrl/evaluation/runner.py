@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +23,12 @@ from tqdm import tqdm
 
 from cstwm_envs import metrics
 from cstwm_envs.visualize import VideoWriter, frame_for_env
+from cstwm_torchrl.cluster import check_backend, ray_runtime
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation.config import BenchmarkConfig
-from cstwm_torchrl.evaluation.methods import build_method, method_train_families, method_weights
+from cstwm_torchrl.evaluation.methods import MethodSpec, build_method, method_train_families, method_weights
 from cstwm_torchrl.evaluation.records import cell_dir, cell_name, episode_path, update_config
-from cstwm_torchrl.files import WriterLock, save_tensors, write_json
+from cstwm_torchrl.files import WriterLock, save_tensors, write_bytes, write_json
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS
 
 
@@ -110,7 +113,8 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
                if "latent" in rollout.keys() else {})}
 
 
-def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True, threads: int = 1) -> dict:
+def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: bool = True, threads: int = 1,
+                  backend: str = "process", workers: int = 1) -> dict:
     """Run every pending episode of ``config`` into ``out`` (finished episodes are skipped).
 
     A directory holds one benchmark: rerunning with another config raises unless only
@@ -124,14 +128,30 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
         config: what to run.
         out: the results directory.
         progress: show a progress bar.
-        threads: torch threads while it runs (restored after; recorded in each record). One per
-            process: on a small machine more only contend with the renderer and other processes.
+        threads: torch threads of each process that runs episodes (restored after; recorded in each
+            record). One per process: on a small machine more only contend with the renderer and
+            other processes.
+        backend: ``process`` (the episodes run one after another in this process) or ``ray``: ``workers``
+            Ray actors (:mod:`cstwm_torchrl.cluster`; each reserves ``threads`` CPUs) run one episode at
+            a time each and send the record back; this process stays the one writer of ``out``, so its
+            locks hold for the whole cluster. A worker whose checkpoints differ from this process's
+            (:func:`method_weights`) is refused.
+        workers: Ray actors (1 with ``backend="process"``).
 
     Returns:
         ``{"ran": n, "skipped": n, "seconds": s}``.
+
+    Example:
+        >>> run_benchmark(BenchmarkConfig(methods=["pid"], split="val", episodes=4), "results/bench_ray",
+        ...               backend="ray", workers=4)
     """
     if not (isinstance(threads, int) and threads >= 1):
         raise ValueError(f"threads must be an int >= 1, got {threads!r}")
+    check_backend(backend)
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    if backend == "process" and workers != 1:
+        raise ValueError(f"workers={workers} needs backend='ray' (a local Ray instance when RAY_ADDRESS is unset)")
     out = Path(out)
     with contextlib.ExitStack() as locks:
         cells = [(m, f, p) for m in config.methods for f in config.families for p in config.protocols]
@@ -142,12 +162,79 @@ def run_benchmark(config: BenchmarkConfig, out: str | os.PathLike, progress: boo
         before = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            return _run_pending(config, out, progress, threads)
+            return _run_pending(config, out, progress, threads, backend, workers)
         finally:
             torch.set_num_threads(before)
 
 
-def _run_pending(config: BenchmarkConfig, out: Path, progress: bool, threads: int) -> dict:
+class EpisodeRunner:
+    """The episodes of one benchmark config, as records: the one code path of both backends (in this
+    process, and inside each Ray actor). Keeps the policy of the last method it ran (loading a planner
+    takes seconds), so a run is fastest when the episodes of a method come together.
+
+    Args:
+        config: the benchmark.
+        threads: torch threads of this process (recorded in each record).
+    """
+
+    def __init__(self, config: BenchmarkConfig, threads: int = 1):
+        self.config, self.threads, self.policies = config, threads, {}
+
+    def episodes(self, method: MethodSpec, family: str, protocol: str, seeds: list[int],
+                 video_dir: Path | None = None) -> Iterator[dict]:
+        """The records of ``method`` on the episodes ``seeds`` of a cell, in order, on one env; the mp4s of
+        the config's first ``videos`` episodes go to ``video_dir`` (none when it is None)."""
+        config = self.config
+        env = make_env(config=config.task_config(family, protocol), episode_seeds=seeds)
+        try:
+            if method.label not in self.policies:
+                planner = config.planner_config(method) if method.plans else None
+                self.policies = {method.label: build_method(method, task_of(env).robot_config, config.detector, planner)}
+            policy = self.policies[method.label]
+            cell = cell_name(family, config.split, protocol)
+            for seed in seeds:
+                video = (video_dir / f"seed_{seed:04d}.mp4"
+                         if video_dir is not None and seed < config.seed_start + config.videos else None)
+                record = run_episode(env, policy, config.max_steps, video, caption=f"{method.label} {cell}")
+                if record["seed"] != seed:
+                    raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
+                passes = policy.planner.denoising_passes if method.is_world_model else 0  # M T (S): a deterministic model has S = 1
+                record.update(method=str(method), label=method.label, method_spec=method.to_dict(), family=family,
+                              split=config.split, denoising_passes=passes,
+                              train_families=method_train_families(method, config.detector),
+                              weights=method_weights(method, config.detector), threads=self.threads)
+                yield record
+        finally:
+            env.close()
+
+
+class _RayEpisodeWorker:
+    """A Ray actor of :class:`EpisodeRunner`: one episode per call, its mp4 sent back as bytes."""
+
+    def __init__(self, config: BenchmarkConfig, threads: int):
+        torch.set_num_threads(threads)  # this actor's own process
+        self.runner = EpisodeRunner(config, threads)
+
+    def run(self, method: MethodSpec, family: str, protocol: str, seed: int) -> tuple[dict, bytes | None]:
+        with tempfile.TemporaryDirectory() as tmp:
+            record = next(self.runner.episodes(method, family, protocol, [seed], Path(tmp)))
+            video = Path(tmp) / f"seed_{seed:04d}.mp4"
+            return record, (video.read_bytes() if video.exists() else None)
+
+
+def _commit(out: Path, config: BenchmarkConfig, record: dict, weights: dict) -> None:
+    """Write one finished episode's record (and its planner states) into ``out``."""
+    if record["weights"] != weights[record["label"]]:
+        raise RuntimeError(f"{record['label']}: a worker ran other weights ({record['weights']}) than this process "
+                           f"has ({weights[record['label']]}); install the same checkpoints on every node")
+    path = episode_path(out, record["label"], record["family"], config.split, record["protocol"], record["seed"])
+    states = record.pop("states", None)
+    if states is not None:  # before the record: a record on disk means the episode is complete
+        save_tensors(states, path.with_suffix(".states.safetensors"))
+    write_json(path, record)
+
+
+def _run_pending(config: BenchmarkConfig, out: Path, progress: bool, threads: int, backend: str, workers: int) -> dict:
     pending = {}
     for method in config.methods:
         for family in config.families:
@@ -162,34 +249,31 @@ def _run_pending(config: BenchmarkConfig, out: Path, progress: bool, threads: in
     total = sum(map(len, pending.values()))
     skipped = len(config.methods) * len(config.families) * len(config.protocols) * config.episodes - total
     bar = tqdm(total=total, desc="benchmark", unit="ep", disable=not progress)
-    start, policies = time.perf_counter(), {}
-    train_families = {m.label: method_train_families(m, config.detector) for m in config.methods}
-    for (method, family, protocol), seeds in pending.items():
-        env = make_env(config=config.task_config(family, protocol), episode_seeds=seeds)
-        if method.label not in policies:  # one policy object per method (loading a planner takes seconds)
-            planner = config.planner_config(method) if method.plans else None
-            policies = {method.label: build_method(method, task_of(env).robot_config, config.detector, planner)}
-        policy = policies[method.label]
-        cell = cell_name(family, config.split, protocol)
-        for seed in seeds:
-            bar.set_description(f"{method.label} {cell} seed {seed}")
-            video = (out / "videos" / method.label / cell / f"seed_{seed:04d}.mp4"
-                     if seed < config.seed_start + config.videos else None)
-            record = run_episode(env, policy, config.max_steps, video, caption=f"{method.label} {cell}")
-            if record["seed"] != seed:
-                raise RuntimeError(f"the env reset to episode {record['seed']}, expected {seed}")
-            passes = policy.planner.denoising_passes if method.is_world_model else 0  # M T (S): a deterministic model has S = 1
-            record.update(method=str(method), label=method.label, method_spec=method.to_dict(), family=family,
-                          split=config.split,
-                          denoising_passes=passes, train_families=train_families[method.label],
-                          weights=weights[method.label], threads=threads)
-            path = episode_path(out, method.label, family, config.split, protocol, seed)
-            states = record.pop("states", None)
-            if states is not None:  # before the record: a record on disk means the episode is complete
-                save_tensors(states, path.with_suffix(".states.safetensors"))
-            write_json(path, record)
-            bar.update(1)
-            bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
-        env.close()
+    start = time.perf_counter()
+
+    def done(record: dict) -> None:
+        _commit(out, config, record, weights)
+        bar.update(1)
+        bar.set_postfix(TR=f"{record['metrics']['TR']:.2f}", end=record["terminated_by"])
+
+    if backend == "process":
+        runner = EpisodeRunner(config, threads)
+        for (method, family, protocol), seeds in pending.items():
+            bar.set_description(f"{method.label} {cell_name(family, config.split, protocol)}")
+            video_dir = out / "videos" / method.label / cell_name(family, config.split, protocol)
+            for record in runner.episodes(method, family, protocol, seeds, video_dir):
+                done(record)
+    elif total:
+        with ray_runtime() as ray:
+            from ray.util import ActorPool
+
+            actor = ray.remote(num_cpus=threads)(_RayEpisodeWorker)
+            pool = ActorPool([actor.remote(config, threads) for _ in range(min(workers, total))])
+            tasks = [(m, f, p, s) for (m, f, p), seeds in pending.items() for s in seeds]
+            for record, video in pool.map_unordered(lambda a, task: a.run.remote(*task), tasks):
+                if video is not None:
+                    cell = cell_name(record["family"], config.split, record["protocol"])
+                    write_bytes(out / "videos" / record["label"] / cell / f"seed_{record['seed']:04d}.mp4", video)
+                done(record)
     bar.close()
     return {"ran": total, "skipped": skipped, "seconds": time.perf_counter() - start}
