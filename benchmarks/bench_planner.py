@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import statistics
@@ -111,7 +112,7 @@ def flops(fn) -> int:
 
 
 def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int, device, autocast: bool,
-                 machine_gflops: float) -> dict:
+                 machine_gflops: float, student: DiffusionTransition | None = None) -> dict:
     from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
     c = model.config
@@ -146,13 +147,32 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
         fns = {"step": lambda: ours.plan(batched), "passes": passes, "contexts": contexts,
                "torchrl_cem": lambda: theirs(state.clone()), "no_cache": lambda: no_cache.plan(batched),
                "compiled_step": lambda: compiled.plan(batched)}
+        if student is not None:  # the same budget with the student's passes per imagined step, timed in the same rounds
+            distilled = dataclasses.replace(budget, sampling_steps=student.config.distilled_steps)
+            mine = TrackingCEMPlanner.from_world_model(student, distilled)
+            mine_compiled = TrackingCEMPlanner.from_world_model(copy.deepcopy(student), PlannerConfig(distilled, compile=True))
+            student_context = student.transition.context(z, h, x, a)
+
+            def student_passes():
+                for _ in range(distilled.denoising_passes):
+                    student.transition.denoise(z, timestep, student_context)
+
+            fns.update(student_step=lambda: mine.plan(batched), student_compiled_step=lambda: mine_compiled.plan(batched),
+                       student_passes=student_passes)
         for fn in fns.values():
             fn()  # warm-up (and compilation)
         t = interleaved_medians(fns, repeats, device)
         step_flops = (budget.denoising_passes * flops(lambda: transition.denoise(z, timestep, step_context))
                       + imagined_steps * flops(lambda: transition.context(z, h, x, a)))
     compute_bound = step_flops / 1e9 / machine_gflops
-    return {"budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
+    students = {} if student is None else {
+        "student_step_s": round(t["student_step"], 4), "student_compiled_step_s": round(t["student_compiled_step"], 4),
+        "student_passes_s": round(t["student_passes"], 4),
+        "student_step_over_passes": round(t["student_step"] / t["student_passes"], 3),
+        # the goal: the student with compiled passes at most 0.25 x today's step (the teacher, eager)
+        "student_compiled_over_teacher": round(t["student_compiled_step"] / t["step"], 3),
+        "student_over_teacher": round(t["student_step"] / t["step"], 3)}
+    return {**students, "budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
             "step_s": round(t["step"], 4), "planning_steps_per_s": round(1 / t["step"], 3),
             "passes_s": round(t["passes"], 4), "pass_ms": round(t["passes"] / budget.denoising_passes * 1e3, 3),
             "contexts_s": round(t["contexts"], 4),
@@ -197,6 +217,8 @@ def main(argv=None):
     p.add_argument("--budgets", nargs="+", default=["cpu", "robot"])
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--world-model", type=Path, default=None, help="a cpu-preset checkpoint (default: untrained)")
+    p.add_argument("--student", type=Path, default=None,
+                   help="a distilled student checkpoint (default: an untrained one-pass student of the model's config)")
     p.add_argument("--quick", action="store_true", help="one repeat, the cpu budget only (smoke run)")
     p.add_argument("--paper", action="store_true", help="also the paper preset in bf16 (CUDA only)")
     p.add_argument("--threads", type=int, nargs="+", default=None,
@@ -211,6 +233,8 @@ def main(argv=None):
     transition = (load_transition(args.world_model) if args.world_model else
                   CausalTransition(TransitionConfig.preset("cpu")))
     model = DiffusionTransition(transition.to(device).eval())
+    student = DiffusionTransition((load_transition(args.student) if args.student else CausalTransition(
+        transition.config.student())).to(device).eval())
     if args.threads is not None:
         report = {"benchmark": "bench_planner --threads", "machine": machine_info(),
                   "model": str(args.world_model) if args.world_model else "untrained cpu preset",
@@ -220,7 +244,8 @@ def main(argv=None):
             print(json.dumps(r))
         return report
     cpu_gflops = matmul_gflops(device)
-    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False, cpu_gflops) for b in budgets]}
+    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False, cpu_gflops, student)
+                       for b in budgets]}
     # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
     tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
     results["tiny"] = [bench_budget(DiffusionTransition(CausalTransition(tiny).eval()), PlannerBudget.preset("cpu"), repeats,
@@ -235,7 +260,8 @@ def main(argv=None):
         else:
             results["paper_bf16"] = "skipped: no CUDA device"
     report = {"benchmark": "bench_planner", "machine": machine_info(), "threads": torch.get_num_threads(),
-              "model": str(args.world_model) if args.world_model else "untrained cpu preset", "results": results}
+              "model": str(args.world_model) if args.world_model else "untrained cpu preset",
+              "student": str(args.student) if args.student else "untrained one-pass student", "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, report)
     for r in results["cpu"] + results["tiny"]:
@@ -244,6 +270,10 @@ def main(argv=None):
               f"x{r['speedup_over_torchrl']:.2f} vs TorchRL CEMPlanner, cache x{r['cache_speedup']:.2f}, "
               f"compiled x{r['compile_speedup']:.2f}, {r['step_over_compute_bound']:.1f}x the compute bound "
               f"({r['step_gflop']:.2f} GFLOP at {r['matmul_gflops']:.0f} GFLOP/s)")
+        if "student_step_s" in r:
+            print(f"  student (S=1): step {r['student_step_s']:.3f} s, compiled {r['student_compiled_step_s']:.3f} s = "
+                  f"{r['student_compiled_over_teacher']:.2f}x the teacher's eager step, step/passes "
+                  f"{r['student_step_over_passes']:.2f}")
     return report
 
 

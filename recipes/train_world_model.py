@@ -16,7 +16,21 @@ the whole batch: N processes train the weights one process would (to float toler
 way. Rank 0 alone validates and writes ``OUT``.
 
 ``--set FIELD=VALUE`` overrides a field of the preset's ``TransitionConfig`` (e.g.
-``--set depth=6``); the variant is applied first. ``--evaluate OUT/best`` (with the same
+``--set depth=6``); the variant is applied first.
+
+A distilled student (beyond the paper), the same recipe with ``--distill-from TEACHER``:
+
+    python recipes/train_world_model.py --latents vae_cpu --train ... --val ... \
+        --distill-from cstwm_torchrl/checkpoints/cstwm_cpu --teacher-steps 3 --out runs/cstwm_cpu_student
+
+trains a transition of the teacher's config (``--set`` still applies) with ``prediction_type="sample"``,
+``timestep_spacing="trailing"`` and ``distilled_steps=1``, starting from the teacher's weights when the sizes
+match. Its loss is :meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.distillation_loss`: from
+the noise the teacher starts from, one pass must give the teacher's ``--teacher-steps``-pass DDIM sample
+(Luhman & Luhman 2021: the one published distillation that needs neither rounds nor a consistency
+schedule). The heads learn the data's labels as in training, from the first step. Validation imagines with one
+pass (``--sampling-steps`` is the teacher's, for nothing else), and ``val_diffusion`` is the distillation
+loss. The student keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget. ``--evaluate OUT/best`` (with the same
 ``--latents``, ``--val``, ``--train``) only validates a saved transition on the same fixed
 val material and prints the figures.
 
@@ -68,6 +82,7 @@ from diffusers.training_utils import EMAModel
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
+from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.files import (WriterBusyError, WriterLock, atomic_directory, load_tensors, read_json, save_tensors,
@@ -128,11 +143,17 @@ class Args:
     """Run directory (required unless --evaluate)."""
     evaluate: Annotated[Path | None, tyro.conf.arg(metavar="CHECKPOINT")] = None
     """Only validate a saved transition (e.g. OUT/best) on the same fixed val material."""
+    distill_from: Annotated[Path | None, tyro.conf.arg(metavar="TEACHER")] = None
+    """Train a one-pass student of this teacher checkpoint's DDIM sampler instead (--preset and --variant are
+    then the teacher's)."""
+    teacher_steps: int = 3
+    """The teacher's DDIM passes per target sample (--distill-from; 3: the cpu budget the student replaces)."""
 
     def __post_init__(self):
         if self.out is None and self.evaluate is None:
             raise ValueError("--out is required (or --evaluate CHECKPOINT)")
-        check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps"),
+        check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps",
+                                          "teacher_steps"),
                       positive=("lr",), non_empty=("train", "val"), seeds=("seed", "val_seed"))
         self.overrides()
         if self.evaluate is None:
@@ -154,10 +175,15 @@ class Args:
         return values
 
     def transition_config(self) -> TransitionConfig:
-        """The preset made into the variant (or, with --evaluate, the checkpoint's config), with --set applied."""
-        base = load_transition(self.evaluate).config if self.evaluate is not None else \
-            TransitionConfig.preset(self.preset, self.variant)
-        return TransitionConfig.from_dict({**base.to_dict(), **self.overrides()})
+        """The preset made into the variant (or, with --evaluate, the checkpoint's config; with --distill-from,
+        the teacher's made a one-pass student), with --set applied."""
+        if self.evaluate is not None:
+            base = load_transition(self.evaluate).config.to_dict()
+        elif self.distill_from is not None:
+            base = load_transition(self.distill_from).config.student().to_dict()
+        else:
+            base = TransitionConfig.preset(self.preset, self.variant).to_dict()
+        return TransitionConfig.from_dict({**base, **self.overrides()})
 
 
 def process_group() -> tuple[int, int, int]:
@@ -169,12 +195,30 @@ class TrainingLoss(torch.nn.Module):
     """:meth:`DiffusionTransition.loss` as a module's forward, for ``DistributedDataParallel`` (which prepares
     its gradient reduction in ``forward``)."""
 
-    def __init__(self, model: DiffusionTransition):
+    def __init__(self, model: DiffusionTransition, teacher: DiffusionTransition | None = None, teacher_steps: int = 3):
         super().__init__()
-        self.model = model
+        # the teacher is frozen (DDP reduces only the gradients of trained parameters) and moves with the student
+        self.model, self.teacher, self.teacher_steps = model, teacher, teacher_steps
 
     def forward(self, batch: dict, heads: bool, noise: torch.Tensor, timestep: torch.Tensor) -> dict:
+        if self.teacher is not None:  # a student: the heads learn from the first step (its weights start from the teacher's)
+            return self.model.distillation_loss(batch, self.teacher, self.teacher_steps, noise=noise)
         return self.model.loss(batch, heads=heads, noise=noise, timestep=timestep)
+
+
+def objective(args: Args, model: DiffusionTransition, device: torch.device) -> TrainingLoss:
+    """The training loss of ``args``: the diffusion loss, or with --distill-from the distillation loss
+    against the teacher (loaded on ``device``, frozen)."""
+    if args.distill_from is None:
+        return TrainingLoss(model)
+    teacher = DiffusionTransition(load_transition(args.distill_from)).to(device).eval().requires_grad_(False)
+    return TrainingLoss(model, teacher, args.teacher_steps)
+
+
+def _same_shapes(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    """Whether the two modules' state dicts have the same keys and shapes (a student of the teacher's sizes)."""
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(sa[k].shape == sb[k].shape for k in sa)
 
 
 def pairs(sample, batch_size: int) -> dict:
@@ -186,15 +230,22 @@ def pairs(sample, batch_size: int) -> dict:
 
 
 @torch.no_grad()
-def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling_steps: int) -> dict[str, float]:
-    """Val diffusion loss on fixed pairs; evidence after 1 and 8 imagined steps from fixed 9-row val slices."""
+def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling_steps: int,
+             loss: TrainingLoss | None = None) -> dict[str, float]:
+    """Val diffusion loss on fixed pairs (``loss``'s, a student's distillation loss; default ``model.loss``);
+    evidence after 1 and 8 imagined steps from fixed 9-row val slices, with ``sampling_steps`` DDIM passes (a
+    student's own ``distilled_steps``)."""
     model.eval()
-    losses = [model.loss(b, generator=torch.Generator().manual_seed(i))["diffusion"].item()
-              for i, b in enumerate(val_pairs)]
+    loss = loss or TrainingLoss(model)
+    losses = []
+    for i, b in enumerate(val_pairs):
+        noise, timestep = model.draw_noise(len(b["latent"]), torch.Generator().manual_seed(i))
+        losses.append(loss(b, True, noise, timestep)["diffusion"].item())
     figures = {"val_diffusion": sum(losses) / len(losses)}
     s = starts
     out = model.imagine(s["latent"][:, 0], s["evidence"][:, 0], s["pose"][:, 0], s["action"][:, :8],
-                        sampling_steps=sampling_steps, generator=torch.Generator().manual_seed(0))
+                        sampling_steps=model.config.distilled_steps or sampling_steps,
+                        generator=torch.Generator().manual_seed(0))
     for horizon in (1, 8):
         label = s["evidence"][:, horizon]
         reading = out["evidence"][:, horizon - 1]
@@ -219,6 +270,8 @@ def run_settings(args: Args, config: TransitionConfig, sources: dict[str, list[d
                      "latents_fingerprint": read_json(Path(s["path"]) / "latents" / f"{args.latents}.json").get(
                          "fingerprint")} for s in described]
             for split, described in sources.items()}
+    if args.distill_from is not None:  # the teacher's weights decide the student's targets
+        options["distill_from"] = {"path": str(args.distill_from), "digest": checkpoint_digest(args.distill_from)}
     return json.loads(json.dumps({**options, "set": args.overrides(), "transition": config.to_dict(), "data": data,
                                   "device": device.type}))
 
@@ -343,7 +396,8 @@ def main(argv=None):
     if args.evaluate is not None:
         torch.manual_seed(args.seed)
         *_, val_pairs, starts = material(args, args.transition_config())
-        figures = validate(DiffusionTransition(load_transition(args.evaluate)), val_pairs, starts, args.sampling_steps)
+        model = DiffusionTransition(load_transition(args.evaluate))
+        figures = validate(model, val_pairs, starts, args.sampling_steps, objective(args, model, torch.device("cpu")))
         print(json.dumps(figures, indent=1))
         return figures
     rank, world, local_rank = process_group()
@@ -399,9 +453,12 @@ def train_run(args: Args, argv=None) -> dict:
         raise ValueError(refused)
 
     model = DiffusionTransition(CausalTransition(config)).to(device)
+    loss = objective(args, model, device)
+    if loss.teacher is not None and _same_shapes(model.transition, loss.teacher.transition):
+        model.transition.load_state_dict(loss.teacher.transition.state_dict())  # a resume then loads OUT/last
     # unused parameters: the heads sit out the diffusion-only warm start
-    trained = TrainingLoss(model) if world == 1 else DistributedDataParallel(
-        TrainingLoss(model), device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)
+    trained = loss if world == 1 else DistributedDataParallel(
+        loss, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)
     share = slice(rank * args.batch_size // world, (rank + 1) * args.batch_size // world)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=0.0)
     schedule = get_scheduler(args.schedule, optimizer, num_warmup_steps=min(500, args.steps // 10),
@@ -446,8 +503,8 @@ def train_run(args: Args, argv=None) -> dict:
         if step % args.val_every == 0 or step == args.steps:
             ema.store(model.parameters())
             ema.copy_to(model.parameters())
-            figures = validate(model.cpu(), val_pairs, starts, args.sampling_steps)
-            model.to(device)
+            figures = validate(model.cpu(), val_pairs, starts, args.sampling_steps, loss.cpu())
+            loss.to(device)
             for k, v in figures.items():
                 logger.log_scalar(f"val/{k}", v, step=step)
             history.append({"step": step, **{k: round(v, 5) for k, v in figures.items()}})

@@ -141,6 +141,14 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     best = load_transition(tmp_path / "wm" / "best")
     assert best.config.hidden == 32 and json.loads((tmp_path / "wm" / "best" / "config.json").read_text())["extra"]["ema"]
     assert (tmp_path / "wm" / "logs").is_dir()
+    # a one-pass student of that run's best (--distill-from): the teacher's config made a student, its weights to start
+    student = [*common[:-1], str(tmp_path / "student"), "--steps", "2", "--distill-from", str(tmp_path / "wm" / "best")]
+    distilled = recipe("train_world_model").main(student)
+    config = load_transition(tmp_path / "student" / "best").config
+    assert (config.distilled_steps, config.prediction_type, config.hidden) == (1, "sample", 32)
+    assert distilled["history"][-1]["val_diffusion"] > 0          # the distillation loss, against the teacher
+    with pytest.raises(ValueError, match="distill_from"):         # another teacher is another run
+        recipe("train_world_model").main([*student[:-1], str(tmp_path / "wm_cosine" / "best")])
     # --evaluate re-scores the best checkpoint on the same fixed val material
     figures = recipe("train_world_model").main(common + ["--evaluate", str(tmp_path / "wm" / "best")])
     recorded = min(second["history"], key=lambda h: h["evidence_mae_8"])

@@ -96,13 +96,15 @@ class PlannerBudget:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PlannerBudget":
-        """A named budget (``paper``, ``fast``, ``robot``, ``cpu``), optionally with fields replaced."""
+        """A named budget (``paper``, ``fast``, ``robot``, ``cpu``, ``cpu-distilled``), optionally with fields replaced."""
         presets = {
             "paper": cls(horizon=10, candidates=128, elites=16, iterations=4, sampling_steps=20),
             # the paper leaves K of the fast budget open ("-"); 8 keeps its N/K ratio of 8
             "fast": cls(horizon=6, candidates=64, elites=8, iterations=2, sampling_steps=10),
             "robot": cls(horizon=4, candidates=24, elites=8, iterations=2, sampling_steps=10),
             DEFAULT_BUDGET: cls(),  # the field defaults
+            # the cpu budget with one pass per imagined step: a distilled student's (TransitionConfig.distilled_steps)
+            "cpu-distilled": cls(sampling_steps=1),
         }
         if name not in presets:
             raise ValueError(f"unknown planner budget {name!r}; choose one of {sorted(presets)}")

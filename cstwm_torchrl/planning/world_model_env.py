@@ -96,8 +96,7 @@ class ImaginedStep(nn.Module):
     def __init__(self, world_model: DiffusionTransition, sampling_steps: int = 10, use_cache: bool = True,
                  common_noise: bool = True, seed: int = 0):
         super().__init__()
-        if sampling_steps < 1:
-            raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
+        world_model.check_sampling_steps(sampling_steps)  # >= 1, and a distilled student's own
         self.world_model, self.sampling_steps, self.use_cache = world_model, sampling_steps, use_cache
         self.common_noise = common_noise
         self.generator = None

@@ -18,6 +18,11 @@ step context computed once and reused in every pass (cacheable variants); the he
 read from the final pass (u = 0), and its reading becomes the next evidence input
 0.4 H_vis + 0.6 sqrt(H_area) (App. D protocol); the pose follows the kinematics.
 
+Distillation (beyond the paper): :meth:`DiffusionTransition.distillation_loss` trains a one-pass
+student (``TransitionConfig.student()``) to give, from the noise a teacher starts from, the teacher's
+S-pass DDIM sample (Luhman & Luhman 2021); the student samples with its one pass
+(``distilled_steps``, any other S is refused).
+
 Example:
     >>> model = DiffusionTransition(CausalTransition(TransitionConfig.preset("cpu")))
     >>> out = model.imagine(z0, h0, x0, actions, sampling_steps=4)   # actions [B, T, 3]
@@ -72,7 +77,8 @@ class DiffusionTransition(nn.Module):
         self.transition = transition
         self.noise_scheduler = DDPMScheduler(num_train_timesteps=train_timesteps, beta_schedule="linear",
                                              prediction_type=transition.config.prediction_type, clip_sample=False)
-        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config,
+                                                 timestep_spacing=transition.config.timestep_spacing)
 
     @property
     def config(self):
@@ -87,6 +93,15 @@ class DiffusionTransition(nn.Module):
         for name in ("denoise", "context"):
             eager = getattr(type(self.transition), name).__get__(self.transition)
             setattr(self.transition, name, _compiled_or_eager(eager, torch.compile(eager, **options), name))
+
+    def check_sampling_steps(self, sampling_steps: int) -> None:
+        """Raise ``ValueError`` unless ``sampling_steps`` (S) is >= 1, and S = ``distilled_steps`` for a student."""
+        if not (isinstance(sampling_steps, int) and sampling_steps >= 1):
+            raise ValueError(f"sampling_steps must be an integer >= 1, got {sampling_steps!r}")
+        distilled = self.config.distilled_steps
+        if distilled is not None and sampling_steps != distilled:
+            raise ValueError(f"this transition is a student distilled to sample in {distilled} pass(es): "
+                             f"sampling_steps must be {distilled} (the cpu-distilled budget), got {sampling_steps}")
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, device=None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -135,6 +150,43 @@ class DiffusionTransition(nn.Module):
                 target = self.noise_scheduler.get_velocity(target_latent, noise, timestep)
             out = self.transition(noisy, timestep, z, h, batch["pose"], batch["action"])
             diffusion = F.mse_loss(out.prediction, target)
+        return self._with_heads(diffusion, out, batch, heads)
+
+    def distillation_loss(self, batch: dict, teacher: "DiffusionTransition", teacher_steps: int,
+                          generator: torch.Generator | None = None, noise: torch.Tensor | None = None
+                          ) -> dict[str, torch.Tensor]:
+        """The losses of this student (``config.distilled_steps == 1``) on a batch: from the noise the teacher
+        starts from, one pass at the last training step must give the teacher's ``teacher_steps``-pass DDIM
+        sample (Luhman & Luhman 2021, knowledge distillation of a deterministic sampler); the heads learn the
+        data's labels as in :meth:`loss`, read from that one pass (where the student's planner reads them).
+
+        Args:
+            batch: as :meth:`loss`.
+            teacher: the diffusion model to distil (not trained).
+            teacher_steps: its DDIM passes per sample (the budget the student replaces).
+            generator: for the noise; noise: [B, C, h, w] drawn beforehand instead.
+
+        Returns:
+            as :meth:`loss` (``diffusion``: the MSE to the teacher's sample).
+        """
+        if self.config.distilled_steps != 1:
+            raise ValueError(f"distillation_loss trains a one-pass student (distilled_steps=1), this transition has "
+                             f"distilled_steps={self.config.distilled_steps}")
+        z = batch["latent"]
+        b = z.shape[0]
+        h = evidence_scalar(batch["evidence"][:, 0], batch["evidence"][:, 1])
+        if noise is None:
+            noise = torch.randn(z.shape, generator=generator, device=z.device)
+        if noise.shape != z.shape:
+            raise ValueError(f"noise must be {list(z.shape)}, got {list(noise.shape)}")
+        target, _, _ = teacher.sample_next(z, h, batch["pose"], batch["action"], teacher_steps, noise=noise)
+        last = torch.full((b,), self.noise_scheduler.config.num_train_timesteps - 1, dtype=torch.long, device=z.device)
+        out = self.transition(noise, last, z, h, batch["pose"], batch["action"])
+        return self._with_heads(F.mse_loss(out.prediction, target), out, batch, heads=True)
+
+    def _with_heads(self, diffusion: torch.Tensor, out, batch: dict, heads: bool) -> dict[str, torch.Tensor]:
+        """The loss dict of :meth:`loss`: ``diffusion`` plus, with ``heads``, L_ev and L_dist of ``out``."""
+        c = self.config
         zero = diffusion.new_zeros(())
         evidence = distance = zero
         if heads:
@@ -170,8 +222,7 @@ class DiffusionTransition(nn.Module):
             out = model(latent, torch.zeros(latent.shape[0], dtype=torch.long, device=latent.device), latent,
                         evidence_input, pose, action)
             return out.prediction, out.evidence, out.evidence
-        if sampling_steps < 1:
-            raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
+        self.check_sampling_steps(sampling_steps)
         self.sampler.set_timesteps(sampling_steps, device=latent.device)
         step = model.context(latent, evidence_input, pose, action) if use_cache and self.config.cacheable else None
         if noise is not None and noise.shape != latent.shape:
@@ -211,8 +262,7 @@ class DiffusionTransition(nn.Module):
             raise ValueError(f"actions must be [B={latent.shape[0]}, T, 3], got {tuple(actions.shape)}")
         if evidence.shape != (latent.shape[0], 2):
             raise ValueError(f"evidence must be [B, 2] = (H_vis, H_area), got {tuple(evidence.shape)}")
-        if sampling_steps < 1:
-            raise ValueError(f"sampling_steps must be >= 1, got {sampling_steps}")
+        self.check_sampling_steps(sampling_steps)
         h = evidence_scalar(evidence[:, 0], evidence[:, 1])
         latents, readings, poses, firsts = [], [], [], []
         z, x = latent, pose

@@ -85,6 +85,7 @@ FULL_READS = {"E": ("E", "P", "C"), "Rx": ("Rx", "Ra", "P"), "Ra": ("Rx", "Ra", 
 VARIANTS = ("full", "no_mask", "mask_shallow", "mask_partial", "mask_deeper", "single_branch", "shuffled",
             "deterministic", "no_distance_loss", "nwm", "trackvla")
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+TIMESTEP_SPACINGS = ("leading", "trailing")  # the DDIM sampler's placements of S steps (diffusers' names)
 
 
 @dataclass
@@ -104,6 +105,14 @@ class TransitionConfig:
         action_adaln: the action (and time) modulate every block through adaLN (TrackVLA-style).
         deterministic: one-pass regression of the next latent.
         prediction_type: the diffusion target (diffusers' names); ``sample`` when deterministic.
+        timestep_spacing: where the DDIM sampler puts its S steps among the 1000 training steps (diffusers'
+            ``timestep_spacing``): ``leading`` (diffusers' default, S = 3 samples at 666, 333, 0; every
+            checkpoint before the setting was kept) or ``trailing`` (999, 666, 332: the first pass starts at
+            the pure noise it is given, as a distilled student needs).
+        distilled_steps: a student distilled from a DDIM teacher to sample in this many passes (Luhman &
+            Luhman 2021: it maps the noise to the teacher's sample; ``prediction_type="sample"``,
+            ``timestep_spacing="trailing"``); it samples with exactly that many. None: a diffusion model,
+            any S.
         distance_loss_weight, evidence_loss_weight: loss weights (training; 0.2 and 1.0 in the paper).
         variant: the name this configuration was made as (informative).
     """
@@ -124,6 +133,8 @@ class TransitionConfig:
     action_adaln: bool = False
     deterministic: bool = False
     prediction_type: str = "v_prediction"
+    timestep_spacing: str = "leading"
+    distilled_steps: int | None = None
     distance_loss_weight: float = 0.2
     evidence_loss_weight: float = 1.0
     variant: str = "full"
@@ -148,9 +159,23 @@ class TransitionConfig:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         if self.deterministic and self.prediction_type != "sample":
             raise ValueError("a deterministic transition predicts the next latent: prediction_type must be 'sample'")
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            raise ValueError(f"timestep_spacing must be one of {TIMESTEP_SPACINGS}, got {self.timestep_spacing!r}")
+        if self.distilled_steps is not None:
+            if isinstance(self.distilled_steps, bool) or not isinstance(self.distilled_steps, int) \
+                    or self.distilled_steps < 1:
+                raise ValueError(f"distilled_steps must be an integer >= 1 or None, got {self.distilled_steps!r}")
+            if self.deterministic or self.prediction_type != "sample" or self.timestep_spacing != "trailing":
+                raise ValueError("a distilled student predicts the teacher's sample from pure noise: it needs "
+                                 "deterministic=False, prediction_type='sample' and timestep_spacing='trailing'")
         if self.action_adaln and self.factorized:
             raise ValueError("action_adaln (action in every block) is the non-factorized TrackVLA-style predictor: "
                              "set factorized=False")
+
+    def student(self) -> "TransitionConfig":
+        """This config made a one-pass student of a model of this config (``distilled_steps=1``; its sizes and
+        variant are kept: ``recipes/train_world_model.py --distill-from``)."""
+        return replace(self, prediction_type="sample", timestep_spacing="trailing", distilled_steps=1)
 
     @property
     def latent_shape(self) -> tuple[int, int, int]:
