@@ -119,7 +119,7 @@ class Args:
     paper: bool = False
     """The paper's 500 states (125 episodes; hours on 2 CPU cores)."""
     sampling_steps: int = PlannerBudget.sampling_steps
-    """S, DDIM steps per imagined step (the cpu budget's)."""
+    """S, DDIM steps per imagined step (the cpu budget's); a distilled student samples with its own distilled_steps."""
     planning_horizon: int = 10
     """Steps the candidates are scored over."""
     detector: str = "learned"
@@ -256,7 +256,8 @@ def diagnose_model(name: str, path: Path, transition, bank: dict, reward: Tracki
                    codec=None, detector=None, latent_head=None) -> dict:
     """The cached measures of one model: ``transition`` is the eval-mode checkpoint loaded from ``path``."""
     model = DiffusionTransition(transition)
-    env = ImaginedTrackingEnv.from_world_model(model, args.sampling_steps, reward=reward, seed=args.seed)
+    steps_per_step = transition.config.distilled_steps or args.sampling_steps  # a distilled student samples its own
+    env = ImaginedTrackingEnv.from_world_model(model, steps_per_step, reward=reward, seed=args.seed)
     k, n, t = bank["actions"].shape[:3]
     imagined = {key: [] for key in ("latent", "evidence", "reward")}
     for i in range(k):  # one state at a time: [1, 32] candidates per call
@@ -288,9 +289,10 @@ def diagnose_model(name: str, path: Path, transition, bank: dict, reward: Tracki
     readout = None
     if starts is not None:
         readout = measures.evidence_readout(model, starts["latent"], starts["evidence"], starts["pose"],
-                                               starts["action"], args.sampling_steps, codec, detector, args.seed,
+                                               starts["action"], steps_per_step, codec, detector, args.seed,
                                                latent_head=latent_head)
     return {"readout": readout, "model": name, "checkpoint": str(path), "variant": transition.config.variant,
+            "sampling_steps": steps_per_step,
             "ranking": {key: ranking[key] for key in ("spearman", "kendall", "states", "excluded", "per_state_spearman")},
             "regret": mean_interval(regret.numpy()),
             "model_top_is_simulator_top": float((chosen == sim_scores.argmax(1)).float().mean()),

@@ -16,7 +16,9 @@ the whole batch: N processes train the weights one process would (to float toler
 way. Rank 0 alone validates and writes ``OUT``.
 
 ``--set FIELD=VALUE`` overrides a field of the preset's ``TransitionConfig`` (e.g.
-``--set depth=6``); the variant is applied first.
+``--set depth=6``); the variant is applied first. ``--evaluate OUT/best`` (with the same
+``--latents``, ``--val``, ``--train``) only validates a saved transition on the same fixed
+val material and prints the figures.
 
 A distilled student (beyond the paper), the same recipe with ``--distill-from TEACHER``:
 
@@ -28,11 +30,9 @@ trains a transition of the teacher's config (``--set`` still applies) with ``pre
 match. Its loss is :meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.distillation_loss`: from
 the noise the teacher starts from, one pass must give the teacher's ``--teacher-steps``-pass DDIM sample
 (Luhman & Luhman 2021: the one published distillation that needs neither rounds nor a consistency
-schedule). The heads learn the data's labels as in training, from the first step. Validation imagines with one
-pass (``--sampling-steps`` is the teacher's, for nothing else), and ``val_diffusion`` is the distillation
-loss. The student keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget. ``--evaluate OUT/best`` (with the same
-``--latents``, ``--val``, ``--train``) only validates a saved transition on the same fixed
-val material and prints the figures.
+schedule). The heads learn the data's labels as in training, from the first step. Validation imagines with
+the student's one pass (not ``--sampling-steps``), and ``val_diffusion`` is the distillation loss. The student
+keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget.
 
 What it does, top to bottom:
 

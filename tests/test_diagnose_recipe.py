@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cstwm_torchrl.diagnostics.interventions import CANDIDATES, candidate_actions, load_interventions
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, save_transition
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
 
 
 def test_candidates_are_executable_and_cover_turning_both_ways():
@@ -65,6 +65,12 @@ def test_diagnose_quick_end_to_end_with_resume(tmp_path, recipe, two_models):
     (out / "models" / "full.json").write_text(json.dumps({**cached, "seconds": -1.0}))
     again = recipe("diagnose").main(argv)
     assert again["results"][0]["seconds"] == -1.0
+    # a distilled one-pass student is diagnosed beside its teacher, with its own passes per imagined step
+    save_transition(CausalTransition(load_transition(two_models["full"]).config.student()), tmp_path / "student")
+    with_student = recipe("diagnose").main([*argv[:3], f"student={tmp_path / 'student'}", *argv[3:]])
+    by_name = {r["model"]: r for r in with_student["results"]}
+    assert (by_name["student"]["sampling_steps"], by_name["full"]["sampling_steps"]) == (1, 3)
+    assert by_name["student"]["jacobian"]["all"]["max"] == 0.0
 
 
 def _closed_loop_dir(root, labels, episodes=3, steps=4, weights=None):

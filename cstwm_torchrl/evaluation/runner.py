@@ -217,7 +217,7 @@ class _RayEpisodeWorker:
 
     def run(self, method: MethodSpec, family: str, protocol: str, seed: int) -> tuple[dict, bytes | None]:
         with tempfile.TemporaryDirectory() as tmp:
-            record = next(self.runner.episodes(method, family, protocol, [seed], Path(tmp)))
+            [record] = self.runner.episodes(method, family, protocol, [seed], Path(tmp))  # run through: the env closes
             video = Path(tmp) / f"seed_{seed:04d}.mp4"
             return record, (video.read_bytes() if video.exists() else None)
 
