@@ -57,13 +57,17 @@ def _stats_ms(times: list[float]) -> dict:
 
 
 def machine_info() -> dict:
-    import gymnasium
-    import mani_skill
-    import numpy
-    import sapien
-    import tensordict
+    """The machine and the versions of what the measurements ran on (a package that is not installed, e.g. the
+    simulator on a GPU node that only plans, is named so)."""
+    from importlib import metadata
+
     import torch
-    import torchrl
+
+    def version(package: str) -> str:
+        try:
+            return metadata.version(package)
+        except metadata.PackageNotFoundError:
+            return "not installed"
 
     try:
         affinity = len(os.sched_getaffinity(0))
@@ -79,12 +83,10 @@ def machine_info() -> dict:
         "torch": torch.__version__,
         "torch_num_threads": torch.get_num_threads(),
         "cuda_available": torch.cuda.is_available(),
-        "mani_skill": mani_skill.__version__,
-        "sapien": sapien.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "gymnasium": gymnasium.__version__,
-        "numpy": numpy.__version__,
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        **{name: version(package) for name, package in (("mani_skill", "mani_skill"), ("sapien", "sapien"),
+                                                        ("torchrl", "torchrl"), ("tensordict", "tensordict"),
+                                                        ("gymnasium", "gymnasium"), ("numpy", "numpy"))},
     }
 
 

@@ -11,9 +11,9 @@ higher ones:
 - :mod:`cstwm_torchrl.diagnostics`: paired interventions and the offline measures;
 - :mod:`cstwm_torchrl.evaluation`: the closed-loop benchmark (methods, runner, records, report).
 
-The most used names are exported here: the simulator side (:func:`make_env`, :func:`task_of`,
-:class:`ExpertActor`, :func:`load_detector`) and, imported on first use, the model and planning
-side: :class:`LatentCodec` (the VAE),
+The most used names are exported here, each imported on first use (so that the model and the
+planner import without the simulator installed): the simulator side (:func:`make_env`, :func:`task_of`,
+:class:`ExpertActor`, :func:`load_detector`) and the model and planning side: :class:`LatentCodec` (the VAE),
 :class:`CausalTransition` / :class:`TransitionConfig` (the transition and its variants),
 :class:`DiffusionTransition` (diffusion training and imagination), :class:`ImaginedTrackingEnv` (the world
 model as a TorchRL ``ModelBasedEnvBase``), :class:`TrackingReward` / :class:`RewardConfig`
@@ -24,16 +24,16 @@ module for collectors).
 
 from importlib import import_module
 
-from cstwm_torchrl.data import INFO_KEYS, ExpertActor, UnbatchedTrackingEnv, load_detector, make_env, task_of
-
-_LAZY = {  # name: sub-package (these pull in diffusers and the model code, so they load on first use)
+_LAZY = {  # name: sub-package (the simulator, diffusers and the model code load on first use)
+    "INFO_KEYS": "data", "ExpertActor": "data", "UnbatchedTrackingEnv": "data", "load_detector": "data",
+    "make_env": "data", "task_of": "data",
     "LatentCodec": "world_model", "CausalTransition": "world_model", "TransitionConfig": "world_model",
     "DiffusionTransition": "world_model", "ImaginedTrackingEnv": "planning", "TrackingReward": "planning",
     "RewardConfig": "planning", "TrackingCEMPlanner": "planning", "PlannerBudget": "planning",
     "PlannerConfig": "planning", "MPCPolicy": "planning",
 }
 
-__all__ = ["INFO_KEYS", "ExpertActor", "UnbatchedTrackingEnv", "load_detector", "make_env", "task_of", *_LAZY]
+__all__ = list(_LAZY)
 
 
 def __getattr__(name):

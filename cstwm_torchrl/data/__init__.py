@@ -10,12 +10,19 @@ sets and the target-evidence detectors (the paper's Figure 2a: H from the curren
   reference, the shipped RGB CNN, GroundingDINO).
 """
 
-from cstwm_torchrl.data.datasets import CollectionConfig, collect, open_dataset, provenance, read_rows
-from cstwm_torchrl.data.detectors import (CNNEvidenceDetector, EvidenceDetector, GroundingDinoDetector,
-                                          SegmentationEvidence, load_detector)
-from cstwm_torchrl.data.expert import ExpertActor
-from cstwm_torchrl.data.tracking_env import INFO_KEYS, UnbatchedTrackingEnv, make_env, task_of
+from importlib import import_module
 
-__all__ = ["INFO_KEYS", "CNNEvidenceDetector", "CollectionConfig", "EvidenceDetector", "ExpertActor",
-           "GroundingDinoDetector", "SegmentationEvidence", "UnbatchedTrackingEnv", "collect", "load_detector",
-           "make_env", "open_dataset", "provenance", "read_rows", "task_of"]
+_LAZY = {  # name: module, imported on first use (the detectors import without the simulator, the rest need it)
+    **dict.fromkeys(("CollectionConfig", "collect", "open_dataset", "provenance", "read_rows"), "datasets"),
+    **dict.fromkeys(("CNNEvidenceDetector", "EvidenceDetector", "GroundingDinoDetector", "SegmentationEvidence",
+                     "load_detector"), "detectors"),
+    "ExpertActor": "expert",
+    **dict.fromkeys(("INFO_KEYS", "UnbatchedTrackingEnv", "make_env", "task_of"), "tracking_env"),
+}
+__all__ = list(_LAZY)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(import_module(f"cstwm_torchrl.data.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'cstwm_torchrl.data' has no attribute {name!r}")

@@ -58,7 +58,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 
 import cstwm_envs
 from cstwm_envs import TaskConfig
-from cstwm_envs.task import check_action, check_seed
+from cstwm_envs.config import check_action, check_seed
 
 INFO_KEYS = {  # key: (shape, dtype) of the privileged values copied from ``info``
     "distance": ((1,), torch.float32),
