@@ -395,8 +395,12 @@ def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
     if args.evaluate is not None:
         torch.manual_seed(args.seed)
-        *_, val_pairs, starts = material(args, args.transition_config())
-        model = DiffusionTransition(load_transition(args.evaluate))
+        config = args.transition_config()  # the checkpoint's, with --set applied (e.g. timestep_spacing)
+        *_, val_pairs, starts = material(args, config)
+        saved = load_transition(args.evaluate)
+        transition = CausalTransition(config).eval()
+        transition.load_state_dict(saved.state_dict())  # --set may change how it samples, not its shapes
+        model = DiffusionTransition(transition)
         figures = validate(model, val_pairs, starts, args.sampling_steps, objective(args, model, torch.device("cpu")))
         print(json.dumps(figures, indent=1))
         return figures

@@ -159,6 +159,8 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
         common + [*extra, "--evaluate", str(tmp_path / "wm" / "best")]), sort_keys=True)
     assert scored("--seed", "7") == json.dumps(figures, sort_keys=True)
     assert scored("--val-seed", "2") != json.dumps(figures, sort_keys=True)
+    # --set reaches the scored checkpoint (here: where the DDIM steps fall), not only the material's shapes
+    assert scored("--set", 'timestep_spacing="trailing"') != json.dumps(figures, sort_keys=True)
 
 
 @pytest.mark.parametrize("variant", ["no_mask", "mask_partial", "single_branch", "shuffled", "no_distance_loss",
