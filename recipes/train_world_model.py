@@ -32,7 +32,9 @@ the noise the teacher starts from, one pass must give the teacher's ``--teacher-
 (Luhman & Luhman 2021: the one published distillation that needs neither rounds nor a consistency
 schedule). The heads learn the data's labels as in training, from the first step. Validation imagines with
 the student's one pass (not ``--sampling-steps``), and ``val_diffusion`` is the distillation loss. The student
-keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget.
+keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget. ``--evaluate STUDENT
+--distill-from TEACHER`` scores both on the same val material, the teacher at ``--teacher-steps``
+(``teacher_*``), and how far apart their imagined readings are (``student_teacher_mae_1`` and ``_8``).
 
 What it does, top to bottom:
 
@@ -230,11 +232,20 @@ def pairs(sample, batch_size: int) -> dict:
 
 
 @torch.no_grad()
+def imagined_evidence(model: DiffusionTransition, starts, sampling_steps: int) -> torch.Tensor:
+    """The head's readings [B, 8, 2] over 8 imagined steps from the val starts under their logged actions."""
+    s = starts
+    return model.imagine(s["latent"][:, 0], s["evidence"][:, 0], s["pose"][:, 0], s["action"][:, :8],
+                         sampling_steps=sampling_steps, generator=torch.Generator().manual_seed(0))["evidence"]
+
+
 def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling_steps: int,
-             loss: TrainingLoss | None = None) -> dict[str, float]:
+             loss: TrainingLoss | None = None, agreement: bool = False) -> dict[str, float]:
     """Val diffusion loss on fixed pairs (``loss``'s, a student's distillation loss; default ``model.loss``);
     evidence after 1 and 8 imagined steps from fixed 9-row val slices, with ``sampling_steps`` DDIM passes (a
-    student's own ``distilled_steps``)."""
+    student's own ``distilled_steps``). With ``agreement`` and a student's ``loss``, also its teacher's figures
+    (``teacher_*``, at the teacher's passes) and the mean absolute difference of the two readings
+    (``student_teacher_mae_*``)."""
     model.eval()
     loss = loss or TrainingLoss(model)
     losses = []
@@ -243,12 +254,12 @@ def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling
         losses.append(loss(b, True, noise, timestep)["diffusion"].item())
     figures = {"val_diffusion": sum(losses) / len(losses)}
     s = starts
-    out = model.imagine(s["latent"][:, 0], s["evidence"][:, 0], s["pose"][:, 0], s["action"][:, :8],
-                        sampling_steps=model.config.distilled_steps or sampling_steps,
-                        generator=torch.Generator().manual_seed(0))
+    readings = imagined_evidence(model, starts, model.config.distilled_steps or sampling_steps)
+    theirs = (imagined_evidence(loss.teacher, starts, loss.teacher_steps)
+              if agreement and loss.teacher is not None else None)
     for horizon in (1, 8):
         label = s["evidence"][:, horizon]
-        reading = out["evidence"][:, horizon - 1]
+        reading = readings[:, horizon - 1]
         target = head_target(label)
         figures[f"evidence_mae_{horizon}"] = float((reading - target).abs().mean())
         figures[f"visibility_auroc_{horizon}"] = auroc(reading[:, 0].numpy(), is_visible(label[:, 0]).numpy())
@@ -256,6 +267,11 @@ def validate(model: DiffusionTransition, val_pairs: list[dict], starts, sampling
         copied = head_target(s["evidence"][:, 0])
         figures[f"copy_evidence_mae_{horizon}"] = float((copied - target).abs().mean())
         figures[f"copy_visibility_auroc_{horizon}"] = auroc(copied[:, 0].numpy(), is_visible(label[:, 0]).numpy())
+        if theirs is not None:
+            teacher = theirs[:, horizon - 1]
+            figures[f"teacher_evidence_mae_{horizon}"] = float((teacher - target).abs().mean())
+            figures[f"teacher_visibility_auroc_{horizon}"] = auroc(teacher[:, 0].numpy(), is_visible(label[:, 0]).numpy())
+            figures[f"student_teacher_mae_{horizon}"] = float((reading - teacher).abs().mean())
     model.train()
     return figures
 
@@ -401,7 +417,8 @@ def main(argv=None):
         transition = CausalTransition(config).eval()
         transition.load_state_dict(saved.state_dict())  # --set may change how it samples, not its shapes
         model = DiffusionTransition(transition)
-        figures = validate(model, val_pairs, starts, args.sampling_steps, objective(args, model, torch.device("cpu")))
+        figures = validate(model, val_pairs, starts, args.sampling_steps, objective(args, model, torch.device("cpu")),
+                           agreement=True)
         print(json.dumps(figures, indent=1))
         return figures
     rank, world, local_rank = process_group()

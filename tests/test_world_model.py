@@ -149,6 +149,12 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     assert distilled["history"][-1]["val_diffusion"] > 0          # the distillation loss, against the teacher
     with pytest.raises(ValueError, match="distill_from"):         # another teacher is another run
         recipe("train_world_model").main([*student[:-1], str(tmp_path / "wm_cosine" / "best")])
+    # --evaluate STUDENT --distill-from TEACHER: both on the same material, and how far apart they imagine
+    both = recipe("train_world_model").main([*student, "--evaluate", str(tmp_path / "student" / "best")])
+    teacher_alone = recipe("train_world_model").main([*common, "--sampling-steps", "3", "--evaluate",
+                                                      str(tmp_path / "wm" / "best")])
+    assert both["teacher_evidence_mae_8"] == teacher_alone["evidence_mae_8"]   # the teacher at --teacher-steps 3
+    assert both["student_teacher_mae_8"] > 0 and "evidence_mae_8" in both
     # --evaluate re-scores the best checkpoint on the same fixed val material
     figures = recipe("train_world_model").main(common + ["--evaluate", str(tmp_path / "wm" / "best")])
     recorded = min(second["history"], key=lambda h: h["evidence_mae_8"])
