@@ -172,7 +172,7 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
         # the goal: the student with compiled passes at most 0.25 x today's step (the teacher, eager)
         "student_compiled_over_teacher": round(t["student_compiled_step"] / t["step"], 3),
         "student_over_teacher": round(t["student_step"] / t["step"], 3)}
-    return {**students, "budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
+    return {"budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
             "step_s": round(t["step"], 4), "planning_steps_per_s": round(1 / t["step"], 3),
             "passes_s": round(t["passes"], 4), "pass_ms": round(t["passes"] / budget.denoising_passes * 1e3, 3),
             "contexts_s": round(t["contexts"], 4),
@@ -182,7 +182,7 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
             "no_cache_s": round(t["no_cache"], 4), "cache_speedup": round(t["no_cache"] / t["step"], 3),
             "compiled_step_s": round(t["compiled_step"], 4), "compile_speedup": round(t["step"] / t["compiled_step"], 3),
             "step_gflop": round(step_flops / 1e9, 3), "matmul_gflops": round(machine_gflops, 1),
-            "compute_bound_s": round(compute_bound, 4), "step_over_compute_bound": round(t["step"] / compute_bound, 2)}
+            "compute_bound_s": round(compute_bound, 4), "step_over_compute_bound": round(t["step"] / compute_bound, 2), **students}
 
 
 def bench_threads(model: DiffusionTransition, budget: PlannerBudget, counts: list[int], repeats: int) -> dict:
