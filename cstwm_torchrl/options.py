@@ -62,20 +62,38 @@ def parse_preset(text: str, config_class: type, convert: type, what: str) -> tup
         >>> parse_preset("cpu,horizon=6", PlannerBudget, int, "budget")
         ('cpu', {'horizon': 6})
     """
-    fields = config_class.__dataclass_fields__
     name, *assignments = text.split(",")
-    overrides = {}
-    for assignment in assignments:
-        field, equals, value = assignment.partition("=")
+    kind = "a number" if convert is float else "an integer"
+    return name, _assignments(assignments, config_class, convert, f"{what} {text!r}", kind)
+
+
+def _assignments(items: list[str], config_class: type, convert, where: str, kind: str) -> dict:
+    """``FIELD=VALUE`` items -> ``{FIELD: convert(VALUE)}`` with each FIELD a field of ``config_class``; a bad item
+    raises ``ValueError`` starting with ``where`` (and ``kind``: what a value must be)."""
+    fields = config_class.__dataclass_fields__
+    values = {}
+    for item in items:
+        field, equals, value = item.partition("=")
         if not equals or field not in fields:
-            raise ValueError(f"{what} {text!r}: {assignment!r} is not FIELD=VALUE with a field of "
+            raise ValueError(f"{where}: {item!r} is not FIELD=VALUE with a field of "
                              f"{config_class.__name__} ({', '.join(fields)})")
         try:
-            overrides[field] = convert(value)
+            values[field] = convert(value)
         except ValueError:
-            kind = "a number" if convert is float else "an integer"
-            raise ValueError(f"{what} {text!r}: {field} must be {kind}, got {value!r}") from None
-    return name, overrides
+            raise ValueError(f"{where}: {field} must be {kind}, got {value!r}") from None
+    return values
+
+
+def parse_overrides(items: list[str], config_class: type) -> dict:
+    """``FIELD=JSON_VALUE`` items (a recipe's repeatable ``--set``) -> ``{FIELD: value}``, each FIELD a field of
+    the dataclass ``config_class``; anything else raises ``ValueError`` naming the item and the fields.
+
+    Example:
+        >>> from cstwm_torchrl.world_model.transition import TransitionConfig
+        >>> parse_overrides(["depth=6", 'timestep_spacing="trailing"'], TransitionConfig)
+        {'depth': 6, 'timestep_spacing': 'trailing'}
+    """
+    return _assignments(items, config_class, json.loads, "--set", "a JSON value")
 
 
 def differences(old, new, prefix: str = "") -> list[str]:

@@ -89,7 +89,7 @@ from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.files import (WriterBusyError, WriterLock, atomic_directory, load_tensors, read_json, save_tensors,
                                  seal, verify, write_json)
-from cstwm_torchrl.options import check_options, differences
+from cstwm_torchrl.options import check_options, differences, parse_overrides
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
@@ -163,18 +163,7 @@ class Args:
 
     def overrides(self) -> dict:
         """The ``--set`` fields and their (JSON) values."""
-        fields = set(TransitionConfig.__dataclass_fields__)
-        values = {}
-        for item in self.set:
-            name, sep, value = item.partition("=")
-            if not sep or name not in fields:
-                raise ValueError(f"--set takes FIELD=JSON_VALUE with FIELD a TransitionConfig field "
-                                 f"({', '.join(sorted(fields))}), got {item!r}")
-            try:
-                values[name] = json.loads(value)
-            except ValueError as error:
-                raise ValueError(f"--set takes FIELD=JSON_VALUE, got {item!r}: {error}") from None
-        return values
+        return parse_overrides(self.set, TransitionConfig)
 
     def transition_config(self) -> TransitionConfig:
         """The preset made into the variant (or, with --evaluate, the checkpoint's config; with --distill-from,

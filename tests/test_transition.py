@@ -138,3 +138,24 @@ def test_model_info_command_prints_the_card(capsys):
     assert card["variant"] == "no_mask" and card["max_abs_dE_da"] > 0 and card["max_abs_dE_dO_directional"] == 0
     assert main(["model-info", "--preset", "cpu", "--variant", "nwm"]) == 0
     assert "no E branch" in capsys.readouterr().out
+
+
+def test_a_derived_checkpoint_keeps_the_weights_and_changes_only_what_was_set(tmp_path, recipe):
+    import dataclasses
+
+    from cstwm_torchrl.checkpoint import checkpoint_digest
+
+    torch.manual_seed(0)
+    save_transition(CausalTransition(tiny()), tmp_path / "source")
+    derive = ["--source", str(tmp_path / "source"), "--out", str(tmp_path / "trailing")]
+    out = recipe("derive_checkpoint").main([*derive, "--set", 'timestep_spacing="trailing"'])
+    source, derived = load_transition(tmp_path / "source"), load_transition(out)
+    assert derived.config.timestep_spacing == "trailing"
+    assert dataclasses.replace(derived.config, timestep_spacing="leading") == source.config
+    assert all(torch.equal(a, b) for a, b in zip(source.state_dict().values(), derived.state_dict().values()))
+    assert checkpoint_digest(out) != checkpoint_digest(tmp_path / "source")   # its own label in the benchmark
+    assert json.loads((out / "provenance.json").read_text())["derived"]["changed"] == {"timestep_spacing": "trailing"}
+    with pytest.raises(ValueError, match="shapes"):
+        recipe("derive_checkpoint").main([*derive[:3], str(tmp_path / "wide"), "--set", "hidden=64"])
+    with pytest.raises(ValueError, match="at least one"):
+        recipe("derive_checkpoint").main([*derive[:3], str(tmp_path / "same")])
