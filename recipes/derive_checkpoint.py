@@ -22,7 +22,7 @@ import tyro
 from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.files import read_json, write_json
 from cstwm_torchrl.options import parse_overrides
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, load_transition, save_transition
+from cstwm_torchrl.world_model.transition import TransitionConfig, load_transition, save_transition, with_config
 
 
 @dataclass
@@ -48,12 +48,7 @@ def main(argv=None) -> Path:
     args = tyro.cli(Args, args=argv, description=__doc__)
     changes = args.overrides()
     source = load_transition(args.source)
-    derived = CausalTransition(TransitionConfig.from_dict({**source.config.to_dict(), **changes}))
-    try:
-        derived.load_state_dict(source.state_dict())
-    except RuntimeError as error:
-        raise ValueError(f"--set {sorted(changes)} changes the weights' shapes; derive only how the model samples "
-                         f"or reads ({error})") from None
+    derived = with_config(source, TransitionConfig.from_dict({**source.config.to_dict(), **changes}))
     what = {"source": str(args.source), "source_digest": checkpoint_digest(args.source), "changed": changes}
     save_transition(derived, args.out, extra={"derived": what})
     provenance = args.source / "provenance.json"

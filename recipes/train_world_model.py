@@ -93,7 +93,7 @@ from cstwm_torchrl.options import check_options, differences, parse_overrides
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
-                                                  save_transition)
+                                                  save_transition, with_config)
 
 KEYS = ["latent", "pose", "action", "in_range", "segment_id"]  # and the evidence labels, read as "evidence"
 LAST_FORMAT = 1  # of OUT/last (state.json's "format")
@@ -402,10 +402,8 @@ def main(argv=None):
         torch.manual_seed(args.seed)
         config = args.transition_config()  # the checkpoint's, with --set applied (e.g. timestep_spacing)
         *_, val_pairs, starts = material(args, config)
-        saved = load_transition(args.evaluate)
-        transition = CausalTransition(config).eval()
-        transition.load_state_dict(saved.state_dict())  # --set may change how it samples, not its shapes
-        model = DiffusionTransition(transition)
+        # --set may change how it samples, not its shapes
+        model = DiffusionTransition(with_config(load_transition(args.evaluate), config))
         figures = validate(model, val_pairs, starts, args.sampling_steps, objective(args, model, torch.device("cpu")),
                            agreement=True)
         print(json.dumps(figures, indent=1))

@@ -644,6 +644,18 @@ def structure_jacobians(model: CausalTransition, directions: int = 4, seed: int 
     return {"max_abs_dE_da": da, "max_abs_dE_dO_directional": do}
 
 
+def with_config(transition: CausalTransition, config: TransitionConfig) -> CausalTransition:
+    """``transition``'s weights under ``config`` (eval mode): how it samples or reads may differ, not its shapes;
+    a config that changes a weight's shape raises ``ValueError``."""
+    derived = CausalTransition(config).eval()
+    try:
+        derived.load_state_dict(transition.state_dict())
+    except RuntimeError as error:
+        raise ValueError(f"the config changes the weights' shapes: only how the model samples or reads may "
+                         f"differ ({error})") from None
+    return derived
+
+
 def model_card(config: TransitionConfig, jacobians: bool = True) -> dict:
     """The figures of a configuration: parameters (total, evidence head), GFLOPs per sample per pass (full and,
     for cacheable variants, with the step context reused) and the structure Jacobians."""
@@ -679,4 +691,4 @@ def format_card(card: dict) -> str:
 
 __all__ = ["CausalTransition", "StepContext", "TransitionConfig", "TransitionOutput", "VARIANTS", "model_card",
            "format_card", "flops_per_pass", "structure_jacobians", "count_parameters", "random_inputs",
-           "save_transition", "load_transition"]
+           "save_transition", "load_transition", "with_config"]
