@@ -11,6 +11,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 _ABSENT = object()
@@ -96,18 +97,41 @@ def parse_overrides(items: list[str], config_class: type) -> dict:
     return _assignments(items, config_class, json.loads, "--set", "a JSON value")
 
 
-def differences(old, new, prefix: str = "") -> list[str]:
+def field_defaults(config_class) -> dict:
+    """The JSON values of a dataclass's field defaults (fields without one are left out): what a field
+    that a record lacks stands for in :func:`differences`.
+
+    Example:
+        >>> from cstwm_torchrl.world_model.transition import TransitionConfig
+        >>> field_defaults(TransitionConfig)["timestep_spacing"]
+        'leading'
+    """
+    return json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(config_class)
+                                  if f.default is not dataclasses.MISSING}, default=str))
+
+
+def differences(old, new, prefix: str = "", defaults=_ABSENT) -> list[str]:
     """``"name: old -> new"`` for every field where the JSON values ``old`` and ``new`` differ: how a
     resume names the settings that make it refuse (nested dicts by dotted name; a field only one of
     them has shows as ``(absent)``).
 
+    ``defaults`` (the same nesting) names what a field absent from ``old`` stands for: a setting added
+    after ``old`` was recorded, whose default keeps what older versions did, is no difference while
+    ``new`` has that default.
+
     Example:
         >>> differences({"lr": 0.001, "set": {"depth": 2}}, {"lr": 0.003, "set": {"depth": 2}})
         ['lr: 0.001 -> 0.003']
+        >>> differences({"lr": 0.001}, {"lr": 0.001, "spacing": "leading"}, defaults={"spacing": "leading"})
+        []
     """
     if isinstance(old, dict) and isinstance(new, dict):
+        default = defaults if isinstance(defaults, dict) else {}
         return [line for key in sorted(set(old) | set(new), key=str)
-                for line in differences(old.get(key, _ABSENT), new.get(key, _ABSENT), f"{prefix}{key}.")]
+                for line in differences(old.get(key, _ABSENT), new.get(key, _ABSENT), f"{prefix}{key}.",
+                                        default.get(key, _ABSENT))]
+    if old is _ABSENT and defaults is not _ABSENT:
+        old = defaults
     if old == new:
         return []
     show = lambda v: "(absent)" if v is _ABSENT else json.dumps(v)  # noqa: E731

@@ -89,7 +89,7 @@ from cstwm_torchrl.data.datasets import provenance, read_rows, slice_buffer
 from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.files import (WriterBusyError, WriterLock, atomic_directory, load_tensors, read_json, save_tensors,
                                  seal, verify, write_json)
-from cstwm_torchrl.options import check_options, differences, parse_overrides
+from cstwm_torchrl.options import check_options, differences, field_defaults, parse_overrides
 from cstwm_torchrl.world_model.codec import PRESETS
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, head_target
 from cstwm_torchrl.world_model.transition import (VARIANTS, CausalTransition, TransitionConfig, load_transition,
@@ -287,7 +287,9 @@ def open_run(out: Path, settings: dict, command: str) -> None:
     run_file = out / "run.json"
     if run_file.exists():
         saved = read_json(run_file).get("settings", {})
-        changed = differences(saved, settings)
+        # a setting added since the run started, at its default, is what the run did then
+        changed = differences(saved, settings, defaults={**field_defaults(Args),
+                                                         "transition": field_defaults(TransitionConfig)})
         if changed:
             raise ValueError(f"{out} holds a run made with other settings ({'; '.join(changed)}): run the command "
                              f"it was made with to resume it, or train into another --out")

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from cstwm_torchrl.files import WriterBusyError, WriterLock, load_tensors, read_json
+from cstwm_torchrl.files import WriterBusyError, WriterLock, load_tensors, read_json, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 # one thread and no GPU: every run adds its floats in the same order, so "the same weights" means bit for bit
@@ -132,6 +132,14 @@ def test_train_world_model_refuses_other_settings_a_second_writer_and_a_damaged_
         train(wm_argv(wm_data, out, 8))
     with pytest.raises(ValueError, match=r"seed: 0 -> 1"):
         train(wm_argv(wm_data, out, 4, "--seed", "1"))
+    # a run recorded before a setting existed: resumed while the setting is at its default (what the run did),
+    # refused when it is set otherwise
+    record = read_json(out / "run.json")
+    del record["settings"]["teacher_steps"], record["settings"]["transition"]["timestep_spacing"]
+    write_json(out / "run.json", record)
+    assert as_json(train(wm_argv(wm_data, out, 4))["history"]) == as_json(first["history"])
+    with pytest.raises(ValueError, match=r"transition\.timestep_spacing: \"leading\" -> \"trailing\""):
+        train(wm_argv(wm_data, out, 4, "--set", 'timestep_spacing="trailing"'))
     # one writer per run directory
     with WriterLock(out, "test"), pytest.raises(WriterBusyError, match="training run"):
         train(wm_argv(wm_data, out, 4))
