@@ -3,7 +3,8 @@
 For each budget, on the ``paper`` transition preset with random weights (timings do not depend on them), in one
 run:
 
-* ``step_s``: median wall time of one CEM planning step (:meth:`TrackingCEMPlanner.plan`) under bf16 autocast,
+* ``step_s``: median wall time of one CEM planning step (:meth:`TrackingCEMPlanner.plan`) with its passes in bf16
+  (``PlannerConfig(precision="bfloat16")``: autocast inside each pass, the sampler and the reward in float32),
   eager;
 * ``compiled_step_s``: the same with the transition's pass and step context through ``torch.compile``
   (``--compile-mode``, default ``reduce-overhead``: CUDA graphs), and ``compile_speedup``;
@@ -57,12 +58,14 @@ def planning(model: DiffusionTransition, budget: PlannerBudget, device: torch.de
     g = torch.Generator(device).manual_seed(0)
     state = start_state(torch.randn(c.latent_shape, generator=g, device=device), torch.tensor([0.8, 0.04], device=device),
                         torch.zeros(3, device=device), torch.zeros(3, device=device)).unsqueeze(0)
-    fns = {"step": TrackingCEMPlanner.from_world_model(model, budget).plan}
+    eager = copy.deepcopy(model)
+    eager.prepare_passes("bfloat16")  # what PlannerConfig(precision="bfloat16") does
+    fns = {"step": TrackingCEMPlanner.from_world_model(eager, budget).plan}
     if compile_mode is not None:
         compiled = copy.deepcopy(model)
-        compiled.compile_passes(mode=compile_mode)
+        compiled.prepare_passes("bfloat16", compile=True, mode=compile_mode)
         fns["compiled_step"] = TrackingCEMPlanner.from_world_model(compiled, budget).plan
-    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16):
+    with torch.inference_mode():
         started = time.perf_counter()
         for fn in fns.values():
             fn(state)  # warm-up: compilation and CUDA graph capture happen here

@@ -22,7 +22,14 @@ For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one ru
 * ``step_gflop``: the floating-point work of one step's passes and contexts (``torch.utils.flop_counter``),
   ``compute_bound_s`` = step_gflop over the machine's measured matmul rate (``matmul_gflops``: a
   1024 x 1024 float32 matmul, same device and threads) and ``step_over_compute_bound`` = step_s /
-  compute_bound_s: how far a step is from what the hardware could do at its matmul rate.
+  compute_bound_s: how far a step is from what the hardware could do at its matmul rate;
+* the distilled one-pass student (``--student DIR``, default an untrained one) at the same budget with S = 1,
+  in the same rounds: ``student_step_s`` (eager), ``student_compiled_step_s`` and ``student_fast_step_s``
+  (compiled, passes in bf16: ``PlannerConfig(compile=True, precision="bfloat16")``), each over the teacher's
+  eager float32 ``step_s`` (``student_fast_over_teacher``: the goal is <= 0.25 at the ``cpu`` budget);
+  ``student_fast_step_over_passes_and_contexts`` (its planner's overhead over its own M T passes and
+  contexts, timed alone) and ``student_fast_step_over_compute_bound`` (against the bf16 matmul rate,
+  ``matmul_gflops_bf16``).
 
 ``results["tiny"]`` repeats the ``cpu`` budget with a transition so small (hidden 32, one
 layer, patch 4) that a pass takes about a millisecond: there the fixed cost of the
@@ -87,9 +94,9 @@ def interleaved_medians(fns: dict, repeats: int, device) -> dict:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def matmul_gflops(device, repeats: int = 20, size: int = 1024) -> float:
-    """The machine's float32 matmul rate (GFLOP/s) on ``device`` with the current torch threads."""
-    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+def matmul_gflops(device, repeats: int = 20, size: int = 1024, dtype=torch.float32) -> float:
+    """The machine's ``dtype`` matmul rate (GFLOP/s) on ``device`` with the current torch threads."""
+    a, b = torch.randn(size, size, device=device, dtype=dtype), torch.randn(size, size, device=device, dtype=dtype)
     for _ in range(3):
         a @ b  # warm-up
     if device.type == "cuda":
@@ -112,7 +119,8 @@ def flops(fn) -> int:
 
 
 def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int, device, autocast: bool,
-                 machine_gflops: float, student: DiffusionTransition | None = None) -> dict:
+                 machine_gflops: float, student: DiffusionTransition | None = None, bf16_gflops: float | None = None
+                 ) -> dict:
     from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
     c = model.config
@@ -151,25 +159,42 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
             distilled = dataclasses.replace(budget, sampling_steps=student.config.distilled_steps)
             mine = TrackingCEMPlanner.from_world_model(student, distilled)
             mine_compiled = TrackingCEMPlanner.from_world_model(copy.deepcopy(student), PlannerConfig(distilled, compile=True))
+            fast = PlannerConfig(distilled, compile=True, precision="bfloat16")
+            mine_fast = TrackingCEMPlanner.from_world_model(copy.deepcopy(student), fast)
+            fast_model = copy.deepcopy(student)
+            fast_model.prepare_passes(fast.precision, fast.compile)
             student_context = student.transition.context(z, h, x, a)
 
-            def student_passes():
+            def student_passes(model=student, step_context=student_context):
                 for _ in range(distilled.denoising_passes):
-                    student.transition.denoise(z, timestep, student_context)
+                    model.transition.denoise(z, timestep, step_context)
+
+            def student_fast_passes_and_contexts():  # the fast student's own model compute, back to back
+                for _ in range(imagined_steps):
+                    fast_model.transition.denoise(z, timestep, fast_model.transition.context(z, h, x, a))
 
             fns.update(student_step=lambda: mine.plan(batched), student_compiled_step=lambda: mine_compiled.plan(batched),
-                       student_passes=student_passes)
+                       student_passes=student_passes, student_fast_step=lambda: mine_fast.plan(batched),
+                       student_fast_passes_and_contexts=student_fast_passes_and_contexts)
         for fn in fns.values():
             fn()  # warm-up (and compilation)
         t = interleaved_medians(fns, repeats, device)
         step_flops = (budget.denoising_passes * flops(lambda: transition.denoise(z, timestep, step_context))
                       + imagined_steps * flops(lambda: transition.context(z, h, x, a)))
+        student_flops = 0 if student is None else imagined_steps * (
+            flops(lambda: student.transition.denoise(z, timestep, student_context))
+            + flops(lambda: student.transition.context(z, h, x, a)))
     compute_bound = step_flops / 1e9 / machine_gflops
     students = {} if student is None else {
+        # the issue's goal: the student with compiled bf16 passes at most 0.25 x today's step (the teacher, eager, fp32)
+        "student_fast_step_s": round(t["student_fast_step"], 4),
+        "student_fast_over_teacher": round(t["student_fast_step"] / t["step"], 3),
+        "student_fast_step_over_passes_and_contexts": round(t["student_fast_step"] / t["student_fast_passes_and_contexts"], 3),
+        "student_step_gflop": round(student_flops / 1e9, 3), "matmul_gflops_bf16": round(bf16_gflops, 1),
+        "student_fast_step_over_compute_bound": round(t["student_fast_step"] / (student_flops / 1e9 / bf16_gflops), 2),
         "student_step_s": round(t["student_step"], 4), "student_compiled_step_s": round(t["student_compiled_step"], 4),
         "student_passes_s": round(t["student_passes"], 4),
         "student_step_over_passes": round(t["student_step"] / t["student_passes"], 3),
-        # the issue's goal: the student with compiled passes at most 0.25 x today's step (the teacher, eager)
         "student_compiled_over_teacher": round(t["student_compiled_step"] / t["step"], 3),
         "student_over_teacher": round(t["student_step"] / t["step"], 3)}
     return {"budget": budget.to_dict(), "denoising_passes": budget.denoising_passes, "repeats": repeats,
@@ -243,8 +268,9 @@ def main(argv=None):
         for r in report["results"]:
             print(json.dumps(r))
         return report
-    cpu_gflops = matmul_gflops(device)
-    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False, cpu_gflops, student)
+    cpu_gflops, bf16_gflops = matmul_gflops(device), matmul_gflops(device, dtype=torch.bfloat16)
+    results = {"cpu": [bench_budget(model, PlannerBudget.preset(b), repeats, device, False, cpu_gflops, student,
+                                    bf16_gflops)
                        for b in budgets]}
     # where fixed per-step overhead matters: a transition so small that one pass takes about a millisecond
     tiny = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1, heads=2, ffn=64)
@@ -273,7 +299,9 @@ def main(argv=None):
         if "student_step_s" in r:
             print(f"  student (S=1): step {r['student_step_s']:.3f} s, compiled {r['student_compiled_step_s']:.3f} s = "
                   f"{r['student_compiled_over_teacher']:.2f}x the teacher's eager step, step/passes "
-                  f"{r['student_step_over_passes']:.2f}")
+                  f"{r['student_step_over_passes']:.2f}; compiled in bf16 {r['student_fast_step_s']:.3f} s = "
+                  f"{r['student_fast_over_teacher']:.2f}x the teacher's eager step (goal <= 0.25), step/(its passes "
+                  f"and contexts) {r['student_fast_step_over_passes_and_contexts']:.2f}")
     return report
 
 

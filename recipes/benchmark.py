@@ -73,6 +73,8 @@ class Args:
     a local Ray instance when it is unset); this process writes every record either way (docs/scale.md)."""
     workers: int = 1
     """Ray workers (--backend ray)."""
+    paired_with: tuple[str, ...] = ()
+    """Method labels every method is also paired with in the report, beside PID and BC (e.g. a teacher)."""
 
 
 def main(argv=None):
@@ -87,7 +89,7 @@ def main(argv=None):
         done = run_benchmark(args.benchmark, args.out, threads=args.threads, backend=args.backend,
                              workers=args.workers)
         print(f"{done['ran']} episodes run ({done['skipped']} already done) in {done['seconds']:.0f} s")
-    write_report(args.out, plots=args.plots)
+    write_report(args.out, plots=args.plots, paired_with=args.paired_with)
     print((args.out / "report.md").read_text())
 
 

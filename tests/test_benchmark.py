@@ -451,6 +451,40 @@ def test_a_label_rerun_with_other_weights_is_refused(tmp_path):
         update_config(out, BenchmarkConfig(methods=[f"u={run}"], families=["hall"]), {"u": retrained["t"]})
 
 
+def test_report_pairs_every_method_with_the_labels_asked_for(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid", "bc", "random"]).to_dict()))
+    for label, values in (("pid", [0.1, 0.3, 0.2]), ("bc", [0.4, 0.5, 0.6]), ("random", [0.0, 0.1, 0.2])):
+        cell = tmp_path / "episodes" / label / "hall-test-standard"
+        cell.mkdir(parents=True)
+        for seed, tr in enumerate(values):
+            (cell / f"seed_{seed:04d}.json").write_text(json.dumps(_record(label, "hall", "standard", seed, TR=tr)))
+    write_report(tmp_path, plots=False, paired_with=("random", "pid"))  # pid asked for again: still one table
+    md = (tmp_path / "report.md").read_text()
+    assert md.count("## Paired with pid on the same episodes") == 1
+    assert md.count("## Paired with random on the same episodes") == 1
+    assert md.count("## Paired with bc on the same episodes") == 1   # PID and BC are always references
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["paired_with_reference"]["pid"]["bc"]["metrics"]["TR"]["mean"] == pytest.approx(0.3)
+    assert report["paired_with_reference"]["random"]["bc"]["metrics"]["TR"]["mean"] == pytest.approx(0.4)
+    with pytest.raises(ValueError, match=r"paired_with names \['teacher'\], which have no records"):
+        write_report(tmp_path, plots=False, paired_with=("teacher",))
+
+
+def test_the_planners_precision_and_compilation_are_settings_of_a_directory(tmp_path):
+    from cstwm_torchrl.evaluation.records import update_config
+
+    fast = BenchmarkConfig(methods=["pid"], families=["hall"], precision="bfloat16", compile=True)
+    assert (fast.planner_config().precision, fast.planner_config().compile) == ("bfloat16", True)
+    older = BenchmarkConfig(methods=["pid"], families=["hall"]).to_dict()
+    del older["precision"], older["compile"]      # a directory written before they were kept ran float32, eager
+    (tmp_path / "config.json").write_text(json.dumps(dict(older, weights={})))
+    update_config(tmp_path, BenchmarkConfig(methods=["pid"], families=["hall"]), {})
+    with pytest.raises(ValueError, match=r"other settings \(precision: 'float32' -> 'bfloat16', compile: False -> True\)"):
+        update_config(tmp_path, fast, {})
+    with pytest.raises(ValueError):
+        BenchmarkConfig(methods=["pid"], precision="float16")
+
+
 def test_report_needs_records(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(BenchmarkConfig(methods=["pid"]).to_dict()))
     with pytest.raises(FileNotFoundError, match="no episode records"):

@@ -14,7 +14,7 @@ from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig, TrackingCEM
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig
+from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, random_inputs
 
 ROBOT = RobotConfig()  # v_max 1.2, omega_max 1.2, delta_max 0.5, dt 0.2: v_max dt + d_safe = 0.44 m
 
@@ -173,6 +173,34 @@ def test_compiled_passes_fall_back_to_eager_with_a_warning_where_compilation_fai
         fallen_back = _tiny_plan(PlannerConfig("cpu", seed=1, compile=True))
     for key in ("action", "plan_actions", "plan_return"):
         assert torch.equal(fallen_back[key], eager[key])
+
+
+def test_bfloat16_passes_return_float32_close_to_the_float32_ones_and_a_later_choice_replaces_them():
+    torch.manual_seed(0)
+    config = TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=2, heads=2, ffn=64)
+    model = DiffusionTransition(CausalTransition(config).eval())
+    inputs = random_inputs(config, batch=6)
+    z, t = inputs["noisy"], inputs["timestep"]
+    state = (inputs["context"], inputs["evidence"], inputs["pose"], inputs["action"])
+    with torch.no_grad():
+        reference = (model.transition.context(*state), model.transition(**inputs))
+        model.prepare_passes(precision="bfloat16")
+        step = model.transition.context(*state)
+        for ours, theirs in ((model.transition.denoise(z, t, step), model.transition.denoise(z, t, reference[0])),
+                             (model.transition(**inputs), reference[1])):
+            for name in ("prediction", "evidence", "distance_logit", "head_input"):
+                assert getattr(ours, name).dtype == torch.float32, name         # the sampler stays in float32
+                torch.testing.assert_close(getattr(ours, name), getattr(theirs, name), atol=0.05, rtol=0.05)
+            assert not torch.equal(ours.prediction, theirs.prediction)          # ... though the matmuls ran in bf16
+        model.prepare_passes(precision="float32")                               # the last call decides
+        assert torch.equal(model.transition(**inputs).prediction, reference[1].prediction)
+    bf16, fp32 = _tiny_plan(PlannerConfig("cpu", seed=1, precision="bfloat16")), _tiny_plan(PlannerConfig("cpu", seed=1))
+    assert bf16["plan_return"].dtype == torch.float32 and bf16["action"].shape == fp32["action"].shape
+    torch.testing.assert_close(bf16["plan_return"], fp32["plan_return"], atol=0.05, rtol=0.05)
+    with pytest.raises(ValueError, match=r"precision must be one of \['float32', 'bfloat16'\]"):
+        PlannerConfig("cpu", precision="float16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        model.prepare_passes(precision="half")
 
 
 @pytest.mark.slow

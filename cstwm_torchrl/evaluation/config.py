@@ -14,6 +14,7 @@ import cstwm_envs
 from cstwm_envs import TaskConfig
 from cstwm_torchrl.evaluation.methods import MethodArg, MethodSpec
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, RATE_LIMITS, PlannerConfig
+from cstwm_torchrl.world_model.diffusion import PRECISIONS
 
 
 @dataclass
@@ -42,6 +43,8 @@ class BenchmarkConfig:
             (:class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner`): ``project`` (default: samples pass through
             the platform's rate limiter before scoring) or ``penalise`` (scored as drawn, the paper's
             A_valid penalty charges them; the setting of ``results/benchmark``).
+        precision, compile: how world-model planners run their passes (:class:`~cstwm_torchrl.planning.cem.PlannerConfig`:
+            ``bfloat16`` autocast, ``torch.compile``); ``float32`` and eager by default.
         image_size, num_distractors: task options (:class:`cstwm_envs.TaskConfig`).
         contact: the episode semantics (:class:`cstwm_envs.TaskConfig`): ``slide`` (the default,
             EVT-Bench's: the robot slides along, the episode ends within 0.5 m of the target;
@@ -60,6 +63,8 @@ class BenchmarkConfig:
     detector: str = "learned"
     planner_seed: int = 0
     rate_limit: Literal[RATE_LIMITS] = PlannerConfig.rate_limit
+    precision: Literal[PRECISIONS] = PlannerConfig.precision
+    compile: bool = PlannerConfig.compile
     image_size: int = TaskConfig.image_size
     num_distractors: int = TaskConfig.num_distractors
     contact: Literal[cstwm_envs.CONTACT_MODES] = TaskConfig.contact
@@ -91,9 +96,10 @@ class BenchmarkConfig:
                           self.contact)
 
     def planner_config(self, method: MethodSpec | None = None) -> PlannerConfig:
-        """How the planners plan: the rate limit and seed of this benchmark, the budget of ``method``."""
+        """How the planners plan: the rate limit, seed, precision and compilation of this benchmark, the budget
+        of ``method``."""
         return PlannerConfig(DEFAULT_BUDGET if method is None else method.budget, rate_limit=self.rate_limit,
-                             seed=self.planner_seed)
+                             seed=self.planner_seed, precision=self.precision, compile=self.compile)
 
     @property
     def seeds(self) -> list[int]:

@@ -33,7 +33,7 @@ from cstwm_torchrl.files import load_tensors, read_json, write_json
 
 
 # settings added to BenchmarkConfig after directories were written without them: what those directories ran
-SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise", "contact": "stop"}
+SETTINGS_BEFORE_THEY_WERE_KEPT = {"rate_limit": "penalise", "contact": "stop", "precision": "float32", "compile": False}
 # the MethodSpec fields a record's method_spec may predate, with their values then (their defaults)
 SPEC_DEFAULTS = {f.name: f.default for f in dataclasses.fields(MethodSpec) if f.default is not dataclasses.MISSING}
 

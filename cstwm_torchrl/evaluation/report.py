@@ -195,8 +195,9 @@ def _transfer_section(summary: dict, families: list[str], split: str) -> list[st
     return parts
 
 
-def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
-    """Summarise the records under ``out`` into ``report.json``, ``report.md`` (and plots); returns the summary."""
+def write_report(out: str | os.PathLike, plots: bool = True, paired_with: tuple[str, ...] = ()) -> dict:
+    """Summarise the records under ``out`` into ``report.json``, ``report.md`` (and plots); returns the summary.
+    Every method is paired with PID and BC on the episodes both ran, and with each label of ``paired_with``."""
     out = Path(out)
     config = read_json(out / "config.json")
     records = load_records(out)
@@ -209,7 +210,12 @@ def write_report(out: str | os.PathLike, plots: bool = True) -> dict:
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
     config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
     spread, curves = seed_spread(records), compute_curves(records)
-    paired = {reference: paired_with_reference(records, reference) for reference in PAIRED_REFERENCES}
+    labels = {r["label"] for r in records}
+    unknown = [label for label in paired_with if label not in labels]
+    if unknown:
+        raise ValueError(f"paired_with names {unknown}, which have no records under {out} (labels: {sorted(labels)})")
+    paired = {reference: paired_with_reference(records, reference)
+              for reference in dict.fromkeys((*PAIRED_REFERENCES, *paired_with))}
     write_json(out / "report.json", {"config": config, "summary": summary, "seed_spread": spread,
                                       "compute_curves": curves, "paired_with_reference": paired})
     write_text(out / "report.md", report_markdown(summary, config, spread, curves, paired))

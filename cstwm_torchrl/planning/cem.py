@@ -46,6 +46,7 @@ from torch import nn
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from cstwm_torchrl.options import parse_preset
+from cstwm_torchrl.world_model.diffusion import PRECISIONS
 from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, check_start_state, imagine_candidates
 
 RATE_LIMITS = ("project", "penalise")  # TrackingCEMPlanner's rate_limit modes, the default first
@@ -150,9 +151,11 @@ class PlannerConfig:
         min_std: the floor of the standard deviation, as a fraction of each action bound.
         warm_start: start from the previous plan shifted by one step.
         seed: seeds the planner's candidate sampling (and a world-model env's imagined noise).
-        compile: run the world model's denoising passes and step contexts through ``torch.compile``
-            (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.compile_passes`, in place, eager
-            where compilation fails); :meth:`TrackingCEMPlanner.from_world_model` applies it.
+        compile: run the world model's passes through ``torch.compile`` (eager where compilation fails).
+        precision: ``"float32"`` (default) or ``"bfloat16"``: the world model's passes under bf16 autocast,
+            their outputs, the sampler and the reward in float32 (fast on CUDA and on CPUs with bf16
+            matmuls, AMX or AVX512-BF16). :meth:`TrackingCEMPlanner.from_world_model` applies both, in place
+            (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.prepare_passes`).
 
     Example:
         >>> PlannerConfig("robot", rate_limit="penalise").planner_budget.denoising_passes
@@ -169,6 +172,7 @@ class PlannerConfig:
     warm_start: bool = True
     seed: int = 0
     compile: bool = False
+    precision: str = PRECISIONS[0]
 
     def __post_init__(self):
         if isinstance(self.budget, str):
@@ -179,6 +183,8 @@ class PlannerConfig:
             raise ValueError(f"covariance must be 'diagonal' or 'full', got {self.covariance!r}")
         if not (0 < self.min_std <= self.init_std and math.isfinite(self.init_std)):
             raise ValueError(f"need 0 < min_std <= init_std, got min_std={self.min_std}, init_std={self.init_std}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
@@ -255,8 +261,8 @@ class TrackingCEMPlanner(MPCPlannerBase):
             **options: :class:`PlannerConfig` fields that replace ``config``'s.
         """
         config = PlannerConfig.of(config, **options)
-        if config.compile:
-            world_model.compile_passes()
+        if config.compile or config.precision != PRECISIONS[0]:
+            world_model.prepare_passes(config.precision, config.compile)
         env = ImaginedTrackingEnv.from_world_model(world_model, config.planner_budget.sampling_steps, use_cache, reward,
                                                    readout, config.seed)
         return cls(env, config)

@@ -43,6 +43,7 @@ from cstwm_envs.robot import integrate_pose
 from cstwm_torchrl.world_model.transition import CausalTransition
 
 EVIDENCE_LOSS_THRESHOLD = 0.05  # smooth-L1 beta of L_ev (paper App. A)
+PRECISIONS = ("float32", "bfloat16")  # how the passes can run (DiffusionTransition.prepare_passes)
 
 
 def head_target(evidence: torch.Tensor) -> torch.Tensor:
@@ -84,15 +85,35 @@ class DiffusionTransition(nn.Module):
     def config(self):
         return self.transition.config
 
-    def compile_passes(self, **options) -> None:
-        """Run the transition's denoising pass and step context through ``torch.compile`` (``options``: its
-        keyword arguments, e.g. ``mode="reduce-overhead"`` for CUDA graphs). Compilation happens at the first
-        call of each shape; where it fails (no C compiler, an unsupported backend) that function warns once,
-        naming the error, and runs eagerly from then on. The weights are the module's own (saving is unchanged).
+    def prepare_passes(self, precision: str = "float32", compile: bool = False, **compile_options) -> None:
+        """How the transition's passes (``denoise``, ``context`` and the uncached ``forward``) run at inference
+        (in place; the weights and saving are unchanged; a later call replaces an earlier one's choice).
+
+        Args:
+            precision: ``"float32"`` (default), or ``"bfloat16"``: each pass under ``torch.autocast`` in
+                bfloat16 on the weights' device (matmuls in bf16, normalisations and softmax in float32),
+                its outputs returned in float32, so the sampler's update, the read-outs and the reward
+                stay float32. Fast where the hardware has bf16 matmuls (CUDA; CPUs with AMX or
+                AVX512-BF16, ``torch.backends.mkldnn``); elsewhere correct but slow.
+            compile: through ``torch.compile`` (``compile_options``: its keyword arguments, e.g.
+                ``mode="reduce-overhead"`` for CUDA graphs; inductor's ``freezing`` is on by default, which
+                folds the weights into the compiled graph under ``torch.no_grad``, so weights loaded
+                after the first call are not seen). Compilation happens at the first call of each shape;
+                where it fails (no C compiler, an unsupported backend) that pass warns once, naming the
+                error, and runs eagerly from then on.
+
+        Example:
+            >>> model.prepare_passes(precision="bfloat16", compile=True)   # what PlannerConfig(...) of both does
         """
-        for name in ("denoise", "context"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+        options = {**compile_options, "options": {"freezing": True, **compile_options.get("options", {})}}
+        for name in ("denoise", "context", "forward"):
             eager = getattr(type(self.transition), name).__get__(self.transition)
-            setattr(self.transition, name, _compiled_or_eager(eager, torch.compile(eager, **options), name))
+            if precision == "bfloat16":
+                eager = _in_bfloat16(eager, self.transition)
+            setattr(self.transition, name, _compiled_or_eager(eager, torch.compile(eager, **options), name)
+                    if compile else eager)
 
     def check_sampling_steps(self, sampling_steps: int) -> None:
         """Raise ``ValueError`` unless ``sampling_steps`` (S) is >= 1, and S = ``distilled_steps`` for a student."""
@@ -279,6 +300,25 @@ class DiffusionTransition(nn.Module):
         if first_step_evidence:
             result["first_step_evidence"] = torch.stack(firsts, 1)
         return result
+
+
+def _in_bfloat16(fn, module: nn.Module):
+    """``fn`` under bf16 autocast on ``module``'s device, its floating outputs (a NamedTuple of tensors and
+    lists of tensor pairs, or a tensor) returned in float32."""
+    def to_float32(value):
+        if isinstance(value, torch.Tensor):
+            return value.float() if value.is_floating_point() else value
+        if isinstance(value, tuple) and hasattr(value, "_fields"):
+            return type(value)(*map(to_float32, value))
+        if isinstance(value, (list, tuple)):
+            return type(value)(map(to_float32, value))
+        return value
+
+    def call(*args, **kwargs):
+        with torch.autocast(module.positions.device.type, dtype=torch.bfloat16):
+            return to_float32(fn(*args, **kwargs))
+
+    return call
 
 
 def _compiled_or_eager(eager, compiled, name: str):

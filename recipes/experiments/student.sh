@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The distilled one-pass student of the shipped cpu CST-WM (issue 24): its training, the shipped checkpoint
+# cstwm_torchrl/checkpoints/cstwm_cpu_student, and results/student_val/report.md: the student (the cpu-distilled
+# budget, S = 1) beside its teacher (the cpu budget, S = 3) in closed loop on the same val episodes, both planning
+# with compiled passes in bf16 (--compile --precision bfloat16), the student paired with the teacher.
+# `cstwm paired results/student_val results/objective_sweep --out results/student_val/precision.md` then pairs the
+# teacher in bf16 with the same teacher in float32 on the val episodes both ran (what bf16 costs in tracking).
+# Needs: `make data` (the student learns from the teacher on its rows) and the shipped checkpoints.
+# Takes: about 80 minutes of training on one core (1.2 s per step beside one other job), then about 1.5 min per
+#   student episode and 3 per teacher episode (100 steps, one core). Resumable at every stage.
+set -euo pipefail
+set -f  # the settings below are split into words; never expand them as file patterns
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+
+PY=${PY:-.venv/bin/python}                                   # the project's interpreter
+TEACHER=${TEACHER:-cstwm_torchrl/checkpoints/cstwm_cpu}      # the model the student learns to imitate
+RUN=${RUN:-runs/student_cstwm_cpu}                           # the training run
+SHIPPED=${SHIPPED:-cstwm_torchrl/checkpoints/cstwm_cpu_student}
+STEPS=${STEPS:-4000}                                         # distillation steps (batch 64)
+VAL_OUT=${VAL_OUT:-results/student_val}                      # the closed-loop comparison
+EPISODES=${EPISODES:-8}                                      # val episodes per family (standard protocol)
+MAX_STEPS=${MAX_STEPS:-100}                                  # the objective sweep's episode length
+STAGE=${STAGE:-all}                                          # train, ship, val or all
+
+if [ "$STAGE" = train ] || [ "$STAGE" = all ]; then
+  OMP_NUM_THREADS=1 make world-model TRAIN_DATA=wm STEPS="$STEPS" RUN="$RUN" \
+    TRAIN_ARGS="--distill-from $TEACHER --teacher-steps 3"
+fi
+if [ "$STAGE" = ship ] || [ "$STAGE" = all ]; then
+  # the checkpoint with the lowest 8-step evidence MAE on val, with the run's provenance (command, settings, history)
+  # (written beside it and moved into place whole; its digests.json seals the weights and the config)
+  rm -rf "$SHIPPED.tmp" && mkdir -p "$SHIPPED.tmp" && cp "$RUN"/best/* "$RUN/provenance.json" "$SHIPPED.tmp/"
+  rm -rf "$SHIPPED" && mv "$SHIPPED.tmp" "$SHIPPED"
+fi
+if [ "$STAGE" = val ] || [ "$STAGE" = all ]; then
+  OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --split val --protocols standard \
+    --methods "student=$SHIPPED@cpu-distilled:tracking" cst-wm:tracking --episodes "$EPISODES" \
+    --max-steps "$MAX_STEPS" --videos 0 --compile --precision bfloat16 --paired-with cst-wm:tracking --out "$VAL_OUT"
+fi
