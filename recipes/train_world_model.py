@@ -35,6 +35,10 @@ the student's one pass (not ``--sampling-steps``), and ``val_diffusion`` is the 
 keeps the mask (it is the same transition), and plans at the ``cpu-distilled`` budget. ``--evaluate STUDENT
 --distill-from TEACHER`` scores both on the same val material, the teacher at ``--teacher-steps``
 (``teacher_*``), and how far apart their imagined readings are (``student_teacher_mae_1`` and ``_8``).
+``--rollout-steps K`` (a student only) trains on K-step rollouts instead of pairs: from a logged start the student
+imagines K steps under the logged actions from its own samples, readings and kinematic poses, the gradient through
+all of them; each step's target is the teacher's sample from the same imagined inputs, and the heads learn that
+step's logged labels (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.rollout_distillation_loss`).
 
 What it does, top to bottom:
 
@@ -150,14 +154,21 @@ class Args:
     then the teacher's)."""
     teacher_steps: int = 3
     """The teacher's DDIM passes per target sample (--distill-from; 3: the cpu budget the student replaces)."""
+    rollout_steps: int = 1
+    """Imagined steps per training example (--distill-from only): K > 1 trains the student on K-step rollouts
+    from its own samples under the logged actions, with the gradient through them, the heads reading imagined
+    views (DiffusionTransition.rollout_distillation_loss); about K times the cost of a step."""
 
     def __post_init__(self):
         if self.out is None and self.evaluate is None:
             raise ValueError("--out is required (or --evaluate CHECKPOINT)")
         check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps",
-                                          "teacher_steps"),
+                                          "teacher_steps", "rollout_steps"),
                       positive=("lr",), non_empty=("train", "val"), seeds=("seed", "val_seed"))
         self.overrides()
+        if self.rollout_steps > 1 and self.distill_from is None:
+            raise ValueError("--rollout-steps > 1 trains a one-pass student (one pass per imagined step keeps a "
+                             "rollout cheap): give --distill-from TEACHER")
         if self.evaluate is None:
             self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig
 
@@ -193,6 +204,8 @@ class TrainingLoss(torch.nn.Module):
 
     def forward(self, batch: dict, heads: bool, noise: torch.Tensor, timestep: torch.Tensor) -> dict:
         if self.teacher is not None:  # a student: the heads learn from the first step (its weights start from the teacher's)
+            if "next_latent" not in batch:  # K-step slices (--rollout-steps), noise [B, K, C, h, w]
+                return self.model.rollout_distillation_loss(batch, self.teacher, self.teacher_steps, noise=noise)
             return self.model.distillation_loss(batch, self.teacher, self.teacher_steps, noise=noise)
         return self.model.loss(batch, heads=heads, noise=noise, timestep=timestep)
 
@@ -210,6 +223,14 @@ def _same_shapes(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     """Whether the two modules' state dicts have the same keys and shapes (a student of the teacher's sizes)."""
     sa, sb = a.state_dict(), b.state_dict()
     return sa.keys() == sb.keys() and all(sa[k].shape == sb[k].shape for k in sa)
+
+
+def rollouts(sample, batch_size: int) -> dict:
+    """A [L * B] slice sample (B slices of L consecutive rows) as [B, L, ...] slices (latent, evidence, pose,
+    action, in_range) for :meth:`DiffusionTransition.rollout_distillation_loss`."""
+    s = sample.reshape(batch_size, -1)
+    return {"latent": s["latent"], "evidence": s["evidence"], "pose": s["pose"], "action": s["action"],
+            "in_range": s["in_range"].reshape(batch_size, -1)}
 
 
 def pairs(sample, batch_size: int) -> dict:
@@ -389,7 +410,7 @@ def material(args: Args, config: TransitionConfig):
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):
         raise ValueError(f"latents {args.latents!r} are {tuple(rows['latent'].shape[1:])}, the {args.preset} preset "
                          f"needs {(config.latent_channels, config.latent_size, config.latent_size)}")
-    train = slice_buffer(rows, 2, args.batch_size)
+    train = slice_buffer(rows, args.rollout_steps + 1, args.batch_size)
     # fixed validation material: drawn once, with its own seed (1 was seed + 1 for the shipped seed 0)
     torch.manual_seed(args.val_seed)
     val_pairs = [pairs(slice_buffer(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
@@ -491,9 +512,13 @@ def train_run(args: Args, argv=None) -> dict:
     while step < args.steps:
         # the sampler and the noise draw from the torch RNG (restored on resume): the steps after a resume are
         # those of an uninterrupted run. Every rank draws the whole batch and its noise, and trains on its share.
-        batch = {k: v[share].to(device) for k, v in pairs(train.sample(), args.batch_size).items()}
+        batch = {k: v[share].to(device) for k, v in (pairs if args.rollout_steps == 1 else rollouts)(
+            train.sample(), args.batch_size).items()}
         noise, timestep = (None, None) if config.deterministic else (
             x[share].to(device) for x in model.draw_noise(args.batch_size))
+        if args.rollout_steps > 1:  # one noise per imagined step, drawn as a one-step run draws its first
+            noise = torch.stack([noise, *(model.draw_noise(args.batch_size)[0][share].to(device)
+                                          for _ in range(args.rollout_steps - 1))], 1)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             losses = trained(batch, step >= args.warmup_steps, noise, timestep)
         optimizer.zero_grad(set_to_none=True)

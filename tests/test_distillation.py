@@ -85,3 +85,46 @@ def test_a_student_samples_with_its_own_passes_only_and_validates_its_config():
         tiny(timestep_spacing="linspace-ish")
     with pytest.raises(ValueError, match="one-pass student"):
         DiffusionTransition(CausalTransition(tiny())).distillation_loss(batch(2), student, 3)
+
+
+def test_a_rollout_imagines_each_step_from_the_students_own_sample_reading_and_pose_with_the_gradient_through():
+    from cstwm_envs.robot import integrate_pose
+    from cstwm_torchrl.world_model.diffusion import evidence_from_head
+
+    torch.manual_seed(0)
+    teacher = DiffusionTransition(CausalTransition(tiny())).eval().requires_grad_(False)
+    student = student_of(teacher)
+    g = torch.Generator().manual_seed(3)
+    b, k = 6, 2
+    slices = {"latent": torch.randn(b, k + 1, 4, 8, 8, generator=g),
+              "evidence": torch.rand(b, k + 1, 2, generator=g) * torch.tensor([1.0, 0.1]),
+              "pose": torch.randn(b, k + 1, 3, generator=g), "action": torch.rand(b, k + 1, 3, generator=g) - 0.5,
+              "in_range": torch.rand(b, k + 1, generator=g) > 0.5}
+    noise = torch.randn(b, k, 4, 8, 8, generator=g)
+    rollout = student.rollout_distillation_loss(slices, teacher, 3, noise=noise)
+
+    def pair(latent, evidence, pose, i):  # the one-step batch of step i from the given inputs
+        return {"latent": latent, "evidence": evidence, "next_evidence": slices["evidence"][:, i + 1], "pose": pose,
+                "action": slices["action"][:, i], "next_in_range": slices["in_range"][:, i + 1]}
+
+    first = student.distillation_loss(pair(slices["latent"][:, 0], slices["evidence"][:, 0], slices["pose"][:, 0], 0),
+                                      teacher, 3, noise=noise[:, 0])
+    h0 = evidence_scalar(slices["evidence"][:, 0, 0], slices["evidence"][:, 0, 1])
+    z1, reading, _ = student.sample_next(slices["latent"][:, 0], h0, slices["pose"][:, 0], slices["action"][:, 0], 1,
+                                         noise=noise[:, 0])
+    x1 = integrate_pose(slices["pose"][:, 0], slices["action"][:, 0], student.transition.robot.dt)
+    second = student.distillation_loss(pair(z1, evidence_from_head(reading), x1, 1), teacher, 3, noise=noise[:, 1])
+    for name in ("loss", "diffusion", "evidence", "distance"):  # step 2 starts from the student's own step 1
+        torch.testing.assert_close(rollout[name], (first[name] + second[name]) / 2, rtol=1e-5, atol=1e-6)
+    # the gradient runs through the rollout: step 2's loss also trains what step 1 produced
+    through = torch.autograd.grad(rollout["loss"], list(student.parameters()), allow_unused=True)
+    cut = torch.autograd.grad((first["loss"] + second["loss"]) / 2, list(student.parameters()), allow_unused=True)
+    assert any(a is not None and c is not None and not torch.allclose(a, c) for a, c in zip(through, cut))
+    # one step of a rollout is the pairs' loss, and shapes are checked at the boundary
+    one = {key: value[:, :2] for key, value in slices.items()}
+    torch.testing.assert_close(student.rollout_distillation_loss(one, teacher, 3, noise=noise[:, :1])["loss"],
+                               first["loss"])
+    with pytest.raises(ValueError, match=r"noise must be \[6, 2, 4, 8, 8\]"):
+        student.rollout_distillation_loss(slices, teacher, 3, noise=noise[:, :1])
+    with pytest.raises(ValueError, match="K >= 1"):
+        student.rollout_distillation_loss({key: value[:, :1] for key, value in slices.items()}, teacher, 3)

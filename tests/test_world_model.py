@@ -149,6 +149,16 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     assert distilled["history"][-1]["val_diffusion"] > 0          # the distillation loss, against the teacher
     with pytest.raises(ValueError, match="distill_from"):         # another teacher is another run
         recipe("train_world_model").main([*student[:-1], str(tmp_path / "wm_cosine" / "best")])
+    # --rollout-steps 3: the student learns on 3-step rollouts of its own (a student only)
+    rollout = [*common[:-1], str(tmp_path / "rollout"), "--steps", "2", "--distill-from", str(tmp_path / "wm" / "best"),
+               "--rollout-steps", "3"]
+    rolled = recipe("train_world_model").main(rollout)
+    assert rolled["settings"]["rollout_steps"] == 3 and rolled["history"][-1]["val_diffusion"] > 0
+    ours, ones = (load_transition(tmp_path / run / "best").state_dict() for run in ("rollout", "student"))
+    assert any(not torch.equal(ours[key], ones[key]) for key in ours)   # the same start and steps, another loss
+    with pytest.raises(ValueError, match="rollout-steps > 1 trains a one-pass student"):
+        module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
+                    rollout_steps=3)
     # --evaluate STUDENT --distill-from TEACHER: both on the same material, and how far apart they imagine
     both = recipe("train_world_model").main([*student, "--evaluate", str(tmp_path / "student" / "best")])
     teacher_alone = recipe("train_world_model").main([*common, "--sampling-steps", "3", "--evaluate",

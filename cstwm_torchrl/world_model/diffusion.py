@@ -190,20 +190,60 @@ class DiffusionTransition(nn.Module):
         Returns:
             as :meth:`loss` (``diffusion``: the MSE to the teacher's sample).
         """
+        slices = {"latent": batch["latent"][:, None], "evidence": torch.stack([batch["evidence"], batch["next_evidence"]], 1),
+                  "pose": batch["pose"][:, None], "action": batch["action"][:, None],
+                  "in_range": torch.stack([batch["next_in_range"], batch["next_in_range"]], 1)}
+        if noise is not None and noise.shape != batch["latent"].shape:
+            raise ValueError(f"noise must be {list(batch['latent'].shape)}, got {list(noise.shape)}")
+        return self.rollout_distillation_loss(slices, teacher, teacher_steps, generator,
+                                              None if noise is None else noise[:, None])
+
+    def rollout_distillation_loss(self, slices: dict, teacher: "DiffusionTransition", teacher_steps: int,
+                                  generator: torch.Generator | None = None, noise: torch.Tensor | None = None
+                                  ) -> dict[str, torch.Tensor]:
+        """:meth:`distillation_loss` over K imagined steps (beyond the paper): from a logged start, this student
+        imagines K steps under the logged actions, each from its own previous sample, head reading and the
+        kinematic pose (as the planner imagines), with the gradient through the whole rollout. At every step
+        the teacher's sample from the same (imagined) inputs and noise is the target, and the heads learn the
+        logged labels of that step: the evidence head reads imagined views, not only teacher-forced ones.
+        K = 1 is :meth:`distillation_loss`.
+
+        Args:
+            slices: K + 1 consecutive logged rows per element: ``latent`` [B, K + 1 (or 1), C, h, w] (only the
+                start is read), ``evidence`` [B, K + 1, 2] labels (H_vis, H_area), ``pose`` [B, K + 1 (or 1), 3]
+                (the start), ``action`` [B, K + 1 (or K), 3] (the first K are executed), ``in_range`` [B, K + 1]
+                (steps 1..K are the distance labels).
+            teacher, teacher_steps: as :meth:`distillation_loss`.
+            generator: for the noise; noise: [B, K, C, h, w] drawn beforehand instead.
+
+        Returns:
+            as :meth:`loss`, each term the mean over the K steps.
+        """
         if self.config.distilled_steps != 1:
             raise ValueError(f"distillation_loss trains a one-pass student (distilled_steps=1), this transition has "
                              f"distilled_steps={self.config.distilled_steps}")
-        z = batch["latent"]
-        b = z.shape[0]
-        h = evidence_scalar(batch["evidence"][:, 0], batch["evidence"][:, 1])
+        labels = slices["evidence"]
+        b, k = labels.shape[0], labels.shape[1] - 1
+        z, x = slices["latent"][:, 0], slices["pose"][:, 0]
+        if k < 1 or slices["action"].shape[1] < k or slices["in_range"].shape[:2] != (b, k + 1):
+            raise ValueError(f"slices need evidence [B, K + 1, 2] with K >= 1, action [B, >= K, 3] and in_range "
+                             f"[B, K + 1]; got {list(labels.shape)}, {list(slices['action'].shape)} and "
+                             f"{list(slices['in_range'].shape)}")
         if noise is None:
-            noise = torch.randn(z.shape, generator=generator, device=z.device)
-        if noise.shape != z.shape:
-            raise ValueError(f"noise must be {list(z.shape)}, got {list(noise.shape)}")
-        target, _, _ = teacher.sample_next(z, h, batch["pose"], batch["action"], teacher_steps, noise=noise)
+            noise = torch.randn((b, k, *z.shape[1:]), generator=generator, device=z.device)
+        if noise.shape != (b, k, *z.shape[1:]):
+            raise ValueError(f"noise must be {[b, k, *z.shape[1:]]}, got {list(noise.shape)}")
+        h = evidence_scalar(labels[:, 0, 0], labels[:, 0, 1])
         last = torch.full((b,), self.noise_scheduler.config.num_train_timesteps - 1, dtype=torch.long, device=z.device)
-        out = self.transition(noise, last, z, h, batch["pose"], batch["action"])
-        return self._with_heads(F.mse_loss(out.prediction, target), out, batch, heads=True)
+        steps = []
+        for i in range(k):
+            a = slices["action"][:, i]
+            target, _, _ = teacher.sample_next(z.detach(), h.detach(), x, a, teacher_steps, noise=noise[:, i])
+            out = self.transition(noise[:, i], last, z, h, x, a)
+            step = {"next_evidence": labels[:, i + 1], "next_in_range": slices["in_range"][:, i + 1]}
+            steps.append(self._with_heads(F.mse_loss(out.prediction, target), out, step, heads=True))
+            z, h, x = out.prediction, scalar_from_head(out.evidence), integrate_pose(x, a, self.transition.robot.dt)
+        return {name: torch.stack([s[name] for s in steps]).mean() for name in steps[0]}
 
     def _with_heads(self, diffusion: torch.Tensor, out, batch: dict, heads: bool) -> dict[str, torch.Tensor]:
         """The loss dict of :meth:`loss`: ``diffusion`` plus, with ``heads``, L_ev and L_dist of ``out``."""
