@@ -154,6 +154,9 @@ class Args:
     then the teacher's)."""
     teacher_steps: int = 3
     """The teacher's DDIM passes per target sample (--distill-from; 3: the cpu budget the student replaces)."""
+    init_from: Annotated[Path | None, tyro.conf.arg(metavar="CHECKPOINT")] = None
+    """Start from this transition checkpoint's weights (the same sizes; e.g. a trained student's best, to go on
+    with --rollout-steps) instead of fresh ones (or, with --distill-from, the teacher's)."""
     rollout_steps: int = 1
     """Imagined steps per training example (--distill-from only): K > 1 trains the student on K-step rollouts
     from its own samples under the logged actions, with the gradient through them, the heads reading imagined
@@ -296,8 +299,9 @@ def run_settings(args: Args, config: TransitionConfig, sources: dict[str, list[d
                      "latents_fingerprint": read_json(Path(s["path"]) / "latents" / f"{args.latents}.json").get(
                          "fingerprint")} for s in described]
             for split, described in sources.items()}
-    if args.distill_from is not None:  # the teacher's weights decide the student's targets
-        options["distill_from"] = {"path": str(args.distill_from), "digest": checkpoint_digest(args.distill_from)}
+    for name in ("distill_from", "init_from"):  # the teacher's weights decide the targets, the start's the start
+        if getattr(args, name) is not None:
+            options[name] = {"path": str(getattr(args, name)), "digest": checkpoint_digest(getattr(args, name))}
     return json.loads(json.dumps({**options, "set": args.overrides(), "transition": config.to_dict(), "data": data,
                                   "device": device.type}))
 
@@ -485,8 +489,13 @@ def train_run(args: Args, argv=None) -> dict:
 
     model = DiffusionTransition(CausalTransition(config)).to(device)
     loss = objective(args, model, device)
-    if loss.teacher is not None and _same_shapes(model.transition, loss.teacher.transition):
-        model.transition.load_state_dict(loss.teacher.transition.state_dict())  # a resume then loads OUT/last
+    if args.init_from is not None:
+        start = load_transition(args.init_from)
+        if not _same_shapes(model.transition, start):
+            raise ValueError(f"--init-from {args.init_from} has other sizes than the transition trained here")
+        model.transition.load_state_dict(start.state_dict())  # a resume then loads OUT/last
+    elif loss.teacher is not None and _same_shapes(model.transition, loss.teacher.transition):
+        model.transition.load_state_dict(loss.teacher.transition.state_dict())
     # unused parameters: the heads sit out the diffusion-only warm start
     trained = loss if world == 1 else DistributedDataParallel(
         loss, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)

@@ -156,6 +156,15 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
     assert rolled["settings"]["rollout_steps"] == 3 and rolled["history"][-1]["val_diffusion"] > 0
     ours, ones = (load_transition(tmp_path / run / "best").state_dict() for run in ("rollout", "student"))
     assert any(not torch.equal(ours[key], ones[key]) for key in ours)   # the same start and steps, another loss
+    # --init-from: the rollouts go on from the trained student's weights (recorded with their digest)
+    recipe("train_world_model").main([*common[:-1], str(tmp_path / "went_on"), "--steps", "1", "--distill-from",
+                                      str(tmp_path / "wm" / "best"), "--rollout-steps", "3", "--init-from",
+                                      str(tmp_path / "student" / "best")])
+    recorded = json.loads((tmp_path / "went_on" / "run.json").read_text())["settings"]["init_from"]
+    assert recorded["path"] == str(tmp_path / "student" / "best") and len(recorded["digest"]) == 16
+    went_on, teacher = (load_transition(tmp_path / run / "best").state_dict() for run in ("went_on", "wm"))
+    gap = lambda a: sum(float((a[key] - went_on[key]).abs().sum()) for key in went_on)  # noqa: E731
+    assert gap(ones) < gap(teacher)   # one step from the student's weights, not from the teacher's
     with pytest.raises(ValueError, match="rollout-steps > 1 trains a one-pass student"):
         module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
                     rollout_steps=3)
