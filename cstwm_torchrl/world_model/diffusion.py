@@ -40,7 +40,7 @@ from torch import nn
 
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import integrate_pose
-from cstwm_torchrl.world_model.transition import CausalTransition
+from cstwm_torchrl.world_model.transition import CausalTransition, StepContext
 
 EVIDENCE_LOSS_THRESHOLD = 0.05  # smooth-L1 beta of L_ev (paper App. A)
 PRECISIONS = ("float32", "bfloat16")  # how the passes can run (DiffusionTransition.prepare_passes)
@@ -96,7 +96,7 @@ class DiffusionTransition(nn.Module):
                 stay float32. Fast where the hardware has bf16 matmuls (CUDA; CPUs with AMX or
                 AVX512-BF16, ``torch.backends.mkldnn``); elsewhere correct but slow.
             compile: through ``torch.compile`` (``compile_options``: its keyword arguments, e.g.
-                ``mode="reduce-overhead"`` for CUDA graphs; inductor's ``freezing`` is on by default, which
+                ``mode="reduce-overhead"`` for CUDA graphs; without a mode, inductor's ``freezing`` is on, which
                 folds the weights into the compiled graph under ``torch.no_grad``, so weights loaded
                 after the first call are not seen). Compilation happens at the first call of each shape;
                 where it fails (no C compiler, an unsupported backend) that pass warns once, naming the
@@ -107,7 +107,8 @@ class DiffusionTransition(nn.Module):
         """
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-        options = {**compile_options, "options": {"freezing": True, **compile_options.get("options", {})}}
+        options = compile_options if "mode" in compile_options else {  # torch.compile takes a mode or options
+            **compile_options, "options": {"freezing": True, **compile_options.get("options", {})}}
         for name in ("denoise", "context", "forward"):
             eager = getattr(type(self.transition), name).__get__(self.transition)
             if precision == "bfloat16":
@@ -343,15 +344,17 @@ class DiffusionTransition(nn.Module):
 
 
 def _in_bfloat16(fn, module: nn.Module):
-    """``fn`` under bf16 autocast on ``module``'s device, its floating outputs (a NamedTuple of tensors and
-    lists of tensor pairs, or a tensor) returned in float32."""
+    """``fn`` under bf16 autocast on ``module``'s device, the outputs that leave the transition (a
+    ``TransitionOutput``'s, a ``StepContext``'s evidence tokens and distance) returned in float32; a step
+    context's keys and values stay bf16 for the passes that read them."""
     def to_float32(value):
         if isinstance(value, torch.Tensor):
             return value.float() if value.is_floating_point() else value
+        if isinstance(value, StepContext):
+            return value._replace(evidence_tokens=to_float32(value.evidence_tokens),
+                                  distance_logit=to_float32(value.distance_logit))
         if isinstance(value, tuple) and hasattr(value, "_fields"):
             return type(value)(*map(to_float32, value))
-        if isinstance(value, (list, tuple)):
-            return type(value)(map(to_float32, value))
         return value
 
     def call(*args, **kwargs):

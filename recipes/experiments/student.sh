@@ -29,7 +29,7 @@ fi
 if [ "$STAGE" = ship ] || [ "$STAGE" = all ]; then
   # the checkpoint with the lowest 8-step evidence MAE on val, with the run's provenance (command, settings, history)
   # (written beside it and moved into place whole; its digests.json seals the weights and the config)
-  rm -rf "$SHIPPED.tmp" && mkdir -p "$SHIPPED.tmp" && cp "$RUN"/best/* "$RUN/provenance.json" "$SHIPPED.tmp/"
+  rm -rf "$SHIPPED.tmp" && mkdir -p "$SHIPPED.tmp" && cp -r "$RUN/best/." "$SHIPPED.tmp/" && cp "$RUN/provenance.json" "$SHIPPED.tmp/"
   rm -rf "$SHIPPED" && mv "$SHIPPED.tmp" "$SHIPPED"
 fi
 if [ "$STAGE" = val ] || [ "$STAGE" = all ]; then
