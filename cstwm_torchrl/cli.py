@@ -121,7 +121,10 @@ class Paired:
         configs = [read_json(path / "config.json") for path in (self.reference, self.changed)]
         # which methods and episodes each ran (the pairing matches episodes), and what is written beside them
         ignored = ("methods", "weights", "videos", "protocols", "families", "episodes", "seed_start")
-        settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs))
+        from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT
+
+        settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs),
+                               defaults=SETTINGS_BEFORE_THEY_WERE_KEPT)  # what a setting a config predates ran
         records = [load_records(path) for path in (self.changed, self.reference)]
         labels = [label for label in dict.fromkeys(r["label"] for r in records[0])
                   if any(r["label"] == label for r in records[1])]

@@ -3,8 +3,8 @@
 # cstwm_torchrl/checkpoints/cstwm_cpu_student, and results/student_val/report.md: the student (the cpu-distilled
 # budget, S = 1) beside its teacher (the cpu budget, S = 3) in closed loop on the same val episodes, both planning
 # with compiled passes in bf16 (--compile --precision bfloat16), the student paired with the teacher.
-# `cstwm paired results/student_val results/objective_sweep --out results/student_val/precision.md` then pairs the
-# teacher in bf16 with the same teacher in float32 on the val episodes both ran (what bf16 costs in tracking).
+# STAGE=precision runs the teacher on the same episodes in float32, eager (results/student_val_fp32), and pairs it
+# with its bf16 runs: results/student_val/precision.md (what bf16 and compilation cost in tracking).
 # Needs: `make data` (the student learns from the teacher on its rows) and the shipped checkpoints.
 # Takes: about 80 minutes of training on one core (1.2 s per step beside one other job), then about 1.5 min per
 #   student episode and 3 per teacher episode (100 steps, one core). Resumable at every stage.
@@ -20,7 +20,8 @@ STEPS=${STEPS:-4000}                                         # distillation step
 VAL_OUT=${VAL_OUT:-results/student_val}                      # the closed-loop comparison
 EPISODES=${EPISODES:-8}                                      # val episodes per family (standard protocol)
 MAX_STEPS=${MAX_STEPS:-100}                                  # the objective sweep's episode length
-STAGE=${STAGE:-all}                                          # train, ship, val or all
+FP32_OUT=${FP32_OUT:-results/student_val_fp32}               # the teacher on the same episodes in float32, eager
+STAGE=${STAGE:-all}                                          # train, ship, val, precision or all
 
 if [ "$STAGE" = train ] || [ "$STAGE" = all ]; then
   OMP_NUM_THREADS=1 make world-model TRAIN_DATA=wm STEPS="$STEPS" RUN="$RUN" \
@@ -36,4 +37,9 @@ if [ "$STAGE" = val ] || [ "$STAGE" = all ]; then
   OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --split val --protocols standard \
     --methods "student=$SHIPPED@cpu-distilled:tracking" cst-wm:tracking --episodes "$EPISODES" \
     --max-steps "$MAX_STEPS" --videos 0 --compile --precision bfloat16 --paired-with cst-wm:tracking --out "$VAL_OUT"
+fi
+if [ "$STAGE" = precision ] || [ "$STAGE" = all ]; then
+  OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --split val --protocols standard --methods cst-wm:tracking \
+    --episodes "$EPISODES" --max-steps "$MAX_STEPS" --videos 0 --out "$FP32_OUT"
+  $PY -m cstwm_torchrl.cli paired "$VAL_OUT" "$FP32_OUT" --out "$VAL_OUT/precision.md"
 fi
