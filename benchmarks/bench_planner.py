@@ -160,14 +160,13 @@ def bench_budget(model: DiffusionTransition, budget: PlannerBudget, repeats: int
             mine = TrackingCEMPlanner.from_world_model(student, distilled)
             mine_compiled = TrackingCEMPlanner.from_world_model(copy.deepcopy(student), PlannerConfig(distilled, compile=True))
             fast = PlannerConfig(distilled, compile=True, precision="bfloat16")
-            mine_fast = TrackingCEMPlanner.from_world_model(copy.deepcopy(student), fast)
-            fast_model = copy.deepcopy(student)
-            fast_model.prepare_passes(fast.precision, fast.compile)
+            fast_model = copy.deepcopy(student)  # its passes are compiled in bf16, in place, by from_world_model
+            mine_fast = TrackingCEMPlanner.from_world_model(fast_model, fast)
             student_context = student.transition.context(z, h, x, a)
 
-            def student_passes(model=student, step_context=student_context):
+            def student_passes():
                 for _ in range(distilled.denoising_passes):
-                    model.transition.denoise(z, timestep, step_context)
+                    student.transition.denoise(z, timestep, student_context)
 
             def student_fast_passes_and_contexts():  # the fast student's own model compute, back to back
                 for _ in range(imagined_steps):
