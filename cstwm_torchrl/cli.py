@@ -23,7 +23,7 @@ episode is replayed in the planar world and must retrace its logged odometry
 (:func:`cstwm_torchrl.data.datasets.add_clearance_labels`).
 
 ``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
-method they share, its per-episode TR, F and Re-acq in the first minus in the second, on the episodes
+method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in the first minus in the second, on the episodes
 both ran (:func:`cstwm_torchrl.evaluation.stats.paired_differences`), over all its episodes and, where it ran
 several protocols, per protocol, after the settings that differ.
 ``--out FILE.md`` also writes the table there and the numbers to ``FILE.json``.
@@ -110,6 +110,9 @@ class Paired:
     """The benchmark directory it is compared with."""
     out: Path | None = None
     """Also write the markdown here (and the numbers beside it, as .json)."""
+    pair: tuple[str, ...] = ()
+    """``CHANGED_LABEL=REFERENCE_LABEL``: pair these methods instead of the labels both directories ran (e.g. a
+    student in one directory with its teacher in the other)."""
 
     def comparison(self) -> tuple[str, dict]:
         """(the markdown, the numbers) of the comparison."""
@@ -126,20 +129,29 @@ class Paired:
         settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs),
                                defaults=SETTINGS_BEFORE_THEY_WERE_KEPT)  # what a setting a config predates ran
         records = [load_records(path) for path in (self.changed, self.reference)]
-        labels = [label for label in dict.fromkeys(r["label"] for r in records[0])
-                  if any(r["label"] == label for r in records[1])]
-        if not labels:
+        matched = dict(p.split("=", 1) for p in self.pair if "=" in p)
+        if len(matched) != len(self.pair):
+            raise SystemExit(f"cstwm paired: --pair takes CHANGED_LABEL=REFERENCE_LABEL, got {list(self.pair)}")
+        matched = matched or {label: label for label in dict.fromkeys(r["label"] for r in records[0])
+                              if any(r["label"] == label for r in records[1])}
+        for labels, rs, path in ((matched, records[0], self.changed), (matched.values(), records[1], self.reference)):
+            missing = [label for label in labels if not any(r["label"] == label for r in rs)]
+            if missing:
+                raise SystemExit(f"cstwm paired: {path} has no episodes of {missing}")
+        if not matched:
             raise SystemExit(f"cstwm paired: {self.changed} and {self.reference} share no method")
         pairs = {}
-        for label in labels:
-            mine = [[r for r in rs if r["label"] == label] for rs in records]
+        for label, theirs in matched.items():
+            mine = [[r for r in records[0] if r["label"] == label], [r for r in records[1] if r["label"] == theirs]]
+            label = label if label == theirs else f"{label} vs {theirs}"
             pairs[label] = paired_differences(*mine)
             protocols = list(dict.fromkeys(r["protocol"] for r in mine[0]))
             for protocol in protocols if len(protocols) > 1 else ():  # and per protocol, where there are several
                 pairs[f"{label}, {protocol}"] = paired_differences(*([r for r in rs if r["protocol"] == protocol]
                                                                      for rs in mine))
         text = (f"# {self.changed} paired with {self.reference}\n\nSettings that differ (reference -> changed): "
-                f"{'; '.join(settings) or 'none'}.\n\n" + paired_table(pairs, f"the same method in {self.reference}")
+                f"{'; '.join(settings) or 'none'}.\n\n"
+                + paired_table(pairs, f"{'the paired' if self.pair else 'the same'} method in {self.reference}")
                 + "\n")
         return text, {"changed": str(self.changed), "reference": str(self.reference), "settings": settings,
                       "paired": pairs}

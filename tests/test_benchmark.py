@@ -148,6 +148,14 @@ def test_cstwm_paired_compares_two_directories_method_by_method(tmp_path, capsys
     numbers = read_json(tmp_path / "p.json")
     assert numbers["paired"]["a"]["metrics"]["TR"]["mean"] == pytest.approx(0.8 / 3)
     assert (tmp_path / "p.md").read_text() == printed[:-1]  # the printed table, as written
+    # --pair: one method of the changed run against another of the reference (a student against its teacher)
+    assert main(["paired", str(tmp_path / "without"), str(tmp_path / "with"), "--pair", "a=pid"]) == 0
+    printed = capsys.readouterr().out
+    assert "| a vs pid | 2 | 0.45 [" in printed and "the paired method in" in printed  # 0.6 - 0.1, 0.5 - 0.1
+    assert "| a |" not in printed and "| pid |" not in printed
+    for pair, message in (("bc=pid", "with has no episodes of"), ("a", "takes CHANGED_LABEL=REFERENCE_LABEL")):
+        with pytest.raises(SystemExit, match=message):
+            main(["paired", str(tmp_path / "with"), str(tmp_path / "with"), "--pair", pair])
 
 
 def test_summary_and_tables_on_hand_made_records():

@@ -14,7 +14,7 @@ from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig, TrackingCEM
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward, invalid_actions, unsafe_states
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
-from cstwm_torchrl.world_model.transition import CausalTransition, TransitionConfig, random_inputs
+from cstwm_torchrl.world_model.transition import CausalTransition, TanhGELU, TransitionConfig, random_inputs
 
 ROBOT = RobotConfig()  # v_max 1.2, omega_max 1.2, delta_max 0.5, dt 0.2: v_max dt + d_safe = 0.44 m
 
@@ -201,6 +201,39 @@ def test_bfloat16_passes_return_float32_close_to_the_float32_ones_and_a_later_ch
         PlannerConfig("cpu", precision="float16")
     with pytest.raises(ValueError, match="precision must be one of"):
         model.prepare_passes(precision="half")
+
+
+def test_the_compiled_form_of_the_tanh_gelu_is_the_same_function(monkeypatch):
+    x = torch.linspace(-8, 8, 4001, dtype=torch.float64)
+    gelu = TanhGELU()
+    assert torch.equal(gelu(x), torch.nn.functional.gelu(x, approximate="tanh"))     # eager: ATen's kernel
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)                 # the branch inductor traces
+    torch.testing.assert_close(gelu(x), torch.nn.functional.gelu(x, approximate="tanh"), rtol=0, atol=1e-12)
+
+
+def test_compiled_passes_are_traced_with_inductor_freezing_on_unless_a_mode_is_given(monkeypatch):
+    from torch._inductor import config as inductor_config
+    seen = []
+
+    def recording_compile(fn, **options):  # Dynamo reads the setting while it traces, inside the first call
+        def compiled(*args, **kwargs):
+            seen.append((options.get("mode"), inductor_config.freezing))
+            return fn(*args, **kwargs)
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", recording_compile)
+    assert inductor_config.freezing is False
+    _tiny_plan(PlannerConfig("cpu", seed=1, compile=True))
+    assert seen and all(freezing for _, freezing in seen)
+    seen.clear()
+    torch.manual_seed(0)
+    model = DiffusionTransition(CausalTransition(TransitionConfig(latent_size=16, patch_size=4, hidden=32, depth=1,
+                                                                  heads=2, ffn=64)).eval())
+    model.prepare_passes(compile=True, mode="reduce-overhead")       # CUDA graphs: the mode's own settings
+    inputs = random_inputs(model.config, batch=2)
+    with torch.no_grad():
+        model.transition(**inputs)
+    assert seen == [("reduce-overhead", False)] and inductor_config.freezing is False
 
 
 @pytest.mark.slow

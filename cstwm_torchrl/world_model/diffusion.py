@@ -97,8 +97,8 @@ class DiffusionTransition(nn.Module):
                 AVX512-BF16, ``torch.backends.mkldnn``); elsewhere correct but slow.
             compile: through ``torch.compile`` (``compile_options``: its keyword arguments, e.g.
                 ``mode="reduce-overhead"`` for CUDA graphs; without a mode, inductor's ``freezing`` is on, which
-                folds the weights into the compiled graph under ``torch.no_grad``, so weights loaded
-                after the first call are not seen). Compilation happens at the first call of each shape;
+                makes the weights constants of the compiled graph under ``torch.no_grad``, so weights
+                loaded after the first call may not be seen: call this again). Compilation happens at the first call of each shape;
                 where it fails (no C compiler, an unsupported backend) that pass warns once, naming the
                 error, and runs eagerly from then on.
 
@@ -107,14 +107,17 @@ class DiffusionTransition(nn.Module):
         """
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-        options = compile_options if "mode" in compile_options else {  # torch.compile takes a mode or options
-            **compile_options, "options": {"freezing": True, **compile_options.get("options", {})}}
         for name in ("denoise", "context", "forward"):
             eager = getattr(type(self.transition), name).__get__(self.transition)
             if precision == "bfloat16":
                 eager = _in_bfloat16(eager, self.transition)
-            setattr(self.transition, name, _compiled_or_eager(eager, torch.compile(eager, **options), name)
-                    if compile else eager)
+            if compile:
+                compiled = torch.compile(eager, **compile_options)
+                if "mode" not in compile_options:
+                    compiled = _with_freezing(compiled)
+                setattr(self.transition, name, _compiled_or_eager(eager, compiled, name))
+            else:
+                setattr(self.transition, name, eager)
 
     def check_sampling_steps(self, sampling_steps: int) -> None:
         """Raise ``ValueError`` unless ``sampling_steps`` (S) is >= 1, and S = ``distilled_steps`` for a student."""
@@ -360,6 +363,19 @@ def _in_bfloat16(fn, module: nn.Module):
     def call(*args, **kwargs):
         with torch.autocast(module.positions.device.type, dtype=torch.bfloat16):
             return to_float32(fn(*args, **kwargs))
+
+    return call
+
+
+def _with_freezing(compiled):
+    """``compiled`` with inductor's ``freezing`` on in every call. Dynamo reads the setting when it traces, which
+    ``torch.compile(options=...)`` does not reach (pytorch/pytorch#139272), so it is set around each call
+    (about 20 us), compilations and recompilations included."""
+    from torch._inductor import config as inductor_config
+
+    def call(*args, **kwargs):
+        with inductor_config.patch(freezing=True):
+            return compiled(*args, **kwargs)
 
     return call
 

@@ -4,7 +4,9 @@
 # budget, S = 1) beside its teacher (the cpu budget, S = 3) in closed loop on the same val episodes, both planning
 # with compiled passes in bf16 (--compile --precision bfloat16), the student paired with the teacher.
 # STAGE=precision runs the teacher on the same episodes in float32, eager (results/student_val_fp32), and pairs it
-# with its bf16 runs: results/student_val/precision.md (what bf16 and compilation cost in tracking).
+# with its bf16 runs: results/student_val/precision.md (what bf16 and compilation cost in tracking), and the
+# student with it: results/student_val/student_vs_fp32_teacher.md (issue 24's test: the fast student against
+# today's teacher). Grow both with EPISODES=30 (60 episodes; the val stage runs the student first).
 # Needs: `make data` (the student learns from the teacher on its rows) and the shipped checkpoints.
 # Takes: about 80 minutes of training on one core (1.2 s per step beside one other job), then about 1.5 min per
 #   student episode and 3 per teacher episode (100 steps, one core). Resumable at every stage.
@@ -42,4 +44,6 @@ if [ "$STAGE" = precision ] || [ "$STAGE" = all ]; then
   OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --split val --protocols standard --methods cst-wm:tracking \
     --episodes "$EPISODES" --max-steps "$MAX_STEPS" --videos 0 --out "$FP32_OUT"
   $PY -m cstwm_torchrl.cli paired "$VAL_OUT" "$FP32_OUT" --out "$VAL_OUT/precision.md"
+  $PY -m cstwm_torchrl.cli paired "$VAL_OUT" "$FP32_OUT" --pair "student@cpu-distilled:tracking=cst-wm:tracking" \
+    --out "$VAL_OUT/student_vs_fp32_teacher.md"
 fi
