@@ -98,9 +98,9 @@ class DiffusionTransition(nn.Module):
             compile: through ``torch.compile`` (``compile_options``: its keyword arguments, e.g.
                 ``mode="reduce-overhead"`` for CUDA graphs; without a mode, inductor's ``freezing`` is on, which
                 makes the weights constants of the compiled graph under ``torch.no_grad``, so weights
-                loaded after the first call may not be seen: call this again). Compilation happens at the first call of each shape;
-                where it fails (no C compiler, an unsupported backend) that pass warns once, naming the
-                error, and runs eagerly from then on.
+                loaded after the first call may not be seen: call this again). Compilation happens at the
+                first call of each shape; where it fails (no C compiler, an unsupported backend) that pass
+                warns once, naming the error, and runs eagerly from then on.
 
         Example:
             >>> model.prepare_passes(precision="bfloat16", compile=True)   # what PlannerConfig(...) of both does

@@ -325,9 +325,9 @@ class Attention(nn.Module):
 class TanhGELU(nn.Module):
     """GELU with the tanh approximation, 0.5 x (1 + tanh(u)) with u = sqrt(2/pi) (x + 0.044715 x^3).
 
-    Under ``torch.compile`` it is written as the same function x sigmoid(2u): inductor's CPU kernels
-    vectorize exp well and tanh poorly (2.4x faster in bf16 and 6x in float32 on a [2080, 512] input;
-    equal to 5e-7). Eager calls ATen's fused kernel, ``F.gelu(x, approximate="tanh")``.
+    Under ``torch.compile`` it is written as the same function, x sigmoid(2u), because inductor's CPU
+    kernels vectorize exp well and tanh poorly (docs/planning.md, precision and compilation). Eager calls
+    ATen's fused kernel, ``F.gelu(x, approximate="tanh")``.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
