@@ -23,8 +23,9 @@ episode is replayed in the planar world and must retrace its logged odometry
 (:func:`cstwm_torchrl.data.datasets.add_clearance_labels`).
 
 ``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
-method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in the first minus in the second, on the episodes
-both ran (:func:`cstwm_torchrl.evaluation.stats.paired_differences`), over all its episodes and, where it ran
+method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in
+the first minus in the second, on the episodes both ran
+(:func:`cstwm_torchrl.evaluation.stats.paired_differences`), over all its episodes and, where it ran
 several protocols, per protocol, after the settings that differ.
 ``--out FILE.md`` also writes the table there and the numbers to ``FILE.json``.
 
@@ -129,9 +130,11 @@ class Paired:
         settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs),
                                defaults=SETTINGS_BEFORE_THEY_WERE_KEPT)  # what a setting a config predates ran
         records = [load_records(path) for path in (self.changed, self.reference)]
-        matched = dict(p.split("=", 1) for p in self.pair if "=" in p)
-        if len(matched) != len(self.pair):
+        if any("=" not in p for p in self.pair):
             raise SystemExit(f"cstwm paired: --pair takes CHANGED_LABEL=REFERENCE_LABEL, got {list(self.pair)}")
+        matched = dict(p.split("=", 1) for p in self.pair)
+        if len(matched) != len(self.pair):
+            raise SystemExit(f"cstwm paired: a changed label is paired twice in {list(self.pair)}")
         matched = matched or {label: label for label in dict.fromkeys(r["label"] for r in records[0])
                               if any(r["label"] == label for r in records[1])}
         for labels, rs, path in ((matched, records[0], self.changed), (matched.values(), records[1], self.reference)):
