@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
+.PHONY: setup demo test test-slow bench bench-student data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
 	clearance-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev,ray]`,
@@ -26,6 +26,15 @@ test-slow: setup
 bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
 	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
+
+# The shipped student against its teacher in one run (docs/planning.md): step times at the cpu and robot budgets,
+# their agreement on the val data of `make data`, and their paired-intervention rho on the banks of
+# `make diagnostics` (both models diagnosed there: recipes/experiments/world_model_scale.sh names them).
+bench-student: setup
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_planner.py --world-model cstwm_torchrl/checkpoints/cstwm_cpu \
+	  --student cstwm_torchrl/checkpoints/cstwm_cpu_student --budgets cpu robot \
+	  --agreement "--latents vae_cpu --train $(addsuffix /train,$(WM_SETS)) --val $(addsuffix /val,$(WM_SETS))" \
+	  --diagnostics results/diagnostics/apartment results/diagnostics/hall --out benchmarks/results/bench_student.json
 
 # The world model's logged data at scale (docs/data.md; hours on one core, resumable: run it again
 # after an interruption). Per family: 200 train + 40 val standard episodes, 50 + 10 of each recovery protocol,

@@ -29,7 +29,13 @@ For each budget (default ``cpu`` and ``robot``) on the ``cpu`` preset, in one ru
   eager float32 ``step_s`` (``student_fast_over_teacher``: the goal is <= 0.25 at the ``cpu`` budget);
   ``student_fast_step_over_passes_and_contexts`` (its planner's overhead over its own M T passes and
   contexts, timed alone) and ``student_fast_step_over_compute_bound`` (against the bf16 matmul rate,
-  ``matmul_gflops_bf16``).
+  ``matmul_gflops_bf16``);
+* with ``--agreement RECIPE_ARGS`` (a trained ``--world-model`` and ``--student``): how alike the two imagine on
+  val, ``agreement["recipe"]``: ``recipes/train_world_model.py --evaluate STUDENT --distill-from TEACHER RECIPE_ARGS``
+  run in this process (both models' evidence MAE and visibility AUROC after 1 and 8 imagined steps, and
+  ``student_teacher_mae_*``); with ``--diagnostics DIR ...``, ``agreement["ranking"]``: their paired-intervention
+  Spearman rho on each ``recipes/diagnose.py`` bank (its per-model results, found by the weights' digests), per
+  family and pooled, and the student's minus the teacher's with a 95% interval over the states.
 
 ``results["tiny"]`` repeats the ``cpu`` budget with a transition so small (hidden 32, one
 layer, patch 4) that a pass takes about a millisecond: there the fixed cost of the
@@ -50,6 +56,7 @@ Usage::
 
     python benchmarks/bench_planner.py [--budgets cpu robot] [--repeats 5] [--quick]
         [--out benchmarks/results/bench_planner.json]
+    make bench-student   # the shipped teacher and student, with --agreement and --diagnostics (see the Makefile)
     python benchmarks/bench_planner.py --budgets cpu --threads 1 2 --out benchmarks/results/bench_planner_threads.json
 """
 
@@ -60,18 +67,22 @@ import copy
 import dataclasses
 import json
 import os
+import shlex
 import statistics
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_env import machine_info  # noqa: E402
 
-from cstwm_torchrl.files import write_json  # noqa: E402
+from cstwm_torchrl.checkpoint import checkpoint_digest  # noqa: E402
+from cstwm_torchrl.diagnostics.measures import seed_state_difference  # noqa: E402
+from cstwm_torchrl.files import read_json, write_json  # noqa: E402
 from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig, TrackingCEMPlanner  # noqa: E402
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, start_state  # noqa: E402
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition  # noqa: E402
@@ -236,6 +247,71 @@ def bench_threads(model: DiffusionTransition, budget: PlannerBudget, counts: lis
             **{f"threads_{n}_over_threads_{counts[0]}": round(t[n] / t[counts[0]], 3) for n in counts[1:]}}
 
 
+def recipe_agreement(teacher: Path, student: Path, recipe_args: str) -> dict:
+    """The student's and the teacher's imagined evidence on the recipe's fixed val material:
+    ``recipes/train_world_model.py --evaluate STUDENT --distill-from TEACHER`` plus ``recipe_args`` (its data and
+    latents, e.g. ``--latents vae_cpu --train ... --val ...``; ``--teacher-steps`` sets the teacher's passes), run in
+    this process. Returns the recipe's figures (``evidence_mae_8``, ``teacher_evidence_mae_8``,
+    ``student_teacher_mae_8``, ...)."""
+    sys.path.insert(0, str(REPO / "recipes"))
+    import train_world_model
+
+    return train_world_model.main(["--evaluate", str(student), "--distill-from", str(teacher), *shlex.split(recipe_args)])
+
+
+def ranking_agreement(teacher: Path, student: Path, directories: list[Path], resamples: int = 2000) -> list[dict]:
+    """The student's and the teacher's paired-intervention Spearman rho on the same ``recipes/diagnose.py`` banks.
+
+    Each directory's per-model results (``DIR/models/NAME.json``) are searched for the two checkpoints' weight
+    digests, whatever names they were diagnosed under; both must have been computed with the same settings (the
+    bank, the teacher's S, the horizon). Per directory, then over all of them (their states side by side): both
+    models' mean rho over the states, and the student's minus the teacher's with a 95% bootstrap interval over
+    the states (:func:`~cstwm_torchrl.diagnostics.measures.seed_state_difference`, one model each).
+
+    Returns:
+        One row per directory and, with several, a pooled row: ``{"families", "states", "student", "teacher",
+        "difference": {"mean", "lo", "hi"}}``.
+
+    Raises:
+        SystemExit: a directory lacks one of the two, or diagnosed them with other settings.
+    """
+    checkpoints = {"teacher": Path(teacher), "student": Path(student)}
+    digests = {role: checkpoint_digest(path) for role, path in checkpoints.items()}
+    rows, pooled = [], {role: [] for role in checkpoints}
+    for directory in directories:
+        found = {}
+        for cache in sorted((Path(directory) / "models").glob("*.json")):
+            result = read_json(cache)
+            for role, digest in digests.items():
+                if result.get("computed_from", {}).get("checkpoint") == digest:
+                    found[role] = result
+        for role, path in checkpoints.items():
+            if role not in found:
+                raise SystemExit(f"--diagnostics {directory}: no recipes/diagnose.py result of the {role} {path} "
+                                 f"(weights {digests[role]}); run recipes/diagnose.py --models NAME={path} ... "
+                                 f"--out {directory} first")
+        settings = {role: found[role]["computed_from"]["settings"] for role in checkpoints}
+        if settings["teacher"] != settings["student"]:
+            raise SystemExit(f"--diagnostics {directory}: the teacher and the student were diagnosed with other "
+                             "settings; run recipes/diagnose.py on both in one call")
+        rho = {role: [np.nan if r is None else r for r in found[role]["ranking"]["per_state_spearman"]]
+               for role in checkpoints}
+        for role in checkpoints:
+            pooled[role].extend(rho[role])
+        rows.append(_ranking_row([settings["teacher"]["interventions"]["family"]], rho, resamples))
+    if len(rows) > 1:
+        rows.append(_ranking_row([f for row in rows for f in row["families"]], pooled, resamples))
+    return rows
+
+
+def _ranking_row(families: list[str], rho: dict[str, list], resamples: int) -> dict:
+    difference = seed_state_difference([rho["student"]], [rho["teacher"]], n_resamples=resamples)
+    if difference is None:
+        return {"families": families, "states": 0, "student": None, "teacher": None, "difference": None}
+    return {"families": families, "states": difference["states"], "student": difference["a"],
+            "teacher": difference["b"], "difference": {k: difference[k] for k in ("mean", "lo", "hi")}}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--budgets", nargs="+", default=["cpu", "robot"])
@@ -247,10 +323,24 @@ def main(argv=None):
     p.add_argument("--paper", action="store_true", help="also the paper preset in bf16 (CUDA only)")
     p.add_argument("--threads", type=int, nargs="+", default=None,
                    help="compare these torch thread counts on one planning step (instead of the other measures)")
+    p.add_argument("--agreement", metavar="RECIPE_ARGS", default=None,
+                   help="also score the student against the teacher on val: recipes/train_world_model.py --evaluate "
+                        "STUDENT --distill-from WORLD_MODEL plus these options (one quoted string: data and latents)")
+    p.add_argument("--diagnostics", type=Path, nargs="+", default=[], metavar="DIR",
+                   help="recipes/diagnose.py directories where both were diagnosed: their paired-intervention rho")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "bench_planner.json")
     args = p.parse_args(argv)
     if args.threads is not None and (len(args.threads) < 2 or min(args.threads) < 1):
         p.error("--threads takes two or more thread counts >= 1")
+    if (args.agreement is not None or args.diagnostics) and (args.world_model is None or args.student is None):
+        p.error("--agreement and --diagnostics compare trained models: give --world-model and --student")
+    if args.threads is not None and (args.agreement is not None or args.diagnostics):
+        p.error("--threads measures thread counts only: run --agreement and --diagnostics without it")
+    agreement = {}  # first: a wrong data path or a missing diagnosis fails before the timing
+    if args.diagnostics:
+        agreement["ranking"] = ranking_agreement(args.world_model, args.student, args.diagnostics)
+    if args.agreement is not None:
+        agreement["recipe"] = recipe_agreement(args.world_model, args.student, args.agreement)
     budgets, repeats = (["cpu"], 1) if args.quick else (args.budgets, args.repeats)
     device = torch.device("cpu")
     torch.manual_seed(0)
@@ -287,6 +377,8 @@ def main(argv=None):
     report = {"benchmark": "bench_planner", "machine": machine_info(), "threads": torch.get_num_threads(),
               "model": str(args.world_model) if args.world_model else "untrained cpu preset",
               "student": str(args.student) if args.student else "untrained one-pass student", "results": results}
+    if agreement:
+        report["agreement"] = agreement
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, report)
     for r in results["cpu"] + results["tiny"]:
@@ -301,6 +393,16 @@ def main(argv=None):
                   f"{r['student_step_over_passes']:.2f}; compiled in bf16 {r['student_fast_step_s']:.3f} s = "
                   f"{r['student_fast_over_teacher']:.2f}x the teacher's eager step (goal <= 0.25), step/(its passes "
                   f"and contexts) {r['student_fast_step_over_passes_and_contexts']:.2f}")
+    if "recipe" in agreement:
+        a = agreement["recipe"]
+        print(f"agreement on val, 8 imagined steps: evidence MAE student {a['evidence_mae_8']:.3f}, teacher "
+              f"{a['teacher_evidence_mae_8']:.3f}; visibility AUROC student {a['visibility_auroc_8']:.3f}, teacher "
+              f"{a['teacher_visibility_auroc_8']:.3f}; student-teacher MAE {a['student_teacher_mae_8']:.3f}")
+    for row in agreement.get("ranking", []):
+        d = row["difference"]
+        print(f"paired-intervention rho, {' + '.join(row['families'])} ({row['states']} states): " + (
+            "no states" if d is None else f"student {row['student']:.3f}, teacher {row['teacher']:.3f}, "
+            f"difference {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]"))
     return report
 
 

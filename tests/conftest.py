@@ -26,21 +26,29 @@ def make_task():
         env.close()
 
 
-@pytest.fixture(scope="session")
-def recipe():
-    """``recipe("collect")``: the module ``recipes/collect.py`` (recipes are scripts, not a package)."""
+def _script_module(folder: str, name: str):
+    """The module of the script ``FOLDER/NAME.py`` (recipes and benchmarks are scripts, not packages)."""
     import importlib.util
     from pathlib import Path
 
-    def load(name):
-        spec = importlib.util.spec_from_file_location(f"recipe_{name}",
-                                                      Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
-        spec.loader.exec_module(module)
-        return module
+    spec = importlib.util.spec_from_file_location(f"{folder}_{name}",
+                                                  Path(__file__).resolve().parents[1] / folder / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
 
-    return load
+
+@pytest.fixture(scope="session")
+def recipe():
+    """``recipe("collect")``: the module ``recipes/collect.py``."""
+    return lambda name: _script_module("recipes", name)
+
+
+@pytest.fixture(scope="session")
+def bench():
+    """``bench("bench_planner")``: the module ``benchmarks/bench_planner.py``."""
+    return lambda name: _script_module("benchmarks", name)
 
 
 @pytest.fixture(scope="session")

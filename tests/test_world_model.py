@@ -95,7 +95,7 @@ def test_deterministic_imagination_is_one_pass_per_step():
     torch.testing.assert_close(out["latent"], again["latent"], rtol=0, atol=0)   # no noise
 
 
-def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data):
+def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tiny_data):
     """VAE -> latents -> transition training on a tiny data set; the same command again resumes (nothing is
     redone), another step count is refused (the schedule depends on it)."""
     import json
@@ -174,6 +174,12 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, tiny_data)
                                                       str(tmp_path / "wm" / "best")])
     assert both["teacher_evidence_mae_8"] == teacher_alone["evidence_mae_8"]   # the teacher at --teacher-steps 3
     assert both["student_teacher_mae_8"] > 0 and "evidence_mae_8" in both
+    # benchmarks/bench_planner.py --agreement runs the same evaluation in its own process
+    import shlex
+
+    benched = bench("bench_planner").recipe_agreement(tmp_path / "wm" / "best", tmp_path / "student" / "best",
+                                                      shlex.join(common[:-2]))
+    assert json.dumps(benched, sort_keys=True) == json.dumps(both, sort_keys=True)   # as text: NaN == NaN
     # --evaluate re-scores the best checkpoint on the same fixed val material
     figures = recipe("train_world_model").main(common + ["--evaluate", str(tmp_path / "wm" / "best")])
     recorded = min(second["history"], key=lambda h: h["evidence_mae_8"])
