@@ -8,7 +8,8 @@
 # student with it: results/student_val/student_vs_fp32_teacher.md (issue 24's test: the fast student against
 # today's teacher). Grow both with EPISODES=30 (60 episodes; the val stage runs the student first).
 # STAGE=rollout goes on from the trained student with --rollout-steps 4 (its own 4-step rollouts, from its weights)
-# into ROLLOUT_RUN, and plans it on the same val episodes as the student (ROLLOUT_LABEL in VAL_OUT).
+# into ROLLOUT_RUN, plans it on the same val episodes as the student (as student_rollout4 in VAL_OUT) and pairs
+# the two: VAL_OUT/rollout_vs_student.md.
 # Needs: `make data` (the student learns from the teacher on its rows) and the shipped checkpoints.
 # Takes: about 80 minutes of training on one core (1.2 s per step beside one other job), then about 1.5 min per
 #   student episode and 3 per teacher episode (100 steps, one core). Resumable at every stage.
