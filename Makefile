@@ -27,7 +27,7 @@ bench: setup
 	$(PY) benchmarks/bench_env.py --out benchmarks/results/bench_env.json
 	$(PY) benchmarks/bench_planner.py --out benchmarks/results/bench_planner.json
 
-# The shipped student against its teacher in one run (docs/planning.md): step times at the cpu and robot budgets,
+# The shipped student against its teacher in one run (docs/benchmarks.md): step times at the cpu and robot budgets,
 # their agreement on the val data of `make data`, and their paired-intervention rho on the banks of
 # `make diagnostics` (both models diagnosed there: recipes/experiments/world_model_scale.sh names them).
 bench-student: setup

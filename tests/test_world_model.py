@@ -174,7 +174,7 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tin
                                                       str(tmp_path / "wm" / "best")])
     assert both["teacher_evidence_mae_8"] == teacher_alone["evidence_mae_8"]   # the teacher at --teacher-steps 3
     assert both["student_teacher_mae_8"] > 0 and "evidence_mae_8" in both
-    # benchmarks/bench_planner.py --agreement runs the same evaluation in its own process
+    # benchmarks/bench_planner.py --agreement calls the same evaluation and gets the same figures
     import shlex
 
     benched = bench("bench_planner").recipe_agreement(tmp_path / "wm" / "best", tmp_path / "student" / "best",
