@@ -3,7 +3,7 @@
 # runs/wm_VARIANT_sSEED (full, w/o masking and the adapted NWM, three seeds each, the same budget), the
 # diagnostics of every run on a 64-state paired-intervention bank per family (results/diagnostics/FAMILY),
 # and the verdict table results/diagnostics/report.md (recipes/mask_verdict.py).
-# Needs: `make data` (the data and its latents). The shipped cst-wm and its student are diagnosed beside the runs
+# Needs: `make data` (the data and its latents). The shipped cst-wm and its student are diagnosed beside the runs.
 # Takes: hours per run (the shipped model trained 6,000 steps in 45 minutes on 2 cores; these are 16,000 steps
 #   each, nine runs), not yet timed at this scale; the banks and the diagnostics (about 3 minutes per model at
 #   16 states on one thread) grow with the 64 states per family.
