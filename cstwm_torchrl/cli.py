@@ -113,7 +113,8 @@ class Paired:
     """Also write the markdown here (and the numbers beside it, as .json)."""
     pair: tuple[str, ...] = ()
     """``CHANGED_LABEL=REFERENCE_LABEL``: pair these methods instead of the labels both directories ran (e.g. a
-    student in one directory with its teacher in the other)."""
+    student in one directory with its teacher in the other). Labels may hold ``=`` themselves (an objective's
+    fields): the split is at the ``=`` whose sides are labels of the two directories."""
 
     def comparison(self) -> tuple[str, dict]:
         """(the markdown, the numbers) of the comparison."""
@@ -130,9 +131,13 @@ class Paired:
         settings = differences(*({k: v for k, v in c.items() if k not in ignored} for c in configs),
                                defaults=SETTINGS_BEFORE_THEY_WERE_KEPT)  # what a setting a config predates ran
         records = [load_records(path) for path in (self.changed, self.reference)]
-        if any("=" not in p for p in self.pair):
-            raise SystemExit(f"cstwm paired: --pair takes CHANGED_LABEL=REFERENCE_LABEL, got {list(self.pair)}")
-        matched = dict(p.split("=", 1) for p in self.pair)
+        labels = [{r["label"] for r in rs} for rs in records]
+        splits = [[(p[:i], p[i + 1:]) for i, c in enumerate(p) if c == "="] for p in self.pair]
+        splits = [[s for s in options if s[0] in labels[0] and s[1] in labels[1]] or options for options in splits]
+        if any(len(options) != 1 for options in splits):
+            raise SystemExit(f"cstwm paired: --pair takes CHANGED_LABEL=REFERENCE_LABEL, labels of {self.changed} and "
+                             f"{self.reference}; got {list(self.pair)}")
+        matched = dict(options[0] for options in splits)
         if len(matched) != len(self.pair):
             raise SystemExit(f"cstwm paired: a changed label is paired twice in {list(self.pair)}")
         matched = matched or {label: label for label in dict.fromkeys(r["label"] for r in records[0])

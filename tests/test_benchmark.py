@@ -156,6 +156,13 @@ def test_cstwm_paired_compares_two_directories_method_by_method(tmp_path, capsys
     for pair, message in (("bc=pid", "with has no episodes of"), ("a", "takes CHANGED_LABEL=REFERENCE_LABEL")):
         with pytest.raises(SystemExit, match=message):
             main(["paired", str(tmp_path / "with"), str(tmp_path / "with"), "--pair", pair])
+    # labels that hold '=' (an objective's fields): split where both sides are labels of the directories
+    for label, tr in (("s:tracking,pursuit_weight=1", 0.7), ("s:tracking", 0.4)):
+        write_json(episode_path(tmp_path / "with", label, "hall", "test", "standard", 0),
+                   _record(label, "hall", "standard", 0, TR=tr, F=tr))
+    assert main(["paired", str(tmp_path / "with"), str(tmp_path / "with"),
+                 "--pair", "s:tracking,pursuit_weight=1=s:tracking"]) == 0
+    assert "| s:tracking,pursuit_weight=1 vs s:tracking | 1 | 0.30 [" in capsys.readouterr().out
 
 
 def test_summary_and_tables_on_hand_made_records():

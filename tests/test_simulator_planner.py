@@ -60,9 +60,11 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
         rollout(actions[0])
 
 
-def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
+@pytest.mark.parametrize("memories", [False, True])  # with the pursuit and blocked-motion terms, their memories
+def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=10)).robot_config
-    reward = TrackingReward(RewardConfig.preset("tracking", clearance_weight=2.0, clearance_margin=2.0), robot)  # every term counts
+    reward = TrackingReward(RewardConfig.preset("tracking", clearance_weight=2.0, clearance_margin=2.0,  # every term counts
+                                                pursuit_weight=float(memories), blocked_weight=float(memories)), robot)
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
     assert planner.denoising_passes == 0
@@ -70,6 +72,10 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     td = step(env, td, [0.2, 0.0, 0.1])
     planner.attach(task_of(env))
     state = start_state(torch.zeros(4, 16, 16), td["evidence_any"], td["pose"], td["prev_action"])
+    belief = torch.tensor([3.0, -2.0, 1.0])  # a last-seen point for the pursuit term, 3.6 m away
+    planes = torch.tensor([[td["pose"][0] + 0.1, td["pose"][1], 1.0, 0.0, 1.0]])  # a remembered wall just ahead
+    if memories:
+        state.update({"target_belief": belief, "blocked_planes": planes})
     out = planner(state)
     plan = out["plan_actions"]
     assert plan.shape == (3, 3) and out["plan_evidence"].shape == (3, 2)
@@ -86,7 +92,8 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real():
     displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
     previous = torch.cat([td["prev_action"][None], plan[:-1]])
     expected = reward(torch.stack(evidence), plan, previous, displacement, clearance=torch.stack(clearance),
-                      target_offset=torch.stack(offset)).sum()
+                      target_offset=torch.stack(offset), pose=poses[1:], target_belief=belief.expand(3, 3),
+                      blocked_planes=planes.expand(3, 1, 5)).sum()
     assert 0 < min(clearance) < 2.0  # within the (widened) margin: the clearance term is part of the return
     torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)
     torch.testing.assert_close(out["plan_evidence"], torch.stack(evidence), rtol=0, atol=0)

@@ -270,7 +270,7 @@ def method_weights(spec: MethodSpec, detector: str = "learned") -> dict[str, str
     preset whose weights were since changed are refused like records of other weights."""
     weights = {role: checkpoint_digest(path) for role, path in method_checkpoints(spec, detector).items()}
     if spec.plans and spec.objective != DEFAULT_OBJECTIVE:
-        settings = json.dumps(spec.reward.to_dict(), sort_keys=True)
+        settings = json.dumps(spec.reward.digest_dict(), sort_keys=True)
         weights["objective"] = hashlib.sha256(settings.encode()).hexdigest()[:16]
     return weights
 

@@ -8,6 +8,8 @@
 - :mod:`~cstwm_torchrl.planning.cem`: :class:`TrackingCEMPlanner`, the paper's CEM as an ``MPCPlannerBase``,
   configured by one :class:`PlannerConfig` (budget, rate limit, covariance, seed).
 - :mod:`~cstwm_torchrl.planning.simulator_cem`: the same CEM with the simulator as its world model.
+- :mod:`~cstwm_torchrl.planning.belief`: the planner's memories between steps (the target's last-seen point,
+  the half-planes where the robot's moves were cut), read by the objective's pursuit and blocked-motion terms.
 - :mod:`~cstwm_torchrl.planning.mpc`: :class:`MPCPolicy`, detector + encoder + planner as one policy.
 """
 

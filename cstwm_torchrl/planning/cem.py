@@ -47,7 +47,8 @@ from torchrl.modules.planners.common import MPCPlannerBase
 
 from cstwm_torchrl.options import parse_preset
 from cstwm_torchrl.world_model.diffusion import PRECISIONS
-from cstwm_torchrl.planning.world_model_env import STATE_KEYS, ImaginedTrackingEnv, check_start_state, imagine_candidates
+from cstwm_torchrl.planning.world_model_env import (STATE_KEYS, ImaginedTrackingEnv, carried_inputs, check_start_state,
+                                                    imagine_candidates)
 
 RATE_LIMITS = ("project", "penalise")  # TrackingCEMPlanner's rate_limit modes, the default first
 DEFAULT_BUDGET = "cpu"  # the budget of PlannerBudget()'s defaults; method labels leave it out
@@ -217,7 +218,9 @@ class TrackingCEMPlanner(MPCPlannerBase):
 
     Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
     [B]), with a budget of prior candidates ``prior_action`` [*B, 3] (a prior policy's action, e.g. the
-    BC baseline's, written by :class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), and, if present,
+    BC baseline's, written by :class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), with an objective that reads it
+    ``target_belief`` [*B, 3] and ``blocked_planes`` [*B, J, 5] (the memories of :mod:`~cstwm_torchrl.planning.belief`,
+    the same), and, if present,
     ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
     for that element; add TorchRL's ``InitTracker`` to a collector's env). Writes
     ``action`` [*B, 3], ``plan_actions`` [*B, T, 3] (the best sequence), ``plan_evidence``
@@ -242,6 +245,7 @@ class TrackingCEMPlanner(MPCPlannerBase):
         self.init_std, self.min_std, self.covariance = self.config.init_std, self.config.min_std, self.config.covariance
         self.warm_start, self.seed, self.evidence_key = self.config.warm_start, self.config.seed, evidence_key
         self.out_keys = ["action", "plan_actions", "plan_evidence", "plan_return"]
+        self.carried_keys = carried_inputs(env.world_model)  # start-state entries the objective reads
         high = self.action_spec.space.high
         self.register_buffer("action_high", torch.as_tensor(high, dtype=torch.float32).reshape(3), persistent=False)
         self.generator = None
@@ -407,7 +411,11 @@ class TrackingCEMPlanner(MPCPlannerBase):
         if tensordict.batch_dims > 1:
             raise ValueError(f"the planner takes a start state of batch () or [B], got {tuple(tensordict.batch_size)}")
         check_start_state(tensordict, self.env.state_spec)  # the boundary: a NaN here would plan a NaN action
-        state = tensordict.select(*STATE_KEYS)
+        missing = [k for k in self.carried_keys if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"the planner's objective reads {missing} from the start state, which has none "
+                           f"(MPCPolicy writes them with the memories of cstwm_torchrl.planning.belief)")
+        state = tensordict.select(*STATE_KEYS, *self.carried_keys)
         unbatched = tensordict.batch_dims == 0
         if unbatched:
             state = state.unsqueeze(0)

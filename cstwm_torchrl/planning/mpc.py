@@ -9,14 +9,18 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 3. with a budget of prior candidates (``PlannerBudget.prior_candidates``), a prior policy (default: the
    shipped BC baseline, :class:`~cstwm_torchrl.baselines.reactive.ReactivePolicy`) reads ``rgb`` and
    ``prev_action`` and writes ``prior_action``, the plan the planner samples part of its candidates around;
-4. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
+4. with an objective whose pursuit term is on, a :class:`~cstwm_torchrl.planning.belief.TargetBelief` reads
+   ``evidence``, ``evidence_box`` and ``pose`` and writes ``target_belief``, where the target was last seen;
+   with its blocked-motion term on, a :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` reads ``pose``
+   and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut;
+5. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
    and ``plan_return`` [*B, 1].
 
 Nothing privileged is read (unless the segmentation reference detector is chosen).
-The planner warm-starts from its previous plan; call :meth:`MPCPolicy.reset` at an
-episode start, or add TorchRL's ``InitTracker`` to the env (``is_init`` drops it).
+The planner warm-starts from its previous plan and the memories keep what they saw; call
+:meth:`MPCPolicy.reset` at an episode start (``InitTracker``'s ``is_init`` drops the warm start only).
 The benchmark runner (:mod:`cstwm_torchrl.evaluation`) runs it like every other method.
 
 Example:
@@ -38,6 +42,7 @@ from torch import nn
 
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
+from cstwm_torchrl.planning.belief import BlockedMotionMemory, TargetBelief
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
@@ -72,6 +77,23 @@ def prior_module(planner: TrackingCEMPlanner, prior: str | os.PathLike | None, d
     return TensorDictModule(PriorAction(policy), in_keys=["rgb", "prev_action"], out_keys=["prior_action"])
 
 
+def memory_modules(planner: TrackingCEMPlanner) -> list[TensorDictModule]:
+    """The modules writing the start-state memories that the planner's objective reads (``target_belief``,
+    ``blocked_planes``), with its :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot."""
+    if not planner.carried_keys:
+        return []
+    reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
+    config, robot = reward.config, reward.robot
+    built = {
+        "target_belief": lambda: TensorDictModule(TargetBelief(robot, config.memory_steps(robot)),
+                                                  in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
+        "blocked_planes": lambda: TensorDictModule(
+            BlockedMotionMemory(robot, config.memory_steps(robot, config.blocked_memory)),
+            in_keys=["pose", "prev_action"], out_keys=["blocked_planes"]),
+    }
+    return [built[key]() for key in planner.carried_keys]
+
+
 class MPCPolicy(TensorDictSequential):
     """Detector, encoder, optional prior policy and planner as one TorchRL policy module (see the module docstring).
 
@@ -94,8 +116,9 @@ class MPCPolicy(TensorDictSequential):
             raise ValueError(f"the planner's budget has {planner.budget.prior_candidates} prior candidates: "
                              + ("give a prior module" if prior is None else "a prior module is not used"))
         encoder = TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"])
-        super().__init__(detector, encoder, *([] if prior is None else [prior]), planner)
-        self.planner = planner
+        memories = memory_modules(planner)
+        super().__init__(detector, encoder, *([] if prior is None else [prior]), *memories, planner)
+        self.planner, self.memories = planner, [m.module for m in memories]
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
 
     @classmethod
@@ -174,9 +197,11 @@ class MPCPolicy(TensorDictSequential):
         return policy
 
     def reset(self, seed: int | None = None) -> None:
-        """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given); a tracking
-        detector (:class:`~cstwm_torchrl.data.detectors.TrackingEvidenceDetector`) drops its track."""
+        """A new episode: drop the warm start (and re-seed the planner, if ``seed`` is given) and the
+        memories; a tracking detector (:class:`~cstwm_torchrl.data.detectors.TrackingEvidenceDetector`) drops its track."""
         self.planner.reset(seed)
+        for memory in self.memories:
+            memory.reset()
         detector_reset = getattr(self.module[0], "reset", None)
         if detector_reset is not None:
             detector_reset()

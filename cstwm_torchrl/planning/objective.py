@@ -14,11 +14,13 @@ wording "the proxy is not a distance to obstacles"). Summed over t = 0..T-1 this
 paper's score of a candidate sequence. The limits come from the task's
 :class:`~cstwm_envs.robot.RobotConfig`; the weights and alpha default to the paper's.
 
-Two terms beyond the paper, each zero unless its weight is set (neither is in the ``paper``
+Four terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
 objective, :data:`OBJECTIVES`):
 
     - lambda_clr max(0, d_margin - c_{t+1}) / d_margin        (clearance)
     - beta_ctr H_vis |u_{t+1}|                                 (centring)
+    - beta_pur a [e_{t+1} + 1[e_{t+1} > 0] (1 - cos phi_{t+1}) / 2]   (pursuit)
+    - lambda_blk sum_j a_j 1[|p_{t+1} - q_j| < R] max(0, n_j . (p_{t+1} - q_j) + m) / m   (blocked motion)
 
 c_{t+1} is the robot disc's clearance (m) in the next state, its signed distance to the nearest
 obstacle or person (:meth:`cstwm_envs.world.PlanarWorld.clearance`): the term is lambda_clr at a
@@ -26,7 +28,17 @@ touch and falls linearly to zero at d_margin. A simulator planner reads it from 
 privileged ceiling), a world-model planner from a clearance head on the imagined state. u_{t+1} in
 [-1, 1] is the horizontal offset of the target's box centre from the image centre (:func:`box_offset`;
 0 without a box): a target drifting to an image edge costs up to beta_ctr, so candidates that turn
-toward it win before it leaves the view. The reward module's :attr:`TrackingReward.in_keys` name the
+toward it win before it leaves the view. The pursuit term chases where the target was last seen: g, a point
+in the odometry frame, and a = 1 while the target has been undetected for at most ``pursuit_memory`` seconds
+(``target_belief`` = (g_x, g_y, a), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief` from the
+detections and the odometry, constant over the imagined steps). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
+imagined pose's distance (m) beyond a stand-off d_stop, and phi_{t+1} the angle between its heading and the
+direction to g. The blocked-motion term keeps the imagined poses out of the half-planes n_j . (p - q_j) > 0
+where the robot's recent moves were cut (``blocked_planes``, rows (q_j, n_j, a_j) kept by
+:class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` from the odometry and the executed commands): a pose at
+the contact point costs lambda_blk, one m = ``blocked_margin`` back from it nothing, and only within R =
+:data:`BLOCKED_RADIUS` of q_j (a half-plane is a wall only near where it was met). The reward module's
+:attr:`TrackingReward.in_keys` name the
 state entries an objective reads, so a world model that cannot supply one is refused up front.
 
 Example:
@@ -35,6 +47,8 @@ Example:
     >>> r = reward(evidence, action, prev_action, displacement)   # [N, 2], [N, 3], [N, 3], [N] -> [N, 1]
     >>> TrackingReward(RewardConfig.parse("tracking,clearance_weight=2"), RobotConfig()).in_keys
     ['evidence', 'action', 'prev_action', 'displacement', 'clearance', 'target_offset']
+    >>> RewardConfig.parse("tracking,pursuit_weight=1,blocked_weight=1").inputs[-3:]
+    ('pose', 'target_belief', 'blocked_planes')
 """
 
 from __future__ import annotations
@@ -70,6 +84,14 @@ class RewardConfig:
         clearance_margin: d_margin in metres, the clearance from which the term is zero.
         centring_weight: beta_ctr, the centring term for a visible target at an image edge
             (beyond the paper; 0: off).
+        pursuit_weight: beta_pur, the pursuit term per metre beyond the stand-off (and for facing away
+            from the last-seen point) while the target is hidden (beyond the paper; 0: off).
+        pursuit_stop: d_stop in metres, the distance from the last-seen point within which the term is zero.
+        pursuit_memory: seconds after the last detection for which the pursuit term chases it (> 0).
+        blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
+            (beyond the paper; 0: off).
+        blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
+        blocked_memory: seconds a cut move is remembered (> 0).
 
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
@@ -87,6 +109,12 @@ class RewardConfig:
     clearance_weight: float = 0.0
     clearance_margin: float = 0.30
     centring_weight: float = 0.0
+    pursuit_weight: float = 0.0
+    pursuit_stop: float = 0.5
+    pursuit_memory: float = 6.0
+    blocked_weight: float = 0.0
+    blocked_margin: float = 0.1
+    blocked_memory: float = 5.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -98,6 +126,9 @@ class RewardConfig:
                              f"got {self.target_scale!r}")
         if not self.clearance_margin > 0:
             raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
+        for name in ("pursuit_memory", "blocked_memory", "blocked_margin"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "RewardConfig":
@@ -115,17 +146,39 @@ class RewardConfig:
 
     @property
     def inputs(self) -> tuple[str, ...]:
-        """The state entries this objective reads: the paper's four, then ``clearance`` and
-        ``target_offset`` when their terms are on."""
-        extra = (("clearance",) if self.clearance_weight > 0 else ()) + \
-                (("target_offset",) if self.centring_weight > 0 else ())
-        return REWARD_INPUTS + extra
+        """The state entries this objective reads: the paper's four, then those of the terms that are on
+        (``clearance``, ``target_offset``, the imagined ``pose``, ``target_belief``, ``blocked_planes``)."""
+        on = {"clearance": self.clearance_weight > 0, "target_offset": self.centring_weight > 0,
+              "pose": self.pursuit_weight > 0 or self.blocked_weight > 0, "target_belief": self.pursuit_weight > 0,
+              "blocked_planes": self.blocked_weight > 0}
+        return REWARD_INPUTS + tuple(key for key in TERM_INPUTS if on[key])
+
+    def memory_steps(self, robot: RobotConfig, seconds: float | None = None) -> int:
+        """``pursuit_memory`` (or ``seconds``) in control steps of ``robot`` (at least 1)."""
+        return max(1, round((self.pursuit_memory if seconds is None else seconds) / robot.dt))
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def digest_dict(self) -> dict:
+        """The settings that identify this objective's behaviour (what a record's objective digest covers):
+        every field, less the fields of the terms added after records existed (:data:`LATER_TERMS`) while their
+        weight is 0, so that every earlier objective keeps its digest."""
+        settings = self.to_dict()
+        for weight, fields in LATER_TERMS.items():
+            if settings[weight] == 0:
+                for name in (weight, *fields):
+                    del settings[name]
+        return settings
+
 
 REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
+# the extra terms' inputs, in the order TrackingReward takes them: read-outs of the imagined state, the imagined
+# pose, and the memories of the start state (cstwm_torchrl.planning.belief)
+TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes")
+BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
+LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),  # a term's weight: its other fields
+               "blocked_weight": ("blocked_margin", "blocked_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
@@ -197,7 +250,8 @@ class TrackingReward(nn.Module):
 
     def forward(self, evidence: torch.Tensor, action: torch.Tensor, prev_action: torch.Tensor,
                 displacement: torch.Tensor, *terms: torch.Tensor, clearance: torch.Tensor | None = None,
-                target_offset: torch.Tensor | None = None) -> torch.Tensor:
+                target_offset: torch.Tensor | None = None, pose: torch.Tensor | None = None,
+                target_belief: torch.Tensor | None = None, blocked_planes: torch.Tensor | None = None) -> torch.Tensor:
         # positional inputs after the paper's four are those of in_keys (a TensorDictModule passes them so)
         extra = self.config.inputs[len(REWARD_INPUTS):]
         if len(terms) > len(extra):
@@ -205,6 +259,8 @@ class TrackingReward(nn.Module):
                              f"inputs were given")
         given = dict(zip(extra, terms))
         clearance, target_offset = given.get("clearance", clearance), given.get("target_offset", target_offset)
+        pose, target_belief = given.get("pose", pose), given.get("target_belief", target_belief)
+        blocked_planes = given.get("blocked_planes", blocked_planes)
         if evidence.shape[-1] != 2 or evidence.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"evidence must be [..., 2] = (H_vis, H_area) with the action's batch shape "
                              f"{tuple(action.shape[:-1])}, got {tuple(evidence.shape)}")
@@ -221,7 +277,44 @@ class TrackingReward(nn.Module):
         if c.centring_weight > 0:
             target_offset = self._term_input("target_offset", target_offset, action)
             r = r - c.centring_weight * evidence[..., 0] * target_offset.abs()
+        if c.pursuit_weight > 0:
+            r = r - c.pursuit_weight * self.pursuit_cost(pose, target_belief, action)
+        if c.blocked_weight > 0:
+            r = r - c.blocked_weight * self.blocked_cost(pose, blocked_planes, action)
         return r.unsqueeze(-1)
+
+    def blocked_cost(self, pose: torch.Tensor | None, blocked_planes: torch.Tensor | None,
+                     action: torch.Tensor) -> torch.Tensor:
+        """sum_j a_j 1[|p - q_j| < R] max(0, n_j . (p - q_j) + m) / m of the module docstring for next poses
+        [..., 3] and half-planes [..., J, 5] = (q_x, q_y, n_x, n_y, a) (the action's batch shape) -> [...]."""
+        batch = action.shape[:-1]
+        if pose is None or blocked_planes is None:
+            raise ValueError("this objective's blocked-motion term is on but no pose or blocked_planes was given: the "
+                             "planner must pass the imagined pose and the start state's blocked_planes (MPCPolicy "
+                             "writes them)")
+        if pose.shape != (*batch, 3) or blocked_planes.shape[:-2] != batch or blocked_planes.shape[-1] != 5:
+            raise ValueError(f"pose must be [..., 3] and blocked_planes [..., J, 5] with the batch shape {tuple(batch)}, "
+                             f"got {tuple(pose.shape)} and {tuple(blocked_planes.shape)}")
+        offset = pose[..., None, :2] - blocked_planes[..., :2]
+        depth = (offset * blocked_planes[..., 2:4]).sum(-1) + self.config.blocked_margin
+        near = (offset.norm(dim=-1) < BLOCKED_RADIUS).to(depth.dtype)
+        return (blocked_planes[..., 4] * near * depth.clamp_min(0) / self.config.blocked_margin).sum(-1)
+
+    def pursuit_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
+                     action: torch.Tensor) -> torch.Tensor:
+        """a [e + 1[e > 0] (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
+        [..., 3] = (g_x, g_y, a) (both with the action's batch shape) -> [...]."""
+        for name, value in (("pose", pose), ("target_belief", target_belief)):
+            if value is None:
+                raise ValueError(f"this objective's pursuit term is on but no {name} was given: the planner must pass "
+                                 f"the imagined pose and the start state's target_belief (MPCPolicy writes it)")
+            if value.shape != (*action.shape[:-1], 3):
+                raise ValueError(f"{name} must be [..., 3] = {(*action.shape[:-1], 3)}, got {tuple(value.shape)}")
+        to_point = target_belief[..., :2] - pose[..., :2]
+        distance = to_point.norm(dim=-1)
+        excess = (distance - self.config.pursuit_stop).clamp_min(0)
+        facing = torch.cos(torch.atan2(to_point[..., 1], to_point[..., 0]) - pose[..., 2])
+        return target_belief[..., 2] * (excess + (excess > 0).to(excess.dtype) * (1 - facing) / 2)
 
     @staticmethod
     def _term_input(name: str, value: torch.Tensor | None, action: torch.Tensor) -> torch.Tensor:

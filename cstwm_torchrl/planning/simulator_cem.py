@@ -170,7 +170,8 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
         """Simulate every candidate and sum the objective over its simulated steps.
 
         Args:
-            state: the start state, batch [1] (``pose`` [1, 3] and ``prev_action`` [1, 3] are read).
+            state: the start state, batch [1] (``pose`` [1, 3] and ``prev_action`` [1, 3] are read, and
+                ``target_belief`` [1, 3] and ``blocked_planes`` [1, J, 5] for an objective that reads them).
             actions: [1, N, T, 3].
 
         Returns:
@@ -186,7 +187,10 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
         poses = torch.cat([start_pose, sim["pose"]], 1)
         displacement = (poses[:, 1:, :2] - poses[:, :-1, :2]).norm(dim=-1)
         previous = torch.cat([state.get("prev_action")[0].to(candidates).expand(n, 1, 3), candidates[:, :-1]], 1)
+        memories = {key: state.get(key)[0].to(candidates).expand(n, t, *state.get(key).shape[1:])
+                    for key in self.carried_keys}
         reward = self.reward(sim["evidence"], candidates, previous, displacement, clearance=sim["clearance"],
-                             target_offset=sim["target_offset"])[..., 0]  # [N, T]
+                             target_offset=sim["target_offset"], pose=sim["pose"].to(candidates),
+                             **memories)[..., 0]  # [N, T]
         reward[:, sim["steps"]:] = 0.0  # unsimulated steps past the episode's limit score alike
         return reward.sum(1)[None], sim["evidence"][None]

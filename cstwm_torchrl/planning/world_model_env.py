@@ -20,6 +20,11 @@ key                shape                 meaning
 ``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
 ``clearance``      [*N] float            c_{t+1}, the robot's clearance (m; only with a clearance read-out)
 ``target_offset``  [*N] float            u_{t+1}, the target box's offset in [-1, 1] (the same)
+``target_belief``  [*N, 3] float         (g_x, g_y, active): where the target was last seen (only for an
+                                         objective with the pursuit term; a start-state entry that no
+                                         imagined step changes, :data:`CARRIED_KEYS`)
+``blocked_planes`` [*N, J, 5] float      (q_x, q_y, n_x, n_y, active): half-planes where the robot's moves
+                                         were cut (the same, for the blocked-motion term)
 ``rgb``            [*N, S, S, 3] uint8   the decoded view (only with a decoder)
 =================  ====================  ===============================================
 
@@ -73,6 +78,9 @@ from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
+# start-state entries an objective may read that the imagined steps carry unchanged: the planner passes them
+# on when its objective reads them (the pursuit and blocked-motion terms' memories, cstwm_torchrl.planning.belief)
+CARRIED_KEYS = ("target_belief", "blocked_planes")
 
 
 class ImaginedStep(nn.Module):
@@ -257,12 +265,18 @@ def check_objective_inputs(transition: list[TensorDictModule], objective: list[T
     a start-state key, the action, or written by the ``transition`` modules or the kinematics, naming the
     missing ones: an objective whose clearance or centring term is on needs a world model that reads that
     value out of the imagined state."""
-    available = {*STATE_KEYS, "action", *(k for m in (*transition, objective[0]) for k in m.out_keys)}
+    available = {*STATE_KEYS, *CARRIED_KEYS, "action", *(k for m in (*transition, objective[0]) for k in m.out_keys)}
     missing = [key for key in objective[1].in_keys if key not in available]
     if missing:
         raise ValueError(f"the objective reads {missing}, which this world model's imagined state does not "
                          f"have (it has {sorted(available)}); plan with an objective without those "
                          f"terms (RewardConfig.preset('paper')) or add a read-out that writes them")
+
+
+def carried_inputs(world_model: nn.Module) -> tuple[str, ...]:
+    """The :data:`CARRIED_KEYS` that a world model's modules read (a start state must then hold them)."""
+    read = {k for m in world_model.modules() if isinstance(m, TensorDictModuleBase) for k in m.in_keys}
+    return tuple(k for k in CARRIED_KEYS if k in read)
 
 
 def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> list[TensorDictModule]:
@@ -607,7 +621,8 @@ def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase,
     Args:
         world_model: a step module writing root keys in place: the env's ``ImaginedTrackingEnv.world_model``
             (its ``WorldModel``'s ``step_module``), or :func:`world_model_modules`.
-        state: start states, batch [B] (``latent``, ``evidence``, ``pose``, ``prev_action``).
+        state: start states, batch [B] (``latent``, ``evidence``, ``pose``, ``prev_action``, and the
+            :data:`CARRIED_KEYS` it holds, which every step keeps).
         actions: [B, N, T, 3].
         keys: the keys to return after every step.
 
@@ -617,7 +632,7 @@ def imagine_candidates(world_model: TensorDictSequential, state: TensorDictBase,
     if actions.ndim != 4 or actions.shape[-1] != 3 or actions.shape[0] != state.shape[0]:
         raise ValueError(f"actions must be [B={state.shape[0]}, N, T, 3], got {tuple(actions.shape)}")
     b, n, t, _ = actions.shape
-    td = state.select(*STATE_KEYS).unsqueeze(1).expand(b, n).clone()
+    td = state.select(*STATE_KEYS, *(k for k in CARRIED_KEYS if k in state.keys())).unsqueeze(1).expand(b, n).clone()
     steps = {key: [] for key in keys}
     for step in range(t):
         td.set("action", actions[:, :, step])

@@ -1,0 +1,203 @@
+"""The pursuit term beyond the paper: the target belief's point and memory on hand-built detections, the
+term's values, a planner that it turns toward a hidden target's last-seen point, the MPC chain that keeps the
+belief, and CEM on the simulator scoring the term with the poses it simulated."""
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict.nn import TensorDictSequential
+
+from cstwm_envs.robot import RobotConfig
+from cstwm_torchrl.planning.belief import RANGE_CONSTANT, TargetBelief
+from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
+from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
+from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, Kinematics, objective_modules, start_state
+
+ROBOT = RobotConfig()
+HIDDEN = (torch.zeros(2), -torch.ones(4))  # no detection: evidence 0, the detectors' empty box
+
+
+def box_at(u, width=0.1):
+    """A box whose centre has horizontal offset u in [-1, 1] (image x = (u + 1) / 2)."""
+    centre = (u + 1) / 2
+    return torch.tensor([centre - width / 2, 0.2, centre + width / 2, 0.8])
+
+
+def test_the_belief_places_a_detection_by_its_box_and_scale_in_the_odometry_frame():
+    belief = TargetBelief(ROBOT, memory=3)
+    scale = 0.2  # sqrt(H_area): RANGE_CONSTANT / 0.2 metres away
+    # a box at the right edge of a 90-degree view is 45 degrees to the right of the heading
+    out = belief(torch.tensor([0.9, scale ** 2]), box_at(1.0), torch.tensor([1.0, 2.0, math.pi / 2]))
+    r, heading = RANGE_CONSTANT / scale, math.pi / 2 - math.pi / 4
+    torch.testing.assert_close(out, torch.tensor([1.0 + r * math.cos(heading), 2.0 + r * math.sin(heading), 0.0]))
+    # hidden: the point stays and the belief is active for `memory` steps, then silent
+    active = [belief(*HIDDEN, torch.tensor([5.0, 5.0, 0.0])) for _ in range(4)]
+    assert [a[2].item() for a in active] == [1.0, 1.0, 1.0, 0.0]
+    assert all(torch.equal(a[:2], out[:2]) for a in active)
+    # a detection below the visibility threshold is not one
+    assert belief(torch.tensor([0.3, scale ** 2]), box_at(0.0), torch.zeros(3))[2].item() == 0.0
+    # seen again at the image centre, straight ahead, then hidden: active about the new point
+    belief(torch.tensor([0.9, 0.25]), box_at(0.0), torch.zeros(3))
+    torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), torch.tensor([RANGE_CONSTANT / 0.5, 0.0, 1.0]))
+    belief.reset()  # a new episode: nothing remembered
+    assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(3))
+
+
+def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
+    belief = TargetBelief(ROBOT, memory=5)
+    evidence = torch.tensor([[0.9, 0.04], [0.0, 0.0]])
+    boxes = torch.stack([box_at(0.0), -torch.ones(4)])
+    belief(evidence, boxes, torch.zeros(2, 3))
+    out = belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(2, 3))
+    torch.testing.assert_close(out, torch.tensor([[RANGE_CONSTANT / 0.2, 0.0, 1.0], [0.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"evidence \[\*B, 2\], evidence_box \[\*B, 4\] and pose \[\*B, 3\]"):
+        belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(3))
+    with pytest.raises(ValueError, match="memory must be an integer >= 1"):
+        TargetBelief(ROBOT, memory=0)
+
+
+def test_the_pursuit_cost_is_the_distance_beyond_the_stand_off_and_the_heading_away():
+    config = RewardConfig.preset("paper", pursuit_weight=2.0, pursuit_stop=0.5)
+    assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(ROBOT) == 30
+    reward = TrackingReward(config, ROBOT)
+    point = torch.tensor([3.0, 0.0, 1.0])
+    poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi], [0.0, 0.0, math.pi / 2], [2.7, 0.0, math.pi]])
+    cost = reward.pursuit_cost(poses, point.expand(4, 3), torch.zeros(4, 3))
+    torch.testing.assert_close(cost, torch.tensor([2.5, 2.5 + 1.0, 2.5 + 0.5, 0.0]))  # within d_stop: nothing
+    inactive = reward.pursuit_cost(poses, torch.tensor([3.0, 0.0, 0.0]).expand(4, 3), torch.zeros(4, 3))
+    assert torch.equal(inactive, torch.zeros(4))
+    paper = TrackingReward(RewardConfig.preset("paper"), ROBOT)
+    args = (torch.zeros(4, 2), torch.zeros(4, 3), torch.zeros(4, 3), torch.zeros(4))
+    torch.testing.assert_close(reward(*args, pose=poses, target_belief=point.expand(4, 3))[:, 0],
+                               paper(*args)[:, 0] - 2.0 * cost)
+    with pytest.raises(ValueError, match="pursuit term is on but no target_belief was given"):
+        reward(*args, pose=poses)
+    with pytest.raises(ValueError, match="pursuit_memory must be > 0"):
+        RewardConfig.preset("paper", pursuit_memory=0.0)
+
+
+def pursuit_planner(config, seed=0):
+    env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(ROBOT, TrackingReward(config, ROBOT))),
+                              (1, 1, 1), ROBOT)
+    return TrackingCEMPlanner(env, PlannerBudget(horizon=4, candidates=64, elites=8, iterations=3), seed=seed)
+
+
+def test_the_pursuit_term_turns_the_planner_toward_where_the_hidden_target_was_seen():
+    # the target was last seen 3 m to the robot's left; nothing is in view, whatever the robot does
+    state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))
+    paper = pursuit_planner(RewardConfig.preset("paper"))(state.clone())
+    assert paper["plan_return"].item() == pytest.approx(-4 * RewardConfig.preset("paper").target_scale)  # all alike
+    with pytest.raises(KeyError, match=r"reads \['target_belief'\] from the start state"):
+        pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0))(state.clone())
+    state.set("target_belief", torch.tensor([0.0, 3.0, 1.0]))
+    for seed in range(3):
+        out = pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0), seed)(state.clone())
+        assert out["action"][2] > 0.2 and out["action"][1] > 0  # turns left and moves left at once
+        final = state["pose"]
+        for action in out["plan_actions"]:
+            final = Kinematics(ROBOT)(final, action)[0]
+        assert (final[:2] - state["target_belief"][:2]).norm() < 3.0 - 0.2 and final[2] > 0.2  # nearer, facing it more
+
+
+def test_the_mpc_policy_keeps_a_belief_only_for_an_objective_that_reads_it():
+    from tensordict import TensorDict
+
+    from cstwm_torchrl.planning.mpc import MPCPolicy
+
+    policy = MPCPolicy.on_simulator(ROBOT, reward=RewardConfig.preset("tracking", pursuit_weight=1.0,
+                                                                      pursuit_memory=1.0))
+    [belief] = policy.memories
+    assert isinstance(belief, TargetBelief) and belief.memory == 5  # 1 s of 0.2 s steps
+    assert policy.planner.carried_keys == ("target_belief",)
+    assert MPCPolicy.on_simulator(ROBOT, reward=RewardConfig.preset("tracking")).memories == []
+    # the chain's belief module reads the detector's outputs and the odometry
+    module = next(m for m in policy.module if getattr(m, "module", None) is belief)
+    assert module.in_keys == ["evidence", "evidence_box", "pose"] and module.out_keys == ["target_belief"]
+    seen = TensorDict(evidence=torch.tensor([0.9, 0.04]), evidence_box=box_at(0.0), pose=torch.zeros(3))
+    module(seen)
+    hidden = module(TensorDict(evidence=HIDDEN[0], evidence_box=HIDDEN[1], pose=torch.zeros(3)))
+    torch.testing.assert_close(hidden["target_belief"], torch.tensor([RANGE_CONSTANT / 0.2, 0.0, 1.0]))
+    policy.reset()
+    assert belief.point is None
+
+
+# --------------------------------------------------------------------------- blocked motion
+def test_blocked_motion_memory_records_the_walls_the_odometry_met_and_nothing_else():
+    import numpy as np
+
+    from cstwm_envs.geometry import Box, ObstacleMap
+    from cstwm_envs.world import PlanarWorld
+    from cstwm_torchrl.planning.belief import BlockedMotionMemory
+
+    wall = ObstacleMap(boxes=[Box((5.0, 5.0), (0.1, 3.0))], bounds=(0.0, 0.0, 10.0, 10.0))  # face at x = 4.9
+    world = PlanarWorld(ROBOT, wall, np.array([3.0, 5.0, 0.0]), [np.array([[8.5, 1.0], [8.5, 1.0]])], [np.zeros(60)],
+                        np.zeros(1), contact="slide")
+    memory = BlockedMotionMemory(ROBOT, memory=2, slots=2)
+    pose = lambda: torch.as_tensor(world.robot_pose, dtype=torch.float32)  # the world frame as odometry
+    executed = lambda: torch.as_tensor(world.prev_action, dtype=torch.float32)
+    out = memory(pose(), executed())
+    action = np.array([1.0, 0.5, 0.2])  # toward the wall and along it, turning
+    contacts = []
+    for _ in range(12):
+        world.prev_action = action.copy()  # no rate limit: every step executes the command
+        world.step(action)
+        out = memory(pose(), executed())
+        contacts.append(world.contact)
+        if not world.contact:
+            assert out[0, 4] == 0 or not contacts[-2]  # free moves add nothing
+    assert not contacts[0] and contacts[-1]            # it reached the wall and slides along it
+    q, n = out[0, :2], out[0, 2:4]
+    torch.testing.assert_close(q, pose()[:2])          # the newest plane is where the robot is
+    assert n[0] > 0.99 and out[0, 4] == 1 and out[1, 4] == 1  # pointing into the wall (+x), two kept
+    world.prev_action = np.array([-1.0, 0.0, 0.0])     # back off: free again
+    for step in range(3):
+        world.step(world.prev_action)
+        out = memory(pose(), executed())
+        assert not world.contact
+    assert out[:, 4].sum() == 0                         # forgotten after `memory` steps
+    memory.reset()
+    assert memory.planes is None
+
+
+def test_the_blocked_cost_is_the_depth_into_a_nearby_remembered_half_plane():
+    config = RewardConfig.preset("paper", blocked_weight=3.0, blocked_margin=0.1)
+    assert config.inputs[-2:] == ("pose", "blocked_planes")
+    reward = TrackingReward(config, ROBOT)
+    planes = torch.tensor([[2.0, 0.0, 1.0, 0.0, 1.0], [2.0, 0.0, 0.0, 1.0, 0.0]])  # a wall ahead; an inactive one
+    poses = torch.tensor([[2.0, 0.0, 0.0], [1.9, 0.0, 0.0], [2.05, 0.0, 0.0], [1.95, 0.5, 0.0], [2.05, 1.5, 0.0]])
+    cost = reward.blocked_cost(poses, planes.expand(5, 2, 5), torch.zeros(5, 3))
+    torch.testing.assert_close(cost, torch.tensor([1.0, 0.0, 1.5, 0.5, 0.0]))  # too far along the wall: no wall
+    with pytest.raises(ValueError, match="blocked-motion term is on but no pose or blocked_planes"):
+        reward(torch.zeros(5, 2), torch.zeros(5, 3), torch.zeros(5, 3), torch.zeros(5), pose=poses)
+
+
+def test_the_blocked_term_keeps_the_planner_off_the_wall_it_just_met():
+    # the robot's last forward move was cut by a wall 0 m ahead; the target in view whatever it does
+    from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE
+
+    state = start_state(torch.zeros(1, 1, 1), torch.tensor([1.0, TASK_TARGET_SCALE ** 2]), torch.zeros(3),
+                        torch.tensor([1.0, 0.0, 0.0]))
+    state.set("blocked_planes", torch.tensor([[0.0, 0.0, 1.0, 0.0, 1.0]]))
+    for seed in range(3):
+        out = pursuit_planner(RewardConfig.preset("paper", blocked_weight=1.0), seed)(state.clone())
+        final = state["pose"]
+        for action in out["plan_actions"]:
+            final = Kinematics(ROBOT)(final, action)[0]
+            assert final[0] < 0.11  # no deeper than the first step's least forward motion (0.5 m/s for 0.2 s)
+        assert out["action"][0] == pytest.approx(1.0 - ROBOT.delta_max, abs=0.02)  # brakes as hard as allowed
+        assert final[0] < 0  # and ends the plan backed off the wall
+
+
+def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_were():
+    from cstwm_torchrl.evaluation.methods import method_weights
+    from cstwm_torchrl.evaluation import MethodSpec
+    from cstwm_torchrl.files import read_json
+
+    config = Path(__file__).resolve().parents[1] / "results/student_val/config.json"
+    committed = read_json(config)["weights"]["cst-wm:tracking"]["objective"]
+    assert method_weights(MethodSpec.parse("cst-wm:tracking"))["objective"] == committed
+    on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{field}=1"))["objective"]
+          for field in ("pursuit_weight", "blocked_weight")}
+    assert committed not in on and len(on) == 2
