@@ -15,7 +15,7 @@ PY=${PY:-.venv/bin/python}                                        # the project'
 OUT=${OUT:-results/pursuit_val}                                   # the record store and report
 MODEL=${MODEL:-student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled}  # the planner, without objective
 BASE=${BASE:-tracking}                                            # the objective every setting is paired with
-SETTINGS=${SETTINGS:-tracking,pursuit_weight=1}                   # objectives to compare with BASE
+SETTINGS=${SETTINGS:-tracking,pursuit_weight=1 tracking,pursuit_weight=1,blocked_weight=1}  # compared with BASE
 EPISODES=${EPISODES:-8}                                           # per family
 MAX_STEPS=${MAX_STEPS:-100}                                       # the objective sweep's episode length
 JOBS=${JOBS:-2}                                                   # settings planned at once
