@@ -60,7 +60,7 @@ def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
 
 def test_the_pursuit_cost_is_the_distance_beyond_the_stand_off_and_the_heading_away():
     config = RewardConfig.preset("paper", pursuit_weight=2.0, pursuit_stop=0.5)
-    assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(ROBOT) == 30
+    assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(config.pursuit_memory, ROBOT) == 30
     reward = TrackingReward(config, ROBOT)
     point = torch.tensor([3.0, 0.0, 1.0])
     poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi], [0.0, 0.0, math.pi / 2], [2.7, 0.0, math.pi]])

@@ -28,13 +28,13 @@ import math
 import torch
 from torch import nn
 
-from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.robot import RobotConfig, integrate_pose
+from cstwm_torchrl.data.detectors import is_visible
 from cstwm_torchrl.planning.objective import box_offset
 
 # k of r = k / sqrt(H_area) for the shipped RGB detector at 64 px: the median of distance * sqrt(H_area)
 # over 769 detections of 8 val expert episodes (both families) was 0.393 (0.39-0.43 from 0.5 m to 3 m;
-# the estimate's median relative error 7%). The measurement: docs/planning.md, "The pursuit term".
+# the estimate's median relative error 7%). The measurement: docs/planning.md, "Two memories".
 RANGE_CONSTANT = 0.39
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
 
@@ -86,7 +86,7 @@ class TargetBelief(nn.Module):
         if self.point is None or self.point.shape[0] != b or self.point.device != pose.device:
             self.point = pose.new_zeros(b, 2)
             self.unseen = torch.full((b,), self.memory + 1, dtype=torch.long, device=pose.device)
-        seen = (evidence[:, 0] >= VISIBILITY_THRESHOLD) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
+        seen = is_visible(evidence[:, 0]) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
         distance = (self.range_constant / evidence[:, 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
         point = pose[:, :2] + distance[:, None] * torch.stack([heading.cos(), heading.sin()], -1)

@@ -85,10 +85,10 @@ def memory_modules(planner: TrackingCEMPlanner) -> list[TensorDictModule]:
     reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
     config, robot = reward.config, reward.robot
     built = {
-        "target_belief": lambda: TensorDictModule(TargetBelief(robot, config.memory_steps(robot)),
+        "target_belief": lambda: TensorDictModule(TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot)),
                                                   in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
         "blocked_planes": lambda: TensorDictModule(
-            BlockedMotionMemory(robot, config.memory_steps(robot, config.blocked_memory)),
+            BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),
             in_keys=["pose", "prev_action"], out_keys=["blocked_planes"]),
     }
     return [built[key]() for key in planner.carried_keys]

@@ -153,9 +153,10 @@ class RewardConfig:
               "blocked_planes": self.blocked_weight > 0}
         return REWARD_INPUTS + tuple(key for key in TERM_INPUTS if on[key])
 
-    def memory_steps(self, robot: RobotConfig, seconds: float | None = None) -> int:
-        """``pursuit_memory`` (or ``seconds``) in control steps of ``robot`` (at least 1)."""
-        return max(1, round((self.pursuit_memory if seconds is None else seconds) / robot.dt))
+    @staticmethod
+    def memory_steps(seconds: float, robot: RobotConfig) -> int:
+        """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``) in control steps of ``robot`` (>= 1)."""
+        return max(1, round(seconds / robot.dt))
 
     def to_dict(self) -> dict:
         return asdict(self)
