@@ -1,6 +1,7 @@
-"""The pursuit term beyond the paper: the target belief's point and memory on hand-built detections, the
-term's values, a planner that it turns toward a hidden target's last-seen point, the MPC chain that keeps the
-belief, and CEM on the simulator scoring the term with the poses it simulated."""
+"""The pursuit, range and blocked-motion terms beyond the paper: the target belief's point and memory on
+hand-built detections, the terms' values, planners that they turn toward a hidden target's last-seen point,
+hold at the following distance from a detected one and keep off a wall just met, the MPC chain that keeps the
+memories, and the record digests."""
 
 import math
 from pathlib import Path
@@ -31,18 +32,18 @@ def test_the_belief_places_a_detection_by_its_box_and_scale_in_the_odometry_fram
     # a box at the right edge of a 90-degree view is 45 degrees to the right of the heading
     out = belief(torch.tensor([0.9, scale ** 2]), box_at(1.0), torch.tensor([1.0, 2.0, math.pi / 2]))
     r, heading = RANGE_CONSTANT / scale, math.pi / 2 - math.pi / 4
-    torch.testing.assert_close(out, torch.tensor([1.0 + r * math.cos(heading), 2.0 + r * math.sin(heading), 0.0]))
+    torch.testing.assert_close(out, torch.tensor([1.0 + r * math.cos(heading), 2.0 + r * math.sin(heading), 0.0, 1.0]))
     # hidden: the point stays and the belief is active for `memory` steps, then silent
     active = [belief(*HIDDEN, torch.tensor([5.0, 5.0, 0.0])) for _ in range(4)]
-    assert [a[2].item() for a in active] == [1.0, 1.0, 1.0, 0.0]
+    assert [a[2:].tolist() for a in active] == [[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]
     assert all(torch.equal(a[:2], out[:2]) for a in active)
     # a detection below the visibility threshold is not one
-    assert belief(torch.tensor([0.3, scale ** 2]), box_at(0.0), torch.zeros(3))[2].item() == 0.0
+    assert belief(torch.tensor([0.3, scale ** 2]), box_at(0.0), torch.zeros(3))[2:].tolist() == [0.0, 0.0]
     # seen again at the image centre, straight ahead, then hidden: active about the new point
     belief(torch.tensor([0.9, 0.25]), box_at(0.0), torch.zeros(3))
-    torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), torch.tensor([RANGE_CONSTANT / 0.5, 0.0, 1.0]))
+    torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), torch.tensor([RANGE_CONSTANT / 0.5, 0.0, 1.0, 0.0]))
     belief.reset()  # a new episode: nothing remembered
-    assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(3))
+    assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(4))
 
 
 def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
@@ -51,31 +52,76 @@ def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
     boxes = torch.stack([box_at(0.0), -torch.ones(4)])
     belief(evidence, boxes, torch.zeros(2, 3))
     out = belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(2, 3))
-    torch.testing.assert_close(out, torch.tensor([[RANGE_CONSTANT / 0.2, 0.0, 1.0], [0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(out, torch.tensor([[RANGE_CONSTANT / 0.2, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
     with pytest.raises(ValueError, match=r"evidence \[\*B, 2\], evidence_box \[\*B, 4\] and pose \[\*B, 3\]"):
         belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(3))
     with pytest.raises(ValueError, match="memory must be an integer >= 1"):
         TargetBelief(ROBOT, memory=0)
 
 
+def assert_the_reward_is_the_papers_less(reward, cost, term, poses, belief):
+    """``reward`` over 4 steps with nothing in view is the paper's less ``cost``, and refuses a missing belief;
+    returns the paper's four inputs."""
+    args = (torch.zeros(4, 2), torch.zeros(4, 3), torch.zeros(4, 3), torch.zeros(4))
+    paper = TrackingReward(RewardConfig.preset("paper"), ROBOT)
+    torch.testing.assert_close(reward(*args, pose=poses, target_belief=belief)[:, 0], paper(*args)[:, 0] - cost)
+    with pytest.raises(ValueError, match=f"{term} term is on but no target_belief was given"):
+        reward(*args, pose=poses)
+    return args
+
+
 def test_the_pursuit_cost_is_the_distance_beyond_the_stand_off_and_the_heading_away():
     config = RewardConfig.preset("paper", pursuit_weight=2.0, pursuit_stop=0.5)
     assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(config.pursuit_memory, ROBOT) == 30
     reward = TrackingReward(config, ROBOT)
-    point = torch.tensor([3.0, 0.0, 1.0])
+    point = torch.tensor([3.0, 0.0, 1.0, 0.0])
     poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi], [0.0, 0.0, math.pi / 2], [2.7, 0.0, math.pi]])
-    cost = reward.pursuit_cost(poses, point.expand(4, 3), torch.zeros(4, 3))
+    cost = reward.pursuit_cost(poses, point.expand(4, 4), torch.zeros(4, 3))
     torch.testing.assert_close(cost, torch.tensor([2.5, 2.5 + 1.0, 2.5 + 0.5, 0.0]))  # within d_stop: nothing
-    inactive = reward.pursuit_cost(poses, torch.tensor([3.0, 0.0, 0.0]).expand(4, 3), torch.zeros(4, 3))
-    assert torch.equal(inactive, torch.zeros(4))
-    paper = TrackingReward(RewardConfig.preset("paper"), ROBOT)
-    args = (torch.zeros(4, 2), torch.zeros(4, 3), torch.zeros(4, 3), torch.zeros(4))
-    torch.testing.assert_close(reward(*args, pose=poses, target_belief=point.expand(4, 3))[:, 0],
-                               paper(*args)[:, 0] - 2.0 * cost)
-    with pytest.raises(ValueError, match="pursuit term is on but no target_belief was given"):
-        reward(*args, pose=poses)
+    inactive = reward.pursuit_cost(poses, torch.tensor([3.0, 0.0, 0.0, 1.0]).expand(4, 4), torch.zeros(4, 3))
+    assert torch.equal(inactive, torch.zeros(4))  # a detected target is not pursued
+    args = assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "pursuit", poses, point.expand(4, 4))
+    with pytest.raises(ValueError, match=r"target_belief must be \[..., 4\]"):
+        reward(*args, pose=poses, target_belief=point[:3].expand(4, 3))
     with pytest.raises(ValueError, match="pursuit_memory must be > 0"):
         RewardConfig.preset("paper", pursuit_memory=0.0)
+
+
+def test_the_range_cost_is_the_distance_off_the_following_distance_and_the_heading_away():
+    from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE
+
+    config = RewardConfig.preset("paper", range_weight=2.0)
+    assert config.inputs[-2:] == ("pose", "target_belief")
+    reward = TrackingReward(config, ROBOT)
+    assert reward.following_distance == pytest.approx(RANGE_CONSTANT / TASK_TARGET_SCALE)  # 1.56 m
+    r = reward.following_distance
+    detected = torch.tensor([3.0, 0.0, 0.0, 1.0])
+    poses = torch.tensor([[3.0 - r, 0.0, 0.0], [0.0, 0.0, 0.0], [2.5, 0.0, 0.0], [3.0 - r, 0.0, math.pi / 2]])
+    cost = reward.range_cost(poses, detected.expand(4, 4), torch.zeros(4, 3))
+    # at r* facing it: nothing; too far and too close alike; r* away, facing 90 degrees off: half
+    torch.testing.assert_close(cost, torch.tensor([0.0, 3.0 - r, r - 0.5, 0.5]))
+    hidden = reward.range_cost(poses, torch.tensor([3.0, 0.0, 1.0, 0.0]).expand(4, 4), torch.zeros(4, 3))
+    assert torch.equal(hidden, torch.zeros(4))  # a hidden target is the pursuit term's
+    assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "range", poses, detected.expand(4, 4))
+    with pytest.raises(ValueError, match="range_weight needs target_scale > 0"):
+        RewardConfig.preset("paper", range_weight=1.0, target_scale=0.0)
+
+
+@pytest.mark.parametrize("ahead", [3.0, 0.8])
+def test_the_range_term_closes_in_on_a_far_target_and_backs_off_a_near_one(ahead):
+    # the target is detected straight ahead; the imagined views tell nothing apart (a model that imagines
+    # no change of scale), so only the range term ranks the candidates
+    state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))
+    state.set("target_belief", torch.tensor([ahead, 0.0, 0.0, 1.0]))
+    r = TrackingReward(RewardConfig.preset("paper", range_weight=1.0), ROBOT).following_distance
+    for seed in range(3):
+        out = pursuit_planner(RewardConfig.preset("paper", range_weight=1.0), seed)(state.clone())
+        final = state["pose"]
+        for action in out["plan_actions"]:
+            final = Kinematics(ROBOT)(final, action)[0]
+        gap = ahead - final[0]
+        assert abs(gap - r) < abs(ahead - r) - 0.2 and abs(final[2]) < 0.3  # nearer r*, still facing it
+        assert (out["action"][0] > 0.2) == (ahead > r) and (out["action"][0] < -0.2) == (ahead < r)
 
 
 def pursuit_planner(config, seed=0):
@@ -91,7 +137,7 @@ def test_the_pursuit_term_turns_the_planner_toward_where_the_hidden_target_was_s
     assert paper["plan_return"].item() == pytest.approx(-4 * RewardConfig.preset("paper").target_scale)  # all alike
     with pytest.raises(KeyError, match=r"reads \['target_belief'\] from the start state"):
         pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0))(state.clone())
-    state.set("target_belief", torch.tensor([0.0, 3.0, 1.0]))
+    state.set("target_belief", torch.tensor([0.0, 3.0, 1.0, 0.0]))
     for seed in range(3):
         out = pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0), seed)(state.clone())
         assert out["action"][2] > 0.2 and out["action"][1] > 0  # turns left and moves left at once
@@ -118,7 +164,7 @@ def test_the_mpc_policy_keeps_a_belief_only_for_an_objective_that_reads_it():
     seen = TensorDict(evidence=torch.tensor([0.9, 0.04]), evidence_box=box_at(0.0), pose=torch.zeros(3))
     module(seen)
     hidden = module(TensorDict(evidence=HIDDEN[0], evidence_box=HIDDEN[1], pose=torch.zeros(3)))
-    torch.testing.assert_close(hidden["target_belief"], torch.tensor([RANGE_CONSTANT / 0.2, 0.0, 1.0]))
+    torch.testing.assert_close(hidden["target_belief"], torch.tensor([RANGE_CONSTANT / 0.2, 0.0, 1.0, 0.0]))
     policy.reset()
     assert belief.point is None
 
@@ -199,5 +245,5 @@ def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_w
     committed = read_json(config)["weights"]["cst-wm:tracking"]["objective"]
     assert method_weights(MethodSpec.parse("cst-wm:tracking"))["objective"] == committed
     on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{field}=1"))["objective"]
-          for field in ("pursuit_weight", "blocked_weight")}
-    assert committed not in on and len(on) == 2
+          for field in ("pursuit_weight", "range_weight", "blocked_weight")}
+    assert committed not in on and len(on) == 3

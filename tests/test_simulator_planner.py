@@ -60,11 +60,12 @@ def test_rollout_restores_the_episode_and_reads_what_stepping_reads():
         rollout(actions[0])
 
 
-@pytest.mark.parametrize("memories", [False, True])  # with the pursuit and blocked-motion terms, their memories
+@pytest.mark.parametrize("memories", [False, True])  # with the pursuit, range and blocked-motion terms, their memories
 def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     robot = task_of(make_env("hall", "val", image_size=SIZE, max_episode_steps=10)).robot_config
     reward = TrackingReward(RewardConfig.preset("tracking", clearance_weight=2.0, clearance_margin=2.0,  # every term counts
-                                                pursuit_weight=float(memories), blocked_weight=float(memories)), robot)
+                                                pursuit_weight=float(memories), range_weight=float(memories),
+                                                blocked_weight=float(memories)), robot)
     budget = PlannerBudget(horizon=3, candidates=6, elites=2, iterations=2, sampling_steps=1)
     planner = SimulatorCEMPlanner(load_detector("segmentation"), reward, budget, seed=1, rate_limit="project")
     assert planner.denoising_passes == 0
@@ -72,7 +73,7 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     td = step(env, td, [0.2, 0.0, 0.1])
     planner.attach(task_of(env))
     state = start_state(torch.zeros(4, 16, 16), td["evidence_any"], td["pose"], td["prev_action"])
-    belief = torch.tensor([3.0, -2.0, 1.0])  # a last-seen point for the pursuit term, 3.6 m away
+    belief = torch.tensor([3.0, -2.0, 1.0, 1.0])  # a last-seen point 3.6 m away for both the pursuit and range terms
     planes = torch.tensor([[td["pose"][0] + 0.1, td["pose"][1], 1.0, 0.0, 1.0]])  # a remembered wall just ahead
     if memories:
         state.update({"target_belief": belief, "blocked_planes": planes})
@@ -92,7 +93,7 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
     previous = torch.cat([td["prev_action"][None], plan[:-1]])
     expected = reward(torch.stack(evidence), plan, previous, displacement, clearance=torch.stack(clearance),
-                      target_offset=torch.stack(offset), pose=poses[1:], target_belief=belief.expand(3, 3),
+                      target_offset=torch.stack(offset), pose=poses[1:], target_belief=belief.expand(3, 4),
                       blocked_planes=planes.expand(3, 1, 5)).sum()
     assert 0 < min(clearance) < 2.0  # within the (widened) margin: the clearance term is part of the return
     torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)

@@ -1,5 +1,5 @@
 """What the planner remembers between steps, in the odometry frame: where the target was last seen (the
-objective's pursuit term) and where the robot's own motion was cut (its blocked-motion term).
+objective's pursuit and range terms) and where the robot's own motion was cut (its blocked-motion term).
 
 The paper's objective scores only what the imagined views show. Once the target is hidden, a
 weak world model imagines nothing that tells the planner where to go, and the robot wanders
@@ -10,15 +10,15 @@ target's position g at its last detection, from the detector's box and the odome
 
 with the robot's odometry pose (p, psi), the box's horizontal offset u in [-1, 1]
 (:func:`~cstwm_torchrl.planning.objective.box_offset`) and the range constant k
-(:data:`RANGE_CONSTANT`). While the target stays undetected for at most ``memory`` steps, the
-belief is active and the objective's pursuit term draws the imagined poses toward g; a detection
-updates g and silences the term (the evidence terms then track). No map, depth or privileged
+(:data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`). While the target is detected, the objective's
+range term holds the imagined poses at the following distance from g and facing it; while it stays undetected
+for at most ``memory`` steps, the pursuit term draws them toward g instead; a detection updates g. No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
 :class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves.
 
 Example:
     >>> belief = TargetBelief(RobotConfig(), memory=30)
-    >>> belief(evidence, box, pose)          # [*B, 2], [*B, 4], [*B, 3] -> target_belief [*B, 3] = (g_x, g_y, active)
+    >>> belief(evidence, box, pose)   # [*B, 2], [*B, 4], [*B, 3] -> target_belief [*B, 4] = (g_x, g_y, hidden, seen)
 """
 
 from __future__ import annotations
@@ -30,12 +30,8 @@ from torch import nn
 
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import is_visible
-from cstwm_torchrl.planning.objective import box_offset
+from cstwm_torchrl.planning.objective import RANGE_CONSTANT, box_offset
 
-# k of r = k / sqrt(H_area) for the shipped RGB detector at 64 px: the median of distance * sqrt(H_area)
-# over 769 detections of 8 val expert episodes (both families) was 0.393 (0.39-0.43 from 0.5 m to 3 m;
-# the estimate's median relative error 7%). The measurement: docs/planning.md, "Two memories".
-RANGE_CONSTANT = 0.39
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
 
 
@@ -48,18 +44,18 @@ class TargetBelief(nn.Module):
         range_constant: k of the range estimate r = k / sqrt(H_area) (m).
 
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
-    detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 3] = (g_x, g_y, active),
-    active 1 while the target is undetected and was detected within ``memory`` steps, else 0 (then g is
-    the last one, or 0 before any detection). The state is per batch element; :meth:`reset` at an episode
+    detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 4] = (g_x, g_y, hidden,
+    seen): seen 1 when the target is detected in this view; hidden 1 while it is undetected and was detected
+    within ``memory`` steps (g is then the last detection's point, or 0 before any detection). The state is per batch element; :meth:`reset` at an episode
     start (a batch of another size also starts afresh).
 
     Example:
         >>> belief = TargetBelief(RobotConfig())
         >>> seen = belief(torch.tensor([0.9, 0.0625]), torch.tensor([0.45, 0.2, 0.55, 0.8]), torch.zeros(3))
-        >>> seen                                           # 1.56 m ahead, detected now: not active
-        tensor([1.5600, 0.0000, 0.0000])
-        >>> belief(torch.zeros(2), -torch.ones(4), torch.zeros(3))[2]   # hidden: chase the last point
-        tensor(1.)
+        >>> seen                                           # 1.56 m ahead, detected now
+        tensor([1.5600, 0.0000, 0.0000, 1.0000])
+        >>> belief(torch.zeros(2), -torch.ones(4), torch.zeros(3))[2:]   # hidden: chase the last point
+        tensor([1., 0.])
     """
 
     def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT):
@@ -92,8 +88,8 @@ class TargetBelief(nn.Module):
         point = pose[:, :2] + distance[:, None] * torch.stack([heading.cos(), heading.sin()], -1)
         self.point = torch.where(seen[:, None], point, self.point)
         self.unseen = torch.where(seen, torch.zeros_like(self.unseen), (self.unseen + 1).clamp(max=self.memory + 1))
-        active = ((self.unseen >= 1) & (self.unseen <= self.memory)).to(pose.dtype)
-        return torch.cat([self.point, active[:, None]], -1).reshape(*batch, 3)
+        hidden = ((self.unseen >= 1) & (self.unseen <= self.memory)).to(pose.dtype)
+        return torch.cat([self.point, hidden[:, None], seen[:, None].to(pose.dtype)], -1).reshape(*batch, 4)
 
 
 class BlockedMotionMemory(nn.Module):

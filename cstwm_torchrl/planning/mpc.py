@@ -9,7 +9,7 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 3. with a budget of prior candidates (``PlannerBudget.prior_candidates``), a prior policy (default: the
    shipped BC baseline, :class:`~cstwm_torchrl.baselines.reactive.ReactivePolicy`) reads ``rgb`` and
    ``prev_action`` and writes ``prior_action``, the plan the planner samples part of its candidates around;
-4. with an objective whose pursuit term is on, a :class:`~cstwm_torchrl.planning.belief.TargetBelief` reads
+4. with an objective whose pursuit or range term is on, a :class:`~cstwm_torchrl.planning.belief.TargetBelief` reads
    ``evidence``, ``evidence_box`` and ``pose`` and writes ``target_belief``, where the target was last seen;
    with its blocked-motion term on, a :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` reads ``pose``
    and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut;

@@ -14,12 +14,13 @@ wording "the proxy is not a distance to obstacles"). Summed over t = 0..T-1 this
 paper's score of a candidate sequence. The limits come from the task's
 :class:`~cstwm_envs.robot.RobotConfig`; the weights and alpha default to the paper's.
 
-Four terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
+Five terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
 objective, :data:`OBJECTIVES`):
 
     - lambda_clr max(0, d_margin - c_{t+1}) / d_margin        (clearance)
     - beta_ctr H_vis |u_{t+1}|                                 (centring)
     - beta_pur a [e_{t+1} + 1[e_{t+1} > 0] (1 - cos phi_{t+1}) / 2]   (pursuit)
+    - beta_rng s [| |p_{t+1} - g| - r* | + (1 - cos phi_{t+1}) / 2]    (range)
     - lambda_blk sum_j a_j 1[|p_{t+1} - q_j| < R] max(0, n_j . (p_{t+1} - q_j) + m) / m   (blocked motion)
 
 c_{t+1} is the robot disc's clearance (m) in the next state, its signed distance to the nearest
@@ -30,10 +31,14 @@ privileged ceiling), a world-model planner from a clearance head on the imagined
 0 without a box): a target drifting to an image edge costs up to beta_ctr, so candidates that turn
 toward it win before it leaves the view. The pursuit term chases where the target was last seen: g, a point
 in the odometry frame, and a = 1 while the target has been undetected for at most ``pursuit_memory`` seconds
-(``target_belief`` = (g_x, g_y, a), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief` from the
+(``target_belief`` = (g_x, g_y, a, s), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief` from the
 detections and the odometry, constant over the imagined steps). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
 imagined pose's distance (m) beyond a stand-off d_stop, and phi_{t+1} the angle between its heading and the
-direction to g. The blocked-motion term keeps the imagined poses out of the half-planes n_j . (p - q_j) > 0
+direction to g. The range term is the scale term's geometric twin, read from the imagined pose instead of the
+imagined view: while the target is detected at the start (s = 1), it costs the imagined pose's distance from g
+off r* = k / alpha (:data:`RANGE_CONSTANT`), the distance at which the target's apparent scale is alpha, plus
+facing away from g; a weak world model that imagines no change of scale or bearing still ranks candidates
+by it. The blocked-motion term keeps the imagined poses out of the half-planes n_j . (p - q_j) > 0
 where the robot's recent moves were cut (``blocked_planes``, rows (q_j, n_j, a_j) kept by
 :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` from the odometry and the executed commands): a pose at
 the contact point costs lambda_blk, one m = ``blocked_margin`` back from it nothing, and only within R =
@@ -47,7 +52,7 @@ Example:
     >>> r = reward(evidence, action, prev_action, displacement)   # [N, 2], [N, 3], [N, 3], [N] -> [N, 1]
     >>> TrackingReward(RewardConfig.parse("tracking,clearance_weight=2"), RobotConfig()).in_keys
     ['evidence', 'action', 'prev_action', 'displacement', 'clearance', 'target_offset']
-    >>> RewardConfig.parse("tracking,pursuit_weight=1,blocked_weight=1").inputs[-3:]
+    >>> RewardConfig.parse("tracking,range_weight=1,blocked_weight=1").inputs[-3:]
     ('pose', 'target_belief', 'blocked_planes')
 """
 
@@ -66,6 +71,10 @@ from cstwm_torchrl.options import parse_preset
 # target at 1.5-2 m in the val data sets is 0.225 (0.293 at 1-1.5 m); the paper's 0.5 would
 # mean about 0.7 m here, inside the 1 m minimum of the following range.
 TASK_TARGET_SCALE = 0.25
+# k of r = k / sqrt(H_area) for the shipped RGB detector at 64 px: the median of distance * sqrt(H_area)
+# over 769 detections of 8 val expert episodes (both families) was 0.393 (0.39-0.43 from 0.5 m to 3 m;
+# the estimate's median relative error 7%). The measurement: docs/planning.md, "Two memories".
+RANGE_CONSTANT = 0.39
 VALIDITY_TOLERANCE = 1e-5  # float rounding allowance so a command exactly at a limit counts as valid
 
 
@@ -88,6 +97,8 @@ class RewardConfig:
             from the last-seen point) while the target is hidden (beyond the paper; 0: off).
         pursuit_stop: d_stop in metres, the distance from the last-seen point within which the term is zero.
         pursuit_memory: seconds after the last detection for which the pursuit term chases it (> 0).
+        range_weight: beta_rng, the range term per metre off r* = k / alpha from the target's detected
+            position (and for facing away from it) while the target is detected (beyond the paper; 0: off).
         blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
@@ -112,6 +123,7 @@ class RewardConfig:
     pursuit_weight: float = 0.0
     pursuit_stop: float = 0.5
     pursuit_memory: float = 6.0
+    range_weight: float = 0.0
     blocked_weight: float = 0.0
     blocked_margin: float = 0.1
     blocked_memory: float = 5.0
@@ -126,6 +138,8 @@ class RewardConfig:
                              f"got {self.target_scale!r}")
         if not self.clearance_margin > 0:
             raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
+        if self.range_weight > 0 and not self.target_scale > 0:
+            raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -149,7 +163,8 @@ class RewardConfig:
         """The state entries this objective reads: the paper's four, then those of the terms that are on
         (``clearance``, ``target_offset``, the imagined ``pose``, ``target_belief``, ``blocked_planes``)."""
         on = {"clearance": self.clearance_weight > 0, "target_offset": self.centring_weight > 0,
-              "pose": self.pursuit_weight > 0 or self.blocked_weight > 0, "target_belief": self.pursuit_weight > 0,
+              "pose": self.pursuit_weight > 0 or self.range_weight > 0 or self.blocked_weight > 0,
+              "target_belief": self.pursuit_weight > 0 or self.range_weight > 0,
               "blocked_planes": self.blocked_weight > 0}
         return REWARD_INPUTS + tuple(key for key in TERM_INPUTS if on[key])
 
@@ -179,6 +194,7 @@ REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what ev
 TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes")
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
 LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),  # a term's weight: its other fields
+               "range_weight": (),
                "blocked_weight": ("blocked_margin", "blocked_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
@@ -280,6 +296,8 @@ class TrackingReward(nn.Module):
             r = r - c.centring_weight * evidence[..., 0] * target_offset.abs()
         if c.pursuit_weight > 0:
             r = r - c.pursuit_weight * self.pursuit_cost(pose, target_belief, action)
+        if c.range_weight > 0:
+            r = r - c.range_weight * self.range_cost(pose, target_belief, action)
         if c.blocked_weight > 0:
             r = r - c.blocked_weight * self.blocked_cost(pose, blocked_planes, action)
         return r.unsqueeze(-1)
@@ -304,18 +322,37 @@ class TrackingReward(nn.Module):
     def pursuit_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
                      action: torch.Tensor) -> torch.Tensor:
         """a [e + 1[e > 0] (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
-        [..., 3] = (g_x, g_y, a) (both with the action's batch shape) -> [...]."""
-        for name, value in (("pose", pose), ("target_belief", target_belief)):
-            if value is None:
-                raise ValueError(f"this objective's pursuit term is on but no {name} was given: the planner must pass "
-                                 f"the imagined pose and the start state's target_belief (MPCPolicy writes it)")
-            if value.shape != (*action.shape[:-1], 3):
-                raise ValueError(f"{name} must be [..., 3] = {(*action.shape[:-1], 3)}, got {tuple(value.shape)}")
-        to_point = target_belief[..., :2] - pose[..., :2]
-        distance = to_point.norm(dim=-1)
+        [..., 4] = (g_x, g_y, a, s) (both with the action's batch shape) -> [...]."""
+        distance, facing_away = self._toward_belief("pursuit", pose, target_belief, action)
         excess = (distance - self.config.pursuit_stop).clamp_min(0)
+        return target_belief[..., 2] * (excess + (excess > 0).to(excess.dtype) * facing_away)
+
+    def range_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
+                   action: torch.Tensor) -> torch.Tensor:
+        """s [| |p - g| - r* | + (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
+        [..., 4] = (g_x, g_y, a, s) (both with the action's batch shape) -> [...]."""
+        distance, facing_away = self._toward_belief("range", pose, target_belief, action)
+        return target_belief[..., 3] * ((distance - self.following_distance).abs() + facing_away)
+
+    @property
+    def following_distance(self) -> float:
+        """r* = k / alpha (m): where a detected target's apparent scale sqrt(H_area) is alpha."""
+        return RANGE_CONSTANT / self.config.target_scale
+
+    @staticmethod
+    def _toward_belief(term: str, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
+                       action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The distance |p - g| and (1 - cos phi) / 2 of next poses [..., 3] from the belief's point."""
+        for name, value, size in (("pose", pose, 3), ("target_belief", target_belief, 4)):
+            if value is None:
+                raise ValueError(f"this objective's {term} term is on but no {name} was given: the planner must pass "
+                                 f"the imagined pose and the start state's target_belief (MPCPolicy writes it)")
+            if value.shape != (*action.shape[:-1], size):
+                raise ValueError(f"{name} must be [..., {size}] = {(*action.shape[:-1], size)}, got "
+                                 f"{tuple(value.shape)}")
+        to_point = target_belief[..., :2] - pose[..., :2]
         facing = torch.cos(torch.atan2(to_point[..., 1], to_point[..., 0]) - pose[..., 2])
-        return target_belief[..., 2] * (excess + (excess > 0).to(excess.dtype) * (1 - facing) / 2)
+        return to_point.norm(dim=-1), (1 - facing) / 2
 
     @staticmethod
     def _term_input(name: str, value: torch.Tensor | None, action: torch.Tensor) -> torch.Tensor:

@@ -171,7 +171,7 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
 
         Args:
             state: the start state, batch [1] (``pose`` [1, 3] and ``prev_action`` [1, 3] are read, and
-                ``target_belief`` [1, 3] and ``blocked_planes`` [1, J, 5] for an objective that reads them).
+                ``target_belief`` [1, 4] and ``blocked_planes`` [1, J, 5] for an objective that reads them).
             actions: [1, N, T, 3].
 
         Returns:

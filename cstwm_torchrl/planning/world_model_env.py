@@ -20,8 +20,8 @@ key                shape                 meaning
 ``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
 ``clearance``      [*N] float            c_{t+1}, the robot's clearance (m; only with a clearance read-out)
 ``target_offset``  [*N] float            u_{t+1}, the target box's offset in [-1, 1] (the same)
-``target_belief``  [*N, 3] float         (g_x, g_y, active): where the target was last seen (only for an
-                                         objective with the pursuit term; a start-state entry that no
+``target_belief``  [*N, 4] float         (g_x, g_y, hidden, seen): where the target was last seen (only for an
+                                         objective with the pursuit or range term; a start-state entry that no
                                          imagined step changes, :data:`CARRIED_KEYS`)
 ``blocked_planes`` [*N, J, 5] float      (q_x, q_y, n_x, n_y, active): half-planes where the robot's moves
                                          were cut (the same, for the blocked-motion term)
@@ -79,7 +79,7 @@ from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_fr
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 # start-state entries an objective may read that the imagined steps carry unchanged: the planner passes them
-# on when its objective reads them (the pursuit and blocked-motion terms' memories, cstwm_torchrl.planning.belief)
+# on when its objective reads them (the pursuit, range and blocked-motion terms' memories, cstwm_torchrl.planning.belief)
 CARRIED_KEYS = ("target_belief", "blocked_planes")
 
 
