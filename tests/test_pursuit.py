@@ -11,7 +11,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.planning.belief import RANGE_CONSTANT, TargetBelief
+from cstwm_torchrl.planning.belief import GATE_RANGE_ERROR, RANGE_CONSTANT, TargetBelief
 from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, Kinematics, objective_modules, start_state
@@ -44,6 +44,28 @@ def test_the_belief_places_a_detection_by_its_box_and_scale_in_the_odometry_fram
     torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), torch.tensor([RANGE_CONSTANT / 0.5, 0.0, 1.0, 0.0]))
     belief.reset()  # a new episode: nothing remembered
     assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(4))
+
+
+def test_the_gate_takes_a_detection_beyond_the_targets_reach_for_another_person():
+    belief = TargetBelief(ROBOT, memory=3, gate_speed=3.0)  # 0.6 m per 0.2 s step
+    ahead = lambda r: (torch.tensor([0.9, (RANGE_CONSTANT / r) ** 2]), box_at(0.0), torch.zeros(3))
+    torch.testing.assert_close(belief(*ahead(2.0)), torch.tensor([2.0, 0.0, 0.0, 1.0]))  # the first: accepted
+    # 1 m nearer a step later: beyond 0.6 m + GATE_RANGE_ERROR * 1 m, so another person's; the point stays
+    assert 0.6 + GATE_RANGE_ERROR * 1.0 < 1.0
+    torch.testing.assert_close(belief(*ahead(1.0)), torch.tensor([2.0, 0.0, 1.0, 0.0]))
+    # two steps since the last accepted one reach 1.2 m + 0.3 m: the same detection is now the target's
+    torch.testing.assert_close(belief(*ahead(1.0)), torch.tensor([1.0, 0.0, 0.0, 1.0]))
+    # after the memory has run out, any detection is the target's again
+    for _ in range(4):
+        belief(*HIDDEN, torch.zeros(3))
+    torch.testing.assert_close(belief(*ahead(6.0)), torch.tensor([6.0, 0.0, 0.0, 1.0]))
+    ungated = TargetBelief(ROBOT, memory=3)
+    ungated(*ahead(2.0))
+    assert ungated(*ahead(1.0))[3] == 1.0  # no gate: every detection is the target's
+    with pytest.raises(ValueError, match="gate_speed must be >= 0"):
+        TargetBelief(ROBOT, gate_speed=-1.0)
+    with pytest.raises(ValueError, match="belief_gate_speed gates the target belief"):
+        RewardConfig.preset("tracking", belief_gate_speed=3.0)
 
 
 def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
@@ -153,9 +175,9 @@ def test_the_mpc_policy_keeps_a_belief_only_for_an_objective_that_reads_it():
     from cstwm_torchrl.planning.mpc import MPCPolicy
 
     policy = MPCPolicy.on_simulator(ROBOT, reward=RewardConfig.preset("tracking", pursuit_weight=1.0,
-                                                                      pursuit_memory=1.0))
+                                                                      pursuit_memory=1.0, belief_gate_speed=2.0))
     [belief] = policy.memories
-    assert isinstance(belief, TargetBelief) and belief.memory == 5  # 1 s of 0.2 s steps
+    assert isinstance(belief, TargetBelief) and belief.memory == 5 and belief.gate_speed == 2.0  # 1 s of 0.2 s steps
     assert policy.planner.carried_keys == ("target_belief",)
     assert MPCPolicy.on_simulator(ROBOT, reward=RewardConfig.preset("tracking")).memories == []
     # the chain's belief module reads the detector's outputs and the odometry
@@ -244,6 +266,6 @@ def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_w
     config = Path(__file__).resolve().parents[1] / "results/student_val/config.json"
     committed = read_json(config)["weights"]["cst-wm:tracking"]["objective"]
     assert method_weights(MethodSpec.parse("cst-wm:tracking"))["objective"] == committed
-    on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{field}=1"))["objective"]
-          for field in ("pursuit_weight", "range_weight", "blocked_weight")}
-    assert committed not in on and len(on) == 3
+    on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{setting}"))["objective"]
+          for setting in ("pursuit_weight=1", "range_weight=1", "blocked_weight=1", "pursuit_weight=1,belief_gate_speed=1")}
+    assert committed not in on and len(on) == 4

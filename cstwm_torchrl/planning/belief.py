@@ -12,7 +12,10 @@ with the robot's odometry pose (p, psi), the box's horizontal offset u in [-1, 1
 (:func:`~cstwm_torchrl.planning.objective.box_offset`) and the range constant k
 (:data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`). While the target is detected, the objective's
 range term holds the imagined poses at the following distance from g and facing it; while it stays undetected
-for at most ``memory`` steps, the pursuit term draws them toward g instead; a detection updates g. No map, depth or privileged
+for at most ``memory`` steps, the pursuit term draws them toward g instead; a detection updates g. With a
+gate (``gate_speed``), a detection farther from g than the target can have walked since it was last seen,
+plus the range estimate's error, is taken for another person (a distractor the detector reports instead) and
+counts as no detection, so the terms keep to the target's last point. No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
 :class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves.
 
@@ -33,6 +36,9 @@ from cstwm_torchrl.data.detectors import is_visible
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT, box_offset
 
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
+# the gate's allowance for the range estimate's error, relative to the new detection's range: the 97th
+# percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
+GATE_RANGE_ERROR = 0.3
 
 
 class TargetBelief(nn.Module):
@@ -42,6 +48,9 @@ class TargetBelief(nn.Module):
         robot: the platform (its camera's field of view).
         memory: steps after the last detection for which the belief stays active (>= 1).
         range_constant: k of the range estimate r = k / sqrt(H_area) (m).
+        gate_speed: the fastest the target is taken to move (m/s); a detection farther than
+            ``gate_speed`` dt (steps since the last accepted one) + :data:`GATE_RANGE_ERROR` r from g is
+            another person's while the belief is within its memory. 0: no gate, every detection is the target's.
 
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
     detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 4] = (g_x, g_y, hidden,
@@ -58,13 +67,17 @@ class TargetBelief(nn.Module):
         tensor([1., 0.])
     """
 
-    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT):
+    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT,
+                 gate_speed: float = 0.0):
         super().__init__()
         if not (isinstance(memory, int) and memory >= 1):
             raise ValueError(f"TargetBelief memory must be an integer >= 1 (steps), got {memory!r}")
         if not (math.isfinite(range_constant) and range_constant > 0):
             raise ValueError(f"TargetBelief range_constant must be > 0 metres, got {range_constant!r}")
+        if not (math.isfinite(gate_speed) and gate_speed >= 0):
+            raise ValueError(f"TargetBelief gate_speed must be >= 0 m/s (0: no gate), got {gate_speed!r}")
         self.tan_half_fov, self.memory, self.range_constant = math.tan(robot.fov / 2), memory, range_constant
+        self.gate_step, self.gate_speed = robot.dt * gate_speed, gate_speed
         self.reset()
 
     def reset(self) -> None:
@@ -86,6 +99,9 @@ class TargetBelief(nn.Module):
         distance = (self.range_constant / evidence[:, 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
         point = pose[:, :2] + distance[:, None] * torch.stack([heading.cos(), heading.sin()], -1)
+        if self.gate_speed > 0:  # within memory, a detection beyond the target's reach is another person's
+            reach = self.gate_step * (self.unseen + 1) + GATE_RANGE_ERROR * distance
+            seen = seen & ((self.unseen > self.memory) | ((point - self.point).norm(dim=-1) <= reach))
         self.point = torch.where(seen[:, None], point, self.point)
         self.unseen = torch.where(seen, torch.zeros_like(self.unseen), (self.unseen + 1).clamp(max=self.memory + 1))
         hidden = ((self.unseen >= 1) & (self.unseen <= self.memory)).to(pose.dtype)

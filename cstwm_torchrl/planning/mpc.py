@@ -85,8 +85,9 @@ def memory_modules(planner: TrackingCEMPlanner) -> list[TensorDictModule]:
     reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
     config, robot = reward.config, reward.robot
     built = {
-        "target_belief": lambda: TensorDictModule(TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot)),
-                                                  in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
+        "target_belief": lambda: TensorDictModule(
+            TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot), gate_speed=config.belief_gate_speed),
+            in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
         "blocked_planes": lambda: TensorDictModule(
             BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),
             in_keys=["pose", "prev_action"], out_keys=["blocked_planes"]),

@@ -99,6 +99,9 @@ class RewardConfig:
         pursuit_memory: seconds after the last detection for which the pursuit term chases it (> 0).
         range_weight: beta_rng, the range term per metre off r* = k / alpha from the target's detected
             position (and for facing away from it) while the target is detected (beyond the paper; 0: off).
+        belief_gate_speed: the fastest the target is taken to move (m/s) by the target belief's gate: a
+            detection beyond its reach from g is another person's (:class:`~cstwm_torchrl.planning.belief.TargetBelief`;
+            0: no gate). Read by the pursuit and range terms' belief.
         blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
@@ -124,6 +127,7 @@ class RewardConfig:
     pursuit_stop: float = 0.5
     pursuit_memory: float = 6.0
     range_weight: float = 0.0
+    belief_gate_speed: float = 0.0
     blocked_weight: float = 0.0
     blocked_margin: float = 0.1
     blocked_memory: float = 5.0
@@ -138,6 +142,9 @@ class RewardConfig:
                              f"got {self.target_scale!r}")
         if not self.clearance_margin > 0:
             raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
+        if self.belief_gate_speed > 0 and self.pursuit_weight == self.range_weight == 0:
+            raise ValueError("RewardConfig.belief_gate_speed gates the target belief of the pursuit and range terms; "
+                             "turn one of them on (pursuit_weight, range_weight) or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin"):
@@ -178,12 +185,12 @@ class RewardConfig:
 
     def digest_dict(self) -> dict:
         """The settings that identify this objective's behaviour (what a record's objective digest covers):
-        every field, less the fields of the terms added after records existed (:data:`LATER_TERMS`) while their
-        weight is 0, so that every earlier objective keeps its digest."""
+        every field, less the fields added after records existed (:data:`LATER_TERMS`) while they are off
+        (0), so that every earlier objective keeps its digest."""
         settings = self.to_dict()
-        for weight, fields in LATER_TERMS.items():
-            if settings[weight] == 0:
-                for name in (weight, *fields):
+        for field, companions in LATER_TERMS.items():
+            if settings[field] == 0:
+                for name in (field, *companions):
                     del settings[name]
         return settings
 
@@ -193,8 +200,9 @@ REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what ev
 # pose, and the memories of the start state (cstwm_torchrl.planning.belief)
 TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes")
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
-LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),  # a term's weight: its other fields
-               "range_weight": (),
+# a field added after records existed (a term's weight, a setting off at 0): the fields that go with it
+LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
+               "range_weight": (), "belief_gate_speed": (),
                "blocked_weight": ("blocked_margin", "blocked_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
