@@ -14,6 +14,7 @@ from cstwm_torchrl.files import load_tensors
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # two torchrun processes: over a minute on 2 cores
 def test_two_processes_train_the_weights_of_one_and_resume_alike(tmp_path, recipe, tiny_data, lock_holder):
     recipe("train_vae").main(["--train", str(tiny_data / "train"), "--val", str(tiny_data / "val"), "--steps", "2",
                               "--batch-size", "4", "--out", str(tmp_path / "vae_tiny")])

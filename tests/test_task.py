@@ -148,8 +148,14 @@ def test_limits_and_odometry(make_task):
     assert np.allclose(obs["pose"][0].numpy(), pose, atol=1e-4)
 
 
-@pytest.mark.parametrize("family", ["apartment", "hall"])
-@pytest.mark.parametrize("protocol", ["short_occlusion", "long_occlusion", "out_of_view", "distractor_crossing"])
+# every protocol on one family by default; the other family, the slower one of each pair, with `make test-slow`
+SLOWER_FAMILY = {"short_occlusion": "hall", "long_occlusion": "apartment", "out_of_view": "apartment",
+                 "distractor_crossing": "apartment"}
+
+
+@pytest.mark.parametrize("protocol, family", [
+    pytest.param(p, f, marks=[pytest.mark.slow] if SLOWER_FAMILY[p] == f else [])
+    for p in SLOWER_FAMILY for f in ("apartment", "hall")])
 def test_protocol_event_happens_to_the_expert(make_task, protocol, family):
     """Each protocol's event happens, in the rendered frames, to the noise-free expert, in its stated window."""
     env = make_task(scene_family=family, split="val", protocol=protocol)
