@@ -267,5 +267,6 @@ def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_w
     committed = read_json(config)["weights"]["cst-wm:tracking"]["objective"]
     assert method_weights(MethodSpec.parse("cst-wm:tracking"))["objective"] == committed
     on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{setting}"))["objective"]
-          for setting in ("pursuit_weight=1", "range_weight=1", "blocked_weight=1", "pursuit_weight=1,belief_gate_speed=1")}
+          for setting in ("pursuit_weight=1", "range_weight=1", "blocked_weight=1",
+                          "pursuit_weight=1,belief_gate_speed=1")}
     assert committed not in on and len(on) == 4

@@ -55,8 +55,8 @@ class TargetBelief(nn.Module):
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
     detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 4] = (g_x, g_y, hidden,
     seen): seen 1 when the target is detected in this view; hidden 1 while it is undetected and was detected
-    within ``memory`` steps (g is then the last detection's point, or 0 before any detection). The state is per batch element; :meth:`reset` at an episode
-    start (a batch of another size also starts afresh).
+    within ``memory`` steps (g is then the last detection's point, or 0 before any detection). The state is
+    per batch element; :meth:`reset` at an episode start (a batch of another size also starts afresh).
 
     Example:
         >>> belief = TargetBelief(RobotConfig())

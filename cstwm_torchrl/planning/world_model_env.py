@@ -79,7 +79,8 @@ from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_fr
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 # start-state entries an objective may read that the imagined steps carry unchanged: the planner passes them
-# on when its objective reads them (the pursuit, range and blocked-motion terms' memories, cstwm_torchrl.planning.belief)
+# on when its objective reads them (the pursuit, range and blocked-motion terms' memories,
+# cstwm_torchrl.planning.belief)
 CARRIED_KEYS = ("target_belief", "blocked_planes")
 
 
