@@ -17,19 +17,23 @@ from cstwm_torchrl.evaluation import (BenchmarkConfig, MethodSpec, load_episode_
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
+# the shipped model at a quarter of the cpu budget's candidates and half its iterations: the recipe's code path,
+# at a cost CI can afford (the cpu budget itself plans in tests/test_mpc.py and below)
+SMOKE_PLANNER = "cst-wm@cpu,candidates=8,elites=2,iterations=1"
 
 
 def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypatch):
     out = tmp_path / "bench"
-    argv = ["benchmark.py", "--preset", "quick", "--methods", "cst-wm", "pid", "--out", str(out)]
+    argv = ["benchmark.py", "--preset", "quick", "--methods", SMOKE_PLANNER, "pid", "--out", str(out)]
     monkeypatch.setattr(sys, "argv", argv)
     runpy.run_path(str(RECIPE), run_name="__main__")
     records = sorted(out.glob("episodes/*/*/seed_*.json"))
     assert [p.relative_to(out / "episodes").as_posix() for p in records] == [
-        "cst-wm/hall-val-distractor_crossing/seed_0000.json", "cst-wm/hall-val-standard/seed_0000.json",
+        f"{SMOKE_PLANNER}/hall-val-distractor_crossing/seed_0000.json",
+        f"{SMOKE_PLANNER}/hall-val-standard/seed_0000.json",
         "pid/hall-val-distractor_crossing/seed_0000.json", "pid/hall-val-standard/seed_0000.json"]
     record = json.loads(records[0].read_text())
-    assert record["steps"] == 20 and len(record["log"]["distance"]) == 20 and record["denoising_passes"] == 24
+    assert record["steps"] == 20 and len(record["log"]["distance"]) == 20 and record["denoising_passes"] == 12
     assert record["threads"] == 1 and record["events"] and max(end for _, _, end in record["events"]) < 20  # in the episode
     assert record["seed"] == 0 and record["protocol"] == "distractor_crossing"
     # each record names the weights it came from, as config.json does for its label
@@ -38,9 +42,9 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     assert record["weights"]["transition"] == checkpoint_digest(SHIPPED_WORLD_MODEL)
     assert set(record["weights"]) == {"transition", "codec", "detector"}
     assert json.loads(records[2].read_text())["weights"] == {"detector": record["weights"]["detector"]}
-    assert json.loads((out / "config.json").read_text())["weights"]["cst-wm"] == record["weights"]
+    assert json.loads((out / "config.json").read_text())["weights"][SMOKE_PLANNER] == record["weights"]
     # a planner's per-step inputs are saved beside its records (the diagnostics' closed-loop input)
-    pairs = load_episode_states(out, "cst-wm")
+    pairs = load_episode_states(out, SMOKE_PLANNER)
     assert len(pairs) == 2 and not list((out / "episodes" / "pid").glob("*/*.safetensors"))
     states = pairs[0][1]
     assert states["latent"].shape == (20, 4, 16, 16) and states["evidence"].shape == (20, 2)
@@ -50,13 +54,13 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     assert len(videos) == 4
     import cv2
 
-    video = cv2.VideoCapture(str(out / "videos" / "cst-wm" / "hall-val-standard" / "seed_0000.mp4"))
+    video = cv2.VideoCapture(str(out / "videos" / SMOKE_PLANNER / "hall-val-standard" / "seed_0000.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 21  # the first view and one per step
     report = json.loads((out / "report.json").read_text())["summary"]
-    assert set(report) == {"cst-wm", "pid"}
+    assert set(report) == {SMOKE_PLANNER, "pid"}
     assert report["pid"]["cells"]["hall-val-standard"]["metrics"]["TR"]["count"] == 1
     md = (out / "report.md").read_text()
-    assert "tab:main_quantitative" in md and "tab:reacquisition" in md and "| cst-wm | 1 |" in md
+    assert "tab:main_quantitative" in md and "tab:reacquisition" in md and f"| {SMOKE_PLANNER} | 1 |" in md
     assert (out / "bars_TR.png").exists()
 
     # resume: nothing is rerun (the records keep their bytes), and one more episode per cell runs alone
@@ -72,8 +76,8 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
         run_benchmark(BenchmarkConfig(methods=["pid"], protocols=["standard"], families=["hall"], split="val",
                                       episodes=1, max_steps=21), out)
     with pytest.raises(ValueError, match="another checkpoint or budget"):
-        run_benchmark(BenchmarkConfig(methods=[f"cst-wm={tmp_path}"], protocols=["standard"], families=["hall"],
-                                      split="val", episodes=1, max_steps=20), out)
+        run_benchmark(BenchmarkConfig(methods=[SMOKE_PLANNER.replace("@", f"={tmp_path}@")], protocols=["standard"],
+                                      families=["hall"], split="val", episodes=1, max_steps=20), out)
 
 
 def test_method_specs_and_config_validate():

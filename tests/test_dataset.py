@@ -81,6 +81,7 @@ def test_collect_recipe_end_to_end(tmp_path, recipe):
     assert 0.0 <= train["visible_fraction"] <= 1.0
 
 
+@pytest.mark.slow  # three simulator processes (about 45 s); CI resumes in test_two_workers_collect_resume_reopen_and_sample
 def test_a_killed_collection_resumes_to_the_data_of_an_uninterrupted_one(tmp_path):
     """Kill the collect recipe's process (SIGKILL) at a random point after its k-th commit (k random),
     run it again, and compare with the same collection run without interruption."""
