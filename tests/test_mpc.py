@@ -72,6 +72,27 @@ def test_a_budget_with_prior_candidates_adds_the_bc_prior_and_plans_around_it(cp
     assert "prior" not in method_checkpoints(MethodSpec.parse("cst-wm"))
 
 
+def test_a_world_model_planner_keeps_the_target_belief_and_its_imagined_steps_move_the_point(cpu_checkpoint):
+    from cstwm_torchrl import make_env
+    from cstwm_torchrl.planning.mpc import MPCPolicy
+    from cstwm_torchrl.planning.objective import RewardConfig
+
+    reward = RewardConfig.parse("paper,pursuit_weight=1,range_weight=1,belief_velocity_window=2")
+    policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward)
+    assert policy.planner.carried_keys == ("target_belief",) and policy.memories[0].velocity_window == 10
+    env = make_env("hall", "val", episode_seeds=[0], max_episode_steps=10)
+    td = env.rollout(3, policy)
+    env.close()
+    assert td["target_belief"].shape == (3, 6) and torch.isfinite(td["plan_return"]).all()
+    # one imagined step of the planner's world model: the robot and the belief's point both move
+    state = td[-1].select("latent", "evidence", "pose", "prev_action").unsqueeze(0).clone()
+    state["target_belief"] = torch.tensor([[2.0, 0.0, 1.0, -0.5, 0.0, 1.0]])
+    state["action"] = torch.tensor([[0.5, 0.0, 0.0]])
+    out = policy.planner.env.world_model(state.clone())
+    torch.testing.assert_close(out["target_belief"], torch.tensor([[2.2, -0.1, 1.0, -0.5, 0.0, 1.0]]))
+    assert not torch.equal(out["pose"], state["pose"]) and out["reward"].shape == (1, 1)
+
+
 def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "mpc"
     monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", f"tiny={cpu_checkpoint}@cpu", "--family", "hall", "--split", "val", "--episodes", "1",

@@ -1,7 +1,7 @@
 """The pursuit, range and blocked-motion terms beyond the paper: the target belief's point and memory on
-hand-built detections, the terms' values, planners that they turn toward a hidden target's last-seen point,
-hold at the following distance from a detected one and keep off a wall just met, the MPC chain that keeps the
-memories, and the record digests."""
+hand-built detections (its velocity fit on a walking target), the terms' values, planners that they turn toward
+a hidden target's last-seen point, hold at the following distance from a detected one (and keep up with a walking
+one) and keep off a wall just met, the MPC chain that keeps the memories, and the record digests."""
 
 import math
 from pathlib import Path
@@ -11,13 +11,18 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from cstwm_envs.robot import RobotConfig
-from cstwm_torchrl.planning.belief import GATE_RANGE_ERROR, RANGE_CONSTANT, TargetBelief
+from cstwm_torchrl.planning.belief import GATE_RANGE_ERROR, MAX_TARGET_SPEED, RANGE_CONSTANT, TargetBelief, TargetMotion
 from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, Kinematics, objective_modules, start_state
 
 ROBOT = RobotConfig()
 HIDDEN = (torch.zeros(2), -torch.ones(4))  # no detection: evidence 0, the detectors' empty box
+
+
+def belief_at(x, y, hidden=0.0, seen=0.0, vx=0.0, vy=0.0):
+    """A hand-built target_belief [6] = (g_x, g_y, v_x, v_y, hidden, seen)."""
+    return torch.tensor([x, y, vx, vy, hidden, seen])
 
 
 def box_at(u, width=0.1):
@@ -32,40 +37,75 @@ def test_the_belief_places_a_detection_by_its_box_and_scale_in_the_odometry_fram
     # a box at the right edge of a 90-degree view is 45 degrees to the right of the heading
     out = belief(torch.tensor([0.9, scale ** 2]), box_at(1.0), torch.tensor([1.0, 2.0, math.pi / 2]))
     r, heading = RANGE_CONSTANT / scale, math.pi / 2 - math.pi / 4
-    torch.testing.assert_close(out, torch.tensor([1.0 + r * math.cos(heading), 2.0 + r * math.sin(heading), 0.0, 1.0]))
+    torch.testing.assert_close(out, belief_at(1.0 + r * math.cos(heading), 2.0 + r * math.sin(heading), seen=1.0))
     # hidden: the point stays and the belief is active for `memory` steps, then silent
     active = [belief(*HIDDEN, torch.tensor([5.0, 5.0, 0.0])) for _ in range(4)]
-    assert [a[2:].tolist() for a in active] == [[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]
+    assert [a[4:].tolist() for a in active] == [[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]
     assert all(torch.equal(a[:2], out[:2]) for a in active)
     # a detection below the visibility threshold is not one
-    assert belief(torch.tensor([0.3, scale ** 2]), box_at(0.0), torch.zeros(3))[2:].tolist() == [0.0, 0.0]
+    assert belief(torch.tensor([0.3, scale ** 2]), box_at(0.0), torch.zeros(3))[4:].tolist() == [0.0, 0.0]
     # seen again at the image centre, straight ahead, then hidden: active about the new point
     belief(torch.tensor([0.9, 0.25]), box_at(0.0), torch.zeros(3))
-    torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), torch.tensor([RANGE_CONSTANT / 0.5, 0.0, 1.0, 0.0]))
+    torch.testing.assert_close(belief(*HIDDEN, torch.zeros(3)), belief_at(RANGE_CONSTANT / 0.5, 0.0, hidden=1.0))
     belief.reset()  # a new episode: nothing remembered
-    assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(4))
+    assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(6))
 
 
 def test_the_gate_takes_a_detection_beyond_the_targets_reach_for_another_person():
     belief = TargetBelief(ROBOT, memory=3, gate_speed=3.0)  # 0.6 m per 0.2 s step
     ahead = lambda r: (torch.tensor([0.9, (RANGE_CONSTANT / r) ** 2]), box_at(0.0), torch.zeros(3))
-    torch.testing.assert_close(belief(*ahead(2.0)), torch.tensor([2.0, 0.0, 0.0, 1.0]))  # the first: accepted
+    torch.testing.assert_close(belief(*ahead(2.0)), belief_at(2.0, 0.0, seen=1.0))  # the first: accepted
     # 1 m nearer a step later: beyond 0.6 m + GATE_RANGE_ERROR * 1 m, so another person's; the point stays
     assert 0.6 + GATE_RANGE_ERROR * 1.0 < 1.0
-    torch.testing.assert_close(belief(*ahead(1.0)), torch.tensor([2.0, 0.0, 1.0, 0.0]))
+    torch.testing.assert_close(belief(*ahead(1.0)), belief_at(2.0, 0.0, hidden=1.0))
     # two steps since the last accepted one reach 1.2 m + 0.3 m: the same detection is now the target's
-    torch.testing.assert_close(belief(*ahead(1.0)), torch.tensor([1.0, 0.0, 0.0, 1.0]))
+    torch.testing.assert_close(belief(*ahead(1.0)), belief_at(1.0, 0.0, seen=1.0))
     # after the memory has run out, any detection is the target's again
     for _ in range(4):
         belief(*HIDDEN, torch.zeros(3))
-    torch.testing.assert_close(belief(*ahead(6.0)), torch.tensor([6.0, 0.0, 0.0, 1.0]))
+    torch.testing.assert_close(belief(*ahead(6.0)), belief_at(6.0, 0.0, seen=1.0))
     ungated = TargetBelief(ROBOT, memory=3)
     ungated(*ahead(2.0))
-    assert ungated(*ahead(1.0))[3] == 1.0  # no gate: every detection is the target's
+    assert ungated(*ahead(1.0))[5] == 1.0  # no gate: every detection is the target's
     with pytest.raises(ValueError, match="gate_speed must be >= 0"):
         TargetBelief(ROBOT, gate_speed=-1.0)
-    with pytest.raises(ValueError, match="belief_gate_speed gates the target belief"):
+    with pytest.raises(ValueError, match="belief_gate_speed sets the target belief"):
         RewardConfig.preset("tracking", belief_gate_speed=3.0)
+
+
+def test_the_belief_fits_a_walking_targets_velocity_and_the_imagined_steps_move_its_point():
+    belief = TargetBelief(ROBOT, memory=3, velocity_window=6)
+    walker = lambda t: torch.tensor([2.0 + 0.6 * ROBOT.dt * t, 1.0 - 0.3 * ROBOT.dt * t])  # (0.6, -0.3) m/s
+    offset = lambda point: -math.tan(math.atan2(point[1], point[0])) / math.tan(ROBOT.fov / 2)  # u of its bearing
+    seen_at = lambda point: (torch.tensor([0.9, (RANGE_CONSTANT / point.norm()) ** 2]), box_at(offset(point)),
+                             torch.zeros(3))
+    outs = [belief(*seen_at(walker(t))) for t in range(5)]
+    assert all(torch.equal(o[2:4], torch.zeros(2)) for o in outs[:2])  # under half the window: no fit yet
+    for out in outs[2:]:
+        torch.testing.assert_close(out[2:4], torch.tensor([0.6, -0.3]), rtol=0, atol=1e-4)
+    torch.testing.assert_close(outs[-1][:2], walker(4), rtol=0, atol=1e-5)  # g is the newest detection
+    # hidden: the point stays where it was seen and no velocity is reported
+    hidden = belief(*HIDDEN, torch.zeros(3))
+    assert torch.equal(hidden[:2], outs[-1][:2]) and torch.equal(hidden[2:4], torch.zeros(2)) and hidden[4] == 1
+    # a detection one step after the gap: the fit runs over the points in the window, the missed step left out
+    torch.testing.assert_close(belief(*seen_at(walker(6)))[2:4], torch.tensor([0.6, -0.3]), rtol=0, atol=1e-4)
+    # a jump of 1 m a step is faster than anyone walks: the fit is scaled down to MAX_TARGET_SPEED
+    runner = TargetBelief(ROBOT, memory=3, velocity_window=2)
+    runner(*seen_at(torch.tensor([2.0, 0.0])))
+    assert runner(*seen_at(torch.tensor([3.0, 0.0])))[2:4].norm() == pytest.approx(MAX_TARGET_SPEED)
+    # the imagined steps: g moves k dt v, the rest stays; with v = 0 the belief is the same to the bit
+    motion, start = TargetMotion(ROBOT), belief_at(2.0, 1.0, seen=1.0, vx=0.5, vy=-1.0)
+    torch.testing.assert_close(motion(start), belief_at(2.1, 0.8, seen=1.0, vx=0.5, vy=-1.0))
+    torch.testing.assert_close(motion(start.expand(3, 6), torch.arange(1.0, 4.0))[:, :2],
+                               torch.tensor([[2.1, 0.8], [2.2, 0.6], [2.3, 0.4]]))
+    still = belief_at(2.0, 1.0, seen=1.0)
+    assert torch.equal(motion(motion(still)), still)
+    with pytest.raises(ValueError, match=r"target_belief must be \[..., 6\]"):
+        motion(torch.zeros(4))
+    with pytest.raises(ValueError, match="velocity_window must be an integer >= 2"):
+        TargetBelief(ROBOT, velocity_window=1)
+    with pytest.raises(ValueError, match="belief_velocity_window sets the target belief"):
+        RewardConfig.preset("tracking", belief_velocity_window=2.0)
 
 
 def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
@@ -74,7 +114,7 @@ def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
     boxes = torch.stack([box_at(0.0), -torch.ones(4)])
     belief(evidence, boxes, torch.zeros(2, 3))
     out = belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(2, 3))
-    torch.testing.assert_close(out, torch.tensor([[RANGE_CONSTANT / 0.2, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(out, torch.stack([belief_at(RANGE_CONSTANT / 0.2, 0.0, hidden=1.0), torch.zeros(6)]))
     with pytest.raises(ValueError, match=r"evidence \[\*B, 2\], evidence_box \[\*B, 4\] and pose \[\*B, 3\]"):
         belief(torch.zeros(2, 2), -torch.ones(2, 4), torch.zeros(3))
     with pytest.raises(ValueError, match="memory must be an integer >= 1"):
@@ -96,15 +136,15 @@ def test_the_pursuit_cost_is_the_distance_beyond_the_stand_off_and_the_heading_a
     config = RewardConfig.preset("paper", pursuit_weight=2.0, pursuit_stop=0.5)
     assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(config.pursuit_memory, ROBOT) == 30
     reward = TrackingReward(config, ROBOT)
-    point = torch.tensor([3.0, 0.0, 1.0, 0.0])
+    point = belief_at(3.0, 0.0, hidden=1.0)
     poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi], [0.0, 0.0, math.pi / 2], [2.7, 0.0, math.pi]])
-    cost = reward.pursuit_cost(poses, point.expand(4, 4), torch.zeros(4, 3))
+    cost = reward.pursuit_cost(poses, point.expand(4, 6), torch.zeros(4, 3))
     torch.testing.assert_close(cost, torch.tensor([2.5, 2.5 + 1.0, 2.5 + 0.5, 0.0]))  # within d_stop: nothing
-    inactive = reward.pursuit_cost(poses, torch.tensor([3.0, 0.0, 0.0, 1.0]).expand(4, 4), torch.zeros(4, 3))
+    inactive = reward.pursuit_cost(poses, belief_at(3.0, 0.0, seen=1.0).expand(4, 6), torch.zeros(4, 3))
     assert torch.equal(inactive, torch.zeros(4))  # a detected target is not pursued
-    args = assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "pursuit", poses, point.expand(4, 4))
-    with pytest.raises(ValueError, match=r"target_belief must be \[..., 4\]"):
-        reward(*args, pose=poses, target_belief=point[:3].expand(4, 3))
+    args = assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "pursuit", poses, point.expand(4, 6))
+    with pytest.raises(ValueError, match=r"target_belief must be \[..., 6\]"):
+        reward(*args, pose=poses, target_belief=point[:4].expand(4, 4))
     with pytest.raises(ValueError, match="pursuit_memory must be > 0"):
         RewardConfig.preset("paper", pursuit_memory=0.0)
 
@@ -117,14 +157,14 @@ def test_the_range_cost_is_the_distance_off_the_following_distance_and_the_headi
     reward = TrackingReward(config, ROBOT)
     assert reward.following_distance == pytest.approx(RANGE_CONSTANT / TASK_TARGET_SCALE)  # 1.56 m
     r = reward.following_distance
-    detected = torch.tensor([3.0, 0.0, 0.0, 1.0])
+    detected = belief_at(3.0, 0.0, seen=1.0)
     poses = torch.tensor([[3.0 - r, 0.0, 0.0], [0.0, 0.0, 0.0], [2.5, 0.0, 0.0], [3.0 - r, 0.0, math.pi / 2]])
-    cost = reward.range_cost(poses, detected.expand(4, 4), torch.zeros(4, 3))
+    cost = reward.range_cost(poses, detected.expand(4, 6), torch.zeros(4, 3))
     # at r* facing it: nothing; too far and too close alike; r* away, facing 90 degrees off: half
     torch.testing.assert_close(cost, torch.tensor([0.0, 3.0 - r, r - 0.5, 0.5]))
-    hidden = reward.range_cost(poses, torch.tensor([3.0, 0.0, 1.0, 0.0]).expand(4, 4), torch.zeros(4, 3))
+    hidden = reward.range_cost(poses, belief_at(3.0, 0.0, hidden=1.0).expand(4, 6), torch.zeros(4, 3))
     assert torch.equal(hidden, torch.zeros(4))  # a hidden target is the pursuit term's
-    assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "range", poses, detected.expand(4, 4))
+    assert_the_reward_is_the_papers_less(reward, 2.0 * cost, "range", poses, detected.expand(4, 6))
     with pytest.raises(ValueError, match="range_weight needs target_scale > 0"):
         RewardConfig.preset("paper", range_weight=1.0, target_scale=0.0)
 
@@ -134,7 +174,7 @@ def test_the_range_term_closes_in_on_a_far_target_and_backs_off_a_near_one(ahead
     # the target is detected straight ahead; the imagined views tell nothing apart (a model that imagines
     # no change of scale), so only the range term ranks the candidates
     state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))
-    state.set("target_belief", torch.tensor([ahead, 0.0, 0.0, 1.0]))
+    state.set("target_belief", belief_at(ahead, 0.0, seen=1.0))
     r = TrackingReward(RewardConfig.preset("paper", range_weight=1.0), ROBOT).following_distance
     for seed in range(3):
         out = pursuit_planner(RewardConfig.preset("paper", range_weight=1.0), seed)(state.clone())
@@ -144,6 +184,21 @@ def test_the_range_term_closes_in_on_a_far_target_and_backs_off_a_near_one(ahead
         gap = ahead - final[0]
         assert abs(gap - r) < abs(ahead - r) - 0.2 and abs(final[2]) < 0.3  # nearer r*, still facing it
         assert (out["action"][0] > 0.2) == (ahead > r) and (out["action"][0] < -0.2) == (ahead < r)
+
+
+def test_the_range_term_keeps_up_with_a_target_walking_away_only_with_its_velocity():
+    # detected straight ahead at the following distance, walking away at 0.8 m/s; views tell nothing apart
+    config = RewardConfig.preset("paper", range_weight=1.0)
+    r = TrackingReward(config, ROBOT).following_distance
+    state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))
+    for seed in range(3):
+        for speed in (0.0, 0.8):
+            state.set("target_belief", belief_at(r, 0.0, seen=1.0, vx=speed))
+            out = pursuit_planner(config, seed)(state.clone())
+            if speed:  # sets off after it as fast as the rate limit allows, and keeps going
+                assert out["action"][0] > 0.35 and out["plan_actions"][:, 0].mean() > 0.35
+            else:      # a target standing at r*: nothing to gain by moving
+                assert out["action"][0].abs() < 0.2
 
 
 def pursuit_planner(config, seed=0):
@@ -159,7 +214,7 @@ def test_the_pursuit_term_turns_the_planner_toward_where_the_hidden_target_was_s
     assert paper["plan_return"].item() == pytest.approx(-4 * RewardConfig.preset("paper").target_scale)  # all alike
     with pytest.raises(KeyError, match=r"reads \['target_belief'\] from the start state"):
         pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0))(state.clone())
-    state.set("target_belief", torch.tensor([0.0, 3.0, 1.0, 0.0]))
+    state.set("target_belief", belief_at(0.0, 3.0, hidden=1.0))
     for seed in range(3):
         out = pursuit_planner(RewardConfig.preset("paper", pursuit_weight=1.0), seed)(state.clone())
         assert out["action"][2] > 0.2 and out["action"][1] > 0  # turns left and moves left at once
@@ -186,7 +241,7 @@ def test_the_mpc_policy_keeps_a_belief_only_for_an_objective_that_reads_it():
     seen = TensorDict(evidence=torch.tensor([0.9, 0.04]), evidence_box=box_at(0.0), pose=torch.zeros(3))
     module(seen)
     hidden = module(TensorDict(evidence=HIDDEN[0], evidence_box=HIDDEN[1], pose=torch.zeros(3)))
-    torch.testing.assert_close(hidden["target_belief"], torch.tensor([RANGE_CONSTANT / 0.2, 0.0, 1.0, 0.0]))
+    torch.testing.assert_close(hidden["target_belief"], belief_at(RANGE_CONSTANT / 0.2, 0.0, hidden=1.0))
     policy.reset()
     assert belief.point is None
 
@@ -268,5 +323,5 @@ def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_w
     assert method_weights(MethodSpec.parse("cst-wm:tracking"))["objective"] == committed
     on = {method_weights(MethodSpec.parse(f"cst-wm:tracking,{setting}"))["objective"]
           for setting in ("pursuit_weight=1", "range_weight=1", "blocked_weight=1",
-                          "pursuit_weight=1,belief_gate_speed=1")}
-    assert committed not in on and len(on) == 4
+                          "pursuit_weight=1,belief_gate_speed=1", "range_weight=1,belief_velocity_window=2")}
+    assert committed not in on and len(on) == 5

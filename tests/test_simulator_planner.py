@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from cstwm_torchrl.data.detectors import load_detector
+from cstwm_torchrl.planning.belief import TargetMotion
 from cstwm_torchrl.data.tracking_env import make_env, task_of
 from cstwm_torchrl.evaluation import BenchmarkConfig, MethodSpec, build_method, run_episode
 from cstwm_torchrl.planning.cem import PlannerBudget, PlannerConfig
@@ -73,7 +74,8 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     td = step(env, td, [0.2, 0.0, 0.1])
     planner.attach(task_of(env))
     state = start_state(torch.zeros(4, 16, 16), td["evidence_any"], td["pose"], td["prev_action"])
-    belief = torch.tensor([3.0, -2.0, 1.0, 1.0])  # a last-seen point 3.6 m away for both the pursuit and range terms
+    # a last-seen point 3.6 m away for both the pursuit and range terms, walking at 0.5 m/s (the point moves)
+    belief = torch.tensor([3.0, -2.0, 0.5, 0.0, 1.0, 1.0])
     planes = torch.tensor([[td["pose"][0] + 0.1, td["pose"][1], 1.0, 0.0, 1.0]])  # a remembered wall just ahead
     if memories:
         state.update({"target_belief": belief, "blocked_planes": planes})
@@ -92,8 +94,9 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     poses = torch.stack(poses)
     displacement = (poses[1:, :2] - poses[:-1, :2]).norm(dim=-1)
     previous = torch.cat([td["prev_action"][None], plan[:-1]])
+    walked = TargetMotion(robot)(belief.expand(3, 6), torch.arange(1.0, 4.0))  # step k scores the point k + 1 steps on
     expected = reward(torch.stack(evidence), plan, previous, displacement, clearance=torch.stack(clearance),
-                      target_offset=torch.stack(offset), pose=poses[1:], target_belief=belief.expand(3, 4),
+                      target_offset=torch.stack(offset), pose=poses[1:], target_belief=walked,
                       blocked_planes=planes.expand(3, 1, 5)).sum()
     assert 0 < min(clearance) < 2.0  # within the (widened) margin: the clearance term is part of the return
     torch.testing.assert_close(out["plan_return"].reshape(()), expected, rtol=0, atol=1e-5)

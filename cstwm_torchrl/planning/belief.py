@@ -15,13 +15,20 @@ range term holds the imagined poses at the following distance from g and facing 
 for at most ``memory`` steps, the pursuit term draws them toward g instead; a detection updates g. With a
 gate (``gate_speed``), a detection farther from g than the target can have walked since it was last seen,
 plus the range estimate's error, is taken for another person (a distractor the detector reports instead) and
-counts as no detection, so the terms keep to the target's last point. No map, depth or privileged
+counts as no detection, so the terms keep to the target's last point. With a velocity window
+(``velocity_window``), the belief also fits the target's velocity v to its accepted points of the last
+``velocity_window`` steps (least squares over time), and the imagined steps move g along it,
+g_{t+k} = g + k dt v (:class:`TargetMotion`): the range term then holds the imagined poses at the following
+distance from where the walking target will be, not from where it was (a constant-velocity target model, the
+feed-forward the expert gets from the target's true speed). v is reported only while the target is detected
+(a hidden target's point stays where it was seen). No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
 :class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves.
 
 Example:
     >>> belief = TargetBelief(RobotConfig(), memory=30)
-    >>> belief(evidence, box, pose)   # [*B, 2], [*B, 4], [*B, 3] -> target_belief [*B, 4] = (g_x, g_y, hidden, seen)
+    >>> belief(evidence, box, pose)   # [*B, 2], [*B, 4], [*B, 3] -> target_belief [*B, 6]
+    >>> # = (g_x, g_y, v_x, v_y, hidden, seen); BELIEF_FIELDS names the entries
 """
 
 from __future__ import annotations
@@ -35,7 +42,11 @@ from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import is_visible
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT, box_offset
 
+BELIEF_FIELDS = ("g_x", "g_y", "v_x", "v_y", "hidden", "seen")  # target_belief [*B, 6], in this order
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
+# m/s: a velocity fit above it (a merged box's range outlier among the window's points) is scaled down to it;
+# the task's people walk at most 1.2 x 0.8 m/s (cstwm_envs.protocols)
+MAX_TARGET_SPEED = 1.5
 # the gate's allowance for the range estimate's error, relative to the new detection's range: the 97th
 # percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
 GATE_RANGE_ERROR = 0.3
@@ -51,24 +62,28 @@ class TargetBelief(nn.Module):
         gate_speed: the fastest the target is taken to move (m/s); a detection farther than
             ``gate_speed`` dt (steps since the last accepted one) + :data:`GATE_RANGE_ERROR` r from g is
             another person's while the belief is within its memory. 0: no gate, every detection is the target's.
+        velocity_window: W, the steps of accepted points the target's velocity is fitted to (>= 2; 0: no
+            fit, v = 0). The fit needs points at half of the W steps or more (else v = 0), and a speed above
+            :data:`MAX_TARGET_SPEED` is scaled down to it.
 
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
-    detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 4] = (g_x, g_y, hidden,
-    seen): seen 1 when the target is detected in this view; hidden 1 while it is undetected and was detected
-    within ``memory`` steps (g is then the last detection's point, or 0 before any detection). The state is
+    detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 6] = (g_x, g_y, v_x, v_y,
+    hidden, seen) (:data:`BELIEF_FIELDS`): seen 1 when the target is detected in this view; hidden 1 while it
+    is undetected and was detected within ``memory`` steps (g is then the last detection's point, or 0 before
+    any detection); v (m/s, odometry frame) the fitted velocity while seen, else 0. The state is
     per batch element; :meth:`reset` at an episode start (a batch of another size also starts afresh).
 
     Example:
         >>> belief = TargetBelief(RobotConfig())
         >>> seen = belief(torch.tensor([0.9, 0.0625]), torch.tensor([0.45, 0.2, 0.55, 0.8]), torch.zeros(3))
         >>> seen                                           # 1.56 m ahead, detected now
-        tensor([1.5600, 0.0000, 0.0000, 1.0000])
-        >>> belief(torch.zeros(2), -torch.ones(4), torch.zeros(3))[2:]   # hidden: chase the last point
+        tensor([1.5600, 0.0000, 0.0000, 0.0000, 0.0000, 1.0000])
+        >>> belief(torch.zeros(2), -torch.ones(4), torch.zeros(3))[4:]   # hidden: chase the last point
         tensor([1., 0.])
     """
 
     def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT,
-                 gate_speed: float = 0.0):
+                 gate_speed: float = 0.0, velocity_window: int = 0):
         super().__init__()
         if not (isinstance(memory, int) and memory >= 1):
             raise ValueError(f"TargetBelief memory must be an integer >= 1 (steps), got {memory!r}")
@@ -76,6 +91,10 @@ class TargetBelief(nn.Module):
             raise ValueError(f"TargetBelief range_constant must be > 0 metres, got {range_constant!r}")
         if not (math.isfinite(gate_speed) and gate_speed >= 0):
             raise ValueError(f"TargetBelief gate_speed must be >= 0 m/s (0: no gate), got {gate_speed!r}")
+        if not (isinstance(velocity_window, int) and (velocity_window == 0 or velocity_window >= 2)):
+            raise ValueError(f"TargetBelief velocity_window must be an integer >= 2 (steps; 0: no velocity), got "
+                             f"{velocity_window!r}")
+        self.dt, self.velocity_window = robot.dt, velocity_window
         self.tan_half_fov, self.memory, self.range_constant = math.tan(robot.fov / 2), memory, range_constant
         self.gate_step, self.gate_speed = robot.dt * gate_speed, gate_speed
         self.reset()
@@ -84,6 +103,8 @@ class TargetBelief(nn.Module):
         """Forget the target (an episode starts)."""
         self.point = None   # [B, 2] g in the odometry frame
         self.unseen = None  # [B] steps since the last detection (memory + 1: none within memory)
+        self.track = None   # [B, W, 2] the accepted points of the last W steps, the newest last
+        self.tracked = None  # [B, W] whether a point was accepted at that step
 
     def forward(self, evidence: torch.Tensor, evidence_box: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         batch = pose.shape[:-1]
@@ -95,6 +116,8 @@ class TargetBelief(nn.Module):
         if self.point is None or self.point.shape[0] != b or self.point.device != pose.device:
             self.point = pose.new_zeros(b, 2)
             self.unseen = torch.full((b,), self.memory + 1, dtype=torch.long, device=pose.device)
+            self.track = pose.new_zeros(b, self.velocity_window, 2)
+            self.tracked = torch.zeros(b, self.velocity_window, dtype=torch.bool, device=pose.device)
         seen = is_visible(evidence[:, 0]) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
         distance = (self.range_constant / evidence[:, 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
@@ -105,7 +128,54 @@ class TargetBelief(nn.Module):
         self.point = torch.where(seen[:, None], point, self.point)
         self.unseen = torch.where(seen, torch.zeros_like(self.unseen), (self.unseen + 1).clamp(max=self.memory + 1))
         hidden = ((self.unseen >= 1) & (self.unseen <= self.memory)).to(pose.dtype)
-        return torch.cat([self.point, hidden[:, None], seen[:, None].to(pose.dtype)], -1).reshape(*batch, 4)
+        velocity = self._fit_velocity(point, seen) if self.velocity_window else pose.new_zeros(b, 2)
+        belief = torch.cat([self.point, velocity, hidden[:, None], seen[:, None].to(pose.dtype)], -1)
+        return belief.reshape(*batch, len(BELIEF_FIELDS))
+
+    def _fit_velocity(self, point: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """Push this step's accepted points [B, 2] into the window and fit v [B, 2] (m/s) to it."""
+        self.track = torch.cat([self.track[:, 1:], torch.where(seen[:, None], point, 0.0)[:, None]], 1)
+        self.tracked = torch.cat([self.tracked[:, 1:], seen[:, None]], 1)
+        weight = self.tracked.to(point.dtype)
+        count = weight.sum(1, keepdim=True)
+        time = torch.arange(self.velocity_window, dtype=point.dtype, device=point.device) * self.dt
+        centred = (time - (weight * time).sum(1, keepdim=True) / count.clamp_min(1)) * weight   # [B, W]
+        mean = (weight[..., None] * self.track).sum(1) / count.clamp_min(1)
+        spread = (centred * centred).sum(1, keepdim=True).clamp_min(1e-12)   # 0 below two distinct times
+        slope = (centred[..., None] * (self.track - mean[:, None])).sum(1) / spread
+        speed = slope.norm(dim=-1, keepdim=True)
+        slope = slope * (MAX_TARGET_SPEED / speed.clamp_min(MAX_TARGET_SPEED))
+        enough = seen[:, None] & (2 * count >= self.velocity_window)
+        return torch.where(enough, slope, 0.0)
+
+
+class TargetMotion(nn.Module):
+    """The target belief's step in imagination: g moves with its velocity, g <- g + k dt v.
+
+    Args:
+        robot: the platform (its control period dt).
+
+    Input: ``target_belief`` [*B, 6] (:data:`BELIEF_FIELDS`), and optionally the steps k ahead (a number, or a
+    tensor that broadcasts against [*B]; default 1). Output: the belief k steps later [*B, 6] (v, hidden and seen
+    unchanged). With v = 0 (no velocity window) the belief is returned as it was, to the bit.
+
+    Example:
+        >>> motion = TargetMotion(RobotConfig())   # dt = 0.2 s
+        >>> motion(torch.tensor([2.0, 0.0, 1.0, 0.0, 0.0, 1.0]))[:2]
+        tensor([2.2000, 0.0000])
+    """
+
+    def __init__(self, robot: RobotConfig = RobotConfig()):
+        super().__init__()
+        self.dt = robot.dt
+
+    def forward(self, target_belief: torch.Tensor, steps: float | torch.Tensor = 1) -> torch.Tensor:
+        if target_belief.shape[-1] != len(BELIEF_FIELDS):
+            raise ValueError(f"target_belief must be [..., {len(BELIEF_FIELDS)}] = {BELIEF_FIELDS}, got "
+                             f"{tuple(target_belief.shape)}")
+        steps = torch.as_tensor(steps, dtype=target_belief.dtype, device=target_belief.device)
+        point = target_belief[..., :2] + (steps * self.dt)[..., None] * target_belief[..., 2:4]
+        return torch.cat([point, target_belief[..., 2:]], -1)
 
 
 class BlockedMotionMemory(nn.Module):

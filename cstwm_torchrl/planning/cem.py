@@ -219,7 +219,7 @@ class TrackingCEMPlanner(MPCPlannerBase):
     Reads the start state (``latent``, ``evidence``, ``pose``, ``prev_action``; batch () or
     [B]), with a budget of prior candidates ``prior_action`` [*B, 3] (a prior policy's action, e.g. the
     BC baseline's, written by :class:`~cstwm_torchrl.planning.mpc.MPCPolicy`), with an objective that reads it
-    ``target_belief`` [*B, 4] and ``blocked_planes`` [*B, J, 5] (the memories of :mod:`~cstwm_torchrl.planning.belief`,
+    ``target_belief`` [*B, 6] and ``blocked_planes`` [*B, J, 5] (the memories of :mod:`~cstwm_torchrl.planning.belief`,
     the same), and, if present,
     ``is_init`` [*B, 1] (an episode starts: the warm start is dropped
     for that element; add TorchRL's ``InitTracker`` to a collector's env). Writes

@@ -31,8 +31,9 @@ privileged ceiling), a world-model planner from a clearance head on the imagined
 0 without a box): a target drifting to an image edge costs up to beta_ctr, so candidates that turn
 toward it win before it leaves the view. The pursuit term chases where the target was last seen: g, a point
 in the odometry frame, and a = 1 while the target has been undetected for at most ``pursuit_memory`` seconds
-(``target_belief`` = (g_x, g_y, a, s), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief` from the
-detections and the odometry, constant over the imagined steps). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
+(``target_belief`` = (g_x, g_y, v_x, v_y, a, s), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief`
+from the detections and the odometry; g moves with the fitted velocity v over the imagined steps, and stays
+where it is with none, ``belief_velocity_window``). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
 imagined pose's distance (m) beyond a stand-off d_stop, and phi_{t+1} the angle between its heading and the
 direction to g. The range term is the scale term's geometric twin, read from the imagined pose instead of the
 imagined view: while the target is detected at the start (s = 1), it costs the imagined pose's distance from g
@@ -102,6 +103,9 @@ class RewardConfig:
         belief_gate_speed: the fastest the target is taken to move (m/s) by the target belief's gate: a
             detection beyond its reach from g is another person's (:class:`~cstwm_torchrl.planning.belief.TargetBelief`;
             0: no gate). Read by the pursuit and range terms' belief.
+        belief_velocity_window: seconds of detections the target belief fits the target's velocity to; the
+            imagined steps then move g along it (:class:`~cstwm_torchrl.planning.belief.TargetMotion`; 0: a
+            target that stays where it was seen over the horizon). Read by the pursuit and range terms' belief.
         blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
@@ -128,6 +132,7 @@ class RewardConfig:
     pursuit_memory: float = 6.0
     range_weight: float = 0.0
     belief_gate_speed: float = 0.0
+    belief_velocity_window: float = 0.0
     blocked_weight: float = 0.0
     blocked_margin: float = 0.1
     blocked_memory: float = 5.0
@@ -142,9 +147,10 @@ class RewardConfig:
                              f"got {self.target_scale!r}")
         if not self.clearance_margin > 0:
             raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
-        if self.belief_gate_speed > 0 and self.pursuit_weight == self.range_weight == 0:
-            raise ValueError("RewardConfig.belief_gate_speed gates the target belief of the pursuit and range terms; "
-                             "turn one of them on (pursuit_weight, range_weight) or leave it at 0")
+        for name in ("belief_gate_speed", "belief_velocity_window"):
+            if getattr(self, name) > 0 and self.pursuit_weight == self.range_weight == 0:
+                raise ValueError(f"RewardConfig.{name} sets the target belief of the pursuit and range terms; turn "
+                                 f"one of them on (pursuit_weight, range_weight) or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin"):
@@ -177,7 +183,8 @@ class RewardConfig:
 
     @staticmethod
     def memory_steps(seconds: float, robot: RobotConfig) -> int:
-        """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``) in control steps of ``robot`` (>= 1)."""
+        """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``, ``belief_velocity_window``) in control
+        steps of ``robot`` (>= 1)."""
         return max(1, round(seconds / robot.dt))
 
     def to_dict(self) -> dict:
@@ -202,7 +209,7 @@ TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_p
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
 # a field added after records existed (a term's weight, a setting off at 0): the fields that go with it
 LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
-               "range_weight": (), "belief_gate_speed": (),
+               "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (),
                "blocked_weight": ("blocked_margin", "blocked_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
@@ -330,17 +337,17 @@ class TrackingReward(nn.Module):
     def pursuit_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
                      action: torch.Tensor) -> torch.Tensor:
         """a [e + 1[e > 0] (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
-        [..., 4] = (g_x, g_y, a, s) (both with the action's batch shape) -> [...]."""
+        [..., 6] = (g_x, g_y, v_x, v_y, a, s) (both with the action's batch shape) -> [...]."""
         distance, facing_away = self._toward_belief("pursuit", pose, target_belief, action)
         excess = (distance - self.config.pursuit_stop).clamp_min(0)
-        return target_belief[..., 2] * (excess + (excess > 0).to(excess.dtype) * facing_away)
+        return target_belief[..., 4] * (excess + (excess > 0).to(excess.dtype) * facing_away)
 
     def range_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
                    action: torch.Tensor) -> torch.Tensor:
         """s [| |p - g| - r* | + (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
-        [..., 4] = (g_x, g_y, a, s) (both with the action's batch shape) -> [...]."""
+        [..., 6] = (g_x, g_y, v_x, v_y, a, s) (both with the action's batch shape) -> [...]."""
         distance, facing_away = self._toward_belief("range", pose, target_belief, action)
-        return target_belief[..., 3] * ((distance - self.following_distance).abs() + facing_away)
+        return target_belief[..., 5] * ((distance - self.following_distance).abs() + facing_away)
 
     @property
     def following_distance(self) -> float:
@@ -351,7 +358,7 @@ class TrackingReward(nn.Module):
     def _toward_belief(term: str, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
                        action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The distance |p - g| and (1 - cos phi) / 2 of next poses [..., 3] from the belief's point."""
-        for name, value, size in (("pose", pose, 3), ("target_belief", target_belief, 4)):
+        for name, value, size in (("pose", pose, 3), ("target_belief", target_belief, 6)):
             if value is None:
                 raise ValueError(f"this objective's {term} term is on but no {name} was given: the planner must pass "
                                  f"the imagined pose and the start state's target_belief (MPCPolicy writes it)")

@@ -43,6 +43,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from cstwm_torchrl.data.detectors import EvidenceDetector
+from cstwm_torchrl.planning.belief import TargetMotion
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import TrackingReward, box_offset
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, objective_modules
@@ -171,7 +172,7 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
 
         Args:
             state: the start state, batch [1] (``pose`` [1, 3] and ``prev_action`` [1, 3] are read, and
-                ``target_belief`` [1, 4] and ``blocked_planes`` [1, J, 5] for an objective that reads them).
+                ``target_belief`` [1, 6] and ``blocked_planes`` [1, J, 5] for an objective that reads them).
             actions: [1, N, T, 3].
 
         Returns:
@@ -189,6 +190,9 @@ class SimulatorCEMPlanner(TrackingCEMPlanner):
         previous = torch.cat([state.get("prev_action")[0].to(candidates).expand(n, 1, 3), candidates[:, :-1]], 1)
         memories = {key: state.get(key)[0].to(candidates).expand(n, t, *state.get(key).shape[1:])
                     for key in self.carried_keys}
+        if "target_belief" in memories:  # the target's point k + 1 steps on at step k, as imagination moves it
+            ahead = torch.arange(1, t + 1, dtype=candidates.dtype, device=candidates.device)
+            memories["target_belief"] = TargetMotion(self.reward.robot)(memories["target_belief"], ahead)
         reward = self.reward(sim["evidence"], candidates, previous, displacement, clearance=sim["clearance"],
                              target_offset=sim["target_offset"], pose=sim["pose"].to(candidates),
                              **memories)[..., 0]  # [N, T]

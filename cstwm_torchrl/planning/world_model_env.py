@@ -20,9 +20,10 @@ key                shape                 meaning
 ``reward``         [*N, 1] float         r_t of :mod:`cstwm_torchrl.planning.objective`
 ``clearance``      [*N] float            c_{t+1}, the robot's clearance (m; only with a clearance read-out)
 ``target_offset``  [*N] float            u_{t+1}, the target box's offset in [-1, 1] (the same)
-``target_belief``  [*N, 4] float         (g_x, g_y, hidden, seen): where the target was last seen (only for an
-                                         objective with the pursuit or range term; a start-state entry that no
-                                         imagined step changes, :data:`CARRIED_KEYS`)
+``target_belief``  [*N, 6] float         (g_x, g_y, v_x, v_y, hidden, seen): where the target was last seen and
+                                         its fitted velocity (only for an objective with the pursuit or range
+                                         term; a start-state entry, :data:`CARRIED_KEYS`, whose point each
+                                         imagined step moves by dt v)
 ``blocked_planes`` [*N, J, 5] float      (q_x, q_y, n_x, n_y, active): half-planes where the robot's moves
                                          were cut (the same, for the blocked-motion term)
 ``rgb``            [*N, S, S, 3] uint8   the decoded view (only with a decoder)
@@ -39,7 +40,9 @@ next one (no ``("next", ...)`` sub-tensordict to move back):
    decodes the latent and runs a detector on the view (App. D "decode and detect"); an
    objective with the clearance or centring term adds :class:`LatentClearance`
    (``latent -> clearance, target_offset``) after it;
-3. kinematics (:class:`Kinematics`): ``pose, action -> pose, displacement``, x_{t+1} = f_x(x_t, a_t);
+3. kinematics (:class:`Kinematics`): ``pose, action -> pose, displacement``, x_{t+1} = f_x(x_t, a_t)
+   (and, for an objective that reads the target belief, :class:`~cstwm_torchrl.planning.belief.TargetMotion`:
+   ``target_belief -> target_belief``, the target's point a step on along its fitted velocity);
 4. reward (:class:`~cstwm_torchrl.planning.objective.TrackingReward`): ``evidence, action, prev_action,
    displacement -> reward``;
 5. ``action -> prev_action`` (the smoothness limit of the next step compares with it).
@@ -73,14 +76,15 @@ from torchrl.modules import WorldModel
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import load_detector
+from cstwm_torchrl.planning.belief import TargetMotion
 from cstwm_torchrl.planning.objective import REWARD_INPUTS, RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
 
 STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
-# start-state entries an objective may read that the imagined steps carry unchanged: the planner passes them
-# on when its objective reads them (the pursuit, range and blocked-motion terms' memories,
-# cstwm_torchrl.planning.belief)
+# start-state entries an objective may read that the imagined steps carry on: the planner passes them on when its
+# objective reads them (the pursuit, range and blocked-motion terms' memories, cstwm_torchrl.planning.belief;
+# the belief's point moves with its velocity, TargetMotion)
 CARRIED_KEYS = ("target_belief", "blocked_planes")
 
 
@@ -281,13 +285,18 @@ def carried_inputs(world_model: nn.Module) -> tuple[str, ...]:
 
 
 def objective_modules(robot: RobotConfig, reward: nn.Module | None = None) -> list[TensorDictModule]:
-    """Steps 3-5 of the module docstring, after the evidence of the next view is known: kinematics,
-    reward (default :class:`TrackingReward` with the paper's weights; it reads its ``in_keys``, by
-    default the paper's four) and ``action -> prev_action``."""
+    """Steps 3-5 of the module docstring, after the evidence of the next view is known: kinematics (and the
+    target belief's motion, for a reward that reads it), reward (default :class:`TrackingReward` with the
+    paper's weights; it reads its ``in_keys``, by default the paper's four) and ``action -> prev_action``."""
     reward = reward if reward is not None else TrackingReward(RewardConfig(), robot)
+    in_keys = list(getattr(reward, "in_keys", REWARD_INPUTS))
+    motion = TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"])
+    if "target_belief" in in_keys:  # the target moves in the same step as the robot
+        motion = TensorDictSequential(motion, TensorDictModule(TargetMotion(robot), in_keys=["target_belief"],
+                                                               out_keys=["target_belief"]))
     return [
-        TensorDictModule(Kinematics(robot), in_keys=["pose", "action"], out_keys=["pose", "displacement"]),
-        TensorDictModule(reward, in_keys=list(getattr(reward, "in_keys", REWARD_INPUTS)), out_keys=["reward"]),
+        motion,
+        TensorDictModule(reward, in_keys=in_keys, out_keys=["reward"]),
         TensorDictModule(nn.Identity(), in_keys=["action"], out_keys=["prev_action"]),
     ]
 
