@@ -95,8 +95,9 @@ def test_a_world_model_planner_keeps_the_target_belief_and_its_imagined_steps_mo
 
 def test_mpc_recipe_writes_results_and_a_video_with_the_plan(cpu_checkpoint, tmp_path, monkeypatch):
     out = tmp_path / "mpc"
-    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", f"tiny={cpu_checkpoint}@cpu", "--family", "hall", "--split", "val", "--episodes", "1",
-                                      "--max-steps", "10", "--out", str(out)])
+    method = f"tiny={cpu_checkpoint}@cpu,candidates=8,elites=2,iterations=1"  # a quarter of the cpu budget's candidates
+    monkeypatch.setattr(sys, "argv", ["run_episodes.py", "--method", method, "--family", "hall", "--split", "val",
+                                      "--episodes", "1", "--max-steps", "10", "--out", str(out)])
     runpy.run_path(str(RECIPE), run_name="__main__")
     episodes = json.loads((out / "episodes.json").read_text())["episodes"]
     assert len(episodes) == 1 and 0 <= episodes[0]["action_limited_rate"] <= 1
