@@ -207,6 +207,31 @@ def pursuit_planner(config, seed=0):
     return TrackingCEMPlanner(env, PlannerBudget(horizon=4, candidates=64, elites=8, iterations=3), seed=seed)
 
 
+def test_env_rollout_carries_the_memories_the_objective_reads_from_step_to_step():
+    from torchrl.envs.utils import check_env_specs
+
+    config = RewardConfig.preset("paper", range_weight=1.0, blocked_weight=1.0)
+    env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(ROBOT, TrackingReward(config, ROBOT))),
+                              (1, 1, 1), ROBOT)
+    assert env.carried_keys == ("target_belief", "blocked_planes")
+    assert env.observation_spec["target_belief"].shape == (6,) and env.state_spec["blocked_planes"].shape == (4, 5)
+    check_env_specs(env)
+    state = start_state(torch.zeros(1, 1, 1), torch.tensor([0.9, 0.05]), torch.zeros(3), torch.zeros(3))
+    with pytest.raises(KeyError, match=r"missing \['target_belief', 'blocked_planes'\]"):
+        env.reset(state)
+    state["target_belief"] = belief_at(2.0, 0.0, seen=1.0, vx=1.0, vy=-0.5)
+    planes = torch.zeros(4, 5)
+    planes[0] = torch.tensor([0.5, 0.0, 1.0, 0.0, 1.0])  # a wall met 0.5 m ahead
+    state["blocked_planes"] = planes
+    start = env.reset(state).expand(2).clone()
+    rollout = env.rollout(3, auto_reset=False, tensordict=start)
+    # every step moves the point by dt v (0.2 s steps); the half-planes stay as the start state had them
+    g = rollout["next", "target_belief"][..., :2]
+    expected = torch.tensor([2.0, 0.0]) + torch.arange(1, 4)[:, None] * ROBOT.dt * torch.tensor([1.0, -0.5])
+    torch.testing.assert_close(g, expected.expand(2, 3, 2))
+    torch.testing.assert_close(rollout["next", "blocked_planes"], planes.expand(2, 3, 4, 5))
+
+
 def test_the_pursuit_term_turns_the_planner_toward_where_the_hidden_target_was_seen():
     # the target was last seen 3 m to the robot's left; nothing is in view, whatever the robot does
     state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))

@@ -50,6 +50,7 @@ MAX_TARGET_SPEED = 1.5
 # the gate's allowance for the range estimate's error, relative to the new detection's range: the 97th
 # percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
 GATE_RANGE_ERROR = 0.3
+BLOCKED_SLOTS = 4  # half-planes a BlockedMotionMemory keeps at once (blocked_planes [*B, 4, 5])
 
 
 class TargetBelief(nn.Module):
@@ -205,7 +206,7 @@ class BlockedMotionMemory(nn.Module):
         tensor([0., 0., 1., 0., 1.])
     """
 
-    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 25, slots: int = 4, tolerance: float = 0.01):
+    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 25, slots: int = BLOCKED_SLOTS, tolerance: float = 0.01):
         super().__init__()
         for name, value in (("memory", memory), ("slots", slots)):
             if not (isinstance(value, int) and value >= 1):

@@ -76,7 +76,7 @@ from torchrl.modules import WorldModel
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import load_detector
-from cstwm_torchrl.planning.belief import TargetMotion
+from cstwm_torchrl.planning.belief import BELIEF_FIELDS, BLOCKED_SLOTS, TargetMotion
 from cstwm_torchrl.planning.objective import REWARD_INPUTS, RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
@@ -494,14 +494,17 @@ class ImaginedTrackingEnv(WorldModelEnv):
         device: device of the env.
         view_shape: (S, S, 3) of the ``rgb`` observation of a world model with a decoder (default:
             its :class:`ViewDecoder`'s).
+        blocked_slots: J of the ``blocked_planes`` [J, 5] entry, for an objective with the blocked-motion term
+            (default: :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory`'s).
 
     ``env.world_model`` is the ``WorldModel``'s ``step_module``, as in ``WorldModelEnv``
     (:func:`imagine_candidates` drives it); :attr:`full_model` is the whole ``WorldModel``,
     and :meth:`encode` / :meth:`decode` reach its encoder and decoder. A reset takes the
     start state from the tensordict it is given (``latent``, ``evidence``, ``pose``,
     ``prev_action``; all four, any batch shape; with a decoder also ``rgb``, decoded from
-    the latent if absent); without one it returns a zero state of batch shape () (spec
-    checks). Planners usually skip reset and roll out from the start state directly
+    the latent if absent; and the :data:`CARRIED_KEYS` the objective reads, :attr:`carried_keys`);
+    without one it returns a zero state of batch shape () (spec checks). The carried memories are
+    in the specs too, so ``env.rollout`` keeps them from step to step as the planner does. Planners usually skip reset and roll out from the start state directly
     (``auto_reset=False``).
 
     ``WorldModelEnv``'s contract holds: a step runs the step module in latent space, never
@@ -531,7 +534,7 @@ class ImaginedTrackingEnv(WorldModelEnv):
     """
 
     def __init__(self, world_model: WorldModel | TensorDictModuleBase, latent_shape, robot: RobotConfig,
-                 device: str | torch.device = "cpu", view_shape=None):
+                 device: str | torch.device = "cpu", view_shape=None, blocked_slots: int = BLOCKED_SLOTS):
         if not isinstance(world_model, WorldModel):
             world_model = WorldModel(TensorDictSequential(StartState()), world_model, TensorDictSequential())
         # WorldModelEnv.__init__ would expand a reference env's specs to a fixed batch (class docstring)
@@ -548,6 +551,11 @@ class ImaginedTrackingEnv(WorldModelEnv):
             prev_action=Bounded(-high, high, (3,), device=device),
             device=device,
         )
+        # the memories the objective reads: TorchRL carries a state entry to the next step only if it is an observation
+        self.carried_keys = carried_inputs(world_model.step_module)
+        carried = {"target_belief": (len(BELIEF_FIELDS),), "blocked_planes": (blocked_slots, 5)}
+        for key in self.carried_keys:
+            state[key] = Unbounded(carried[key], device=device)
         observation = state.clone()
         if world_model.decoder is not None:
             view_shape = view_shape or getattr(getattr(world_model.decoder, "module", None), "view_shape", None)
@@ -597,10 +605,11 @@ class ImaginedTrackingEnv(WorldModelEnv):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is None or not any(k in tensordict.keys() for k in STATE_KEYS):
             return self.full_observation_spec.zero()
-        missing = [k for k in STATE_KEYS if k not in tensordict.keys()]
+        needed = (*STATE_KEYS, *self.carried_keys)
+        missing = [k for k in needed if k not in tensordict.keys()]
         if missing:
-            raise KeyError(f"a reset from a start state needs {list(STATE_KEYS)}; missing {missing}")
-        state = tensordict.select(*STATE_KEYS).clone()
+            raise KeyError(f"a reset from a start state needs {list(needed)}; missing {missing}")
+        state = tensordict.select(*needed).clone()
         if "rgb" in self.observation_spec.keys():
             if "rgb" in tensordict.keys():  # the real view of an encoded observation
                 state.set("rgb", tensordict.get("rgb").clone())
