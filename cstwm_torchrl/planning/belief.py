@@ -206,7 +206,8 @@ class BlockedMotionMemory(nn.Module):
         tensor([0., 0., 1., 0., 1.])
     """
 
-    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 25, slots: int = BLOCKED_SLOTS, tolerance: float = 0.01):
+    def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 25, slots: int = BLOCKED_SLOTS,
+                 tolerance: float = 0.01):
         super().__init__()
         for name, value in (("memory", memory), ("slots", slots)):
             if not (isinstance(value, int) and value >= 1):

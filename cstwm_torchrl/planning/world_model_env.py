@@ -504,8 +504,8 @@ class ImaginedTrackingEnv(WorldModelEnv):
     ``prev_action``; all four, any batch shape; with a decoder also ``rgb``, decoded from
     the latent if absent; and the :data:`CARRIED_KEYS` the objective reads, :attr:`carried_keys`);
     without one it returns a zero state of batch shape () (spec checks). The carried memories are
-    in the specs too, so ``env.rollout`` keeps them from step to step as the planner does. Planners usually skip reset and roll out from the start state directly
-    (``auto_reset=False``).
+    in the specs too, so ``env.rollout`` keeps them from step to step as the planner does.
+    Planners usually skip reset and roll out from the start state directly (``auto_reset=False``).
 
     ``WorldModelEnv``'s contract holds: a step runs the step module in latent space, never
     the encoder, and a reset starts from the caller's encoded state. Three parts of its
