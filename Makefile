@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
 .PHONY: setup demo test test-slow bench bench-student data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
-	clearance-head detector-track clean
+	clearance-head free-space-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev,ray]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -147,6 +147,15 @@ clearance-head: clearance-data
 	OMP_NUM_THREADS=1 $(PY) recipes/train_clearance_head.py --latents vae_cpu \
 	  --train $(foreach d,$(CLEARANCE_SETS),$(d)/train) --val $(foreach d,$(CLEARANCE_SETS),$(d)/val) \
 	  --out cstwm_torchrl/checkpoints/clearance_head_cpu
+
+# Retrain the shipped free-space head (per image column, the distance to the first obstacle; for the seen-obstacle
+# term) on the standard and walls sets of `make data`, after their free-space labels from the scene geometry.
+FREE_SPACE_SETS := $(foreach f,apartment hall,data/wm/$(f)_standard data/wm/$(f)_walls)
+free-space-head: setup
+	OMP_NUM_THREADS=1 $(VENV)/bin/cstwm free-space-labels $(foreach d,$(FREE_SPACE_SETS),$(d)/train $(d)/val)
+	OMP_NUM_THREADS=1 $(PY) recipes/train_free_space_head.py --latents vae_cpu \
+	  --train $(foreach d,$(FREE_SPACE_SETS),$(d)/train) --val $(foreach d,$(FREE_SPACE_SETS),$(d)/val) \
+	  --out cstwm_torchrl/checkpoints/free_space_head_cpu
 
 # Retrain the shipped tracking detector ("learned-track": the target's labels, the previous box as a prior).
 detector-track: clearance-data

@@ -5,6 +5,7 @@
     cstwm model-info --preset cpu --variant no_mask --json
     cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
     cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
+    cstwm free-space-labels data/wm/hall_walls/train # the free space in view of every row, from the geometry
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
     cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
 
@@ -21,6 +22,10 @@ copied without it), so that it loads: every load checks a checkpoint's files aga
 or person) to data sets whose rows predate it, from the scene geometry, without rendering: each
 episode is replayed in the planar world and must retrace its logged odometry
 (:func:`cstwm_torchrl.data.datasets.add_clearance_labels`).
+
+``free-space-labels`` adds the ``free_space`` label (per image column, the distance to the first static
+obstacle along its bearing, :func:`cstwm_torchrl.data.datasets.free_space`) from the episodes' geometry and
+the rows' odometry (:func:`cstwm_torchrl.data.datasets.add_free_space_labels`); rerunning it replaces it.
 
 ``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
 method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in
@@ -98,6 +103,22 @@ class ClearanceLabels:
         for path in self.paths:
             record = add_clearance_labels(path)
             print(f"{path}: {record['rows']} rows labelled (odometry retraced to {record['max_odometry_departure']:.2g})")
+        return 0
+
+
+@dataclass
+class FreeSpaceLabels:
+    """Add (or replace) the free-space label of data sets, from their scene geometry."""
+
+    paths: tyro.conf.Positional[list[Path]]
+    """The data set directories."""
+
+    def run(self) -> int:
+        from cstwm_torchrl.data.datasets import add_free_space_labels
+
+        for path in self.paths:
+            record = add_free_space_labels(path)
+            print(f"{path}: {record['rows']} rows labelled ({record['rays']} rays to {record['max_range']} m)")
         return 0
 
 
@@ -225,7 +246,8 @@ class DataSummary:
 
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
-                                                    "clearance-labels": ClearanceLabels, "paired": Paired,
+                                                    "clearance-labels": ClearanceLabels,
+                                                    "free-space-labels": FreeSpaceLabels, "paired": Paired,
                                                     "data-summary": DataSummary},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()

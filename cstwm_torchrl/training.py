@@ -14,10 +14,24 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
 from cstwm_torchrl.options import check_options
+
+
+def augment_latents(latent: torch.Tensor, generator: torch.Generator, noise: float = 0.1
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The latent heads' augmentation of latents [B, C, h, w]: additive Gaussian noise (std ``noise``), a 3x3 blur
+    (p 0.3) and a horizontal flip (p 0.5). Returns (the latents, which were flipped [B] bool), so that a caller
+    mirrors the labels that a flip changes."""
+    b = len(latent)
+    out = latent + noise * torch.randn(latent.shape, generator=generator)
+    blur = (torch.rand(b, generator=generator) < 0.3)[:, None, None, None]
+    out = torch.where(blur, F.avg_pool2d(out, 3, stride=1, padding=1, count_include_pad=False), out)
+    flip = torch.rand(b, generator=generator) < 0.5
+    return torch.where(flip[:, None, None, None], out.flip(3), out), flip
 
 
 def fit(module: nn.Module, rows: int, batch_loss: Callable[[torch.Tensor, torch.Generator], torch.Tensor],

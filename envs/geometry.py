@@ -485,6 +485,51 @@ class ObstacleMap:
         radius = _non_negative_float(radius, "radius")
         return self.signed_distance(points) < radius
 
+    def ray_distance(self, origins: np.ndarray, headings: np.ndarray, max_range: float,
+                     tolerance: float = 1e-4, max_iterations: int = 256) -> np.ndarray:
+        """Distance from each origin along its heading to the first obstacle footprint (the bounds' edges
+        included, heights ignored: what blocks the robot's disc), capped at ``max_range``.
+
+        Sphere tracing on :meth:`signed_distance`: each step advances by the distance to the nearest
+        obstacle, which never crosses a footprint, until it is within ``tolerance`` (the returned
+        distance is short of the surface by at most that). An origin inside an obstacle gives 0.
+
+        Args:
+            origins: ray starts, shape [..., 2], metres.
+            headings: ray directions (rad, world frame), shape broadcastable with ``origins[..., 0]``.
+            max_range: the cap, metres (> 0).
+            tolerance, max_iterations: the stopping distance and the step budget (a ray grazing a
+                face takes the most steps; one that runs out is returned where it stopped).
+
+        Returns:
+            Distances, float64, the broadcast shape of ``origins[..., 0]`` and ``headings``.
+
+        Example:
+            >>> room = ObstacleMap(boxes=[Box((2.0, 0.0), (0.5, 0.5))], bounds=(-3, -3, 3, 3))
+            >>> room.ray_distance([[0.0, 0.0]] * 3, [0.0, math.pi, math.pi / 2], max_range=10.0).round(3).tolist()
+            [1.5, 3.0, 3.0]
+        """
+        origins = _as_points(origins, "origins")
+        headings = np.asarray(headings, dtype=np.float64)
+        max_range = _positive_float(max_range, "max_range")
+        try:
+            shape = np.broadcast_shapes(origins.shape[:-1], headings.shape)
+        except ValueError as err:
+            raise ValueError(f"headings {headings.shape} must broadcast with origins {origins.shape[:-1]}") from err
+        _check_finite(headings, "headings")
+        start = np.broadcast_to(origins, (*shape, 2)).reshape(-1, 2)
+        heading = np.broadcast_to(headings, shape).reshape(-1)
+        direction = np.stack([np.cos(heading), np.sin(heading)], 1)
+        travelled = np.zeros(len(start))
+        active = self.signed_distance(start) > 0.0
+        for _ in range(max_iterations):
+            if not active.any():
+                break
+            step = self.signed_distance(start[active] + travelled[active, None] * direction[active])
+            travelled[active] = np.minimum(travelled[active] + np.maximum(step, 0.0), max_range)
+            active[active] = (step > tolerance) & (travelled[active] < max_range)
+        return travelled.reshape(shape)
+
     # ------------------------------------------------------------------------------------- visibility
     def line_of_sight(self, start: np.ndarray, end: np.ndarray, min_height: float = 0.0) -> np.ndarray:
         """Whether the open segment ``start -> end`` crosses no obstacle taller than ``min_height``.

@@ -54,6 +54,20 @@ class RobotConfig:
         if not -0.8 < self.camera_pitch < 0.8:
             raise ValueError(f"RobotConfig.camera_pitch must lie in (-0.8, 0.8) rad, got {self.camera_pitch!r}")
 
+    def column_bearings(self, count: int) -> np.ndarray:
+        """Bearings [count] (rad, robot frame, counter-clockwise positive) of the centres of ``count``
+        equal vertical strips of the camera image, from its left edge to its right (pinhole camera:
+        the strip centre at image x in (-1, 1) looks along ``atan(-x tan(fov / 2))``).
+
+        Example:
+            >>> np.degrees(RobotConfig().column_bearings(2)).round(1).tolist()
+            [26.6, -26.6]
+        """
+        if not (isinstance(count, int) and count >= 1):
+            raise ValueError(f"count must be a positive int, got {count!r}")
+        x = -1.0 + (2 * np.arange(count) + 1) / count
+        return np.arctan(-x * math.tan(self.fov / 2))
+
     @property
     def action_low(self) -> np.ndarray:
         return -self.action_high
@@ -136,6 +150,17 @@ def wrap_angle(angle):
     if not isinstance(angle, torch.Tensor):
         angle = np.asarray(angle)
     return -((-angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+def compose_pose(origin: np.ndarray, relative: np.ndarray) -> np.ndarray:
+    """The world pose [..., 3] of a pose ``relative`` [..., 3] given in the frame of ``origin`` [..., 3]: the
+    inverse of :func:`relative_pose` (odometry back to the world)."""
+    origin = np.asarray(origin, dtype=np.float64)
+    relative = np.asarray(relative, dtype=np.float64)
+    c, s = np.cos(origin[..., 2]), np.sin(origin[..., 2])
+    x, y = relative[..., 0], relative[..., 1]
+    return np.stack([origin[..., 0] + c * x - s * y, origin[..., 1] + s * x + c * y,
+                     wrap_angle(origin[..., 2] + relative[..., 2])], axis=-1)
 
 
 def relative_pose(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ from cstwm_torchrl.data.datasets import provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc, is_visible
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.planning.objective import box_offset
-from cstwm_torchrl.training import TrainingConfig, fit
+from cstwm_torchrl.training import TrainingConfig, augment_latents, fit
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
 from cstwm_torchrl.world_model.latent_head import LatentClearanceHead, LatentHeadConfig
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL, load_transition
@@ -84,12 +84,7 @@ def augment(latent: torch.Tensor, target: torch.Tensor, generator: torch.Generat
             ) -> tuple[torch.Tensor, torch.Tensor]:
     """Latents [B, C, h, w] and labels [B, 3]: additive Gaussian noise (std ``noise``), a 3x3 blur (p 0.3)
     and a horizontal flip (p 0.5, which negates the box offset)."""
-    b = len(latent)
-    out = latent + noise * torch.randn(latent.shape, generator=generator)
-    blur = (torch.rand(b, generator=generator) < 0.3)[:, None, None, None]
-    out = torch.where(blur, F.avg_pool2d(out, 3, stride=1, padding=1, count_include_pad=False), out)
-    flip = torch.rand(b, generator=generator) < 0.5
-    out = torch.where(flip[:, None, None, None], out.flip(3), out)
+    out, flip = augment_latents(latent, generator, noise)
     target = target.clone()
     target[:, 1] = torch.where(flip, -target[:, 1], target[:, 1])
     return out, target

@@ -118,3 +118,28 @@ def test_plan_panel_draws_one_column_per_imagined_step():
     assert (full != empty).any(axis=2).sum() > 500    # full bars fill both tracks
     with pytest.raises(ValueError, match=r"\[T, 2\]"):
         draw_plan_panel(np.zeros((3, 3)), height=64)
+
+
+def test_a_world_model_planner_with_the_seen_term_remembers_what_the_shipped_head_reads(cpu_checkpoint):
+    from cstwm_torchrl import make_env
+    from cstwm_torchrl.planning.belief import SEEN_SLOTS, SeenObstacleMemory
+    from cstwm_torchrl.planning.mpc import MPCPolicy
+    from cstwm_torchrl.planning.objective import RewardConfig
+    from cstwm_torchrl.world_model.latent_head import SHIPPED_FREE_SPACE_HEAD
+
+    reward = RewardConfig.parse("paper,seen_weight=1")
+    with pytest.raises(ValueError, match="needs a free-space head"):
+        MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward)
+    policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward,
+                                       free_space_head=SHIPPED_FREE_SPACE_HEAD)
+    [memory] = policy.memories
+    assert isinstance(memory, SeenObstacleMemory) and policy.planner.carried_keys == ("seen_obstacles",)
+    env = make_env("apartment", "val", episode_seeds=[0], max_episode_steps=10)
+    td = env.rollout(3, policy)
+    env.close()
+    points = td["seen_obstacles"]
+    assert points.shape == (3, SEEN_SLOTS, 3) and torch.isfinite(td["plan_return"]).all()
+    # what one step saw is still there, where it was, two steps later (the points are in the odometry frame)
+    torch.testing.assert_close(points[2, 16:24], points[0, :8])
+    policy.reset()
+    assert memory.points is None

@@ -93,7 +93,7 @@ from tqdm import tqdm
 from cstwm_envs import FAMILIES, PROTOCOLS, SPLITS, TaskConfig
 from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.policies import ExplorationNoise
-from cstwm_envs.robot import RobotConfig, relative_pose
+from cstwm_envs.robot import RobotConfig, compose_pose, relative_pose
 from cstwm_envs.task import check_action, generate_episode
 from cstwm_torchrl.cluster import check_backend, ray_runtime
 from cstwm_torchrl.data.expert import ExpertActor
@@ -106,6 +106,10 @@ SPLIT_NAMES = tuple(sorted(SPLITS))
 # info of the step that produced x_t beside it)
 OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "evidence_target", "box_target")
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
+# labels computed from the geometry after a collection (labels/NAME/), and the CLI command that writes each
+ADDED_LABELS = {"clearance": "clearance-labels", "free_space": "free-space-labels"}
+FREE_SPACE_RAYS = 8       # image columns of the free-space label (the latent's 16 columns, two each at cpu)
+FREE_SPACE_RANGE = 2.0    # m: the free-space label's cap (the memory keeps nearer obstacles only)
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads", "backend")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
@@ -525,13 +529,15 @@ def open_dataset(path: str | os.PathLike, slice_len: int | None = None, batch_si
                              f"{sorted(set(part.keys()) ^ set(parts[0].keys()))}: the data set was resumed by another "
                              "version of this library; collect into a new directory")
     rows = torch.cat([p.to_tensordict() for p in parts])
-    labels = path / "labels" / "clearance.json"
-    if "clearance" not in rows.keys() and labels.is_file():  # the label added later (add_clearance_labels)
+    for name, command in ADDED_LABELS.items():  # labels added later (add_clearance_labels, add_free_space_labels)
+        labels = path / "labels" / f"{name}.json"
+        if name in rows.keys() or not labels.is_file():
+            continue
         covered = read_json(labels).get("rows")
         if covered != len(rows):
             raise ValueError(f"{labels} covers {covered} rows but the data set has {len(rows)}: "
-                             f"run `cstwm clearance-labels {path}` again")
-        rows["clearance"] = load_memmap(path / "labels" / "clearance")["clearance"].clone()
+                             f"run `cstwm {command} {path}` again")
+        rows[name] = load_memmap(path / "labels" / name)[name].clone()
     sampler = SliceSampler(slice_len=slice_len, traj_key="segment_id") if slice_len else None
     kwargs = {"sampler": sampler} if sampler is not None else {}
     return TensorDictReplayBuffer(storage=TensorStorage(rows), batch_size=batch_size, **kwargs), manifest
@@ -647,6 +653,18 @@ def replay_episode(config: CollectionConfig, episode_seed: int, scene_seed: int,
     return {"clearance": clearance, "pose": pose}
 
 
+def _write_added_label(path: Path, name: str, label: torch.Tensor, record: dict) -> dict:
+    """``label`` [N, ...] as ``path/labels/NAME/`` (a TensorDict memmap in the rows' order) and its record
+    ``path/labels/NAME.json`` (with ``rows`` and the code version), written last, atomically."""
+    record_path = path / "labels" / f"{name}.json"
+    record_path.unlink(missing_ok=True)  # the record goes last: labels without it are never read
+    with atomic_directory(path / "labels" / name) as tmp:
+        TensorDict({name: label}, batch_size=[len(label)]).memmap(tmp)
+    record = {"rows": len(label), **record, "code_version": code_version()}
+    write_json(record_path, record)
+    return record
+
+
 def add_clearance_labels(path: str | os.PathLike, progress: bool = True, tolerance: float = 1e-4) -> dict:
     """The ``clearance`` label of every committed row of a data set collected before rows kept it, from the
     scene geometry (:func:`replay_episode`), written to ``path/labels/clearance/`` (a TensorDict memmap,
@@ -677,13 +695,55 @@ def add_clearance_labels(path: str | os.PathLike, progress: bool = True, toleran
                                  "another version of the task; nothing was written")
             error = max(error, departure)
             label[index, 0] = torch.as_tensor(replay["clearance"], dtype=torch.float32)[step]
-        record_path = path / "labels" / "clearance.json"
-        record_path.unlink(missing_ok=True)  # the record goes last: labels without it are never read
-        with atomic_directory(path / "labels" / "clearance") as tmp:
-            TensorDict({"clearance": label}, batch_size=[len(label)]).memmap(tmp)
-        record = {"rows": len(label), "max_odometry_departure": error, "code_version": code_version()}
-        write_json(record_path, record)
-        return record
+        return _write_added_label(path, "clearance", label, {"max_odometry_departure": error})
+
+
+def free_space(obstacles, robot: RobotConfig, pose: np.ndarray, rays: int = FREE_SPACE_RAYS,
+               max_range: float = FREE_SPACE_RANGE) -> np.ndarray:
+    """The free space in view: for world poses [N, 3], the distance [N, rays] (m) from the robot's centre
+    along each of the image's ``rays`` column bearings (:meth:`~cstwm_envs.robot.RobotConfig.column_bearings`,
+    left to right) to the first static obstacle (:meth:`~cstwm_envs.geometry.ObstacleMap.ray_distance`; people
+    are not obstacles here, they move), capped at ``max_range``."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.ndim != 2 or pose.shape[1] != 3:
+        raise ValueError(f"pose must be [N, 3] world poses, got {pose.shape}")
+    headings = pose[:, 2:3] + robot.column_bearings(rays)[None]
+    return obstacles.ray_distance(pose[:, None, :2], headings, max_range)
+
+
+def add_free_space_labels(path: str | os.PathLike, rays: int = FREE_SPACE_RAYS, max_range: float = FREE_SPACE_RANGE,
+                          progress: bool = True, robot: RobotConfig = RobotConfig()) -> dict:
+    """The ``free_space`` label [N, rays] (:func:`free_space`) of every committed row of a data set, from its
+    episodes' scene geometry and the rows' logged odometry (no replay: the odometry is relative to the episode's
+    start pose, which the episode's seed gives), written to ``path/labels/free_space/`` and
+    ``path/labels/free_space.json`` (with ``rays`` and ``max_range``); :func:`open_dataset` then reads it as the
+    rows' column. Labels of the image's free space for :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead`,
+    from the geometry at training time only. Every logged position must be clear of the episode's obstacles (the
+    task never leaves the robot's disc in one), or nothing is written. Returns the JSON record.
+
+    Raises:
+        ValueError: a row's position is inside an obstacle of its episode as this version generates it.
+    """
+    path = Path(path)
+    with WriterLock(path, "data set"):
+        buffer, manifest = open_dataset(path)
+        rows = buffer[:]
+        task = CollectionConfig.of_manifest(manifest["settings"]).task_config()
+        label = torch.zeros(len(rows), rays)
+        for episode in tqdm(manifest["episodes"], desc=f"free space {path}", disable=not progress, unit="episode"):
+            index = torch.nonzero(rows["episode_id"] == episode["episode_id"]).reshape(-1)
+            if not len(index):
+                continue
+            _, layout, spec = generate_episode(task, robot, episode["episode_seed"], episode["scene_seed"])
+            obstacles = spec.obstacle_map(layout)
+            world = compose_pose(spec.robot_start, rows["pose"][index].double().numpy())
+            overlap = robot.radius - float(obstacles.signed_distance(world[:, :2]).min())
+            if overlap > 1e-3:
+                raise ValueError(f"{path}: episode seed {episode['episode_seed']} puts the robot {overlap:.3g} m into "
+                                 "an obstacle: the data set was collected by another version of the task; nothing "
+                                 "was written")
+            label[index] = torch.as_tensor(free_space(obstacles, robot, world, rays, max_range), dtype=torch.float32)
+        return _write_added_label(path, "free_space", label, {"rays": rays, "max_range": max_range})
 
 
 def read_latents(path: str | os.PathLike, name: str, rows: int) -> torch.Tensor:

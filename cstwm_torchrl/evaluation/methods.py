@@ -48,7 +48,7 @@ from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import DEFAULT_OBJECTIVE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
-from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD
+from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD, SHIPPED_FREE_SPACE_HEAD
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 
@@ -176,6 +176,12 @@ class MethodSpec:
         return SHIPPED_CLEARANCE_HEAD if self.is_world_model and needs else None
 
     @property
+    def free_space_head(self) -> Path | None:
+        """The free-space head a world-model method's seen-obstacle memory reads the real views with: the shipped
+        one when its objective has that term (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
+        return SHIPPED_FREE_SPACE_HEAD if self.is_world_model and "seen_obstacles" in self.reward.inputs else None
+
+    @property
     def label(self) -> str:
         """The directory and table name (:func:`method_label`)."""
         return method_label(self.name, self.budget, self.seed, self.objective)
@@ -223,7 +229,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
         reward = reward if target_scale is None else replace(reward, target_scale=target_scale)
         if spec.is_world_model:
             return MPCPolicy.from_checkpoint(spec.transition, planner, detector, reward=reward,
-                                             latent_head=spec.latent_head, clearance_head=spec.clearance_head)
+                                             latent_head=spec.latent_head, clearance_head=spec.clearance_head,
+                                             free_space_head=spec.free_space_head)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
         return MPCPolicy.on_simulator(robot, planner, detector, reward=reward)
@@ -242,7 +249,8 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
 
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
-    ``clearance_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of ``pid``, ``codec``
+    ``clearance_head`` and ``free_space_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of
+    ``pid``, ``codec``
     and ``detector`` of ``sim-cem``, and ``prior`` (the shipped BC policy) of a planner whose budget has
     prior candidates; none for the expert, random and the privileged ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
@@ -251,7 +259,7 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
         parts = {"transition": spec.transition,
                  "codec": SHIPPED_CODEC, "detector": detector_path,
                  "latent_head": None if spec.latent_head is None else Path(spec.latent_head),
-                 "clearance_head": spec.clearance_head}
+                 "clearance_head": spec.clearance_head, "free_space_head": spec.free_space_head}
     elif spec.name == "bc":
         parts = {"policy": SHIPPED_POLICY}
     elif spec.name == "pid":
@@ -288,7 +296,8 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     parts = method_checkpoints(spec, detector)
     if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
         parts.pop("detector", None)
-    roles = ("transition", "latent_head", "clearance_head", "prior") if spec.is_world_model else ("policy", "detector", "prior")
+    roles = (("transition", "latent_head", "clearance_head", "free_space_head", "prior") if spec.is_world_model
+             else ("policy", "detector", "prior"))
     families: set[str] = set()
     for role in roles:
         if role in parts:

@@ -23,7 +23,8 @@ distance from where the walking target will be, not from where it was (a constan
 feed-forward the expert gets from the target's true speed). v is reported only while the target is detected
 (a hidden target's point stays where it was seen). No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
-:class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves.
+:class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves, and
+:class:`SeenObstacleMemory` the obstacle points a free-space head read in the recent views.
 
 Example:
     >>> belief = TargetBelief(RobotConfig(), memory=30)
@@ -51,6 +52,7 @@ MAX_TARGET_SPEED = 1.5
 # percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
 GATE_RANGE_ERROR = 0.3
 BLOCKED_SLOTS = 4  # half-planes a BlockedMotionMemory keeps at once (blocked_planes [*B, 4, 5])
+SEEN_SLOTS = 160   # points a SeenObstacleMemory keeps at once: 4 s (20 steps) of an 8-column head's readings
 
 
 class TargetBelief(nn.Module):
@@ -247,3 +249,72 @@ class BlockedMotionMemory(nn.Module):
         self.last_pose = pose.clone()
         active = (self.ages <= self.memory).to(pose.dtype)
         return torch.cat([self.planes, active[..., None]], -1).reshape(*batch, self.slots, 5)
+
+
+class SeenObstacleMemory(nn.Module):
+    """Where the camera saw obstacles: the points of the objective's seen-obstacle term.
+
+    The camera sees only ahead (90 degrees), so a wall beside or behind the robot is one it saw a few steps
+    ago. Each call reads the free space of the current real view with a
+    :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` (per image column k, the distance d_k to the
+    first obstacle along its bearing b_k) and, for each column with d_k < ``keep_range``, remembers the point
+    s_k = p + d_k (cos(psi + b_k), sin(psi + b_k)) in the odometry frame (pose (p, psi)). A column read at
+    ``keep_range`` or farther holds no obstacle near enough to matter and adds nothing. The newest ``slots``
+    points are kept, each for ``memory`` steps. Nothing privileged is read: the latent of the robot's own view
+    and its odometry.
+
+    Args:
+        head: the free-space head (its ``rays`` columns and ``max_range``).
+        robot: the platform (its camera's field of view).
+        memory: steps a point is kept (>= 1).
+        slots: points kept at once (>= the head's rays), the newest first.
+        keep_range: metres (> 0, at most the head's ``max_range``; default 0.9 of it).
+
+    Inputs: ``latent`` [*B, C, h, w] of the current view and ``pose`` [*B, 3] odometry.
+    Output: ``seen_obstacles`` [*B, slots, 3] = (s_x, s_y, active). :meth:`reset` at an episode start.
+
+    Example:
+        >>> memory = SeenObstacleMemory(FreeSpaceHead(), RobotConfig(), memory=20)
+        >>> memory(latent, torch.zeros(3)).shape          # [C, h, w], [3] -> [SEEN_SLOTS, 3]
+        torch.Size([160, 3])
+    """
+
+    def __init__(self, head: nn.Module, robot: RobotConfig = RobotConfig(), memory: int = 20,
+                 slots: int = SEEN_SLOTS, keep_range: float | None = None):
+        super().__init__()
+        rays, max_range = head.config.rays, head.config.max_range
+        keep_range = 0.9 * max_range if keep_range is None else keep_range
+        if not (isinstance(memory, int) and memory >= 1) or not (isinstance(slots, int) and slots >= rays):
+            raise ValueError(f"SeenObstacleMemory needs memory >= 1 and slots >= the head's {rays} rays (ints), got "
+                             f"{memory!r} and {slots!r}")
+        if not 0 < keep_range <= max_range:
+            raise ValueError(f"SeenObstacleMemory keep_range must lie in (0, {max_range}] m, got {keep_range!r}")
+        self.head, self.memory, self.slots, self.keep_range = head, memory, slots, keep_range
+        self.register_buffer("bearings", torch.as_tensor(robot.column_bearings(rays), dtype=torch.float32),
+                             persistent=False)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every point (an episode starts)."""
+        self.points = None  # [B, slots, 2]
+        self.ages = None    # [B, slots] steps since each was seen (memory + 1: empty or beyond keep_range)
+
+    @torch.no_grad()
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        if pose.shape[-1] != 3 or latent.ndim != pose.ndim + 2 or latent.shape[:-3] != pose.shape[:-1]:
+            raise ValueError(f"SeenObstacleMemory needs latent [*B, C, h, w] and pose [*B, 3] with one batch shape, "
+                             f"got {tuple(latent.shape)} and {tuple(pose.shape)}")
+        batch = pose.shape[:-1]
+        pose = pose.reshape(-1, 3).float()
+        distance = self.head(latent.reshape(-1, *latent.shape[-3:])).to(pose)  # [B, R]
+        b, rays = distance.shape
+        if self.points is None or self.points.shape[0] != b or self.points.device != pose.device:
+            self.points = pose.new_zeros(b, self.slots, 2)
+            self.ages = torch.full((b, self.slots), self.memory + 1, dtype=torch.long, device=pose.device)
+        heading = pose[:, 2:3] + self.bearings.to(pose)
+        seen = pose[:, None, :2] + distance[..., None] * torch.stack([heading.cos(), heading.sin()], -1)
+        age = torch.where(distance < self.keep_range, 0, self.memory + 1)
+        self.points = torch.cat([seen, self.points[:, :-rays]], 1)
+        self.ages = torch.cat([age, (self.ages[:, :-rays] + 1).clamp(max=self.memory + 1)], 1)
+        active = (self.ages <= self.memory).to(pose.dtype)
+        return torch.cat([self.points, active[..., None]], -1).reshape(*batch, self.slots, 3)

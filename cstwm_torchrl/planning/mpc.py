@@ -12,7 +12,9 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
 4. with an objective whose pursuit or range term is on, a :class:`~cstwm_torchrl.planning.belief.TargetBelief` reads
    ``evidence``, ``evidence_box`` and ``pose`` and writes ``target_belief``, where the target was last seen;
    with its blocked-motion term on, a :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` reads ``pose``
-   and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut;
+   and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut; with its
+   seen-obstacle term on, a :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` reads ``latent`` and
+   ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently;
 5. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
@@ -42,14 +44,14 @@ from torch import nn
 
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.belief import BlockedMotionMemory, TargetBelief
+from cstwm_torchrl.planning.belief import BlockedMotionMemory, SeenObstacleMemory, TargetBelief
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
 from cstwm_torchrl.planning.world_model_env import HeadEvidence, LatentClearance, LatentHeadEvidence, ViewEncoder
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC, LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition
-from cstwm_torchrl.world_model.latent_head import LatentClearanceHead, LatentEvidenceHead
+from cstwm_torchrl.world_model.latent_head import FreeSpaceHead, LatentClearanceHead, LatentEvidenceHead
 from cstwm_torchrl.world_model.transition import load_transition
 
 
@@ -77,11 +79,25 @@ def prior_module(planner: TrackingCEMPlanner, prior: str | os.PathLike | None, d
     return TensorDictModule(PriorAction(policy), in_keys=["rgb", "prev_action"], out_keys=["prior_action"])
 
 
-def memory_modules(planner: TrackingCEMPlanner) -> list[TensorDictModule]:
+def load_head(head_class, path: str | os.PathLike, latent_shape: tuple, device) -> nn.Module:
+    """A latent head of ``head_class`` from ``path``, in eval mode, refused unless it reads the world model's
+    latents [C, h, w] = ``latent_shape``."""
+    head = head_class.load(path).to(device).eval()
+    if head.config.latent_shape != tuple(latent_shape):
+        raise ValueError(f"the {head_class.__name__} {path} reads latents {head.config.latent_shape} but the world "
+                         f"model imagines {tuple(latent_shape)}")
+    return head
+
+
+def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead | None = None) -> list[TensorDictModule]:
     """The modules writing the start-state memories that the planner's objective reads (``target_belief``,
-    ``blocked_planes``), with its :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot."""
+    ``blocked_planes``, ``seen_obstacles``), with its :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s
+    memories and robot; ``seen_obstacles`` needs ``free_space_head``."""
     if not planner.carried_keys:
         return []
+    if "seen_obstacles" in planner.carried_keys and free_space_head is None:
+        raise ValueError("this objective's seen-obstacle term (seen_weight) needs a free-space head: pass "
+                         "free_space_head= (the shipped one: cstwm_torchrl/checkpoints/free_space_head_cpu)")
     reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
     config, robot = reward.config, reward.robot
     built = {
@@ -93,6 +109,9 @@ def memory_modules(planner: TrackingCEMPlanner) -> list[TensorDictModule]:
         "blocked_planes": lambda: TensorDictModule(
             BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),
             in_keys=["pose", "prev_action"], out_keys=["blocked_planes"]),
+        "seen_obstacles": lambda: TensorDictModule(
+            SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot)),
+            in_keys=["latent", "pose"], out_keys=["seen_obstacles"]),
     }
     return [built[key]() for key in planner.carried_keys]
 
@@ -106,12 +125,14 @@ class MPCPolicy(TensorDictSequential):
         planner: the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` (on the world model's env).
         prior: a module writing ``prior_action`` (:func:`prior_module`), required by a budget with prior
             candidates and refused by one without.
+        free_space_head: the :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` of an objective with
+            the seen-obstacle term (it reads the encoded view).
     """
 
     name = "cst-wm"
 
     def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: TrackingCEMPlanner,
-                 prior: TensorDictModule | None = None):
+                 prior: TensorDictModule | None = None, free_space_head: FreeSpaceHead | None = None):
         if tuple(codec.config.latent_shape) != tuple(planner.env.latent_shape):
             raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
                              f"imagines {tuple(planner.env.latent_shape)}")
@@ -119,7 +140,7 @@ class MPCPolicy(TensorDictSequential):
             raise ValueError(f"the planner's budget has {planner.budget.prior_candidates} prior candidates: "
                              + ("give a prior module" if prior is None else "a prior module is not used"))
         encoder = TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"])
-        memories = memory_modules(planner)
+        memories = memory_modules(planner, free_space_head)
         super().__init__(detector, encoder, *([] if prior is None else [prior]), *memories, planner)
         self.planner, self.memories = planner, [m.module for m in memories]
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
@@ -130,7 +151,7 @@ class MPCPolicy(TensorDictSequential):
                         reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                         latent_head: str | os.PathLike | None = None,
                         clearance_head: str | os.PathLike | None = None, prior: str | os.PathLike | None = None,
-                        **planner_options) -> "MPCPolicy":
+                        free_space_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
@@ -151,30 +172,30 @@ class MPCPolicy(TensorDictSequential):
                 the clearance or centring term needs (such an objective without it is refused).
             prior: with a budget of prior candidates, the :class:`~cstwm_torchrl.baselines.reactive.ReactivePolicy`
                 directory of the prior policy (default: the shipped BC baseline).
+            free_space_head: directory of a :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` trained on
+                this codec's latents, which an objective with the seen-obstacle term needs: it reads the real view's
+                free space for the :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`.
             **planner_options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace
                 ``planner``'s (``seed=``, ``rate_limit=``, ``covariance=`` ...).
         """
         transition = load_transition(world_model).to(device).eval()
         model = DiffusionTransition(transition)
-        readout = None
+        readout, latent_shape = None, tuple(transition.config.latent_shape)
         if latent_head is not None:
-            head = LatentEvidenceHead.load(latent_head).to(device).eval()
-            if head.config.latent_shape != tuple(transition.config.latent_shape):
-                raise ValueError(f"the latent head {latent_head} reads latents {head.config.latent_shape} but the world model "
-                                 f"imagines {tuple(transition.config.latent_shape)}")
+            head = load_head(LatentEvidenceHead, latent_head, latent_shape, device)
             readout = TensorDictModule(LatentHeadEvidence(head), in_keys=["latent"], out_keys=["evidence"])
         if clearance_head is not None:
-            head = LatentClearanceHead.load(clearance_head).to(device).eval()
-            if head.config.latent_shape != tuple(transition.config.latent_shape):
-                raise ValueError(f"the clearance head {clearance_head} reads latents {head.config.latent_shape} but the "
-                                 f"world model imagines {tuple(transition.config.latent_shape)}")
+            head = load_head(LatentClearanceHead, clearance_head, latent_shape, device)
             evidence = readout or TensorDictModule(HeadEvidence(), in_keys=["head_evidence"], out_keys=["evidence"])
             readout = TensorDictSequential(evidence, TensorDictModule(
                 LatentClearance(head), in_keys=["latent"], out_keys=["clearance", "target_offset"]))
         cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
-        return cls(detector, LatentCodec.load(codec, device).eval(), cem, prior_module(cem, prior, device))
+        codec = LatentCodec.load(codec, device).eval()
+        free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head, latent_shape,
+                                                                    device)
+        return cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
 
     @classmethod
     def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,

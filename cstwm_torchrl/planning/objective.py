@@ -14,7 +14,7 @@ wording "the proxy is not a distance to obstacles"). Summed over t = 0..T-1 this
 paper's score of a candidate sequence. The limits come from the task's
 :class:`~cstwm_envs.robot.RobotConfig`; the weights and alpha default to the paper's.
 
-Five terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
+Six terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
 objective, :data:`OBJECTIVES`):
 
     - lambda_clr max(0, d_margin - c_{t+1}) / d_margin        (clearance)
@@ -22,6 +22,7 @@ objective, :data:`OBJECTIVES`):
     - beta_pur a [e_{t+1} + 1[e_{t+1} > 0] (1 - cos phi_{t+1}) / 2]   (pursuit)
     - beta_rng s [| |p_{t+1} - g| - r* | + (1 - cos phi_{t+1}) / 2]    (range)
     - lambda_blk sum_j a_j 1[|p_{t+1} - q_j| < R] max(0, n_j . (p_{t+1} - q_j) + m) / m   (blocked motion)
+    - lambda_seen max(0, m_s - (min_k |p_{t+1} - s_k| - rho)) / m_s                     (seen obstacles)
 
 c_{t+1} is the robot disc's clearance (m) in the next state, its signed distance to the nearest
 obstacle or person (:meth:`cstwm_envs.world.PlanarWorld.clearance`): the term is lambda_clr at a
@@ -43,7 +44,12 @@ by it. The blocked-motion term keeps the imagined poses out of the half-planes n
 where the robot's recent moves were cut (``blocked_planes``, rows (q_j, n_j, a_j) kept by
 :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` from the odometry and the executed commands): a pose at
 the contact point costs lambda_blk, one m = ``blocked_margin`` back from it nothing, and only within R =
-:data:`BLOCKED_RADIUS` of q_j (a half-plane is a wall only near where it was met). The reward module's
+:data:`BLOCKED_RADIUS` of q_j (a half-plane is a wall only near where it was met). The seen-obstacle term keeps
+them clear of the obstacles the camera saw in the last ``seen_memory`` seconds, also once they are beside or
+behind the robot: the points s_k (``seen_obstacles``, rows (s_x, s_y, active) kept by
+:class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` from a free-space head's readings of the real views
+and the odometry); a pose whose disc (radius rho) touches the nearest one costs lambda_seen, one m_s =
+``seen_margin`` clear of it nothing. The reward module's
 :attr:`TrackingReward.in_keys` name the
 state entries an objective reads, so a world model that cannot supply one is refused up front.
 
@@ -110,6 +116,10 @@ class RewardConfig:
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
         blocked_memory: seconds a cut move is remembered (> 0).
+        seen_weight: lambda_seen, the seen-obstacle term for an imagined pose whose disc touches an obstacle
+            point seen in the last ``seen_memory`` seconds (beyond the paper; 0: off). Needs a free-space head.
+        seen_margin: m_s in metres, the clearance from the nearest seen point at which the term is zero (> 0).
+        seen_memory: seconds a seen obstacle point is remembered (> 0).
 
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
@@ -136,6 +146,9 @@ class RewardConfig:
     blocked_weight: float = 0.0
     blocked_margin: float = 0.1
     blocked_memory: float = 5.0
+    seen_weight: float = 0.0
+    seen_margin: float = 0.15
+    seen_memory: float = 4.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -153,7 +166,7 @@ class RewardConfig:
                                  f"one of them on (pursuit_weight, range_weight) or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
-        for name in ("pursuit_memory", "blocked_memory", "blocked_margin"):
+        for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -174,17 +187,19 @@ class RewardConfig:
     @property
     def inputs(self) -> tuple[str, ...]:
         """The state entries this objective reads: the paper's four, then those of the terms that are on
-        (``clearance``, ``target_offset``, the imagined ``pose``, ``target_belief``, ``blocked_planes``)."""
+        (``clearance``, ``target_offset``, the imagined ``pose``, ``target_belief``, ``blocked_planes``,
+        ``seen_obstacles``)."""
         on = {"clearance": self.clearance_weight > 0, "target_offset": self.centring_weight > 0,
-              "pose": self.pursuit_weight > 0 or self.range_weight > 0 or self.blocked_weight > 0,
+              "pose": self.pursuit_weight > 0 or self.range_weight > 0 or self.blocked_weight > 0
+              or self.seen_weight > 0,
               "target_belief": self.pursuit_weight > 0 or self.range_weight > 0,
-              "blocked_planes": self.blocked_weight > 0}
+              "blocked_planes": self.blocked_weight > 0, "seen_obstacles": self.seen_weight > 0}
         return REWARD_INPUTS + tuple(key for key in TERM_INPUTS if on[key])
 
     @staticmethod
     def memory_steps(seconds: float, robot: RobotConfig) -> int:
-        """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``, ``belief_velocity_window``) in control
-        steps of ``robot`` (>= 1)."""
+        """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``, ``seen_memory``,
+        ``belief_velocity_window``) in control steps of ``robot`` (>= 1)."""
         return max(1, round(seconds / robot.dt))
 
     def to_dict(self) -> dict:
@@ -205,12 +220,13 @@ class RewardConfig:
 REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
 # the extra terms' inputs, in the order TrackingReward takes them: read-outs of the imagined state, the imagined
 # pose, and the memories of the start state (cstwm_torchrl.planning.belief)
-TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes")
+TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes", "seen_obstacles")
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
 # a field added after records existed (a term's weight, a setting off at 0): the fields that go with it
 LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (),
-               "blocked_weight": ("blocked_margin", "blocked_memory")}
+               "blocked_weight": ("blocked_margin", "blocked_memory"),
+               "seen_weight": ("seen_margin", "seen_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
@@ -283,7 +299,8 @@ class TrackingReward(nn.Module):
     def forward(self, evidence: torch.Tensor, action: torch.Tensor, prev_action: torch.Tensor,
                 displacement: torch.Tensor, *terms: torch.Tensor, clearance: torch.Tensor | None = None,
                 target_offset: torch.Tensor | None = None, pose: torch.Tensor | None = None,
-                target_belief: torch.Tensor | None = None, blocked_planes: torch.Tensor | None = None) -> torch.Tensor:
+                target_belief: torch.Tensor | None = None, blocked_planes: torch.Tensor | None = None,
+                seen_obstacles: torch.Tensor | None = None) -> torch.Tensor:
         # positional inputs after the paper's four are those of in_keys (a TensorDictModule passes them so)
         extra = self.config.inputs[len(REWARD_INPUTS):]
         if len(terms) > len(extra):
@@ -293,6 +310,7 @@ class TrackingReward(nn.Module):
         clearance, target_offset = given.get("clearance", clearance), given.get("target_offset", target_offset)
         pose, target_belief = given.get("pose", pose), given.get("target_belief", target_belief)
         blocked_planes = given.get("blocked_planes", blocked_planes)
+        seen_obstacles = given.get("seen_obstacles", seen_obstacles)
         if evidence.shape[-1] != 2 or evidence.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"evidence must be [..., 2] = (H_vis, H_area) with the action's batch shape "
                              f"{tuple(action.shape[:-1])}, got {tuple(evidence.shape)}")
@@ -315,20 +333,27 @@ class TrackingReward(nn.Module):
             r = r - c.range_weight * self.range_cost(pose, target_belief, action)
         if c.blocked_weight > 0:
             r = r - c.blocked_weight * self.blocked_cost(pose, blocked_planes, action)
+        if c.seen_weight > 0:
+            r = r - c.seen_weight * self.seen_cost(pose, seen_obstacles, action)
         return r.unsqueeze(-1)
+
+    def seen_cost(self, pose: torch.Tensor | None, seen_obstacles: torch.Tensor | None,
+                  action: torch.Tensor) -> torch.Tensor:
+        """max(0, m_s - (min_k |p - s_k| - rho)) / m_s of the module docstring over the active points, for next
+        poses [..., 3] and points [..., K, 3] = (s_x, s_y, active) (the action's batch shape) -> [...]; 0 with no
+        active point."""
+        self._check_rows("seen-obstacle", pose, "seen_obstacles", seen_obstacles, "K", 3, action)
+        distance = (pose[..., None, :2] - seen_obstacles[..., :2]).norm(dim=-1)
+        distance = torch.where(seen_obstacles[..., 2] > 0, distance, torch.full_like(distance, math.inf))
+        clear = distance.amin(-1) - self.robot.radius
+        margin = self.config.seen_margin
+        return (margin - clear).clamp_min(0) / margin
 
     def blocked_cost(self, pose: torch.Tensor | None, blocked_planes: torch.Tensor | None,
                      action: torch.Tensor) -> torch.Tensor:
         """sum_j a_j 1[|p - q_j| < R] max(0, n_j . (p - q_j) + m) / m of the module docstring for next poses
         [..., 3] and half-planes [..., J, 5] = (q_x, q_y, n_x, n_y, a) (the action's batch shape) -> [...]."""
-        batch = action.shape[:-1]
-        if pose is None or blocked_planes is None:
-            raise ValueError("this objective's blocked-motion term is on but no pose or blocked_planes was given: the "
-                             "planner must pass the imagined pose and the start state's blocked_planes (MPCPolicy "
-                             "writes them)")
-        if pose.shape != (*batch, 3) or blocked_planes.shape[:-2] != batch or blocked_planes.shape[-1] != 5:
-            raise ValueError(f"pose must be [..., 3] and blocked_planes [..., J, 5] with the batch shape {tuple(batch)}, "
-                             f"got {tuple(pose.shape)} and {tuple(blocked_planes.shape)}")
+        self._check_rows("blocked-motion", pose, "blocked_planes", blocked_planes, "J", 5, action)
         offset = pose[..., None, :2] - blocked_planes[..., :2]
         depth = (offset * blocked_planes[..., 2:4]).sum(-1) + self.config.blocked_margin
         near = (offset.norm(dim=-1) < BLOCKED_RADIUS).to(depth.dtype)
@@ -368,6 +393,18 @@ class TrackingReward(nn.Module):
         to_point = target_belief[..., :2] - pose[..., :2]
         facing = torch.cos(torch.atan2(to_point[..., 1], to_point[..., 0]) - pose[..., 2])
         return to_point.norm(dim=-1), (1 - facing) / 2
+
+    @staticmethod
+    def _check_rows(term: str, pose: torch.Tensor | None, name: str, rows: torch.Tensor | None, count: str, width: int,
+                    action: torch.Tensor) -> None:
+        """Next poses [..., 3] and a memory's rows [..., count, width], both with the action's batch shape."""
+        batch = action.shape[:-1]
+        if pose is None or rows is None:
+            raise ValueError(f"this objective's {term} term is on but no pose or {name} was given: the planner must "
+                             f"pass the imagined pose and the start state's {name} (MPCPolicy writes them)")
+        if pose.shape != (*batch, 3) or rows.shape[:-2] != batch or rows.shape[-1] != width:
+            raise ValueError(f"pose must be [..., 3] and {name} [..., {count}, {width}] with the batch shape "
+                             f"{tuple(batch)}, got {tuple(pose.shape)} and {tuple(rows.shape)}")
 
     @staticmethod
     def _term_input(name: str, value: torch.Tensor | None, action: torch.Tensor) -> torch.Tensor:

@@ -123,3 +123,58 @@ class LatentClearanceHead(LatentEvidenceHead):
         raw = self.logits(latent)
         return torch.stack([raw[:, 0], raw[:, 1].tanh()], 1)
 
+
+# the free-space head on the shipped cpu VAE's latents (`make free-space-head`); provenance.json beside it
+SHIPPED_FREE_SPACE_HEAD = SHIPPED_CHECKPOINTS / "free_space_head_cpu"
+
+
+@dataclass
+class FreeSpaceHeadConfig(LatentHeadConfig):
+    """Sizes of :class:`FreeSpaceHead`: :class:`LatentHeadConfig`'s, and
+
+    Args:
+        rays: image columns it reads the free space of (its labels', ``labels/free_space.json``).
+        max_range: the labels' cap, metres (> 0): the largest distance it reads.
+    """
+
+    rays: int = 8
+    max_range: float = 2.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not (isinstance(self.rays, int) and self.rays >= 1) or not self.max_range > 0:
+            raise ValueError(f"rays must be a positive int and max_range > 0, got {self.rays!r} and {self.max_range!r}")
+
+
+class FreeSpaceHead(LatentEvidenceHead):
+    """The free space in view (beyond the paper): latents [B, C, h, w] -> [B, rays], the distance (m, in
+    [0, max_range]) from the robot's centre to the first obstacle along the bearing of each of ``rays``
+    image columns, left to right (:func:`~cstwm_torchrl.data.datasets.free_space`, whose geometric labels
+    it learns, ``recipes/train_free_space_head.py``). The network of :class:`LatentEvidenceHead`, but its
+    features are pooled over the image's height only, so that each column keeps its place; a sigmoid
+    scaled to ``max_range``. :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` turns its readings
+    of the real views into remembered obstacle points.
+
+    Args:
+        config: :class:`FreeSpaceHeadConfig`.
+
+    Example:
+        >>> FreeSpaceHead(FreeSpaceHeadConfig(rays=8))(torch.zeros(2, 4, 16, 16)).shape
+        torch.Size([2, 8])
+    """
+
+    config_class = FreeSpaceHeadConfig
+
+    def __init__(self, config: FreeSpaceHeadConfig = FreeSpaceHeadConfig()):
+        super().__init__(config)
+        columns = config.latent_size // 2 ** (len(config.channels) - 1)
+        self.features[-2] = nn.AdaptiveAvgPool2d((1, columns))  # pool the height, keep the columns
+        self.mlp[0] = nn.Linear(config.channels[-1] * columns, config.hidden)
+
+    @property
+    def outputs(self) -> int:
+        return self.config.rays
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return self.logits(latent).sigmoid() * self.config.max_range
+
