@@ -121,7 +121,8 @@ def test_the_memory_places_what_the_head_reads_in_the_odometry_frame_and_forgets
         memory(reading(1.0, 1.0), torch.zeros(2, 3))
     with pytest.raises(ValueError, match="slots >= the head's 2 rays"):
         SeenObstacleMemory(FakeHead(), ROBOT, slots=1)
-    assert SeenObstacleMemory(FakeHead()).slots == SEEN_SLOTS
+    assert SeenObstacleMemory(FakeHead(), memory=7).slots == 14  # every column of the last 7 steps
+    assert SeenObstacleMemory(FreeSpaceHead(), memory=20).slots == SEEN_SLOTS
 
 
 def test_the_seen_cost_is_the_discs_intrusion_into_the_margin_of_the_nearest_active_point():
@@ -190,7 +191,7 @@ def test_the_mpc_chain_keeps_seen_obstacles_only_with_a_free_space_head():
     assert isinstance(module.module, SeenObstacleMemory) and module.module.memory == 5  # 1 s of 0.2 s steps
     assert module.in_keys == ["latent", "pose"] and module.out_keys == ["seen_obstacles"]
     out = module(TensorDict(latent=torch.zeros(4, 16, 16), pose=torch.zeros(3)))
-    assert out["seen_obstacles"].shape == (SEEN_SLOTS, 3)
+    assert out["seen_obstacles"].shape == (5 * 8, 3)  # every column of the last 5 steps
 
 
 def test_free_space_labels_of_a_data_set_are_the_geometry_at_its_logged_poses(tiny_data, tmp_path):

@@ -52,7 +52,7 @@ MAX_TARGET_SPEED = 1.5
 # percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
 GATE_RANGE_ERROR = 0.3
 BLOCKED_SLOTS = 4  # half-planes a BlockedMotionMemory keeps at once (blocked_planes [*B, 4, 5])
-SEEN_SLOTS = 160   # points a SeenObstacleMemory keeps at once: 4 s (20 steps) of an 8-column head's readings
+SEEN_SLOTS = 160   # points a SeenObstacleMemory keeps at the objective's default: 4 s (20 steps) x 8 columns
 
 
 class TargetBelief(nn.Module):
@@ -260,14 +260,14 @@ class SeenObstacleMemory(nn.Module):
     first obstacle along its bearing b_k) and, for each column with d_k < ``keep_range``, remembers the point
     s_k = p + d_k (cos(psi + b_k), sin(psi + b_k)) in the odometry frame (pose (p, psi)). A column read at
     ``keep_range`` or farther holds no obstacle near enough to matter and adds nothing. The newest ``slots``
-    points are kept, each for ``memory`` steps. Nothing privileged is read: the latent of the robot's own view
+    points are kept (by default every column of the last ``memory`` steps), each for ``memory`` steps. Nothing privileged is read: the latent of the robot's own view
     and its odometry.
 
     Args:
         head: the free-space head (its ``rays`` columns and ``max_range``).
         robot: the platform (its camera's field of view).
         memory: steps a point is kept (>= 1).
-        slots: points kept at once (>= the head's rays), the newest first.
+        slots: points kept at once (>= the head's rays), the newest first (default: ``memory`` x rays).
         keep_range: metres (> 0, at most the head's ``max_range``; default 0.9 of it).
 
     Inputs: ``latent`` [*B, C, h, w] of the current view and ``pose`` [*B, 3] odometry.
@@ -280,10 +280,11 @@ class SeenObstacleMemory(nn.Module):
     """
 
     def __init__(self, head: nn.Module, robot: RobotConfig = RobotConfig(), memory: int = 20,
-                 slots: int = SEEN_SLOTS, keep_range: float | None = None):
+                 slots: int | None = None, keep_range: float | None = None):
         super().__init__()
         rays, max_range = head.config.rays, head.config.max_range
         keep_range = 0.9 * max_range if keep_range is None else keep_range
+        slots = memory * rays if slots is None else slots
         if not (isinstance(memory, int) and memory >= 1) or not (isinstance(slots, int) and slots >= rays):
             raise ValueError(f"SeenObstacleMemory needs memory >= 1 and slots >= the head's {rays} rays (ints), got "
                              f"{memory!r} and {slots!r}")

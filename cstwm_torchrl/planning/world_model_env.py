@@ -499,7 +499,8 @@ class ImaginedTrackingEnv(WorldModelEnv):
         blocked_slots: J of the ``blocked_planes`` [J, 5] entry, for an objective with the blocked-motion term
             (default: :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory`'s).
         seen_slots: K of the ``seen_obstacles`` [K, 3] entry, for an objective with the seen-obstacle term
-            (default: :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`'s).
+            (default: :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`'s at the default ``seen_memory``
+            and an 8-column head; it is ``seen_memory / dt`` x the head's columns).
 
     ``env.world_model`` is the ``WorldModel``'s ``step_module``, as in ``WorldModelEnv``
     (:func:`imagine_candidates` drives it); :attr:`full_model` is the whole ``WorldModel``,
