@@ -99,6 +99,7 @@ from cstwm_torchrl.cluster import check_backend, ray_runtime
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
 from cstwm_torchrl.files import WriterLock, atomic_directory, read_json, write_json
+from cstwm_torchrl.world_model.latent_head import FREE_SPACE_RANGE, FREE_SPACE_RAYS
 
 FORMAT = 1
 SPLIT_NAMES = tuple(sorted(SPLITS))
@@ -108,8 +109,6 @@ OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "ev
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
 # labels computed from the geometry after a collection (labels/NAME/), and the CLI command that writes each
 ADDED_LABELS = {"clearance": "clearance-labels", "free_space": "free-space-labels"}
-FREE_SPACE_RAYS = 8       # image columns of the free-space label (the latent's 16 columns, two each at cpu)
-FREE_SPACE_RANGE = 2.0    # m: the free-space label's cap (the memory keeps nearer obstacles only)
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads", "backend")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)

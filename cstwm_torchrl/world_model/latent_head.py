@@ -126,6 +126,8 @@ class LatentClearanceHead(LatentEvidenceHead):
 
 # the free-space head on the shipped cpu VAE's latents (`make free-space-head`); provenance.json beside it
 SHIPPED_FREE_SPACE_HEAD = SHIPPED_CHECKPOINTS / "free_space_head_cpu"
+FREE_SPACE_RAYS = 8       # image columns of the free-space label and head (the latent's 16, two each at cpu)
+FREE_SPACE_RANGE = 2.0    # m: their cap (the memory keeps nearer obstacles only)
 
 
 @dataclass
@@ -137,8 +139,8 @@ class FreeSpaceHeadConfig(LatentHeadConfig):
         max_range: the labels' cap, metres (> 0): the largest distance it reads.
     """
 
-    rays: int = 8
-    max_range: float = 2.0
+    rays: int = FREE_SPACE_RAYS
+    max_range: float = FREE_SPACE_RANGE
 
     def __post_init__(self):
         super().__post_init__()
