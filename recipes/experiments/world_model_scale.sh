@@ -4,9 +4,10 @@
 # diagnostics of every run on a 64-state paired-intervention bank per family (results/diagnostics/FAMILY),
 # and the verdict table results/diagnostics/report.md (recipes/mask_verdict.py).
 # Needs: `make data` (the data and its latents). The shipped cst-wm and its student are diagnosed beside the runs.
-# Takes: hours per run (the shipped model trained 6,000 steps in 45 minutes on 2 cores; these are 16,000 steps
-#   each, nine runs), not yet timed at this scale; the banks and the diagnostics (about 3 minutes per model at
-#   16 states on one thread) grow with the 64 states per family.
+# Takes: about 5 hours per run on one thread (runs/wm_full_s0: 13,000 steps in 4.05 hours, 1.1 s per step beside
+#   one other job), so about 45 hours for the nine runs, or half that with two instances on two cores, one per
+#   VARIANTS; the banks and the diagnostics (about 3 minutes per model at 16 states on one thread) grow with the
+#   64 states per family.
 #   Resumable at every stage: a killed training resumes from its last validation, banks and finished models are
 #   cached. Seeds run in order, every variant of a seed before the next seed, so one seed of each comes first.
 set -euo pipefail
