@@ -128,7 +128,7 @@ def test_a_world_model_planner_with_the_seen_term_remembers_what_the_shipped_hea
     from cstwm_torchrl.world_model.latent_head import SHIPPED_FREE_SPACE_HEAD
 
     reward = RewardConfig.parse("paper,seen_weight=1")
-    with pytest.raises(ValueError, match="needs a free-space head"):
+    with pytest.raises(ValueError, match="need a free-space head"):
         MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward)
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward,
                                        free_space_head=SHIPPED_FREE_SPACE_HEAD)

@@ -1,9 +1,10 @@
-"""The seen-obstacle term beyond the paper: ray distances and free-space labels equal the geometry of hand-built
-scenes, the free-space head keeps the image's columns in their place, the memory puts what a head reads where
-the odometry says and forgets it on time, and the term keeps a planner off a wall it saw, ahead or beside it."""
+"""The seen-obstacle and unseen-space terms beyond the paper: ray distances and free-space labels equal the
+geometry of hand-built scenes, the free-space head keeps the image's columns in their place, the memories put
+what a head reads where the odometry says and forget it on time, the seen-obstacle term keeps a planner off a
+wall it saw, ahead or beside it, and the unseen-space term lets it back away only into space it saw free."""
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from torch import nn
 from cstwm_envs.geometry import Box, Cylinder, ObstacleMap
 from cstwm_envs.robot import RobotConfig
 from cstwm_torchrl.data.datasets import free_space
-from cstwm_torchrl.planning.belief import SEEN_SLOTS, SeenObstacleMemory
+from cstwm_torchrl.planning.belief import SEEN_SLOTS, SEEN_VIEW_WIDTH, SEEN_VIEWS, SeenObstacleMemory, SeenViewMemory
 from cstwm_torchrl.planning.cem import PlannerBudget, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import TASK_TARGET_SCALE, RewardConfig, TrackingReward
 from cstwm_torchrl.planning.world_model_env import ImaginedTrackingEnv, Kinematics, objective_modules, start_state
@@ -182,7 +183,7 @@ def test_the_mpc_chain_keeps_seen_obstacles_only_with_a_free_space_head():
     from cstwm_torchrl.planning.mpc import MPCPolicy, memory_modules
 
     reward = RewardConfig.preset("tracking", seen_weight=1.0, seen_memory=1.0)
-    with pytest.raises(ValueError, match="needs a free-space head"):
+    with pytest.raises(ValueError, match="need a free-space head"):
         MPCPolicy.on_simulator(ROBOT, reward=reward)
     planner = MPCPolicy.on_simulator(ROBOT, reward=RewardConfig.preset("tracking")).planner
     assert planner.carried_keys == ()
@@ -234,3 +235,103 @@ def test_the_shipped_free_space_head_and_its_val_figures():
     val = provenance["val"]
     assert val["auroc_near"] > 0.95 and val["mae_near"] < 0.25 and val["near_columns"] > 1000 and val["rows"] > 10000
     assert trained_families(SHIPPED_FREE_SPACE_HEAD) == ["apartment", "hall"]
+
+
+def test_the_view_memory_keeps_the_newest_views_with_their_free_distances():
+    memory = SeenViewMemory(FakeHead(), memory=2)
+    out = memory(reading(1.0, 1.8), torch.tensor([1.0, 2.0, 0.5]))
+    assert out.shape == (2, 6)
+    torch.testing.assert_close(out[0], torch.tensor([1.0, 2.0, 0.5, 1.0, 1.0, 1.8]))
+    assert out[1].abs().sum() == 0  # an empty row: inactive
+    out = memory(reading(0.5, 0.5), torch.zeros(3))
+    torch.testing.assert_close(out[:, 3], torch.ones(2))
+    torch.testing.assert_close(out[1, 4:], torch.tensor([1.0, 1.8]))  # the older view, second
+    out = memory(reading(0.7, 0.7), torch.zeros(3))
+    assert out[:, 4].tolist() == pytest.approx([0.7, 0.5])  # three views: the oldest forgotten
+    memory.reset()
+    assert memory(reading(1.0, 1.0), torch.zeros(3))[1, 3] == 0
+    batch = memory(torch.stack([reading(0.5, 1.8), reading(1.8, 1.8)]), torch.zeros(2, 3))
+    assert batch.shape == (2, 2, 6) and batch[:, 0, 4].tolist() == pytest.approx([0.5, 1.8])  # one memory per batch element
+    with pytest.raises(ValueError, match="one batch shape"):
+        memory(reading(1.0, 1.0), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="memory >= 1"):
+        SeenViewMemory(FakeHead(), memory=0)
+    assert SeenViewMemory(FreeSpaceHead(), memory=SEEN_VIEWS)(torch.zeros(4, 16, 16), torch.zeros(3)).shape == (
+        SEEN_VIEWS, SEEN_VIEW_WIDTH)
+
+
+def view(x, y, yaw, free, active=1.0, rays=8):
+    """One seen_views row: a view from (x, y, yaw) whose every column is free out to ``free`` metres."""
+    return torch.tensor([x, y, yaw, active, *([free] * rays)])
+
+
+def test_the_unseen_cost_is_how_far_a_pose_lies_outside_the_space_the_views_saw_free():
+    config = RewardConfig.preset("paper", unseen_weight=1.0, unseen_margin=0.3)
+    assert config.inputs[-2:] == ("pose", "seen_views")
+    reward = TrackingReward(config, ROBOT)
+    rho, edge = ROBOT.radius, ROBOT.fov / 2
+
+    def cost(views, *poses):
+        poses = torch.tensor(poses)
+        return reward.unseen_cost(poses, views.expand(len(poses), *views.shape), torch.zeros(len(poses), 3))
+
+    here = torch.stack([view(0.0, 0.0, 0.0, 2.0)])  # facing +x, free out to the 2 m cap
+    got = cost(here, [0.0, 0.0, 1.0], [0.3, 0.2, 0.0], [-0.1, 0.0, 0.0], [-0.3, 0.0, 0.0], [0.0, 0.2, 0.0],
+               [1.9, 0.0, 0.0])
+    expected = [0.0, 0.0,                           # where it stands (any heading); ahead, inside the view
+                0.1 / 0.3, 1.0,                     # backing 0.1 m, 0.3 m: space no view showed
+                0.2 * math.sin(math.pi / 2 - edge) / 0.3,  # strafing 0.2 m: this far beyond the view's edge
+                (1.9 - (2.0 - rho)) / 0.3]          # the disc beyond the view's free range
+    torch.testing.assert_close(got, torch.tensor(expected))
+    # a wall seen 0.5 m ahead: a pose whose disc reaches it leaves the free space
+    torch.testing.assert_close(cost(torch.stack([view(0.0, 0.0, 0.0, 0.5)]), [0.3, 0.0, 0.0]),
+                               torch.tensor([(0.3 - (0.5 - rho)) / 0.3]))
+    # a view from 1 m behind, facing the same way, saw the space behind the robot: backing into it is free;
+    # an inactive one counts for nothing, and with no active view every pose costs 1
+    behind = torch.stack([here[0], view(-1.0, 0.0, 0.0, 2.0)])
+    torch.testing.assert_close(cost(behind, [-0.3, 0.0, 0.0]), torch.zeros(1))
+    behind[1, 3] = 0
+    torch.testing.assert_close(cost(behind, [-0.3, 0.0, 0.0]), torch.ones(1))
+    behind[0, 3] = 0
+    torch.testing.assert_close(cost(behind, [0.0, 0.0, 0.0]), torch.ones(1))
+    # only the column at the pose's bearing counts: a post seen in the left column blocks the left, not the right
+    post = view(0.0, 0.0, 0.0, 2.0)
+    post[4] = 0.5
+    left, right = ROBOT.column_bearings(8)[[0, -1]]
+    got = cost(torch.stack([post]), [math.cos(left), math.sin(left), 0.0], [math.cos(right), math.sin(right), 0.0])
+    assert got[0] == 1.0 and got[1] == 0.0
+    with pytest.raises(ValueError, match=r"seen_views must be \[\.\.\., V, 4 \+ R\]"):
+        reward.unseen_cost(torch.zeros(1, 3), torch.zeros(1, 2, 4), torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="unseen-space term is on but no pose or seen_views"):
+        reward(torch.zeros(1, 2), torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1), pose=torch.zeros(1, 3))
+
+
+def test_the_unseen_term_lets_the_planner_back_away_only_into_space_it_saw_free():
+    # the target detected 0.5 m ahead, far inside the following distance: the range term asks to back away
+    config = RewardConfig.preset("paper", range_weight=1.0)
+    belief = torch.tensor([0.5, 0.0, 0.0, 0.0, 0.0, 1.0])
+
+    def backing(config, views, seed):
+        env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(ROBOT, TrackingReward(config, ROBOT))),
+                                  (1, 1, 1), ROBOT, seen_views=len(views))
+        planner = TrackingCEMPlanner(env, PlannerBudget(horizon=4, candidates=64, elites=8, iterations=3), seed=seed)
+        state = start_state(torch.zeros(1, 1, 1), torch.tensor([1.0, TASK_TARGET_SCALE ** 2]), torch.zeros(3),
+                            torch.zeros(3))
+        state.set("target_belief", belief)
+        if config.unseen_weight > 0:
+            state.set("seen_views", views)
+        out = planner(state)
+        final = state["pose"]
+        for action in out["plan_actions"]:
+            final = Kinematics(ROBOT)(final, action)[0]
+        return -final[0].item()  # metres backed over the horizon
+
+    here = torch.stack([view(0.0, 0.0, 0.0, 2.0), view(0.0, 0.0, 0.0, 2.0, active=0.0)])
+    came_from_behind = torch.stack([here[0], view(-1.5, 0.0, 0.0, 2.0)])
+    unseen = replace(config, unseen_weight=2.0)
+    for seed in range(3):
+        blind = backing(config, here, seed)
+        assert blind > 0.3                                     # without the term it backs away, blind
+        assert backing(unseen, here, seed) < 0.05              # with it, not into space it never saw
+        assert backing(unseen, came_from_behind, seed) == pytest.approx(blind)  # but as far into space it saw
+

@@ -177,9 +177,10 @@ class MethodSpec:
 
     @property
     def free_space_head(self) -> Path | None:
-        """The free-space head a world-model method's seen-obstacle memory reads the real views with: the shipped
-        one when its objective has that term (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
-        return SHIPPED_FREE_SPACE_HEAD if self.is_world_model and "seen_obstacles" in self.reward.inputs else None
+        """The free-space head a world-model method's seen-obstacle and seen-view memories read the real views
+        with: the shipped one when its objective has either term (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
+        needs = set(self.reward.inputs) & {"seen_obstacles", "seen_views"}
+        return SHIPPED_FREE_SPACE_HEAD if self.is_world_model and needs else None
 
     @property
     def label(self) -> str:

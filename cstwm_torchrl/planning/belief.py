@@ -24,7 +24,9 @@ feed-forward the expert gets from the target's true speed). v is reported only w
 (a hidden target's point stays where it was seen). No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
 :class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves, and
-:class:`SeenObstacleMemory` the obstacle points a free-space head read in the recent views.
+:class:`SeenObstacleMemory` the obstacle points a free-space head read in the recent views, and
+:class:`SeenViewMemory` the recent views themselves (where the robot stood, looked, and how far each image
+column was free): the space it has seen free.
 
 Example:
     >>> belief = TargetBelief(RobotConfig(), memory=30)
@@ -42,6 +44,7 @@ from torch import nn
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import is_visible
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT, box_offset
+from cstwm_torchrl.world_model.latent_head import FREE_SPACE_RAYS
 
 BELIEF_FIELDS = ("g_x", "g_y", "v_x", "v_y", "hidden", "seen")  # target_belief [*B, 6], in this order
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
@@ -53,6 +56,9 @@ MAX_TARGET_SPEED = 1.5
 GATE_RANGE_ERROR = 0.3
 BLOCKED_SLOTS = 4  # half-planes a BlockedMotionMemory keeps at once (blocked_planes [*B, 4, 5])
 SEEN_SLOTS = 160   # points a SeenObstacleMemory keeps at the objective's default: 4 s (20 steps) x 8 columns
+SEEN_VIEWS = 20    # views a SeenViewMemory keeps at the objective's default: 4 s (20 steps)
+VIEW_FIELDS = ("x", "y", "yaw", "active")  # seen_views [*B, V, 4 + R]: these, then the R columns' free distances
+SEEN_VIEW_WIDTH = len(VIEW_FIELDS) + FREE_SPACE_RAYS
 
 
 class TargetBelief(nn.Module):
@@ -251,6 +257,16 @@ class BlockedMotionMemory(nn.Module):
         return torch.cat([self.planes, active[..., None]], -1).reshape(*batch, self.slots, 5)
 
 
+def read_free_space(memory: nn.Module, latent: torch.Tensor, pose: torch.Tensor):
+    """A free-space memory's reading of the current views: the batch shape *B, the poses [B, 3] (float32) and
+    ``memory.head``'s distances [B, R], for ``latent`` [*B, C, h, w] and ``pose`` [*B, 3]."""
+    if pose.shape[-1] != 3 or latent.ndim != pose.ndim + 2 or latent.shape[:-3] != pose.shape[:-1]:
+        raise ValueError(f"{type(memory).__name__} needs latent [*B, C, h, w] and pose [*B, 3] with one batch shape, "
+                         f"got {tuple(latent.shape)} and {tuple(pose.shape)}")
+    flat = pose.reshape(-1, 3).float()
+    return pose.shape[:-1], flat, memory.head(latent.reshape(-1, *latent.shape[-3:])).to(flat)
+
+
 class SeenObstacleMemory(nn.Module):
     """Where the camera saw obstacles: the points of the objective's seen-obstacle term.
 
@@ -302,12 +318,7 @@ class SeenObstacleMemory(nn.Module):
 
     @torch.no_grad()
     def forward(self, latent: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-        if pose.shape[-1] != 3 or latent.ndim != pose.ndim + 2 or latent.shape[:-3] != pose.shape[:-1]:
-            raise ValueError(f"SeenObstacleMemory needs latent [*B, C, h, w] and pose [*B, 3] with one batch shape, "
-                             f"got {tuple(latent.shape)} and {tuple(pose.shape)}")
-        batch = pose.shape[:-1]
-        pose = pose.reshape(-1, 3).float()
-        distance = self.head(latent.reshape(-1, *latent.shape[-3:])).to(pose)  # [B, R]
+        batch, pose, distance = read_free_space(self, latent, pose)
         b, rays = distance.shape
         if self.points is None or self.points.shape[0] != b or self.points.device != pose.device:
             self.points = pose.new_zeros(b, self.slots, 2)
@@ -319,3 +330,50 @@ class SeenObstacleMemory(nn.Module):
         self.ages = torch.cat([age, (self.ages[:, :-rays] + 1).clamp(max=self.memory + 1)], 1)
         active = (self.ages <= self.memory).to(pose.dtype)
         return torch.cat([self.points, active[..., None]], -1).reshape(*batch, self.slots, 3)
+
+
+class SeenViewMemory(nn.Module):
+    """The space the robot has seen free: its recent views, for the objective's unseen-space term.
+
+    A contact the camera could not warn of is one with space the robot never looked at: it backs or strafes
+    out of its 90 degrees. Each call reads the free space of the current real view with a
+    :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` (per image column k, the distance d_k to the
+    first obstacle along its bearing, capped at the head's ``max_range``) and keeps the view: the pose
+    (p, psi) it was taken from, in the odometry frame, and the d_k. The space seen free is the union of the
+    kept views' wedges (column k free out to d_k) and the poses the robot stood at. The newest ``memory``
+    views are kept, each for ``memory`` steps; nothing privileged is read.
+
+    Args:
+        head: the free-space head (its ``rays`` columns).
+        memory: steps a view is kept (>= 1); the ``seen_views`` entry has this many rows.
+
+    Inputs: ``latent`` [*B, C, h, w] of the current view and ``pose`` [*B, 3] odometry.
+    Output: ``seen_views`` [*B, memory, 4 + rays] = (x, y, yaw, active, d_1 .. d_rays), the newest first
+    (:data:`VIEW_FIELDS`). :meth:`reset` at an episode start.
+
+    Example:
+        >>> memory = SeenViewMemory(FreeSpaceHead(), memory=20)
+        >>> memory(latent, torch.zeros(3)).shape          # [C, h, w], [3] -> [SEEN_VIEWS, SEEN_VIEW_WIDTH]
+        torch.Size([20, 12])
+    """
+
+    def __init__(self, head: nn.Module, memory: int = SEEN_VIEWS):
+        super().__init__()
+        if not (isinstance(memory, int) and memory >= 1):
+            raise ValueError(f"SeenViewMemory needs memory >= 1 (an int), got {memory!r}")
+        self.head, self.memory = head, memory
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every view (an episode starts)."""
+        self.views = None  # [B, memory, 4 + rays]
+
+    @torch.no_grad()
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        batch, pose, distance = read_free_space(self, latent, pose)
+        view = torch.cat([pose, torch.ones_like(pose[:, :1]), distance], -1)
+        if self.views is None or self.views.shape[0] != view.shape[0] or self.views.device != pose.device:
+            self.views = view.new_zeros(view.shape[0], self.memory, view.shape[1])  # active 0: empty rows
+        self.views = torch.cat([view[:, None], self.views[:, :-1]], 1)
+        return self.views.reshape(*batch, self.memory, view.shape[1])
+

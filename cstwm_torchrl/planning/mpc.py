@@ -14,7 +14,9 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
    with its blocked-motion term on, a :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` reads ``pose``
    and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut; with its
    seen-obstacle term on, a :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` reads ``latent`` and
-   ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently;
+   ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently; with
+   its unseen-space term on, a :class:`~cstwm_torchrl.planning.belief.SeenViewMemory` reads the same and writes
+   ``seen_views``, the recent views and the space they saw free;
 5. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
@@ -44,7 +46,7 @@ from torch import nn
 
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.belief import BlockedMotionMemory, SeenObstacleMemory, TargetBelief
+from cstwm_torchrl.planning.belief import BlockedMotionMemory, SeenObstacleMemory, SeenViewMemory, TargetBelief
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
@@ -95,8 +97,9 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
     memories and robot; ``seen_obstacles`` needs ``free_space_head``."""
     if not planner.carried_keys:
         return []
-    if "seen_obstacles" in planner.carried_keys and free_space_head is None:
-        raise ValueError("this objective's seen-obstacle term (seen_weight) needs a free-space head: pass "
+    if {"seen_obstacles", "seen_views"} & set(planner.carried_keys) and free_space_head is None:
+        raise ValueError("this objective's seen-obstacle and unseen-space terms (seen_weight, unseen_weight) need a "
+                         "free-space head: pass "
                          "free_space_head= (the shipped one: cstwm_torchrl/checkpoints/free_space_head_cpu)")
     reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
     config, robot = reward.config, reward.robot
@@ -112,6 +115,9 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
         "seen_obstacles": lambda: TensorDictModule(
             SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot)),
             in_keys=["latent", "pose"], out_keys=["seen_obstacles"]),
+        "seen_views": lambda: TensorDictModule(
+            SeenViewMemory(free_space_head, config.memory_steps(config.seen_memory, robot)),
+            in_keys=["latent", "pose"], out_keys=["seen_views"]),
     }
     return [built[key]() for key in planner.carried_keys]
 

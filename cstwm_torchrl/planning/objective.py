@@ -49,7 +49,15 @@ them clear of the obstacles the camera saw in the last ``seen_memory`` seconds, 
 behind the robot: the points s_k (``seen_obstacles``, rows (s_x, s_y, active) kept by
 :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` from a free-space head's readings of the real views
 and the odometry); a pose whose disc (radius rho) touches the nearest one costs lambda_seen, one m_s =
-``seen_margin`` clear of it nothing. The reward module's
+``seen_margin`` clear of it nothing. The unseen-space term keeps them in the space the robot has seen free:
+the union, over the views of the last ``seen_memory`` seconds (``seen_views``, rows (p_v, psi_v, active,
+d_1 .. d_R) kept by :class:`~cstwm_torchrl.planning.belief.SeenViewMemory`), of the poses p_v the robot stood
+at and the wedges the camera saw, image column k free out to d_k. A pose p at range r and bearing beta from
+view v lies e_v = r sin(min(o, pi / 2)) + max(0, r cos(min(o, pi / 2)) - (d_k - rho)) outside the view's wedge
+(o = max(0, |beta| - fov / 2) the angle beyond the camera's edge, k the column at beta clamped into the
+view), and r from p_v; e = min_v min(r, e_v), and the pose costs lambda_u min(1, e / m_u)
+(``unseen_weight``, ``unseen_margin``): backing or strafing into space no recent view showed costs, moving
+within it does not. The reward module's
 :attr:`TrackingReward.in_keys` name the
 state entries an objective reads, so a world model that cannot supply one is refused up front.
 
@@ -119,7 +127,11 @@ class RewardConfig:
         seen_weight: lambda_seen, the seen-obstacle term for an imagined pose whose disc touches an obstacle
             point seen in the last ``seen_memory`` seconds (beyond the paper; 0: off). Needs a free-space head.
         seen_margin: m_s in metres, the clearance from the nearest seen point at which the term is zero (> 0).
-        seen_memory: seconds a seen obstacle point is remembered (> 0).
+        seen_memory: seconds a seen obstacle point (and a view, for the unseen-space term) is remembered (> 0).
+        unseen_weight: lambda_u, the unseen-space term for an imagined pose m_u or farther outside the space
+            the views of the last ``seen_memory`` seconds saw free (beyond the paper; 0: off). Needs a
+            free-space head.
+        unseen_margin: m_u in metres, how far outside the seen free space the term reaches lambda_u (> 0).
 
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
@@ -149,6 +161,8 @@ class RewardConfig:
     seen_weight: float = 0.0
     seen_margin: float = 0.15
     seen_memory: float = 4.0
+    unseen_weight: float = 0.0
+    unseen_margin: float = 0.3
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -166,7 +180,8 @@ class RewardConfig:
                                  f"one of them on (pursuit_weight, range_weight) or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
-        for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory"):
+        for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory",
+                     "unseen_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -188,12 +203,13 @@ class RewardConfig:
     def inputs(self) -> tuple[str, ...]:
         """The state entries this objective reads: the paper's four, then those of the terms that are on
         (``clearance``, ``target_offset``, the imagined ``pose``, ``target_belief``, ``blocked_planes``,
-        ``seen_obstacles``)."""
+        ``seen_obstacles``, ``seen_views``)."""
         on = {"clearance": self.clearance_weight > 0, "target_offset": self.centring_weight > 0,
               "pose": self.pursuit_weight > 0 or self.range_weight > 0 or self.blocked_weight > 0
-              or self.seen_weight > 0,
+              or self.seen_weight > 0 or self.unseen_weight > 0,
               "target_belief": self.pursuit_weight > 0 or self.range_weight > 0,
-              "blocked_planes": self.blocked_weight > 0, "seen_obstacles": self.seen_weight > 0}
+              "blocked_planes": self.blocked_weight > 0, "seen_obstacles": self.seen_weight > 0,
+              "seen_views": self.unseen_weight > 0}
         return REWARD_INPUTS + tuple(key for key in TERM_INPUTS if on[key])
 
     @staticmethod
@@ -208,25 +224,29 @@ class RewardConfig:
     def digest_dict(self) -> dict:
         """The settings that identify this objective's behaviour (what a record's objective digest covers):
         every field, less the fields added after records existed (:data:`LATER_TERMS`) while they are off
-        (0), so that every earlier objective keeps its digest."""
+        (0), so that every earlier objective keeps its digest; a companion another term that is on reads stays."""
         settings = self.to_dict()
+        read = {name for field, companions in LATER_TERMS.items() if settings[field] != 0 for name in companions}
         for field, companions in LATER_TERMS.items():
             if settings[field] == 0:
                 for name in (field, *companions):
-                    del settings[name]
+                    if name not in read:
+                        settings.pop(name, None)
         return settings
 
 
 REWARD_INPUTS = ("evidence", "action", "prev_action", "displacement")  # what every objective reads
 # the extra terms' inputs, in the order TrackingReward takes them: read-outs of the imagined state, the imagined
 # pose, and the memories of the start state (cstwm_torchrl.planning.belief)
-TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes", "seen_obstacles")
+TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_planes", "seen_obstacles",
+               "seen_views")
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
 # a field added after records existed (a term's weight, a setting off at 0): the fields that go with it
 LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
-               "seen_weight": ("seen_margin", "seen_memory")}
+               "seen_weight": ("seen_margin", "seen_memory"),
+               "unseen_weight": ("unseen_margin", "seen_memory")}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
@@ -300,7 +320,7 @@ class TrackingReward(nn.Module):
                 displacement: torch.Tensor, *terms: torch.Tensor, clearance: torch.Tensor | None = None,
                 target_offset: torch.Tensor | None = None, pose: torch.Tensor | None = None,
                 target_belief: torch.Tensor | None = None, blocked_planes: torch.Tensor | None = None,
-                seen_obstacles: torch.Tensor | None = None) -> torch.Tensor:
+                seen_obstacles: torch.Tensor | None = None, seen_views: torch.Tensor | None = None) -> torch.Tensor:
         # positional inputs after the paper's four are those of in_keys (a TensorDictModule passes them so)
         extra = self.config.inputs[len(REWARD_INPUTS):]
         if len(terms) > len(extra):
@@ -311,6 +331,7 @@ class TrackingReward(nn.Module):
         pose, target_belief = given.get("pose", pose), given.get("target_belief", target_belief)
         blocked_planes = given.get("blocked_planes", blocked_planes)
         seen_obstacles = given.get("seen_obstacles", seen_obstacles)
+        seen_views = given.get("seen_views", seen_views)
         if evidence.shape[-1] != 2 or evidence.shape[:-1] != action.shape[:-1]:
             raise ValueError(f"evidence must be [..., 2] = (H_vis, H_area) with the action's batch shape "
                              f"{tuple(action.shape[:-1])}, got {tuple(evidence.shape)}")
@@ -335,7 +356,34 @@ class TrackingReward(nn.Module):
             r = r - c.blocked_weight * self.blocked_cost(pose, blocked_planes, action)
         if c.seen_weight > 0:
             r = r - c.seen_weight * self.seen_cost(pose, seen_obstacles, action)
+        if c.unseen_weight > 0:
+            r = r - c.unseen_weight * self.unseen_cost(pose, seen_views, action)
         return r.unsqueeze(-1)
+
+    def unseen_cost(self, pose: torch.Tensor | None, seen_views: torch.Tensor | None,
+                    action: torch.Tensor) -> torch.Tensor:
+        """min(1, e / m_u) of the module docstring for next poses [..., 3] and views [..., V, 4 + R] =
+        (x, y, yaw, active, d_1 .. d_R) (the action's batch shape, R >= 1 image columns left to right) -> [...];
+        1 with no active view."""
+        width = seen_views.shape[-1] if seen_views is not None and seen_views.ndim >= 2 else 0
+        if seen_views is not None and width < 5:
+            raise ValueError(f"seen_views must be [..., V, 4 + R] with R >= 1 columns, got {tuple(seen_views.shape)}")
+        self._check_rows("unseen-space", pose, "seen_views", seen_views, "V", width, action)
+        offset = pose[..., None, :2] - seen_views[..., :2]
+        distance = offset.norm(dim=-1)  # r, from the pose the view was taken at: [..., V]
+        bearing = torch.atan2(offset[..., 1], offset[..., 0]) - seen_views[..., 2]
+        bearing = torch.atan2(bearing.sin(), bearing.cos())
+        half = self.robot.fov / 2
+        # the image column at the bearing (left edge at +fov/2, pinhole), the nearest edge column outside the view
+        x = -torch.tan(bearing.clamp(-half, half)) / math.tan(half)
+        rays = width - 4
+        column = ((x + 1) / 2 * rays).floor().clamp(0, rays - 1).long()
+        free = seen_views[..., 4:].gather(-1, column[..., None]).squeeze(-1)
+        beyond = (bearing.abs() - half).clamp(0, math.pi / 2)
+        outside = distance * beyond.sin() + (distance * beyond.cos() - (free - self.robot.radius)).clamp_min(0)
+        excess = torch.minimum(distance, outside)
+        excess = torch.where(seen_views[..., 3] > 0, excess, torch.full_like(excess, math.inf)).amin(-1)
+        return (excess / self.config.unseen_margin).clamp(max=1)
 
     def seen_cost(self, pose: torch.Tensor | None, seen_obstacles: torch.Tensor | None,
                   action: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,8 @@ key                shape                 meaning
                                          were cut (the same, for the blocked-motion term)
 ``seen_obstacles`` [*N, K, 3] float      (s_x, s_y, active): obstacle points the camera saw recently (the same,
                                          for the seen-obstacle term)
+``seen_views``     [*N, V, 4 + R] float  (x, y, yaw, active, d_1 .. d_R): the recent views and how far each image
+                                         column was free (the same, for the unseen-space term)
 ``rgb``            [*N, S, S, 3] uint8   the decoded view (only with a decoder)
 =================  ====================  ===============================================
 
@@ -78,7 +80,8 @@ from torchrl.modules import WorldModel
 from cstwm_envs.evidence import evidence_scalar
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import load_detector
-from cstwm_torchrl.planning.belief import BELIEF_FIELDS, BLOCKED_SLOTS, SEEN_SLOTS, TargetMotion
+from cstwm_torchrl.planning.belief import (BELIEF_FIELDS, BLOCKED_SLOTS, SEEN_SLOTS, SEEN_VIEW_WIDTH, SEEN_VIEWS,
+                                           TargetMotion)
 from cstwm_torchrl.planning.objective import REWARD_INPUTS, RewardConfig, TrackingReward
 from cstwm_torchrl.world_model.codec import LatentCodec
 from cstwm_torchrl.world_model.diffusion import DiffusionTransition, evidence_from_head
@@ -87,7 +90,7 @@ STATE_KEYS = ("latent", "evidence", "pose", "prev_action")
 # start-state entries an objective may read that the imagined steps carry on: the planner passes them on when its
 # objective reads them (the pursuit, range, blocked-motion and seen-obstacle terms' memories,
 # cstwm_torchrl.planning.belief; the belief's point moves with its velocity, TargetMotion)
-CARRIED_KEYS = ("target_belief", "blocked_planes", "seen_obstacles")
+CARRIED_KEYS = ("target_belief", "blocked_planes", "seen_obstacles", "seen_views")
 
 
 class ImaginedStep(nn.Module):
@@ -501,6 +504,9 @@ class ImaginedTrackingEnv(WorldModelEnv):
         seen_slots: K of the ``seen_obstacles`` [K, 3] entry, for an objective with the seen-obstacle term
             (default: :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`'s at the default ``seen_memory``
             and an 8-column head; it is ``seen_memory / dt`` x the head's columns).
+        seen_views: V of the ``seen_views`` [V, 4 + R] entry, for an objective with the unseen-space term
+            (default: :class:`~cstwm_torchrl.planning.belief.SeenViewMemory`'s at the default ``seen_memory``,
+            ``seen_memory / dt``).
 
     ``env.world_model`` is the ``WorldModel``'s ``step_module``, as in ``WorldModelEnv``
     (:func:`imagine_candidates` drives it); :attr:`full_model` is the whole ``WorldModel``,
@@ -540,7 +546,7 @@ class ImaginedTrackingEnv(WorldModelEnv):
 
     def __init__(self, world_model: WorldModel | TensorDictModuleBase, latent_shape, robot: RobotConfig,
                  device: str | torch.device = "cpu", view_shape=None, blocked_slots: int = BLOCKED_SLOTS,
-                 seen_slots: int = SEEN_SLOTS):
+                 seen_slots: int = SEEN_SLOTS, seen_views: int = SEEN_VIEWS):
         if not isinstance(world_model, WorldModel):
             world_model = WorldModel(TensorDictSequential(StartState()), world_model, TensorDictSequential())
         # WorldModelEnv.__init__ would expand a reference env's specs to a fixed batch (class docstring)
@@ -560,7 +566,7 @@ class ImaginedTrackingEnv(WorldModelEnv):
         # the memories the objective reads: TorchRL carries a state entry to the next step only if it is an observation
         self.carried_keys = carried_inputs(world_model.step_module)
         carried = {"target_belief": (len(BELIEF_FIELDS),), "blocked_planes": (blocked_slots, 5),
-                   "seen_obstacles": (seen_slots, 3)}
+                   "seen_obstacles": (seen_slots, 3), "seen_views": (seen_views, SEEN_VIEW_WIDTH)}
         for key in self.carried_keys:
             state[key] = Unbounded(carried[key], device=device)
         observation = state.clone()
