@@ -4,8 +4,8 @@
 # limit): results/benchmark_evt/report.md, on the 50 test episodes (5 protocols x 2 families x 5).
 # The non-planning methods first (minutes), then CST-WM with the tracking objective (its clearance head reading
 # the imagined latents) and with the paper's, and the shipped student with the planner's memories and the range
-# term, without and with the target belief's velocity, at a nearer following distance, and with the seen-obstacle
-# memory too (the val sweeps' best, docs/planning.md), on the standard
+# term, without and with the target belief's velocity, at a nearer following distance, with the seen-obstacle
+# memory too, and with the seen free space too (the val sweeps' best, docs/planning.md), on the standard
 # and long-occlusion cells, then CEM on the
 # simulator with the tracking objective (privileged clearance: the ceiling), then everything on the rest.
 # Needs: `make setup` (run here); the adapted NWM and w/o masking need their runs (WM_METHODS).
@@ -22,7 +22,8 @@ MEMORY=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled:trackin
 VELOCITY=$MEMORY,belief_velocity_window=2
 NEAR=$MEMORY,target_scale=0.3                                # the range term at alpha 0.3 (r* = 1.30 m)
 SEEN=$NEAR,seen_weight=1                                     # and the obstacles the camera saw (free-space head)
-PLANNERS=${PLANNERS:-cst-wm:tracking cst-wm $MEMORY $VELOCITY $NEAR $SEEN}  # CST-WM: tracking, paper's, memories + range (+ velocity, nearer, seen)
+UNSEEN=$SEEN,unseen_weight=0.5                               # and the space it saw free (the same head)
+PLANNERS=${PLANNERS:-cst-wm:tracking cst-wm $MEMORY $VELOCITY $NEAR $SEEN $UNSEEN}  # CST-WM: tracking, paper's, memories + range (+ velocity, nearer, seen obstacles, seen free space)
 CEILING=${CEILING:-sim-cem:tracking,clearance_weight=2}      # CEM on the simulator, privileged clearance and centring
 WM_METHODS=${WM_METHODS:-}                                   # e.g. "nwm=runs/cpu_nwm/best:tracking no_mask=runs/cpu_no_mask/best:tracking"
 FIRST_PROTOCOLS=${FIRST_PROTOCOLS:-standard long_occlusion}  # the planners' cells run first
