@@ -350,3 +350,12 @@ def test_terms_that_are_off_leave_the_digests_of_the_committed_records_as_they_w
           for setting in ("pursuit_weight=1", "range_weight=1", "blocked_weight=1",
                           "pursuit_weight=1,belief_gate_speed=1", "range_weight=1,belief_velocity_window=2")}
     assert committed not in on and len(on) == 5
+    # the seen setting was recorded before the unseen-space term existed; its companion seen_memory still
+    # counts when only the unseen-space term is on
+    seen = "student@cpu-distilled:tracking,pursuit_weight=1,blocked_weight=1,range_weight=1,target_scale=0.3,seen_weight=1"
+    sweep = read_json(config.parents[1] / "pursuit_val/config.json")["weights"]
+    spec = MethodSpec.parse(f"student=cstwm_torchrl/checkpoints/cstwm_cpu_student@{seen.split('@', 1)[1]}")
+    assert method_weights(spec)["objective"] == sweep[seen]["objective"]
+    unseen = {method_weights(MethodSpec.parse(f"cst-wm:tracking,unseen_weight=1{more}"))["objective"]
+              for more in ("", ",seen_memory=8")}
+    assert len(unseen) == 2 and committed not in unseen
