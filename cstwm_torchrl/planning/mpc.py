@@ -93,8 +93,8 @@ def load_head(head_class, path: str | os.PathLike, latent_shape: tuple, device) 
 
 def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead | None = None) -> list[TensorDictModule]:
     """The modules writing the start-state memories that the planner's objective reads (``target_belief``,
-    ``blocked_planes``, ``seen_obstacles``), with its :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s
-    memories and robot; ``seen_obstacles`` and ``seen_views`` need ``free_space_head``."""
+    ``blocked_planes``, ``seen_obstacles``, ``seen_views``), with its
+    :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot; ``seen_obstacles`` and ``seen_views`` need ``free_space_head``."""
     if not planner.carried_keys:
         return []
     if {"seen_obstacles", "seen_views"} & set(planner.carried_keys) and free_space_head is None:
