@@ -44,6 +44,7 @@ from cstwm_torchrl.checkpoint import checkpoint_digest
 from cstwm_torchrl.data.datasets import trained_families
 from cstwm_torchrl.data.detectors import detector_checkpoint, load_detector
 from cstwm_torchrl.data.expert import ExpertActor
+from cstwm_torchrl.planning.belief import FREE_SPACE_MEMORIES
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import DEFAULT_OBJECTIVE, RewardConfig
@@ -179,7 +180,7 @@ class MethodSpec:
     def free_space_head(self) -> Path | None:
         """The free-space head a world-model method's seen-obstacle and seen-view memories read the real views
         with: the shipped one when its objective has either term (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
-        needs = set(self.reward.inputs) & {"seen_obstacles", "seen_views"}
+        needs = set(self.reward.inputs) & set(FREE_SPACE_MEMORIES)
         return SHIPPED_FREE_SPACE_HEAD if self.is_world_model and needs else None
 
     @property

@@ -59,6 +59,7 @@ SEEN_SLOTS = 160   # points a SeenObstacleMemory keeps at the objective's defaul
 SEEN_VIEWS = 20    # views a SeenViewMemory keeps at the objective's default: 4 s (20 steps)
 VIEW_FIELDS = ("x", "y", "yaw", "active")  # seen_views [*B, V, 4 + R]: these, then the R columns' free distances
 SEEN_VIEW_WIDTH = len(VIEW_FIELDS) + FREE_SPACE_RAYS
+FREE_SPACE_MEMORIES = ("seen_obstacles", "seen_views")  # the memories that read a free-space head
 
 
 class TargetBelief(nn.Module):

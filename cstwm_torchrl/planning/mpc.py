@@ -46,7 +46,8 @@ from torch import nn
 
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.belief import BlockedMotionMemory, SeenObstacleMemory, SeenViewMemory, TargetBelief
+from cstwm_torchrl.planning.belief import (FREE_SPACE_MEMORIES, BlockedMotionMemory, SeenObstacleMemory, SeenViewMemory,
+                                           TargetBelief)
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
@@ -97,7 +98,7 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
     :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot; ``seen_obstacles`` and ``seen_views`` need ``free_space_head``."""
     if not planner.carried_keys:
         return []
-    if {"seen_obstacles", "seen_views"} & set(planner.carried_keys) and free_space_head is None:
+    if set(FREE_SPACE_MEMORIES) & set(planner.carried_keys) and free_space_head is None:
         raise ValueError("this objective's seen-obstacle and unseen-space terms (seen_weight, unseen_weight) need a "
                          "free-space head: pass "
                          "free_space_head= (the shipped one: cstwm_torchrl/checkpoints/free_space_head_cpu)")
