@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
-.PHONY: setup demo test test-slow bench bench-student data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data \
+.PHONY: setup demo test test-slow bench bench-student data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data detector-reid \
 	clearance-head free-space-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev,ray]`,
@@ -162,6 +162,14 @@ detector-track: clearance-data
 	OMP_NUM_THREADS=1 $(PY) recipes/train_detector.py --prior-box --epochs 20 \
 	  --train $(foreach d,$(CLEARANCE_SETS),$(d)/train) --val $(foreach d,$(CLEARANCE_SETS),$(d)/val) \
 	  --out cstwm_torchrl/checkpoints/evidence_cnn_track
+
+# Retrain the shipped re-identifying detector ("learned-reid": the target's labels, its description from the first
+# view) on the recovery sets of `make data`, where the target leaves the view and people cross it.
+REID_SETS := $(foreach f,apartment hall,$(foreach p,long_occlusion short_occlusion out_of_view distractor_crossing,data/wm/$(f)_$(p)))
+detector-reid: setup
+	OMP_NUM_THREADS=1 $(PY) recipes/train_detector.py --description --epochs 6 \
+	  --train $(foreach d,$(REID_SETS),$(d)/train) --val $(foreach f,apartment hall,data/wm/$(f)_standard/val) \
+	  --out cstwm_torchrl/checkpoints/evidence_cnn_reid
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -273,7 +273,9 @@ class PIDPolicy:
         detector: ``frame -> (evidence [2], box [4])`` on the view; None reads the
             segmentation labels from ``info`` (privileged reference). If it (or, for a bound
             method, its object) has ``reset()``, :meth:`reset` calls it: a tracking detector's track
-            starts with the episode.
+            starts with the episode. If it has ``describe(view, box)``, the first :meth:`act` of an
+            episode calls it with the first view and ``info["box_target"]``: a re-identifying
+            detector is told its target so.
     """
 
     name = "pid"
@@ -290,6 +292,7 @@ class PIDPolicy:
         owner = getattr(self.detector, "__self__", self.detector)
         if callable(getattr(owner, "reset", None)):
             owner.reset()
+        self.described = not callable(getattr(owner, "describe", None))
         self.integral = np.zeros(2)
         self.prev_error = None
         self.last_command = np.zeros(3)
@@ -300,6 +303,9 @@ class PIDPolicy:
         if self.detector is None:
             evidence, box = info["evidence_any"], info["box_any"]
         else:
+            if not self.described:  # the episode names its target: its box in the first view
+                getattr(self.detector, "__self__", self.detector).describe(obs["rgb"], info["box_target"])
+                self.described = True
             evidence, box = self.detector(obs["rgb"])
         box = np.asarray(box).reshape(4)
         h_vis, h_area = np.asarray(evidence).reshape(2)

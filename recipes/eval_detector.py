@@ -11,8 +11,11 @@ markdown table, one row per data set and one for all of them together
 (:func:`cstwm_torchrl.data.detectors.evaluate_detector`: MAE of H_vis, sqrt(H_area) and the scalar input,
 visibility AUROC and accuracy at 0.35, box-centre error), and writes it as JSON with ``--out``.
 ``--labels target`` scores against the target's own labels instead of the top humanoid's: whether the
-reading is of the target. A tracking detector is run along each logged segment as in closed loop
-(:func:`~cstwm_torchrl.data.detectors.track_readings`: each view read with its own last box).
+reading is of the target; each data set then gets a second row on its views where another person is the
+top humanoid (the two label boxes' centres more than 0.1 image widths apart). A tracking detector is run along each logged segment as in closed loop
+(:func:`~cstwm_torchrl.data.detectors.track_readings`: each view read with its own last box); a re-identifying
+one (``learned-reid``) reads each view with the target description of its segment
+(:func:`~cstwm_torchrl.data.detectors.segment_descriptions`).
 
     python recipes/eval_detector.py --detector learned-track --labels target --data data/evt/hall/val
 """
@@ -28,11 +31,13 @@ import tyro
 
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
-from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, TrackingEvidenceDetector, detector_checkpoint,
-                                          evaluate_detector, load_detector, reading_scores, track_readings)
+from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, ReidEvidenceDetector, TrackingEvidenceDetector,
+                                          detector_checkpoint, load_detector, reading_scores, segment_descriptions,
+                                          track_readings)
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
 
+OTHER_ON_TOP = 0.1  # image widths between the top humanoid's and the target's box centres: another person on top
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
            "centre_error")
 
@@ -42,7 +47,8 @@ class Args:
     """An evidence detector scored on logged data sets (recipes/eval_detector.py)."""
 
     detector: str = "learned"
-    """'learned' (the shipped CNN), 'learned-track', a CNN checkpoint directory or 'grounding-dino:PATH'."""
+    """'learned' (the shipped CNN), 'learned-track', 'learned-reid', a CNN checkpoint directory or
+    'grounding-dino:PATH'."""
     labels: Literal["any", "target"] = "any"
     """The labels scored against: the top humanoid's ('any', what 'learned' learns) or the target's own."""
     data: list[Path]
@@ -63,20 +69,40 @@ def main(argv=None):
         raise ValueError(f"--detector {args.detector} does not read images")
     evidence_key, box_key = f"evidence_{args.labels}", f"box_{args.labels}"
 
-    def score(rows):
+    def read(rows):
+        """The detector's readings of the rows (evidence [N, 2], box [N, 4]), as in closed loop."""
         if isinstance(detector, TrackingEvidenceDetector):
-            return reading_scores(*track_readings(detector, rows["rgb"], rows["segment_id"]), rows[evidence_key],
-                                  rows[box_key])
-        return evaluate_detector(detector, rows["rgb"], rows[evidence_key], rows[box_key])
+            return track_readings(detector, rows["rgb"], rows["segment_id"])
+        extra = {}
+        if isinstance(detector, ReidEvidenceDetector):
+            extra["description"] = segment_descriptions(rows["rgb"], rows["box_target"], rows["segment_id"])
+        readings = [detector.detect(rows["rgb"][i:i + 512], **{k: v[i:i + 512] for k, v in extra.items()})
+                    for i in range(0, len(rows), 512)]
+        return torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings])
+
+    def centre(box):
+        return (box[:, 0] + box[:, 2]) / 2
 
     results, everything = {}, []
     for i, path in enumerate(args.data):
-        rows = read_rows([path], ["rgb", evidence_key, box_key, "segment_id"])[0]
+        rows = read_rows([path], sorted({"rgb", evidence_key, box_key, "box_any", "box_target", "segment_id"}))[0]
         rows["segment_id"] = rows["segment_id"] + 10 ** 6 * i  # segments of different sets never join
+        with torch.no_grad():
+            rows["read_evidence"], rows["read_box"] = read(rows)
         everything.append(rows)
-        results[str(path)] = score(rows)
+    named = {str(path): rows for path, rows in zip(args.data, everything)}
     if len(args.data) > 1:
-        results["all"] = score(torch.cat(everything))
+        named["all"] = torch.cat(everything)
+    for name, rows in list(named.items()):
+        results[name] = reading_scores(rows["read_evidence"], rows["read_box"], rows[evidence_key], rows[box_key])
+        if args.labels == "target":
+            # the rows where another person is the most salient: both boxes there, centres > 0.1 apart
+            other = ((rows["box_any"][:, 0] >= 0) & (rows["box_target"][:, 0] >= 0)
+                     & ((centre(rows["box_any"]) - centre(rows["box_target"])).abs() > OTHER_ON_TOP))
+            if other.any():
+                rows = rows[other]
+                results[f"{name} (another person on top)"] = reading_scores(
+                    rows["read_evidence"], rows["read_box"], rows[evidence_key], rows[box_key])
     print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
                                      for name, r in results.items()]))
     if args.out is not None:

@@ -19,7 +19,19 @@ first step) with probability ``--prior-dropout``. Its val figures read each row 
 label box as the prior (the same dropout is not applied there).
 
     python recipes/train_detector.py --prior-box --train data/evt/apartment/train data/evt/hall/train \
-        --val data/evt/apartment/val data/evt/hall/val --out cstwm_torchrl/checkpoints/evidence_cnn_track Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
+        --val data/evt/apartment/val data/evt/hall/val --out cstwm_torchrl/checkpoints/evidence_cnn_track
+
+``--description`` trains the re-identifying detector (``load_detector("learned-reid")``,
+:class:`~cstwm_torchrl.data.detectors.ReidEvidenceDetector`): the target's own label, and as further inputs
+the description (:func:`~cstwm_torchrl.data.detectors.target_description`) of the target's box in the first
+row of the same segment that shows it, its colours shifted by up to ``--description-jitter`` (the light
+changes along an episode) and dropped with probability ``--description-dropout``. Its val figures read each
+row with its segment's description, unperturbed.
+
+    python recipes/train_detector.py --description --epochs 6 --train data/wm/{apartment,hall}_{long_occlusion,short_occlusion,out_of_view,distractor_crossing}/train \
+        --val data/wm/{apartment,hall}_standard/val --out cstwm_torchrl/checkpoints/evidence_cnn_reid
+
+Writes ``OUT/model.safetensors``, ``OUT/config.json`` and
 ``OUT/provenance.json`` (command, data manifests, seed, code version, training time and
 the val figures of :func:`cstwm_torchrl.data.detectors.evaluate_detector`), and prints the
 val figures (MAE of H_vis, sqrt(H_area) and the scalar input; visibility AUROC).
@@ -36,7 +48,7 @@ import torch.nn.functional as F
 import tyro
 
 from cstwm_torchrl.data.datasets import provenance, read_rows
-from cstwm_torchrl.data.detectors import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector
+from cstwm_torchrl.data.detectors import CNNDetectorConfig, CNNEvidenceDetector, evaluate_detector, segment_descriptions
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.training import TrainingConfig, fit
 
@@ -55,12 +67,20 @@ class Args(TrainingConfig):
     """The prior box's random shift and resize, as a fraction of its width and height."""
     prior_dropout: float = 0.2
     """The probability that a training row is read without its prior."""
+    description: bool = False
+    """Train the re-identifying detector: the target's labels, its segment's target description as an input."""
+    description_jitter: float = 0.05
+    """The description colours' random shift (each channel, in view_input's [-0.5, 0.5] units)."""
+    description_dropout: float = 0.05
+    """The probability that a training row is read without a description."""
 
     def __post_init__(self):
         super().__post_init__()
-        if not (0 <= self.prior_jitter <= 1 and 0 <= self.prior_dropout <= 1):
-            raise ValueError(f"--prior-jitter and --prior-dropout must lie in [0, 1], got {self.prior_jitter} and "
-                             f"{self.prior_dropout}")
+        for name in ("prior_jitter", "prior_dropout", "description_jitter", "description_dropout"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(self, name)}")
+        if self.prior_box and self.description:
+            raise ValueError("--prior-box and --description train different detectors; choose one")
 
 
 def mirrored(box: torch.Tensor, flip: torch.Tensor) -> torch.Tensor:
@@ -97,19 +117,31 @@ def perturbed_prior(prior: torch.Tensor, jitter: float, dropout: float, generato
     return torch.where(keep[:, None], moved, prior.new_full((1, 4), -1.0))
 
 
+def perturbed_description(description: torch.Tensor, jitter: float, dropout: float,
+                          generator: torch.Generator) -> torch.Tensor:
+    """Descriptions [B, 7] with their colours shifted by up to ``jitter`` and dropped (zeros) with
+    probability ``dropout``; empty descriptions stay empty."""
+    shift = jitter * (2 * torch.rand(len(description), 6, generator=generator) - 1)
+    keep = (description[:, -1] > 0) & (torch.rand(len(description), generator=generator) >= dropout)
+    moved = torch.cat([(description[:, :6] + shift).clamp(-0.5, 0.5), description[:, 6:]], -1)
+    return moved * keep[:, None]
+
+
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
     torch.manual_seed(args.seed)
 
     # the "any humanoid" labels, as a "humanoid" prompt reads; the tracking detector's: the target's own
-    labels = "target" if args.prior_box else "any"
+    labels = "target" if args.prior_box or args.description else "any"
     keys = ["rgb", f"evidence_{labels}", f"box_{labels}", "segment_id"]
     rows, train_manifests = read_rows(args.train, keys)
     rgb, evidence, box = rows["rgb"], rows[keys[1]], rows[keys[2]]
     prior = previous_boxes(box, rows["segment_id"]) if args.prior_box else None
+    description = segment_descriptions(rgb, box, rows["segment_id"]) if args.description else None
     rows, val_manifests = read_rows(args.val, keys)
     val_rgb, val_evidence, val_box = rows["rgb"], rows[keys[1]], rows[keys[2]]
     val_prior = previous_boxes(val_box, rows["segment_id"]) if args.prior_box else None
+    val_description = segment_descriptions(val_rgb, val_box, rows["segment_id"]) if args.description else None
     image_size = rgb.shape[1]
     if val_rgb.shape[1:] != rgb.shape[1:]:
         raise ValueError(f"train views are {tuple(rgb.shape[1:])} but val views are {tuple(val_rgb.shape[1:])}")
@@ -117,14 +149,17 @@ def main(argv=None):
     print(f"[train_detector] {len(rgb)} train rows ({sorted(train_scenes)}), {len(val_rgb)} val rows, "
           f"{image_size} px", flush=True)
 
-    detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size, prior_box=args.prior_box))
+    detector = CNNEvidenceDetector(CNNDetectorConfig(image_size=image_size, prior_box=args.prior_box,
+                                                     description=args.description))
 
     def batch_loss(index, generator):
         images, target_box, prior_box = augment(rgb[index], box[index], generator,
                                                 None if prior is None else prior[index])
         if prior_box is not None:
             prior_box = perturbed_prior(prior_box, args.prior_jitter, args.prior_dropout, generator)
-        logit, predicted_box = detector.outputs(images, prior_box)
+        described = None if description is None else perturbed_description(
+            description[index], args.description_jitter, args.description_dropout, generator)
+        logit, predicted_box = detector.outputs(images, prior_box, described)
         has_box = target_box[:, 0] >= 0
         visibility_loss = F.binary_cross_entropy_with_logits(logit, evidence[index, 0])
         box_loss = F.l1_loss(predicted_box[has_box], target_box[has_box]) if has_box.any() else predicted_box.sum() * 0
@@ -132,7 +167,7 @@ def main(argv=None):
 
     def validate():
         val = {k: round(v, 4) for k, v in evaluate_detector(detector, val_rgb, val_evidence, val_box,
-                                                            prior_box=val_prior).items()}
+                                                            prior_box=val_prior, description=val_description).items()}
         return -val["auroc_visibility"], val
 
     def describe(val):
@@ -148,7 +183,8 @@ def main(argv=None):
     record = provenance("recipes/train_detector.py", argv, args, seed=args.seed, train_seconds=round(seconds, 1),
                         train_data=train_manifests, val_data=val_manifests, train_rows=len(rgb), val=history[-1], history=history)
     described = ("evidence_target / box_target (the target), the previous row's target box as the prior"
-                 if args.prior_box else "evidence_any / box_any (any humanoid)")
+                 if args.prior_box else "evidence_target / box_target (the target), its segment's target description"
+                 if args.description else "evidence_any / box_any (any humanoid)")
     detector.save(args.out, extra={"labels": described, "val": history[-1]})
     write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": history[-1], "train_seconds": round(seconds, 1)}, indent=1))

@@ -155,5 +155,5 @@ def test_a_codec_whose_config_disagrees_with_its_weights_is_refused(tmp_path):
 def test_load_detector_lists_the_valid_names():
     from cstwm_torchrl.data.detectors import load_detector
 
-    with pytest.raises(ValueError, match=r"unknown detector 'lerned': give one of \('learned', 'learned-track', 'segmentation'\)"):
+    with pytest.raises(ValueError, match=r"unknown detector 'lerned': give one of \('learned', 'learned-track', 'learned-reid', 'segmentation'\)"):
         load_detector("lerned")

@@ -28,6 +28,12 @@ in [0, 1] image coordinates, so a TorchRL policy can put one in front of a plann
   the box it reported on the previous view and is trained on the target's own labels, run along an
   episode, so that its reading keeps to the person it followed instead of jumping to the most salient
   humanoid (a distractor). It keeps that box between calls; ``reset()`` starts a new episode.
+- :class:`ReidEvidenceDetector` (``"learned-reid"``, beyond the paper): a CNN that also reads a description of
+  the target, the colours of its clothes in the episode's first view (:func:`target_description`), and is
+  trained on the target's own labels, so that it reports the described person and not the most salient one,
+  also when the target comes back after an occlusion. The description is read once per episode, from the
+  first observation's ``box_target`` (the target's box in the first view: how a single-object tracker is
+  told its target; EVT-Bench names it in words).
 
 Example:
     >>> from cstwm_torchrl.data.detectors import load_detector
@@ -57,12 +63,14 @@ from cstwm_torchrl.checkpoint import SHIPPED_CHECKPOINTS, CheckpointMixin
 __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
     "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
-    "SHIPPED_TRACK_DETECTOR", "TrackingEvidenceDetector", "box_mask", "detector_checkpoint", "is_visible",
+    "SHIPPED_TRACK_DETECTOR", "TrackingEvidenceDetector", "box_mask", "DESCRIPTION_FIELDS", "ReidEvidenceDetector",
+    "SHIPPED_REID_DETECTOR", "segment_descriptions", "target_description", "detector_checkpoint", "is_visible",
     "load_detector", "reading_scores", "SHIPPED_DETECTOR", "track_readings", "view_features", "view_input",
 ]
 
 SHIPPED_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn"
 SHIPPED_TRACK_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn_track"  # "learned-track"
+SHIPPED_REID_DETECTOR = SHIPPED_CHECKPOINTS / "evidence_cnn_reid"    # "learned-reid"
 NO_BOX = (-1.0, -1.0, -1.0, -1.0)
 
 
@@ -215,6 +223,9 @@ class CNNDetectorConfig:
     prior_box: bool = False
     """Also read a prior box (the box reported on the previous view) as a fourth input channel, 1 on the
     pixels inside it: :class:`TrackingEvidenceDetector`'s network."""
+    description: bool = False
+    """Also read the target's description (:func:`target_description`, [7]) as constant input channels:
+    :class:`ReidEvidenceDetector`'s network."""
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -251,6 +262,57 @@ def box_mask(box: torch.Tensor, size: int) -> torch.Tensor:
     return inside[:, None].float()
 
 
+# target_description [*B, 7]: the mean colour (in [-0.5, 0.5], as view_input scales it) of the box's torso band,
+# of its legs band, and whether the box was there to describe (0: no description, every entry 0)
+DESCRIPTION_FIELDS = ("shirt_r", "shirt_g", "shirt_b", "trousers_r", "trousers_g", "trousers_b", "described")
+# the bands, as (x0, y0, x1, y1) fractions of the box: the middle half of its width, so that the background
+# beside a walking person's arms and legs stays out, at the torso's and at the legs' height
+DESCRIPTION_BANDS = ((0.25, 0.2, 0.75, 0.5), (0.25, 0.55, 0.75, 0.9))
+MIN_DESCRIBED_AREA = 0.005  # a box smaller than this fraction of the view (20 pixels at 64 px) describes nothing
+
+
+def target_description(images: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """The description of the person in ``box`` that :class:`ReidEvidenceDetector` reads: the mean colours of
+    their torso and legs (:data:`DESCRIPTION_BANDS`), what a person's clothes look like in this light.
+
+    Args:
+        images: [B, S, S, 3] uint8 views.
+        box: [B, 4] the person's box (x0, y0, x1, y1) in [0, 1]; -1 (or a box under
+            :data:`MIN_DESCRIBED_AREA`) describes nothing.
+
+    Returns:
+        [B, 7] float32 (:data:`DESCRIPTION_FIELDS`): the two colours in [-0.5, 0.5] and 1, or zeros where
+        nothing is described.
+    """
+    images = ImageEvidenceDetector.check_images(images)
+    if box.shape != (len(images), 4):
+        raise ValueError(f"box must be [B={len(images)}, 4] = (x0, y0, x1, y1), got {tuple(box.shape)}")
+    box = box.to(torch.float32)
+    size = box[:, 2:] - box[:, :2]
+    described = (box[:, 0] >= 0) & (size.clamp_min(0).prod(-1) >= MIN_DESCRIBED_AREA)
+    pixels = view_input(images, "cpu")  # [B, 3, S, S]
+    colours = []
+    for band in DESCRIPTION_BANDS:
+        corners = torch.cat([box[:, :2] + size * box.new_tensor(band[:2]), box[:, :2] + size * box.new_tensor(band[2:])], -1)
+        mask = box_mask(torch.where(described[:, None], corners, box.new_full((1, 4), -1.0)), images.shape[1])
+        colours.append((pixels * mask).sum((2, 3)) / mask.sum((2, 3)).clamp_min(1))
+    described = described & (colours[0].abs().sum(-1) > 0)  # a band that covered no pixel centre
+    return torch.cat([*colours, described[:, None].float()], -1) * described[:, None]
+
+
+def segment_descriptions(rgb: torch.Tensor, box: torch.Tensor, segment_id: torch.Tensor) -> torch.Tensor:
+    """Per logged row, the description of the target as its segment named it: the description
+    (:func:`target_description`) of the first row of the segment whose target box describes someone, zeros
+    for a segment with none. Views [N, S, S, 3] uint8, target boxes [N, 4], segment ids [N] (a segment's rows
+    together, as :func:`~cstwm_torchrl.data.datasets.read_rows` keeps them) -> [N, 7]."""
+    own = torch.cat([target_description(rgb[i:i + 4096], box[i:i + 4096]) for i in range(0, len(rgb), 4096)])
+    _, segment = torch.unique_consecutive(segment_id, return_inverse=True)
+    described = own[:, -1] > 0
+    rows = torch.arange(len(rgb))
+    first = torch.full((int(segment.max()) + 1,), len(rgb)).scatter_reduce(0, segment[described], rows[described], "amin")
+    return torch.cat([own, own.new_zeros(1, own.shape[1])])[first[segment]]
+
+
 def view_input(images: torch.Tensor, device: str | torch.device) -> torch.Tensor:
     """uint8 views [B, S, S, 3] -> float [B, 3, S, S] in [-0.5, 0.5] on ``device``, as :func:`view_features` reads."""
     return images.to(device).permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
@@ -278,12 +340,14 @@ class CNNEvidenceDetector(CheckpointMixin, ImageEvidenceDetector):
     def __init__(self, config: CNNDetectorConfig = CNNDetectorConfig()):
         super().__init__()
         self.config = config
-        self.features = view_features(config, 4 if config.prior_box else 3)
+        self.features = view_features(config, 3 + int(config.prior_box) + len(DESCRIPTION_FIELDS) * config.description)
         self.head = nn.Linear(config.hidden, 5)  # visibility logit, box (x0, y0, width, height) logits
 
-    def outputs(self, images: torch.Tensor, prior_box: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def outputs(self, images: torch.Tensor, prior_box: torch.Tensor | None = None,
+                description: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(visibility logit [B], box [B, 4] corners in [0, 1]) before thresholding (for training).
-        ``prior_box`` [B, 4] (-1 rows: none; None: none for all) only for a ``prior_box`` network."""
+        ``prior_box`` [B, 4] (-1 rows: none; None: none for all) only for a ``prior_box`` network;
+        ``description`` [B, 7] (:func:`target_description`; None: none for all) only for a ``description`` one."""
         images = self.check_images(images)
         s = self.config.image_size
         if images.shape[1:3] != (s, s):
@@ -298,12 +362,21 @@ class CNNEvidenceDetector(CheckpointMixin, ImageEvidenceDetector):
             x = torch.cat([x, box_mask(prior_box.to(device, torch.float32), s)], dim=1)
         elif prior_box is not None:
             raise ValueError("this detector reads no prior box (CNNDetectorConfig.prior_box is False)")
+        if self.config.description:
+            if description is None:
+                description = torch.zeros(len(images), len(DESCRIPTION_FIELDS))
+            if description.shape != (len(images), len(DESCRIPTION_FIELDS)):
+                raise ValueError(f"description must be [B={len(images)}, {len(DESCRIPTION_FIELDS)}] "
+                                 f"(target_description), got {tuple(description.shape)}")
+            x = torch.cat([x, description.to(device, torch.float32)[:, :, None, None].expand(-1, -1, s, s)], dim=1)
+        elif description is not None:
+            raise ValueError("this detector reads no target description (CNNDetectorConfig.description is False)")
         out = self.head(self.features(x))
         x0y0, size = out[:, 1:3].sigmoid(), out[:, 3:5].sigmoid()
         return out[:, 0], torch.cat([x0y0, x0y0 + size * (1 - x0y0)], dim=-1)
 
-    def detect(self, images, prior_box: torch.Tensor | None = None):
-        logit, box = self.outputs(images, prior_box)
+    def detect(self, images, prior_box: torch.Tensor | None = None, description: torch.Tensor | None = None):
+        logit, box = self.outputs(images, prior_box, description)
         h_vis = logit.sigmoid()
         return _reading(h_vis, box, h_vis >= BOX_THRESHOLD)
 
@@ -361,6 +434,66 @@ class TrackingEvidenceDetector(ImageEvidenceDetector):
         evidence, box = super().read_frame(frame)  # one view, read with the stored prior
         self.previous_box = torch.as_tensor(box).reshape(1, 4)
         return evidence, box
+
+
+class ReidEvidenceDetector(ImageEvidenceDetector):
+    """A description CNN that reports the described target (module docstring): each view is read with the
+    target's description, taken once per episode from the first observation it is called on.
+
+    The paper's evidence keeps no target identity. This detector is trained on the target's own labels, with
+    the description of the target's box in the first view of the same logged segment
+    (``recipes/train_detector.py --description``). Its module call reads ``rgb`` and, on the first call after
+    :meth:`reset`, ``box_target``: the target's box in that view, the one privileged read of the episode, by
+    which the episode names its target (:meth:`describe` sets the description from any view and box).
+    :meth:`read`, :meth:`detect` and :meth:`read_frame` read any batch with the stored description.
+
+    Args:
+        network: a :class:`CNNEvidenceDetector` with ``config.description``.
+
+    Example:
+        >>> detector = load_detector("learned-reid")
+        >>> detector.reset()                             # an episode starts: no description yet
+        >>> td = detector(env.reset())                   # describes the target in box_target, then reads the view
+        >>> td = detector(env.rand_step(td)["next"])     # the next view, read with the same description
+    """
+
+    in_keys = ["rgb", "box_target"]
+
+    def __init__(self, network: CNNEvidenceDetector):
+        super().__init__()
+        if not network.config.description or network.config.prior_box:
+            raise ValueError("ReidEvidenceDetector needs a description network without a prior box "
+                             "(CNNDetectorConfig.description, not prior_box)")
+        self.network = network
+        self.description: torch.Tensor | None = None  # [1, 7], the episode's target
+
+    def reset(self) -> None:
+        """A new episode: the next module call describes its target."""
+        self.description = None
+
+    def describe(self, image: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+        """Take the person in ``box`` [4] of ``image`` [S, S, 3] uint8 for the target; returns the description [7]."""
+        image, box = torch.as_tensor(image).reshape(1, *image.shape[-3:]), torch.as_tensor(box).reshape(1, 4)
+        self.description = target_description(image, box)
+        return self.description[0]
+
+    def detect(self, images, description: torch.Tensor | None = None):
+        images = self.check_images(images)
+        if description is None:
+            if self.description is None:
+                raise RuntimeError("no target description: call the detector on the episode's first observation "
+                                   "(with box_target) or describe(image, box) first")
+            description = self.description.expand(len(images), -1)
+        return self.network.detect(images, description=description)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.description is None:
+            rgb = tensordict.get("rgb")
+            if rgb.shape[:-3].numel() != 1 or "box_target" not in tensordict.keys():
+                raise ValueError("a re-identifying detector describes its target from one observation that holds "
+                                 f"box_target; got rgb {tuple(rgb.shape)} and keys {sorted(tensordict.keys())}")
+            self.describe(rgb.reshape(rgb.shape[-3:]).cpu(), tensordict.get("box_target").reshape(4).cpu())
+        return super().forward(tensordict)
 
 
 class GroundingDinoDetector(ImageEvidenceDetector):
@@ -426,13 +559,15 @@ class GroundingDinoDetector(ImageEvidenceDetector):
         return _reading(h_vis, box, seen)
 
 
-DETECTOR_NAMES = ("learned", "learned-track", "segmentation")  # the detectors load_detector knows by name
+DETECTOR_NAMES = ("learned", "learned-track", "learned-reid", "segmentation")  # the detectors load_detector knows by name
 
 
 def load_detector(name_or_path: str | os.PathLike = "learned", device: str | torch.device = "cpu") -> EvidenceDetector:
     """A detector by name: ``"learned"`` (the shipped CNN), ``"learned-track"`` (the shipped prior-box CNN
-    as a :class:`TrackingEvidenceDetector`), ``"segmentation"`` (privileged reference), a directory saved by
-    :meth:`CNNEvidenceDetector.save` (a prior-box one as a :class:`TrackingEvidenceDetector`), or
+    as a :class:`TrackingEvidenceDetector`), ``"learned-reid"`` (the shipped description CNN as a
+    :class:`ReidEvidenceDetector`), ``"segmentation"`` (privileged reference), a directory saved by
+    :meth:`CNNEvidenceDetector.save` (a prior-box one as a :class:`TrackingEvidenceDetector`, a description
+    one as a :class:`ReidEvidenceDetector`), or
     ``"grounding-dino:PATH"`` (a local GroundingDINO checkpoint)."""
     name = str(name_or_path)
     if name == "segmentation":
@@ -443,6 +578,8 @@ def load_detector(name_or_path: str | os.PathLike = "learned", device: str | tor
         raise ValueError(f"unknown detector {name!r}: give one of {DETECTOR_NAMES}, a CNN checkpoint directory "
                          "(CNNEvidenceDetector.save) or 'grounding-dino:PATH'")
     network = CNNEvidenceDetector.load(detector_checkpoint(name), device)
+    if network.config.description:
+        return ReidEvidenceDetector(network)
     return TrackingEvidenceDetector(network) if network.config.prior_box else network
 
 
@@ -455,12 +592,14 @@ def detector_checkpoint(name_or_path: str | os.PathLike) -> Path | None:
         return None
     if name.startswith("grounding-dino:"):
         return Path(name.split(":", 1)[1])
-    return {"learned": SHIPPED_DETECTOR, "learned-track": SHIPPED_TRACK_DETECTOR}.get(name, Path(name))
+    return {"learned": SHIPPED_DETECTOR, "learned-track": SHIPPED_TRACK_DETECTOR,
+            "learned-reid": SHIPPED_REID_DETECTOR}.get(name, Path(name))
 
 
 @torch.no_grad()
 def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evidence: torch.Tensor,
-                      box: torch.Tensor, batch_size: int = 512, prior_box: torch.Tensor | None = None) -> dict[str, float]:
+                      box: torch.Tensor, batch_size: int = 512, prior_box: torch.Tensor | None = None,
+                      description: torch.Tensor | None = None) -> dict[str, float]:
     """Accuracy of a detector against evidence labels.
 
     Args:
@@ -469,6 +608,7 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
         evidence: [N, 2] label (H_vis, H_area); box: [N, 4] label box (-1 where none).
         batch_size: views per detector call.
         prior_box: [N, 4] prior boxes for a prior-box network (:attr:`CNNDetectorConfig.prior_box`).
+        description: [N, 7] target descriptions for a description network (:attr:`CNNDetectorConfig.description`).
 
     Returns:
         ``mae_h_vis``, ``mae_sqrt_area``, ``mae_scalar`` (of 0.4 H_vis + 0.6 sqrt(H_area)):
@@ -482,9 +622,10 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
                          f"{tuple(images.shape)}, {tuple(evidence.shape)}, {tuple(box.shape)}")
     if prior_box is not None and prior_box.shape != box.shape:
         raise ValueError(f"prior_box must be [N, 4] like box, got {tuple(prior_box.shape)}")
-    priors = [None if prior_box is None else prior_box[i:i + batch_size] for i in range(0, len(images), batch_size)]
-    readings = [detector.detect(images[i:i + batch_size], *([] if p is None else [p]))
-                for i, p in zip(range(0, len(images), batch_size), priors)]
+    extra = {"prior_box": prior_box, "description": description}
+    readings = [detector.detect(images[i:i + batch_size],
+                                **{k: v[i:i + batch_size] for k, v in extra.items() if v is not None})
+                for i in range(0, len(images), batch_size)]
     return reading_scores(torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings]), evidence, box)
 
 

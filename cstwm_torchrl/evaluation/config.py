@@ -37,7 +37,8 @@ class BenchmarkConfig:
         videos: mp4s written for the first ``videos`` episodes of each cell.
         detector: the evidence detector of the PID tracker and the planners (``learned``:
             the shipped RGB CNN; ``learned-track``: the shipped tracking detector, which keeps to the
-            person it followed; ``segmentation``: the privileged reference).
+            person it followed; ``learned-reid``: the shipped re-identifying detector, which reads the target's
+            description from the first view; ``segmentation``: the privileged reference).
         planner_seed: seeds the planner and the imagined noise of world-model methods.
         rate_limit: how every planner treats the smoothness limit delta_max of its samples
             (:class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner`): ``project`` (default: samples pass through
