@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The re-identifying detector ("learned-reid": the target's labels, the target described by its clothes' colours
+# in the episode's first view, so the reading is of the named person and not of the most salient one; beyond
+# the paper, whose evidence keeps no target identity) in closed loop: results/benchmark_evt_reid, the methods
+# that read a detector on the test episodes of results/benchmark_evt, then every method paired with its own
+# records there (`cstwm paired`: paired.md, paired.json). Chosen on val first:
+# `DETECTOR=learned-reid OUT=results/pursuit_val_reid BASE="$OBJECTIVE" SETTINGS=" " BASELINES=pid bash
+# recipes/experiments/pursuit_sweep.sh`, paired with results/pursuit_val (docs/detectors.md).
+# Needs: `make setup` (run here); `make detector-reid` rebuilds the shipped checkpoint (about 20 minutes).
+# Takes: minutes for PID on all 50 episodes, about 3 minutes per CST-WM episode on one core.
+set -euo pipefail
+set -f  # the settings below are split into words; never expand them as file patterns
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+
+PY=${PY:-.venv/bin/python}                                 # the project's interpreter
+REID_OUT=${REID_OUT:-results/benchmark_evt_reid}           # the record store, report and pairing
+REFERENCE=${REFERENCE:-results/benchmark_evt}              # the same episodes read by the plain learned detector
+MODEL=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled
+OBJECTIVE=tracking,pursuit_weight=1,blocked_weight=1,range_weight=1,target_scale=0.3,seen_weight=1,unseen_weight=0.5
+PLANNERS=${PLANNERS:-$MODEL:$OBJECTIVE}                    # UNSEEN of benchmark_evt.sh
+PLANNER_PROTOCOLS=${PLANNER_PROTOCOLS:-standard long_occlusion}
+
+make setup
+OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods pid --detector learned-reid --videos 0 --out "$REID_OUT"
+OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods $PLANNERS --protocols $PLANNER_PROTOCOLS \
+  --detector learned-reid --out "$REID_OUT"
+$PY -m cstwm_torchrl.cli paired "$REID_OUT" "$REFERENCE" --out "$REID_OUT/paired.md"
