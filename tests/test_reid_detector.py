@@ -138,9 +138,9 @@ def test_the_shipped_reid_detector_reports_the_described_person_not_the_most_sal
         return float(box[0] + box[2]) / 2
 
     assert abs(centre(target) - centre(salient)) > 0.25
-    plain = load_detector("learned").detect(rgb[None])[1][0]
     reid = load_detector("learned-reid")
     with torch.no_grad():
+        plain = load_detector("learned").detect(rgb[None])[1][0]
         named = reid(td.clone())["evidence_box"]
     assert abs(centre(plain) - centre(target)) > 0.1  # the plain detector's box is not the target's
     assert abs(centre(named) - centre(target)) < 0.05
