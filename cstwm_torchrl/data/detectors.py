@@ -295,8 +295,9 @@ def target_description(images: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
     for band in DESCRIPTION_BANDS:
         corners = torch.cat([box[:, :2] + size * box.new_tensor(band[:2]), box[:, :2] + size * box.new_tensor(band[2:])], -1)
         mask = box_mask(torch.where(described[:, None], corners, box.new_full((1, 4), -1.0)), images.shape[1])
-        colours.append((pixels * mask).sum((2, 3)) / mask.sum((2, 3)).clamp_min(1))
-    described = described & (colours[0].abs().sum(-1) > 0)  # a band that covered no pixel centre
+        covered = mask.sum((2, 3))  # [B, 1] pixel centres in the band
+        colours.append((pixels * mask).sum((2, 3)) / covered.clamp_min(1))
+        described = described & (covered[:, 0] > 0)  # a band that covers no pixel centre describes nothing
     return torch.cat([*colours, described[:, None].float()], -1) * described[:, None]
 
 
