@@ -32,8 +32,8 @@ import tyro
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, ReidEvidenceDetector, TrackingEvidenceDetector,
-                                          detector_checkpoint, load_detector, reading_scores, segment_descriptions,
-                                          track_readings)
+                                          batched_readings, detector_checkpoint, load_detector, reading_scores,
+                                          segment_descriptions, track_readings)
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
 
@@ -73,12 +73,9 @@ def main(argv=None):
         """The detector's readings of the rows (evidence [N, 2], box [N, 4]), as in closed loop."""
         if isinstance(detector, TrackingEvidenceDetector):
             return track_readings(detector, rows["rgb"], rows["segment_id"])
-        extra = {}
-        if isinstance(detector, ReidEvidenceDetector):
-            extra["description"] = segment_descriptions(rows["rgb"], rows["box_target"], rows["segment_id"])
-        readings = [detector.detect(rows["rgb"][i:i + 512], **{k: v[i:i + 512] for k, v in extra.items()})
-                    for i in range(0, len(rows), 512)]
-        return torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings])
+        description = (segment_descriptions(rows["rgb"], rows["box_target"], rows["segment_id"])
+                       if isinstance(detector, ReidEvidenceDetector) else None)
+        return batched_readings(detector, rows["rgb"], description=description)
 
     def centre(box):
         return (box[:, 0] + box[:, 2]) / 2

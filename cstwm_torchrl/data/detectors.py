@@ -64,7 +64,7 @@ __all__ = [
     "BOX_THRESHOLD", "VISIBILITY_THRESHOLD", "CNNDetectorConfig", "CNNEvidenceDetector", "EvidenceDetector",
     "GroundingDinoDetector", "ImageEvidenceDetector", "SegmentationEvidence", "auroc", "evidence_scalar",
     "SHIPPED_TRACK_DETECTOR", "TrackingEvidenceDetector", "box_mask", "DESCRIPTION_FIELDS", "ReidEvidenceDetector",
-    "SHIPPED_REID_DETECTOR", "segment_descriptions", "target_description", "detector_checkpoint", "is_visible",
+    "SHIPPED_REID_DETECTOR", "batched_readings", "segment_descriptions", "target_description", "detector_checkpoint", "is_visible",
     "load_detector", "reading_scores", "SHIPPED_DETECTOR", "track_readings", "view_features", "view_input",
 ]
 
@@ -623,11 +623,19 @@ def evaluate_detector(detector: ImageEvidenceDetector, images: torch.Tensor, evi
                          f"{tuple(images.shape)}, {tuple(evidence.shape)}, {tuple(box.shape)}")
     if prior_box is not None and prior_box.shape != box.shape:
         raise ValueError(f"prior_box must be [N, 4] like box, got {tuple(prior_box.shape)}")
-    extra = {"prior_box": prior_box, "description": description}
-    readings = [detector.detect(images[i:i + batch_size],
-                                **{k: v[i:i + batch_size] for k, v in extra.items() if v is not None})
+    readings = batched_readings(detector, images, batch_size, prior_box=prior_box, description=description)
+    return reading_scores(*readings, evidence, box)
+
+
+@torch.no_grad()
+def batched_readings(detector: ImageEvidenceDetector, images: torch.Tensor, batch_size: int = 512,
+                     **inputs: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``detector.detect`` over views [N, H, W, 3] in batches of ``batch_size``, with per-view ``inputs``
+    ([N, ...] each, e.g. ``prior_box`` or ``description``; None ones are left out) -> (evidence [N, 2], box [N, 4])."""
+    given = {k: v for k, v in inputs.items() if v is not None}
+    readings = [detector.detect(images[i:i + batch_size], **{k: v[i:i + batch_size] for k, v in given.items()})
                 for i in range(0, len(images), batch_size)]
-    return reading_scores(torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings]), evidence, box)
+    return torch.cat([r[0] for r in readings]), torch.cat([r[1] for r in readings])
 
 
 @torch.no_grad()
