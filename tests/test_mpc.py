@@ -77,9 +77,10 @@ def test_a_world_model_planner_keeps_the_target_belief_and_its_imagined_steps_mo
     from cstwm_torchrl.planning.mpc import MPCPolicy
     from cstwm_torchrl.planning.objective import RewardConfig
 
-    reward = RewardConfig.parse("paper,pursuit_weight=1,range_weight=1,belief_velocity_window=2")
+    reward = RewardConfig.parse("paper,pursuit_weight=1,range_weight=1,belief_velocity_window=2,belief_coast=1")
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward)
-    assert policy.planner.carried_keys == ("target_belief",) and policy.memories[0].velocity_window == 10
+    assert policy.planner.carried_keys == ("target_belief",)
+    assert (policy.memories[0].velocity_window, policy.memories[0].coast) == (10, 5)
     env = make_env("hall", "val", episode_seeds=[0], max_episode_steps=10)
     td = env.rollout(3, policy)
     env.close()

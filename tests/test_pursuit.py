@@ -108,6 +108,36 @@ def test_the_belief_fits_a_walking_targets_velocity_and_the_imagined_steps_move_
         RewardConfig.preset("tracking", belief_velocity_window=2.0)
 
 
+def test_a_coasting_belief_moves_a_hidden_targets_point_along_its_last_velocity_for_the_coast():
+    walker = lambda t: torch.tensor([2.0 + 0.6 * ROBOT.dt * t, 1.0 - 0.3 * ROBOT.dt * t])  # (0.6, -0.3) m/s
+    offset = lambda point: -math.tan(math.atan2(point[1], point[0])) / math.tan(ROBOT.fov / 2)
+    seen_at = lambda point: (torch.tensor([0.9, (RANGE_CONSTANT / point.norm()) ** 2]), box_at(offset(point)),
+                             torch.zeros(3))
+    coasting, still = (TargetBelief(ROBOT, memory=6, velocity_window=4, coast=coast) for coast in (2, 0))
+    for t in range(4):
+        assert torch.equal(coasting(*seen_at(walker(t))), still(*seen_at(walker(t))))  # the same while detected
+    velocity = torch.tensor([0.6, -0.3])
+    for t in (4, 5):  # hidden, within the coast: g walks on as the target would, and v is reported
+        out = coasting(*HIDDEN, torch.zeros(3))
+        torch.testing.assert_close(out[:2], walker(t), rtol=0, atol=1e-4)
+        torch.testing.assert_close(out[2:4], velocity, rtol=0, atol=1e-4)
+        assert out[4:].tolist() == [1.0, 0.0]
+    past = coasting(*HIDDEN, torch.zeros(3))  # past the coast: g stays where the coast ended, v is 0
+    torch.testing.assert_close(past[:2], walker(5), rtol=0, atol=1e-4)
+    assert torch.equal(past[2:4], torch.zeros(2)) and past[4] == 1.0
+    # without a coast the hidden point stays at the last detection (as before the coast existed)
+    for _ in range(3):
+        out = still(*HIDDEN, torch.zeros(3))
+    torch.testing.assert_close(out[:2], walker(3), rtol=0, atol=1e-5)
+    assert torch.equal(out[2:4], torch.zeros(2))
+    with pytest.raises(ValueError, match="coast must be an integer >= 0"):
+        TargetBelief(ROBOT, coast=3)  # no velocity to coast along
+    with pytest.raises(ValueError, match="belief_coast .* needs pursuit_weight > 0 and belief_velocity_window > 0"):
+        RewardConfig.preset("tracking", pursuit_weight=1.0, belief_coast=2.0)
+    with pytest.raises(ValueError, match="belief_coast .* needs pursuit_weight > 0"):
+        RewardConfig.preset("tracking", range_weight=1.0, belief_velocity_window=1.0, belief_coast=2.0)
+
+
 def test_the_belief_keeps_one_memory_per_batch_element_and_checks_shapes():
     belief = TargetBelief(ROBOT, memory=5)
     evidence = torch.tensor([[0.9, 0.04], [0.0, 0.0]])

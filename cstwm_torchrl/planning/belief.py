@@ -20,8 +20,10 @@ counts as no detection, so the terms keep to the target's last point. With a vel
 ``velocity_window`` steps (least squares over time), and the imagined steps move g along it,
 g_{t+k} = g + k dt v (:class:`TargetMotion`): the range term then holds the imagined poses at the following
 distance from where the walking target will be, not from where it was (a constant-velocity target model, the
-feed-forward the expert gets from the target's true speed). v is reported only while the target is detected
-(a hidden target's point stays where it was seen). No map, depth or privileged
+feed-forward the expert gets from the target's true speed). v is reported while the target is detected; a
+hidden target's point stays where it was seen, or, with a coast (``coast``), keeps moving along the last
+fitted v for that many steps, g <- g + dt v (and v is reported while it does), so the pursuit term chases
+where a target that walked on out of sight would be rather than the corner it went round. No map, depth or privileged
 value is read: a point seen from the robot had a free line of sight at that moment.
 :class:`BlockedMotionMemory` keeps the half-planes that blocked the robot's recent moves, and
 :class:`SeenObstacleMemory` the obstacle points a free-space head read in the recent views, and
@@ -75,12 +77,15 @@ class TargetBelief(nn.Module):
         velocity_window: W, the steps of accepted points the target's velocity is fitted to (>= 2; 0: no
             fit, v = 0). The fit needs points at half of the W steps or more (else v = 0), and a speed above
             :data:`MAX_TARGET_SPEED` is scaled down to it.
+        coast: steps a hidden target's point keeps moving along the velocity last fitted while it was
+            detected (0: it stays where it was seen; > 0 needs a velocity window).
 
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
     detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 6] = (g_x, g_y, v_x, v_y,
     hidden, seen) (:data:`BELIEF_FIELDS`): seen 1 when the target is detected in this view; hidden 1 while it
-    is undetected and was detected within ``memory`` steps (g is then the last detection's point, or 0 before
-    any detection); v (m/s, odometry frame) the fitted velocity while seen, else 0. The state is
+    is undetected and was detected within ``memory`` steps (g is then the last detection's point moved along
+    the coast, or 0 before any detection); v (m/s, odometry frame) the fitted velocity while seen, the last
+    one while coasting, else 0. The state is
     per batch element; :meth:`reset` at an episode start (a batch of another size also starts afresh).
 
     Example:
@@ -93,7 +98,7 @@ class TargetBelief(nn.Module):
     """
 
     def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT,
-                 gate_speed: float = 0.0, velocity_window: int = 0):
+                 gate_speed: float = 0.0, velocity_window: int = 0, coast: int = 0):
         super().__init__()
         if not (isinstance(memory, int) and memory >= 1):
             raise ValueError(f"TargetBelief memory must be an integer >= 1 (steps), got {memory!r}")
@@ -104,7 +109,10 @@ class TargetBelief(nn.Module):
         if not (isinstance(velocity_window, int) and (velocity_window == 0 or velocity_window >= 2)):
             raise ValueError(f"TargetBelief velocity_window must be an integer >= 2 (steps; 0: no velocity), got "
                              f"{velocity_window!r}")
-        self.dt, self.velocity_window = robot.dt, velocity_window
+        if not (isinstance(coast, int) and coast >= 0 and (coast == 0 or velocity_window > 0)):
+            raise ValueError(f"TargetBelief coast must be an integer >= 0 (steps), and > 0 only with a velocity_window "
+                             f"(the velocity it coasts along); got coast={coast!r}, velocity_window={velocity_window!r}")
+        self.dt, self.velocity_window, self.coast = robot.dt, velocity_window, coast
         self.tan_half_fov, self.memory, self.range_constant = math.tan(robot.fov / 2), memory, range_constant
         self.gate_step, self.gate_speed = robot.dt * gate_speed, gate_speed
         self.reset()
@@ -115,6 +123,7 @@ class TargetBelief(nn.Module):
         self.unseen = None  # [B] steps since the last detection (memory + 1: none within memory)
         self.track = None   # [B, W, 2] the accepted points of the last W steps, the newest last
         self.tracked = None  # [B, W] whether a point was accepted at that step
+        self.velocity = None  # [B, 2] the velocity fitted at the last detection (what a hidden point coasts along)
 
     def forward(self, evidence: torch.Tensor, evidence_box: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         batch = pose.shape[:-1]
@@ -128,6 +137,7 @@ class TargetBelief(nn.Module):
             self.unseen = torch.full((b,), self.memory + 1, dtype=torch.long, device=pose.device)
             self.track = pose.new_zeros(b, self.velocity_window, 2)
             self.tracked = torch.zeros(b, self.velocity_window, dtype=torch.bool, device=pose.device)
+            self.velocity = pose.new_zeros(b, 2)
         seen = is_visible(evidence[:, 0]) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
         distance = (self.range_constant / evidence[:, 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
@@ -135,11 +145,14 @@ class TargetBelief(nn.Module):
         if self.gate_speed > 0:  # within memory, a detection beyond the target's reach is another person's
             reach = self.gate_step * (self.unseen + 1) + GATE_RANGE_ERROR * distance
             seen = seen & ((self.unseen > self.memory) | ((point - self.point).norm(dim=-1) <= reach))
-        self.point = torch.where(seen[:, None], point, self.point)
         self.unseen = torch.where(seen, torch.zeros_like(self.unseen), (self.unseen + 1).clamp(max=self.memory + 1))
-        hidden = ((self.unseen >= 1) & (self.unseen <= self.memory)).to(pose.dtype)
-        velocity = self._fit_velocity(point, seen) if self.velocity_window else pose.new_zeros(b, 2)
-        belief = torch.cat([self.point, velocity, hidden[:, None], seen[:, None].to(pose.dtype)], -1)
+        hidden = (self.unseen >= 1) & (self.unseen <= self.memory)
+        coasting = (hidden & (self.unseen <= self.coast))[:, None]
+        self.point = torch.where(seen[:, None], point, self.point + torch.where(coasting, self.dt * self.velocity, 0.0))
+        if self.velocity_window:
+            self.velocity = torch.where(seen[:, None], self._fit_velocity(point, seen), self.velocity)
+        velocity = torch.where(seen[:, None] | coasting, self.velocity, 0.0)
+        belief = torch.cat([self.point, velocity, hidden[:, None].to(pose.dtype), seen[:, None].to(pose.dtype)], -1)
         return belief.reshape(*batch, len(BELIEF_FIELDS))
 
     def _fit_velocity(self, point: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:

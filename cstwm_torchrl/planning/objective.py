@@ -34,7 +34,8 @@ toward it win before it leaves the view. The pursuit term chases where the targe
 in the odometry frame, and a = 1 while the target has been undetected for at most ``pursuit_memory`` seconds
 (``target_belief`` = (g_x, g_y, v_x, v_y, a, s), kept by :class:`~cstwm_torchrl.planning.belief.TargetBelief`
 from the detections and the odometry; g moves with the fitted velocity v over the imagined steps, and stays
-where it is with none, ``belief_velocity_window``). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
+where it is with none, ``belief_velocity_window``; while the target is hidden, g stays at its last point, or
+coasts along the last v for ``belief_coast`` seconds). e_{t+1} = max(0, |p_{t+1} - g| - d_stop) is the
 imagined pose's distance (m) beyond a stand-off d_stop, and phi_{t+1} the angle between its heading and the
 direction to g. The range term is the scale term's geometric twin, read from the imagined pose instead of the
 imagined view: while the target is detected at the start (s = 1), it costs the imagined pose's distance from g
@@ -120,6 +121,9 @@ class RewardConfig:
         belief_velocity_window: seconds of detections the target belief fits the target's velocity to; the
             imagined steps then move g along it (:class:`~cstwm_torchrl.planning.belief.TargetMotion`; 0: a
             target that stays where it was seen over the horizon). Read by the pursuit and range terms' belief.
+        belief_coast: seconds a hidden target's last-seen point keeps moving along the velocity fitted while it
+            was detected, so the pursuit term chases where it would have walked on to (0: it stays where it
+            was seen; > 0 needs ``belief_velocity_window``). Read by the pursuit term's belief.
         blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
@@ -155,6 +159,7 @@ class RewardConfig:
     range_weight: float = 0.0
     belief_gate_speed: float = 0.0
     belief_velocity_window: float = 0.0
+    belief_coast: float = 0.0
     blocked_weight: float = 0.0
     blocked_margin: float = 0.1
     blocked_memory: float = 5.0
@@ -178,6 +183,10 @@ class RewardConfig:
             if getattr(self, name) > 0 and self.pursuit_weight == self.range_weight == 0:
                 raise ValueError(f"RewardConfig.{name} sets the target belief of the pursuit and range terms; turn "
                                  f"one of them on (pursuit_weight, range_weight) or leave it at 0")
+        if self.belief_coast > 0 and (self.pursuit_weight == 0 or self.belief_velocity_window == 0):
+            raise ValueError("RewardConfig.belief_coast moves a hidden target's point, which the pursuit term chases, "
+                             "along its fitted velocity; it needs pursuit_weight > 0 and belief_velocity_window > 0 (the "
+                             "seconds the velocity is fitted to), or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory",
@@ -215,7 +224,7 @@ class RewardConfig:
     @staticmethod
     def memory_steps(seconds: float, robot: RobotConfig) -> int:
         """A memory's ``seconds`` (``pursuit_memory``, ``blocked_memory``, ``seen_memory``,
-        ``belief_velocity_window``) in control steps of ``robot`` (>= 1)."""
+        ``belief_velocity_window``, ``belief_coast``) in control steps of ``robot`` (>= 1)."""
         return max(1, round(seconds / robot.dt))
 
     def to_dict(self) -> dict:
@@ -243,7 +252,7 @@ TERM_INPUTS = ("clearance", "target_offset", "pose", "target_belief", "blocked_p
 BLOCKED_RADIUS = 1.0  # m: R of the blocked-motion term
 # a field added after records existed (a term's weight, a setting off at 0): the fields that go with it
 LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
-               "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (),
+               "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (), "belief_coast": (),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
                "seen_weight": ("seen_margin", "seen_memory"),
                "unseen_weight": ("unseen_margin", "seen_memory")}
