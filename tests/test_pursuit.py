@@ -165,6 +165,7 @@ def assert_the_reward_is_the_papers_less(reward, cost, term, poses, belief):
 def test_the_pursuit_cost_is_the_distance_beyond_the_stand_off_and_the_heading_away():
     config = RewardConfig.preset("paper", pursuit_weight=2.0, pursuit_stop=0.5)
     assert config.inputs[-2:] == ("pose", "target_belief") and config.memory_steps(config.pursuit_memory, ROBOT) == 30
+    assert config.optional_steps(0.0, ROBOT) == 0 and config.optional_steps(1.0, ROBOT) == 5  # off stays off
     reward = TrackingReward(config, ROBOT)
     point = belief_at(3.0, 0.0, hidden=1.0)
     poses = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi], [0.0, 0.0, math.pi / 2], [2.7, 0.0, math.pi]])

@@ -107,9 +107,8 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
     built = {
         "target_belief": lambda: TensorDictModule(
             TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot), gate_speed=config.belief_gate_speed,
-                         velocity_window=config.memory_steps(config.belief_velocity_window, robot)
-                         if config.belief_velocity_window > 0 else 0,
-                         coast=config.memory_steps(config.belief_coast, robot) if config.belief_coast > 0 else 0),
+                         velocity_window=config.optional_steps(config.belief_velocity_window, robot),
+                         coast=config.optional_steps(config.belief_coast, robot)),
             in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
         "blocked_planes": lambda: TensorDictModule(
             BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),

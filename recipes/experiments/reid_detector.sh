@@ -23,5 +23,5 @@ PLANNER_PROTOCOLS=${PLANNER_PROTOCOLS:-standard long_occlusion}
 make setup
 OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods pid --detector learned-reid --videos 0 --out "$REID_OUT"
 OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods $PLANNERS --protocols $PLANNER_PROTOCOLS \
-  --detector learned-reid --out "$REID_OUT"
+  --detector learned-reid --videos 0 --out "$REID_OUT"
 $PY -m cstwm_torchrl.cli paired "$REID_OUT" "$REFERENCE" --out "$REID_OUT/paired.md"
