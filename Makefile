@@ -44,15 +44,17 @@ bench-student: setup
 WM_PROTOCOLS := standard short_occlusion long_occlusion out_of_view distractor_crossing
 WM_SETS := $(foreach f,apartment hall,$(foreach p,$(WM_PROTOCOLS) walls,data/wm/$(f)_$(p)))
 WALK_PROB := 0.02
+# DATA_WORKERS: collection processes, one simulator each (the same episodes whatever the count; 2 on two idle cores)
+DATA_WORKERS ?= 1
 data: setup
 	for p in $(WM_PROTOCOLS); do for f in apartment hall; do \
 	  if [ $$p = standard ]; then n=200; v=40; else n=50; v=10; fi; \
 	  $(PY) recipes/collect.py --family $$f --protocol $$p --walk-prob $(WALK_PROB) --train-episodes $$n \
-	    --val-episodes $$v --test-episodes 0 --workers 1 --out data/wm/$${f}_$$p || exit 1; \
+	    --val-episodes $$v --test-episodes 0 --workers $(DATA_WORKERS) --out data/wm/$${f}_$$p || exit 1; \
 	done; done
 	for f in apartment hall; do \
 	  $(PY) recipes/collect.py --family $$f --raw-bursts --burst-prob 0.15 --walk-prob $(WALK_PROB) --seed-start 200 \
-	    --train-episodes 40 --val-episodes 8 --test-episodes 0 --workers 1 --out data/wm/$${f}_walls || exit 1; \
+	    --train-episodes 40 --val-episodes 8 --test-episodes 0 --workers $(DATA_WORKERS) --out data/wm/$${f}_walls || exit 1; \
 	done
 	$(PY) recipes/encode_latents.py --codec cstwm_torchrl/checkpoints/vae_cpu --data $(foreach d,$(WM_SETS),$(d)/train $(d)/val)
 	$(VENV)/bin/cstwm data-summary $(addsuffix /train,$(WM_SETS)) --out results/data/wm_train.md

@@ -133,3 +133,20 @@ def test_sim_cem_runs_as_a_benchmark_method():
     assert record["steps"] == 2 and record["states"]["action"].shape == (2, 3)
     assert policy.planner.simulator.task is task_of(env)
     assert np.isfinite(record["metrics"]["F"])
+
+
+def test_sim_cem_keeps_the_seen_memories_of_the_real_views():
+    from cstwm_torchrl.evaluation.methods import method_weights
+    from cstwm_torchrl.planning.belief import SeenObstacleMemory, SeenViewMemory
+    from cstwm_torchrl.world_model.latent_head import SHIPPED_FREE_SPACE_HEAD
+
+    spec = MethodSpec.parse("sim-cem@robot:tracking,seen_weight=1,unseen_weight=0.5")
+    assert spec.free_space_head == SHIPPED_FREE_SPACE_HEAD and "free_space_head" in method_weights(spec, "segmentation")
+    assert MethodSpec.parse("sim-cem:tracking").free_space_head is None  # no seen term: no head
+    env = make_env("hall", "val", image_size=64, max_episode_steps=10, episode_seeds=[0])
+    policy = build_method(spec, task_of(env).robot_config, "segmentation", PlannerConfig(rate_limit="project"))
+    assert [type(m) for m in policy.memories] == [SeenObstacleMemory, SeenViewMemory]
+    record = run_episode(env, policy, 2)
+    assert record["steps"] == 2 and np.isfinite(record["metrics"]["F"])
+    views = policy.memories[1].views  # [1, memory, 4 + rays]: the two real views, newest first, then empty rows
+    assert views.shape[0] == 1 and (views[0, :2, 3] == 1).all() and (views[0, 2:] == 0).all()

@@ -178,10 +178,11 @@ class MethodSpec:
 
     @property
     def free_space_head(self) -> Path | None:
-        """The free-space head a world-model method's seen-obstacle and seen-view memories read the real views
-        with: the shipped one when its objective has either term (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
+        """The free-space head a planner's seen-obstacle and seen-view memories read the real views with (a
+        world-model method's or ``sim-cem``'s): the shipped one when its objective has either term
+        (:data:`SHIPPED_FREE_SPACE_HEAD`), else None."""
         needs = set(self.reward.inputs) & set(FREE_SPACE_MEMORIES)
-        return SHIPPED_FREE_SPACE_HEAD if self.is_world_model and needs else None
+        return SHIPPED_FREE_SPACE_HEAD if self.plans and needs else None
 
     @property
     def label(self) -> str:
@@ -235,7 +236,7 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
                                              free_space_head=spec.free_space_head)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
-        return MPCPolicy.on_simulator(robot, planner, detector, reward=reward)
+        return MPCPolicy.on_simulator(robot, planner, detector, reward=reward, free_space_head=spec.free_space_head)
     if planner is not None or target_scale is not None:
         given = (["planner"] if planner is not None else []) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
@@ -253,7 +254,7 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
     ``clearance_head`` and ``free_space_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of
     ``pid``, ``codec``
-    and ``detector`` of ``sim-cem``, and ``prior`` (the shipped BC policy) of a planner whose budget has
+    and ``detector`` (and ``free_space_head``) of ``sim-cem``, and ``prior`` (the shipped BC policy) of a planner whose budget has
     prior candidates; none for the expert, random and the privileged ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
     parts: dict[str, Path | None] = {}
@@ -267,7 +268,7 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
     elif spec.name == "pid":
         parts = {"detector": detector_path}
     elif spec.name == "sim-cem":
-        parts = {"codec": SHIPPED_CODEC, "detector": detector_path}
+        parts = {"codec": SHIPPED_CODEC, "detector": detector_path, "free_space_head": spec.free_space_head}
     if spec.plans and PlannerConfig(spec.budget).planner_budget.prior_candidates:
         parts["prior"] = SHIPPED_POLICY
     return {role: path for role, path in parts.items() if path is not None}

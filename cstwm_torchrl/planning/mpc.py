@@ -208,22 +208,28 @@ class MPCPolicy(TensorDictSequential):
     def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                      detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                      reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
-                     prior: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
+                     prior: str | os.PathLike | None = None, free_space_head: str | os.PathLike | None = None,
+                     **planner_options) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
         The planner is a :class:`~cstwm_torchrl.planning.simulator_cem.SimulatorCEMPlanner`: it executes its
         candidates in the live task (``policy.planner.attach(task)`` before an episode; the benchmark's
-        ``run_episode`` does it) and reads their simulated views with the same detector as H_0.
+        ``run_episode`` does it) and reads their simulated views with the same detector as H_0. The
+        memories are the world-model planners': a free-space head reads the real views only, never the
+        simulated ones.
 
         Args:
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
-            planner, detector, codec, reward, device, prior, **planner_options: as :meth:`from_checkpoint`.
+            planner, detector, codec, reward, device, prior, free_space_head, **planner_options: as
+                :meth:`from_checkpoint`.
         """
         detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
         codec = LatentCodec.load(codec, device).eval()
         cem = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), planner,
                                   latent_shape=codec.config.latent_shape, **planner_options)
-        policy = cls(detector, codec, cem, prior_module(cem, prior, device))
+        free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head,
+                                                                    codec.config.latent_shape, device)
+        policy = cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
         policy.name = "sim-cem"
         return policy
 

@@ -7,7 +7,8 @@
 # `DETECTOR=learned-reid OUT=results/pursuit_val_reid BASE="$OBJECTIVE" SETTINGS=" " BASELINES=pid bash
 # recipes/experiments/pursuit_sweep.sh`, paired with results/pursuit_val (docs/detectors.md).
 # Needs: `make setup` (run here); `make detector-reid` rebuilds the shipped checkpoint (about 20 minutes).
-# Takes: minutes for PID on all 50 episodes, about 3 minutes per CST-WM episode on one core.
+# Takes: minutes for PID on all 50 episodes, about 3 minutes per CST-WM episode and 20-40 per sim-cem episode on
+#   one core. Resumable; start several at once on other methods or cells, they share the directory.
 set -euo pipefail
 set -f  # the settings below are split into words; never expand them as file patterns
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -19,9 +20,13 @@ MODEL=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled
 OBJECTIVE=tracking,pursuit_weight=1,blocked_weight=1,range_weight=1,target_scale=0.3,seen_weight=1,unseen_weight=0.5
 PLANNERS=${PLANNERS:-$MODEL:$OBJECTIVE}                    # UNSEEN of benchmark_evt.sh
 PLANNER_PROTOCOLS=${PLANNER_PROTOCOLS:-standard long_occlusion}
+CEILING=${CEILING:-sim-cem:$OBJECTIVE,clearance_weight=2}  # CEM on the simulator, the same objective + privileged clearance
+CEILING_PROTOCOLS=${CEILING_PROTOCOLS:-standard}
 
 make setup
 OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods pid --detector learned-reid --videos 0 --out "$REID_OUT"
 OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods $PLANNERS --protocols $PLANNER_PROTOCOLS \
+  --detector learned-reid --videos 0 --out "$REID_OUT"
+OMP_NUM_THREADS=1 $PY recipes/benchmark.py --preset full --methods $CEILING --protocols $CEILING_PROTOCOLS \
   --detector learned-reid --videos 0 --out "$REID_OUT"
 $PY -m cstwm_torchrl.cli paired "$REID_OUT" "$REFERENCE" --out "$REID_OUT/paired.md"
