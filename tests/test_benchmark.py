@@ -50,6 +50,20 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     assert states["latent"].shape == (20, 4, 16, 16) and states["evidence"].shape == (20, 2)
     assert states["action"].shape == (20, 3) and states["pose"].shape == (20, 3)
     assert pairs[0][0]["steps"] == 20 and all(torch.isfinite(v).all() for v in states.values())
+    # every record's trace: the path and commands (and a planner's readings) without the states file
+    trace = pairs[0][0]["trace"]
+    assert set(trace) == {"pose", "bearing", "clearance", "action", "evidence", "evidence_box"}
+    assert len(trace["bearing"]) == 20 and len(trace["evidence_box"][0]) == 4
+
+    def column(key, steps=slice(None)):
+        return torch.tensor(trace[key][steps], dtype=torch.float64)
+
+    torch.testing.assert_close(column("action"), states["action"].double(), atol=5e-5, rtol=0)
+    torch.testing.assert_close(column("evidence"), states["evidence"].double(), atol=5e-5, rtol=0)
+    # the pose after step t is the next step's start pose
+    torch.testing.assert_close(column("pose", slice(-1)), states["pose"][1:].double(), atol=5e-5, rtol=0)
+    pid_trace = json.loads(records[3].read_text())["trace"]
+    assert set(pid_trace) == {"pose", "bearing", "clearance", "action"} and len(pid_trace["pose"]) == 20
     videos = sorted(p.relative_to(out / "videos").as_posix() for p in out.glob("videos/*/*/*.mp4"))
     assert len(videos) == 4
     import cv2

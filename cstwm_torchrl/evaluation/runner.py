@@ -37,6 +37,26 @@ def _item(value) -> float | bool:
 
 
 RECORDED_KEYS = (*STATE_KEYS, "action")  # what a planner saw and chose, per step
+# the record's trace (JSON, every method): where the robot went and what it commanded, where the target was,
+# and a planner's detector readings, so that a committed record can be analysed without its states file
+TRACE_AFTER_STEP = ("pose", "bearing", "clearance")   # after step t, like the log's distance
+TRACE_AT_STEP = ("action", "evidence", "evidence_box")  # the command of step t, the readings it was chosen on
+TRACE_DECIMALS = 4
+
+
+def episode_trace(rollout) -> dict[str, list]:
+    """The trace of a rollout [L]: ``{key: [L] or [L][width] list}`` of :data:`TRACE_AFTER_STEP` (``pose``
+    [3], the odometry; ``bearing`` [1], rad, and the log's ``distance``: the target in the robot frame;
+    ``clearance`` [1], m) of ``rollout["next"]`` and of those :data:`TRACE_AT_STEP` the rollout has (``action``
+    [3]; a planner's ``evidence`` [2] and ``evidence_box`` [4], its detector's reading of the view before the
+    step), rounded to :data:`TRACE_DECIMALS` decimals."""
+    columns = {**{k: rollout["next", k] for k in TRACE_AFTER_STEP},
+               **{k: rollout[k] for k in TRACE_AT_STEP if k in rollout.keys()}}
+    trace = {}
+    for key, value in columns.items():
+        value = np.round(value.detach().cpu().double().numpy().reshape(rollout.shape[0], -1), TRACE_DECIMALS)
+        trace[key] = (value[:, 0] if value.shape[1] == 1 else value).tolist()
+    return trace
 
 
 def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | None = None,
@@ -55,7 +75,8 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
 
     Returns:
         ``{"seed", "scene_seed", "protocol", "events", "terminated_by", "steps", "wall_s",
-        "action_limited_rate", "metrics", "log"}`` (JSON-ready), and for a planner (a policy
+        "action_limited_rate", "metrics", "log", "trace"}`` (JSON-ready; ``trace``: :func:`episode_trace`),
+        and for a planner (a policy
         that writes ``latent``) ``"states"``: {key: tensor [L, ...]} of :data:`RECORDED_KEYS`, the
         start state Z, H, x, a_prev and the chosen action of every step (the closed-loop input
         of the diagnostics' per-episode |dE/da|).
@@ -108,7 +129,7 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
             "events": [list(e) for e in spec.events], "terminated_by": ended_by, "steps": len(steps),
             "wall_s": time.perf_counter() - start,
             "action_limited_rate": float(nxt["action_limited"].float().mean()),
-            "metrics": metrics.episode_metrics(log), "log": log.to_dict(),
+            "metrics": metrics.episode_metrics(log), "log": log.to_dict(), "trace": episode_trace(rollout),
             **({"states": {k: rollout[k].detach().cpu().contiguous() for k in RECORDED_KEYS}}
                if "latent" in rollout.keys() else {})}
 
