@@ -253,9 +253,9 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
     ``clearance_head`` and ``free_space_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of
-    ``pid``, ``codec``
-    and ``detector`` (and ``free_space_head``) of ``sim-cem``, and ``prior`` (the shipped BC policy) of a planner whose budget has
-    prior candidates; none for the expert, random and the privileged ``segmentation`` detector."""
+    ``pid``, ``codec``, ``detector`` and ``free_space_head`` of ``sim-cem``, and ``prior`` (the shipped BC policy)
+    of a planner whose budget has prior candidates; none for the expert, random and the privileged
+    ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
     parts: dict[str, Path | None] = {}
     if spec.is_world_model:

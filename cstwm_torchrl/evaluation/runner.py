@@ -46,7 +46,7 @@ TRACE_DECIMALS = 4
 
 def episode_trace(rollout) -> dict[str, list]:
     """The trace of a rollout [L]: ``{key: [L] or [L][width] list}`` of :data:`TRACE_AFTER_STEP` (``pose``
-    [3], the odometry; ``bearing`` [1], rad, and the log's ``distance``: the target in the robot frame;
+    [3], the odometry; ``bearing`` [1], rad: with the log's ``distance``, the target in the robot frame;
     ``clearance`` [1], m) of ``rollout["next"]`` and of those :data:`TRACE_AT_STEP` the rollout has (``action``
     [3]; a planner's ``evidence`` [2] and ``evidence_box`` [4], its detector's reading of the view before the
     step), rounded to :data:`TRACE_DECIMALS` decimals."""
