@@ -6,9 +6,7 @@
 #     bash recipes/experiments/benchmark.sh
 # Needs: `make latents` (run here; it needs the data sets of `make data-shipped`).
 # Takes: about 25 to 60 minutes per ablation on one thread (4000 steps each), several hours in all.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
 ABLATIONS=${ABLATIONS:-no_mask single_branch deterministic no_distance_loss mask_partial shuffled}  # transition variants
 ABLATION_STEPS=${ABLATION_STEPS:-4000}  # training steps of each (the no_mask budget)

@@ -5,11 +5,8 @@
 #   e.g. `make world-model VARIANT=nwm STEPS=4000` or recipes/experiments/ablations.sh.
 # Takes: hours on 2 cores. Resumable: an episode whose record exists is not rerun.
 #   WM_METHODS="nwm=runs/cpu_nwm/best no_mask=runs/cpu_no_mask/best" bash recipes/experiments/benchmark.sh
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                 # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 BASE_METHODS=${BASE_METHODS:-pid bc expert random cst-wm}  # the methods every run of this table has
 WM_METHODS=${WM_METHODS:-}                                 # trained transitions planned the same way (label=run/best ...)

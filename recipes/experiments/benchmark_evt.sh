@@ -11,11 +11,8 @@
 # Needs: `make setup` (run here); the adapted NWM and w/o masking need their runs (WM_METHODS).
 # Takes: minutes for the first command; about 9 minutes per CST-WM episode and 18 per sim-cem episode on one
 # core after that. Resumable; start several at once on other methods or cells, they share the directory.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                   # the project's interpreter
 EVT_OUT=${EVT_OUT:-results/benchmark_evt}                    # the record store and report
 BASE_METHODS=${BASE_METHODS:-expert pid bc random}           # the methods that do not plan
 MEMORY=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled:tracking,pursuit_weight=1,blocked_weight=1,range_weight=1

@@ -5,11 +5,8 @@
 # and sim-cem with the paper's penalty on the standard episodes of results/benchmark/report.md.
 # Needs: `make setup` (run here); the last command needs runs/cpu_full_seed{1,2}: recipes/experiments/seeds.sh.
 # Takes: hours on 2 cores. Resumable.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                   # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 PROJECTED_OUT=${PROJECTED_OUT:-results/benchmark_projected}  # this table's record store and report
 BENCHMARK_OUT=${BENCHMARK_OUT:-results/benchmark}            # the paper-planner store that sim-cem is added to

@@ -4,11 +4,8 @@
 # (the data of the paper's fig:runtime_pareto), beside the cpu-budget cst-wm of benchmark.sh.
 # Needs: `make setup` (run here); best after benchmark.sh.
 # Takes: hours on 2 cores (40 recovery-protocol episodes at about 3x the cpu budget's planning cost). Resumable.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                             # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 COMPUTE_METHOD=${COMPUTE_METHOD:-cst-wm@robot}         # the shipped cst-wm at the robot planner budget
 PROTOCOLS=${PROTOCOLS:-short_occlusion long_occlusion out_of_view distractor_crossing}  # the recovery protocols

@@ -7,11 +7,8 @@
 #   benchmark.sh run first.
 # Takes: about 3 minutes per model on one thread at the default size (16 states), five models, plus the
 #   intervention banks (made once); banks and finished models are cached, so a rerun only adds what is missing.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                           # the project's interpreter
 DIAGNOSTICS_MODELS=${DIAGNOSTICS_MODELS:-cst-wm=cstwm_torchrl/checkpoints/cstwm_cpu no_mask=runs/cpu_no_mask/best nwm=runs/cpu_nwm/best trackvla=runs/cpu_trackvla/best single_branch=runs/cpu_single_branch/best}  # label=checkpoint
 DIAGNOSTICS_FAMILY=${DIAGNOSTICS_FAMILY:-apartment}  # the scene family of the intervention banks
 DIAGNOSTICS_SPLIT=${DIAGNOSTICS_SPLIT:-val}          # its split

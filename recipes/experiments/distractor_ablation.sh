@@ -7,11 +7,8 @@
 # its box may be a distractor's; the paper states that CST-WM keeps no target identity.
 # Needs: `make setup` (run here) and the records of results/benchmark_evt (benchmark_evt.sh) for the pairing.
 # Takes: minutes for the baselines, about 45 minutes for cst-wm:tracking on one core.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                   # the project's interpreter
 ABLATION_OUT=${ABLATION_OUT:-results/benchmark_evt_no_distractors}  # the record store, report and pairing
 REFERENCE=${REFERENCE:-results/benchmark_evt}                # the same episodes with their distractors
 METHODS=${METHODS:-expert pid bc cst-wm:tracking}            # the baselines first (minutes), then the planner

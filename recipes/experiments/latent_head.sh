@@ -3,11 +3,8 @@
 # the cst-wm-latent-head rows of results/benchmark/report.md (the same episodes as benchmark.sh).
 # Needs: `make setup` (run here) and the shipped checkpoints (`make latent-head` rebuilds the head).
 # Takes: hours on 2 cores (one method on every protocol of the full preset). Resumable.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                             # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 WORLD_MODEL=${WORLD_MODEL:-cstwm_torchrl/checkpoints/cstwm_cpu}  # the transition that imagines
 LATENT_HEAD=${LATENT_HEAD:-cstwm_torchrl/checkpoints/latent_head_cpu}  # the head that reads its latents

@@ -8,11 +8,8 @@
 # episodes are for results/benchmark_evt.
 # Needs: `make setup` (run here) and the shipped checkpoints (`make clearance-head` rebuilds the head).
 # Takes: about 20 minutes per CST-WM setting on one core (4 episodes of 100 steps). Resumable.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                          # the project's interpreter
 SWEEP_OUT=${SWEEP_OUT:-results/objective_sweep}     # the record store and report
 SETTINGS=${SETTINGS:-cst-wm cst-wm:paper,clearance_weight=2 cst-wm:tracking cst-wm:tracking,clearance_weight=2
   cst-wm:tracking,scale_weight=3 cst-wm:tracking,target_scale=0.29 cst-wm@cpu,horizon=6:tracking

@@ -8,11 +8,8 @@
 # Needs: `make setup` (run here) and the shipped checkpoints.
 # Takes: about 80 s per episode on one core (160 s with two settings at once on 2 cores). Resumable: a rerun
 #   skips the episodes already recorded; JOBS settings run at once, one thread each.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                        # the project's interpreter
 OUT=${OUT:-results/pursuit_val}                                   # the record store and report
 MODEL=${MODEL:-student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled}  # the planner, without objective
 BASE=${BASE:-tracking}                                            # the objective every setting is paired with

@@ -10,11 +10,8 @@
 # Takes: minutes for PID on all 50 episodes, about 3-7 minutes per CST-WM episode and 42 per sim-cem episode on
 #   one core beside one other job. Resumable; start several at once on other methods or cells, they share the
 #   directory.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                 # the project's interpreter
 REID_OUT=${REID_OUT:-results/benchmark_evt_reid}           # the record store, report and pairing
 REFERENCE=${REFERENCE:-results/benchmark_evt}              # the same episodes read by the plain learned detector
 MODEL=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled

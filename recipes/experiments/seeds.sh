@@ -5,11 +5,8 @@
 # seed 0 kept its step-3500 checkpoint. A finished run (with its provenance.json) is not retrained.
 # Needs: `make latents` (run here; it needs `make data-shipped`). benchmark_projected.sh needs these runs.
 # Takes: about 85 minutes per seed to train (one thread), then the benchmark episodes of two methods (hours).
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                             # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 SEEDS=${SEEDS:-1 2}                                    # training seeds; run k goes to runs/cpu_full_seedk
 SEED_STEPS=${SEED_STEPS:-4000}                         # training steps of each

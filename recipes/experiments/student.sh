@@ -13,11 +13,8 @@
 # Needs: `make data` (the student learns from the teacher on its rows) and the shipped checkpoints.
 # Takes: about 80 minutes of training on one core (1.2 s per step beside one other job), then about 1.5 min per
 #   student episode and 3 per teacher episode (100 steps, one core). Resumable at every stage.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                   # the project's interpreter
 TEACHER=${TEACHER:-cstwm_torchrl/checkpoints/cstwm_cpu}      # the model the student learns to imitate
 RUN=${RUN:-runs/student_cstwm_cpu}                           # the training run
 SHIPPED=${SHIPPED:-cstwm_torchrl/checkpoints/cstwm_cpu_student}

@@ -5,11 +5,8 @@
 # every method paired with its own records there (`cstwm paired`: paired.md, paired.json).
 # Needs: `make setup` (run here); `make detector-track` rebuilds the shipped checkpoint (about 10 minutes).
 # Takes: minutes for PID on all 50 episodes, about 45 minutes per 10 CST-WM episodes on one core.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                # the project's interpreter
 TRACK_OUT=${TRACK_OUT:-results/benchmark_evt_track}       # the record store, report and pairing
 REFERENCE=${REFERENCE:-results/benchmark_evt}             # the same episodes read by the plain learned detector
 PLANNERS=${PLANNERS:-cst-wm:tracking}                     # the planners, on the standard cells first

@@ -4,11 +4,8 @@
 # exists), then planned on the hall test episodes; the report sets it beside cst-wm.
 # Needs: `make latents` (run here; it needs `make data-shipped`). Best after benchmark.sh, whose cst-wm rows it sits beside.
 # Takes: about an hour to train (6000 steps, one thread), then the 25 hall episodes of one method.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                                 # the project's interpreter
 STOP_SEMANTICS=${STOP_SEMANTICS:---contact stop}            # the episode semantics of these tables (a blocked move ends the episode)
 TRAIN_FAMILY=${TRAIN_FAMILY:-apartment}                    # the one scene family it is trained on
 TRANSFER_RUN=${TRANSFER_RUN:-runs/cpu_full_$TRAIN_FAMILY}  # its training run

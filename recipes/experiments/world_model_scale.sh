@@ -10,11 +10,8 @@
 #   64 states per family.
 #   Resumable at every stage: a killed training resumes from its last validation, banks and finished models are
 #   cached. Seeds run in order, every variant of a seed before the next seed, so one seed of each comes first.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                       # the project's interpreter
 VARIANTS=${VARIANTS:-full no_mask nwm}           # the transition variants (the verdict compares full with the others)
 SEEDS=${SEEDS:-0 1 2}                            # training seeds
 STEPS=${STEPS:-16000}                            # the budget of every run (steps of batch 64)

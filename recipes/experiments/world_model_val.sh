@@ -6,11 +6,8 @@
 # The shipped checkpoint is replaced only by a run whose paired TR interval lies above 0.
 # Needs: the runs (world_model_scale.sh, STAGE=train) and results/student_val_fp32 (student.sh, STAGE=precision).
 # Takes: about 4 minutes per 100-step episode on one core (a teacher at the cpu budget, float32); resumable.
-set -euo pipefail
-set -f  # the settings below are split into words; never expand them as file patterns
-cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-PY=${PY:-.venv/bin/python}                  # the project's interpreter
 RUNS=${RUNS:-full_s0}                       # runs/wm_NAME of world_model_scale.sh
 EPISODES=${EPISODES:-30}                    # val episodes per family (standard protocol)
 FIRST=${FIRST:-8}                           # episodes per family of a first round (both families early)
