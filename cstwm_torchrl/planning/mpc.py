@@ -92,6 +92,17 @@ def load_head(head_class, path: str | os.PathLike, latent_shape: tuple, device) 
     return head
 
 
+def load_view_modules(detector: str | EvidenceDetector, codec: str | os.PathLike,
+                      free_space_head: str | os.PathLike | None, device) -> tuple:
+    """The modules reading the real view: the detector (loaded by name unless given), the codec (eval mode) and
+    the optional free-space head, refused unless it reads the codec's latents."""
+    detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
+    codec = LatentCodec.load(codec, device).eval()
+    free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head,
+                                                                codec.config.latent_shape, device)
+    return detector, codec, free_space
+
+
 def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead | None = None) -> list[TensorDictModule]:
     """The modules writing the start-state memories that the planner's objective reads (``target_belief``,
     ``blocked_planes``, ``seen_obstacles``, ``seen_views``), with its
@@ -198,10 +209,7 @@ class MPCPolicy(TensorDictSequential):
                 LatentClearance(head), in_keys=["latent"], out_keys=["clearance", "target_offset"]))
         cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
-        detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
-        codec = LatentCodec.load(codec, device).eval()
-        free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head, latent_shape,
-                                                                    device)
+        detector, codec, free_space = load_view_modules(detector, codec, free_space_head, device)
         return cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
 
     @classmethod
@@ -223,12 +231,9 @@ class MPCPolicy(TensorDictSequential):
             planner, detector, codec, reward, device, prior, free_space_head, **planner_options: as
                 :meth:`from_checkpoint`.
         """
-        detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
-        codec = LatentCodec.load(codec, device).eval()
+        detector, codec, free_space = load_view_modules(detector, codec, free_space_head, device)
         cem = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), planner,
                                   latent_shape=codec.config.latent_shape, **planner_options)
-        free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head,
-                                                                    codec.config.latent_shape, device)
         policy = cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
         policy.name = "sim-cem"
         return policy
