@@ -214,6 +214,24 @@ def test_summary_and_tables_on_hand_made_records():
     assert "through the platform's rate limiter" in report_markdown(summary, dict(config, rate_limit="project"))
 
 
+def test_per_protocol_table_pools_the_families_on_hand_made_records():
+    records = [_record("a", "hall", "standard", 0, TR=0.2, CR=0.0, CR_contact=1.0, contact_rate=0.1),
+               _record("a", "apartment", "standard", 0, TR=0.6, CR=0.0, CR_contact=0.0, contact_rate=0.0),
+               dict(_record("a", "hall", "long_occlusion", 0, TR=0.0, CR=1.0, CR_contact=0.0, contact_rate=0.0,
+                            **{"Re-acq": 1.0}), terminated_by="collision"),
+               _record("b", "hall", "standard", 0, TR=1.0, CR=0.0, CR_contact=0.0, contact_rate=0.0)]
+    summary = summarise(records, n_resamples=50)
+    assert list(summary["a"]["protocols"]) == ["standard", "long_occlusion"]  # the task's order
+    assert summary["a"]["protocols"]["standard"]["terminated_by"] == {"collision": 0, "lost": 0, "step_limit": 2}
+    config = {"methods": ["a=runs/a", "b=runs/b"], "families": ["apartment", "hall"], "protocols": ["standard", "long_occlusion"],
+              "split": "test", "seed_start": 0, "episodes": 1, "max_steps": 10, "detector": "learned"}
+    section = report_markdown(summary, config).split("## Per protocol, both families pooled")[1].split("\n## ")[0]
+    assert "| a | standard | 2 | 0.40 | 0.00 | 0.50 | 0.050 | n/a (n=0) | 0 / 0 / 2 |" in section
+    assert "| a | long_occlusion | 1 | 0.00 | 1.00 | 0.00 | 0.000 | 1.00 (n=1) | 1 / 0 / 0 |" in section
+    assert "| a | **all** | 3 | 0.27 | 0.33 | 0.33 | 0.033 | 1.00 (n=1) | 1 / 0 / 2 |" in section
+    assert "| b | standard | 1 | 1.00 |" in section and "| b | **all** |" not in section  # one protocol: no total
+
+
 def test_paired_differences_on_hand_made_records():
     from cstwm_torchrl.evaluation import paired_differences, paired_with_reference
 

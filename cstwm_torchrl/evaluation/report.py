@@ -22,6 +22,7 @@ from cstwm_torchrl.files import read_json, write_json, write_text
 MAIN_METRICS = ("SR", "TR", "CR_any", "F", "DRS", "ES")
 RECOVERY_METRICS = ("Re-acq", "TTR", "Post-F", "Rec-ES")
 TRANSFER_METRICS = ("TR", "F", "DRS", "CR_any", "ES")
+PROTOCOL_METRICS = ("TR", "CR", "CR_contact", "contact_rate")  # the per-protocol table: tracking, and both kinds of collision
 RATE_LIMIT_WORDS = {"project": "through the platform's rate limiter before scoring",
                     "penalise": "scored as drawn, with the A_valid penalty for breaking the rate limit"}
 
@@ -82,6 +83,7 @@ def report_markdown(summary: dict, config: dict, spread: dict | None = None, cur
             header2 = ["Method"] + [f"{p} {m}" for p in recovery for m in second]
             parts += [f"### {family}\n", "n = episodes with a loss event (Re-acq is defined only there).\n",
                       table(header, rows), "", table(header2, rows2), ""]
+    parts += _protocol_section(summary)
     parts.append("## All protocols pooled per method (layout of the paper's tab:extra_ablation_breakdown)\n")
     rows = []
     for label in labels:
@@ -164,6 +166,29 @@ def _headline_section(summary: dict, families: list[str], split: str) -> list[st
     return ["## Headline per method\n", "TR: mean [95% bootstrap interval] over the standard-protocol episodes "
             "of a family; Re-acq over the recovery-protocol episodes that had a loss event.\n",
             table(header, rows), ""]
+
+
+def _protocol_section(summary: dict) -> list[str]:
+    """Per method, one row per protocol (the families pooled) and one for all its episodes: TR, EVT-Bench's CR,
+    CR_contact, the contact rate (each the mean over episodes), Re-acq over the episodes with a loss event and
+    how the episodes ended."""
+    header = ["Method", "protocol", "n", *PROTOCOL_METRICS, "Re-acq (n)", "endings: collision / lost / step limit"]
+    rows = []
+    for label, e in summary.items():
+        groups = [(p, c["episodes"], c["metrics"], c["terminated_by"]) for p, c in e["protocols"].items()]
+        if len(groups) > 1:
+            groups.append(("**all**", sum(g[1] for g in groups), e["all"], e["terminated_by"]))
+        for protocol, n, agg, t in groups:
+            rate = agg["contact_rate"]["mean"]  # three decimals: a few contact steps in hundreds
+            rows.append([label, protocol, str(n)] + [_number(agg[m]["mean"]) for m in PROTOCOL_METRICS[:-1]]
+                        + ["n/a" if np.isnan(rate) else f"{rate:.3f}",
+                           f"{_number(agg['Re-acq']['mean'])} (n={agg['Re-acq']['count']})",
+                           f"{t['collision']} / {t['lost']} / {t['step_limit']}"])
+    return ["## Per protocol, both families pooled\n",
+            "Means over the episodes of a protocol (and over all of a method's episodes): CR, the robot came within "
+            "0.5 m of the target (EVT-Bench's); CR_contact, a move was blocked at least once; contact rate, the "
+            "share of steps with a blocked move. Re-acq over the episodes with a loss event. Endings: collision "
+            "is the 0.5 m rule (and, under `--contact stop`, a blocked move), lost the lost rule.\n", table(header, rows), ""]
 
 
 def _transfer_section(summary: dict, families: list[str], split: str) -> list[str]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cstwm_envs import metrics
+from cstwm_envs import PROTOCOLS, metrics
 from cstwm_torchrl.evaluation.methods import method_label
 from cstwm_torchrl.evaluation.records import cell_name
 from cstwm_torchrl.planning.cem import PlannerConfig
@@ -24,7 +24,8 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
     Returns:
         ``{label: {"method", "method_spec", "denoising_passes", "sample_passes" (:func:`sample_passes`),
         "train_families", "cells": {cell: {"episodes",
-        "wall_s_per_step", "metrics": aggregate}}, "recovery": aggregate over all recovery-protocol
+        "wall_s_per_step", "metrics": aggregate}}, "protocols": {protocol: the same over the cells of every
+        family}, "recovery": aggregate over all recovery-protocol
         episodes, "recovery_by_family": {family: aggregate over its recovery-protocol episodes},
         "all": aggregate over all its episodes, "terminated_by": {ending: count}, "wall_s_per_step"}}``;
         aggregates are :func:`cstwm_envs.metrics.aggregate` (mean, 95% bootstrap interval, count);
@@ -50,6 +51,10 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
                     recovery.append(r["metrics"])
                     by_family.setdefault(r["family"], []).append(r["metrics"])
         every = [r for rs in cells.values() for r in rs]
+        by_protocol = {p: [r for r in every if r["protocol"] == p] for p in protocols_of(every)}
+        entry["protocols"] = {p: {"episodes": len(rs), **_endings_and_wall_time(rs),
+                                  "metrics": metrics.aggregate([r["metrics"] for r in rs], n_resamples=n_resamples)}
+                              for p, rs in by_protocol.items()}
         entry["all"] = metrics.aggregate([r["metrics"] for r in every], n_resamples=n_resamples)
         entry.update(_endings_and_wall_time(every))
         entry["recovery"] = metrics.aggregate(recovery, n_resamples=n_resamples) if recovery else None
@@ -57,6 +62,12 @@ def summarise(records: list[dict], n_resamples: int = 1000) -> dict:
                                        for f, ms in sorted(by_family.items())}
         out[label] = entry
     return out
+
+
+def protocols_of(records: list[dict]) -> list[str]:
+    """The protocols of ``records`` in the task's order (:data:`cstwm_envs.PROTOCOLS`), unknown ones after."""
+    ran = {r["protocol"] for r in records}
+    return [p for p in PROTOCOLS if p in ran] + sorted(ran - set(PROTOCOLS))
 
 
 def _endings_and_wall_time(records: list[dict]) -> dict:
