@@ -50,8 +50,9 @@ from cstwm_torchrl.world_model.latent_head import FREE_SPACE_RAYS
 
 BELIEF_FIELDS = ("g_x", "g_y", "v_x", "v_y", "hidden", "seen")  # target_belief [*B, 6], in this order
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
-# m/s: a velocity fit above it (a merged box's range outlier among the window's points) is scaled down to it;
-# the task's people walk at most 1.2 x 0.8 m/s (cstwm_envs.protocols)
+# m/s: a velocity fit above it (a merged box's range outlier among the window's points) is scaled down to it.
+# The task's people walk at most 1.2 x 0.8 m/s, but the recovery protocols' target jogs (2.0-2.6 m/s) and dashes
+# (2.4-3.0 m/s) faster (cstwm_envs.protocols): there the fit under-reads its speed.
 MAX_TARGET_SPEED = 1.5
 # the gate's allowance for the range estimate's error, relative to the new detection's range: the 97th
 # percentile of the estimate's relative error in the calibration (docs/planning.md, "Two memories") was 0.31
