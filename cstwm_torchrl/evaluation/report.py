@@ -14,7 +14,7 @@ from cstwm_torchrl.evaluation.plots import plot_report
 from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, cell_name, config_labels, load_records
 from cstwm_torchrl.evaluation.stats import (ABLATION_METRICS, PAIRED_METRICS, PAIRED_REFERENCES, RECOVERY_PROTOCOLS,
                                             SPREAD_METRICS, _pooled_means, compute_curves, paired_with_reference,
-                                            seed_spread, summarise)
+                                            protocols_of, seed_spread, summarise)
 from cstwm_torchrl.files import read_json, write_json, write_text
 
 
@@ -233,7 +233,7 @@ def write_report(out: str | os.PathLike, plots: bool = True, paired_with: tuple[
     summary = dict(sorted(summary.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
     # The tables show every family and protocol that has records (a grown directory keeps older cells).
     config["families"] = [f for f in cstwm_envs.FAMILIES if any(r["family"] == f for r in records)]
-    config["protocols"] = [p for p in cstwm_envs.PROTOCOLS if any(r["protocol"] == p for r in records)]
+    config["protocols"] = protocols_of(records)
     spread, curves = seed_spread(records), compute_curves(records)
     labels = {r["label"] for r in records}
     unknown = [label for label in paired_with if label not in labels]

@@ -7,7 +7,7 @@
 # `DETECTOR=learned-reid OUT=results/pursuit_val_reid BASE="$OBJECTIVE" SETTINGS=" " BASELINES=pid bash
 # recipes/experiments/pursuit_sweep.sh`, paired with results/pursuit_val (docs/detectors.md).
 # Needs: `make setup` (run here); `make detector-reid` rebuilds the shipped checkpoint (about 20 minutes).
-# Takes: minutes for PID on all 50 episodes, about 3-7 minutes per CST-WM episode and 42 per sim-cem episode on
+# Takes: minutes for PID on all 50 episodes, about 3-7 minutes per CST-WM episode and 15-42 per sim-cem episode on
 #   one core beside one other job. Resumable; start several at once on other methods or cells, they share the
 #   directory.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
