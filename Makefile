@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.cstwm-setup
 
 .PHONY: setup demo test test-slow bench bench-student data data-shipped diagnostics detector vae reactive latents world-model latent-head clearance-data detector-reid \
-	clearance-head free-space-head detector-track clean
+	clearance-head free-space-head people-space-head detector-track clean
 
 # Idempotent: virtual environment, CPU torch pin (no NVIDIA driver), `pip install -e .[dev,ray]`,
 # and Mesa lavapipe from bookworm-backports when SAPIEN finds no Vulkan device.
@@ -158,6 +158,16 @@ free-space-head: setup
 	OMP_NUM_THREADS=1 $(PY) recipes/train_free_space_head.py --latents vae_cpu \
 	  --train $(foreach d,$(FREE_SPACE_SETS),$(d)/train) --val $(foreach d,$(FREE_SPACE_SETS),$(d)/val) \
 	  --out cstwm_torchrl/checkpoints/free_space_head_cpu
+
+# Retrain the shipped people-space head (per image column, the distance to the first person; for the seen-obstacle
+# memory's person points, an objective with people_memory > 0) on the standard, walls and distractor-crossing sets of
+# `make data`, after their people-space labels from a replay of each episode.
+PEOPLE_SPACE_SETS := $(FREE_SPACE_SETS) $(foreach f,apartment hall,data/wm/$(f)_distractor_crossing)
+people-space-head: setup
+	OMP_NUM_THREADS=1 $(VENV)/bin/cstwm people-space-labels $(foreach d,$(PEOPLE_SPACE_SETS),$(d)/train $(d)/val)
+	OMP_NUM_THREADS=1 $(PY) recipes/train_free_space_head.py --label people_space --latents vae_cpu \
+	  --train $(foreach d,$(PEOPLE_SPACE_SETS),$(d)/train) --val $(foreach d,$(PEOPLE_SPACE_SETS),$(d)/val) \
+	  --out cstwm_torchrl/checkpoints/people_space_head_cpu
 
 # Retrain the shipped tracking detector ("learned-track": the target's labels, the previous box as a prior).
 detector-track: clearance-data

@@ -6,6 +6,7 @@
     cstwm seal runs/old/best                         # record the digests of a checkpoint you trust
     cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
     cstwm free-space-labels data/wm/hall_walls/train # the free space in view of every row, from the geometry
+    cstwm people-space-labels data/wm/hall_walls/train  # the people in view of every row, from a replay
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
     cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
 
@@ -26,6 +27,11 @@ episode is replayed in the planar world and must retrace its logged odometry
 ``free-space-labels`` adds the ``free_space`` label (per image column, the distance to the first static
 obstacle along its bearing, :func:`cstwm_torchrl.data.datasets.free_space`) from the episodes' geometry and
 the rows' odometry (:func:`cstwm_torchrl.data.datasets.add_free_space_labels`); rerunning it replaces it.
+
+``people-space-labels`` adds the ``people_space`` label (per image column, the distance to the first person
+along its bearing, :func:`cstwm_torchrl.data.datasets.people_space`) from a replay of each episode, which must
+retrace its logged odometry (the people yield to the robot, so where they stood depends on its path;
+:func:`cstwm_torchrl.data.datasets.add_people_space_labels`); rerunning it replaces it.
 
 ``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
 method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in
@@ -119,6 +125,23 @@ class FreeSpaceLabels:
         for path in self.paths:
             record = add_free_space_labels(path)
             print(f"{path}: {record['rows']} rows labelled ({record['rays']} rays to {record['max_range']} m)")
+        return 0
+
+
+@dataclass
+class PeopleSpaceLabels:
+    """Add (or replace) the people-space label of data sets, from a replay of their episodes."""
+
+    paths: tyro.conf.Positional[list[Path]]
+    """The data set directories."""
+
+    def run(self) -> int:
+        from cstwm_torchrl.data.datasets import add_people_space_labels
+
+        for path in self.paths:
+            record = add_people_space_labels(path)
+            print(f"{path}: {record['rows']} rows labelled ({record['rays']} rays to {record['max_range']} m; odometry "
+                  f"retraced to {record['max_odometry_departure']:.2g})")
         return 0
 
 
@@ -247,7 +270,8 @@ class DataSummary:
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
                                                     "clearance-labels": ClearanceLabels,
-                                                    "free-space-labels": FreeSpaceLabels, "paired": Paired,
+                                                    "free-space-labels": FreeSpaceLabels,
+                                                    "people-space-labels": PeopleSpaceLabels, "paired": Paired,
                                                     "data-summary": DataSummary},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()

@@ -19,6 +19,10 @@ of "an obstacle within ``NEAR`` m in this column" scored by -d. Writes ``OUT/mod
 ``OUT/config.json`` and ``OUT/provenance.json`` (command, data, seed, code version, time, val figures) and
 prints the val figures. The planner's :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` reads it on the
 real views (an objective with ``seen_weight`` > 0).
+
+``--label people_space`` trains the people-space head instead: per column the distance to the first person
+(:func:`~cstwm_torchrl.data.datasets.people_space`, the label of ``cstwm people-space-labels DIR``; ``make
+people-space-head`` runs both), which the same memory reads for an objective with ``people_memory`` > 0.
 """
 
 from __future__ import annotations
@@ -32,14 +36,13 @@ import torch
 import torch.nn.functional as F
 import tyro
 
-from cstwm_torchrl.data.datasets import provenance, read_rows
+from cstwm_torchrl.data.datasets import ADDED_LABELS, provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc
 from cstwm_torchrl.files import read_json, write_json
 from cstwm_torchrl.training import TrainingConfig, augment_latents, fit
-from cstwm_torchrl.world_model.latent_head import FreeSpaceHead, FreeSpaceHeadConfig
+from cstwm_torchrl.world_model.latent_head import FREE_SPACE_LABELS, FreeSpaceHead, FreeSpaceHeadConfig
 
 NEAR = 1.0  # m: the near columns of the MAE and the AUROC
-KEYS = ["free_space"]
 
 
 @dataclass(kw_only=True)
@@ -50,19 +53,27 @@ class Args(TrainingConfig):
     epochs: int = 8
     latents: str = "vae_cpu"
     """The precomputed latents' name in the data sets (recipes/encode_latents.py)."""
+    label: str = "free_space"
+    """What the head reads the distance to: the first static obstacle (``free_space``) or the first person
+    (``people_space``, ``cstwm people-space-labels DIR``)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.label not in FREE_SPACE_LABELS:
+            raise ValueError(f"--label must be one of {sorted(FREE_SPACE_LABELS)}, got {self.label!r}")
 
 
-def label_settings(paths) -> tuple[int, float]:
-    """(rays, max_range) of the ``free_space`` labels of data sets, which must all agree."""
+def label_settings(paths, label: str = "free_space") -> tuple[int, float]:
+    """(rays, max_range) of the ``label`` labels of data sets, which must all agree."""
     settings = set()
     for path in paths:
-        record = Path(path) / "labels" / "free_space.json"
+        record = Path(path) / "labels" / f"{label}.json"
         if not record.is_file():
-            raise ValueError(f"{path} has no free_space label: run `cstwm free-space-labels {path}`")
+            raise ValueError(f"{path} has no {label} label: run `cstwm {ADDED_LABELS[label]} {path}`")
         meta = read_json(record)
         settings.add((int(meta["rays"]), float(meta["max_range"])))
     if len(settings) != 1:
-        raise ValueError(f"the data sets' free_space labels differ in (rays, max_range): {sorted(settings)}")
+        raise ValueError(f"the data sets' {label} labels differ in (rays, max_range): {sorted(settings)}")
     return settings.pop()
 
 
@@ -120,22 +131,22 @@ def train(latent: torch.Tensor, target: torch.Tensor, val_latent: torch.Tensor, 
         return (f"val loss {val['loss']:.4f}, MAE {val['mae']:.3f} m (near {val['mae_near']:.3f}), "
                 f"near AUROC {val['auroc_near']:.3f}")
 
-    history = fit(head, len(latent), batch_loss, validate, epochs, batch_size, lr, seed, "free-space head",
-                  progress=progress, describe=describe)
+    history = fit(head, len(latent), batch_loss, validate, epochs, batch_size, lr, seed,
+                  config.label.replace("_", "-") + " head", progress=progress, describe=describe)
     return head.eval(), history
 
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
-    rays, max_range = label_settings([*args.train, *args.val])
-    rows, train_sources = read_rows(args.train, KEYS, latents=args.latents)
-    val_rows, val_sources = read_rows(args.val, KEYS, latents=args.latents)
+    rays, max_range = label_settings([*args.train, *args.val], args.label)
+    rows, train_sources = read_rows(args.train, [args.label], latents=args.latents)
+    val_rows, val_sources = read_rows(args.val, [args.label], latents=args.latents)
     latent, val_latent = rows["latent"].float(), val_rows["latent"].float()
-    target, val_target = rows["free_space"].float(), val_rows["free_space"].float()
+    target, val_target = rows[args.label].float(), val_rows[args.label].float()
     print(f"[train_free_space_head] {len(latent)} train rows ({float((target < NEAR).float().mean()):.2f} of the "
           f"columns within {NEAR} m), {len(val_latent)} val rows, latents {tuple(latent.shape[1:])}", flush=True)
     config = FreeSpaceHeadConfig(latent_channels=latent.shape[1], latent_size=latent.shape[2], rays=rays,
-                                 max_range=max_range)
+                                 max_range=max_range, label=args.label)
     start = time.time()
     head, history = train(latent, target, val_latent, val_target, config, args.epochs, args.batch_size, args.lr,
                           args.seed)
@@ -144,7 +155,7 @@ def main(argv=None):
     record = provenance("recipes/train_free_space_head.py", argv, args, seed=args.seed,
                         train_seconds=round(seconds, 1), train_data=train_sources, val_data=val_sources,
                         train_rows=len(latent), best_epoch=val["epoch"], val=val, history=history)
-    head.save(args.out, extra={"labels": f"free_space ({rays} columns, m, capped at {max_range})",
+    head.save(args.out, extra={"labels": f"{args.label} ({rays} columns, m, capped at {max_range})",
                                "latents": args.latents, "val": val})
     write_json(args.out / "provenance.json", record)
     print(json.dumps({"val": val, "train_seconds": round(seconds, 1)}, indent=1))

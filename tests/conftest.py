@@ -52,6 +52,35 @@ def bench():
 
 
 @pytest.fixture(scope="session")
+def expert_replay():
+    """``expert_replay(DIR)``: a one-episode data set's rows and its episode stepped again in the planar world, as
+    the collection's noisy expert drove it: ``(rows, obstacles, poses [steps, 3], humans [steps, H, 2])``, the
+    world poses and the humans' positions at each step before its action (the reference of the label tests)."""
+    import numpy as np
+
+    from cstwm_envs.robot import RobotConfig
+    from cstwm_envs.task import check_action, generate_episode
+    from cstwm_torchrl.data.datasets import CollectionConfig, open_dataset
+
+    def replay(path):
+        rows, manifest = open_dataset(path)
+        config, robot = CollectionConfig.of_manifest(manifest["settings"]), RobotConfig()
+        [episode] = manifest["episodes"]
+        task = config.task_config()
+        _, layout, spec = generate_episode(task, robot, episode["episode_seed"], episode["scene_seed"])
+        world = spec.world(layout, robot, config.noise_std, config.burst_prob, config.raw_bursts, config.walk_prob)
+        world.contact_mode = task.contact
+        poses, humans = [], []
+        for _ in range(episode["steps"]):
+            poses.append(world.robot_pose.copy())
+            humans.append(world.human_positions())
+            world.step(check_action(np.asarray(world.expert_action(), dtype=np.float32)))
+        return rows[:], spec.obstacle_map(layout), np.array(poses), np.array(humans)
+
+    return replay
+
+
+@pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory, recipe):
     """A tiny logged data set (hall, 1 train + 1 val episode of at most 16 steps, 32 px) for recipe smoke runs."""
     out = tmp_path_factory.mktemp("tiny_data")

@@ -195,30 +195,16 @@ def test_the_mpc_chain_keeps_seen_obstacles_only_with_a_free_space_head():
     assert out["seen_obstacles"].shape == (5 * 8, 3)  # every column of the last 5 steps
 
 
-def test_free_space_labels_of_a_data_set_are_the_geometry_at_its_logged_poses(tiny_data, tmp_path):
+def test_free_space_labels_of_a_data_set_are_the_geometry_at_its_logged_poses(tiny_data, tmp_path, expert_replay):
     import shutil
 
-    from cstwm_envs.task import check_action, generate_episode
     from cstwm_torchrl.cli import main as cstwm
-    from cstwm_torchrl.data.datasets import CollectionConfig, open_dataset
 
     data = shutil.copytree(tiny_data / "train", tmp_path / "train")
     assert cstwm(["free-space-labels", str(data)]) == 0
-    rows, manifest = open_dataset(data)
-    rows = rows[:]
+    rows, obstacles, poses, _ = expert_replay(data)
     assert rows["free_space"].shape == (len(rows), 8)
-    # the world poses of the episode, stepped again in the planar world (as the collection's expert drove it)
-    config = CollectionConfig.of_manifest(manifest["settings"])
-    [episode] = manifest["episodes"]
-    task = config.task_config()
-    _, layout, spec = generate_episode(task, ROBOT, episode["episode_seed"], episode["scene_seed"])
-    world = spec.world(layout, ROBOT, config.noise_std, config.burst_prob, config.raw_bursts, config.walk_prob)
-    world.contact_mode = task.contact
-    poses = []
-    for _ in range(episode["steps"]):
-        poses.append(world.robot_pose.copy())
-        world.step(check_action(np.asarray(world.expert_action(), dtype=np.float32)))
-    expected = free_space(spec.obstacle_map(layout), ROBOT, np.array(poses)[rows["step"].numpy()])
+    expected = free_space(obstacles, ROBOT, poses[rows["step"].numpy()])
     np.testing.assert_allclose(rows["free_space"].numpy(), expected, atol=1e-4)
     assert cstwm(["free-space-labels", str(data)]) == 0  # a rerun replaces it
 
@@ -231,6 +217,7 @@ def test_the_shipped_free_space_head_and_its_val_figures():
 
     head = FreeSpaceHead.load(SHIPPED_FREE_SPACE_HEAD)
     assert (head.config.rays, head.config.max_range) == (8, 2.0)
+    assert head.config.label == "free_space"  # saved before heads kept their label: the static obstacles
     provenance = json.loads((SHIPPED_FREE_SPACE_HEAD / "provenance.json").read_text())
     val = provenance["val"]
     assert val["auroc_near"] > 0.95 and val["mae_near"] < 0.25 and val["near_columns"] > 1000 and val["rows"] > 10000

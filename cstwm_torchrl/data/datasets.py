@@ -95,6 +95,7 @@ from cstwm_envs.evidence import VISIBILITY_THRESHOLD
 from cstwm_envs.policies import ExplorationNoise
 from cstwm_envs.robot import RobotConfig, compose_pose, relative_pose
 from cstwm_envs.task import check_action, generate_episode
+from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_torchrl.cluster import check_backend, ray_runtime
 from cstwm_torchrl.data.expert import ExpertActor
 from cstwm_torchrl.data.tracking_env import make_env
@@ -108,7 +109,8 @@ SPLIT_NAMES = tuple(sorted(SPLITS))
 OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "evidence_target", "box_target")
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
 # labels computed from the geometry after a collection (labels/NAME/), and the CLI command that writes each
-ADDED_LABELS = {"clearance": "clearance-labels", "free_space": "free-space-labels"}
+ADDED_LABELS = {"clearance": "clearance-labels", "free_space": "free-space-labels",
+                "people_space": "people-space-labels"}
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads", "backend")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
@@ -634,22 +636,51 @@ def _write_latents(path: Path, codec, name: str, batch_size: int, progress: bool
 
 
 def replay_episode(config: CollectionConfig, episode_seed: int, scene_seed: int, steps: int,
-                   robot: RobotConfig = RobotConfig()) -> dict[str, np.ndarray]:
+                   robot: RobotConfig = RobotConfig()) -> dict:
     """A logged episode replayed in the planar world, without rendering: the noisy expert's command is a
     function of the world's state and its seeded noise, so the replay retraces the collection.
 
-    Returns ``clearance`` [steps] and ``pose`` [steps, 3] (the odometry) at each step t, before its action.
+    Returns, at each step t before its action: ``clearance`` [steps], ``pose`` [steps, 3] (the odometry),
+    ``world_pose`` [steps, 3] and ``humans`` [steps, N, 2] (the humans' world positions, target first); and
+    ``obstacles``, the episode's :class:`~cstwm_envs.geometry.ObstacleMap`.
     """
     task = config.task_config()
     _, layout, spec = generate_episode(task, robot, episode_seed, scene_seed)
     world = spec.world(layout, robot, config.noise_std, config.burst_prob, config.raw_bursts, config.walk_prob)
     world.contact_mode = task.contact
     clearance, pose = np.zeros(steps), np.zeros((steps, 3), np.float32)
+    world_pose, humans = np.zeros((steps, 3)), np.zeros((steps, len(world.paths), 2))
     for t in range(steps):
         clearance[t], pose[t] = world.clearance(), relative_pose(spec.robot_start, world.robot_pose)
+        world_pose[t], humans[t] = world.robot_pose, world.human_positions()
         # the expert's command reaches the task as float32 (info["expert_action"]), as in the collection
         world.step(check_action(np.asarray(world.expert_action(), dtype=np.float32)))
-    return {"clearance": clearance, "pose": pose}
+    return {"clearance": clearance, "pose": pose, "world_pose": world_pose, "humans": humans,
+            "obstacles": world.obstacles}
+
+
+def _replayed_episodes(path: Path, rows: TensorDict, manifest: dict, tolerance: float, what: str, progress: bool,
+                       robot: RobotConfig = RobotConfig()):
+    """Per logged episode of a data set with rows: (the rows' index [n], their steps [n], its
+    :func:`replay_episode`, how far the replay departs from the rows' odometry), each replay within ``tolerance``
+    (m, rad) of it.
+
+    Raises:
+        ValueError: a replay departs from its logged episode (nothing should be written then).
+    """
+    config = CollectionConfig.of_manifest(manifest["settings"])
+    for episode in tqdm(manifest["episodes"], desc=f"{what} {path}", disable=not progress, unit="episode"):
+        index = torch.nonzero(rows["episode_id"] == episode["episode_id"]).reshape(-1)
+        if not len(index):
+            continue
+        replay = replay_episode(config, episode["episode_seed"], episode["scene_seed"], episode["steps"], robot)
+        step = rows["step"][index]
+        departure = float((torch.as_tensor(replay["pose"])[step] - rows["pose"][index]).abs().max())
+        if not departure <= tolerance:
+            raise ValueError(f"{path}: the replay of episode seed {episode['episode_seed']} departs from its logged "
+                             f"odometry by {departure:.3g} (more than {tolerance}): the data set was collected by "
+                             "another version of the task; nothing was written")
+        yield index, step, replay, departure
 
 
 def _write_added_label(path: Path, name: str, label: torch.Tensor, record: dict) -> dict:
@@ -680,20 +711,10 @@ def add_clearance_labels(path: str | os.PathLike, progress: bool = True, toleran
         rows = buffer[:]
         if "clearance" in rows.keys():
             raise ValueError(f"{path} already has the clearance label")
-        config = CollectionConfig.of_manifest(manifest["settings"])
-        label = torch.zeros(len(rows), 1)
-        error = 0.0
-        for episode in tqdm(manifest["episodes"], desc=f"clearance {path}", disable=not progress, unit="episode"):
-            index = torch.nonzero(rows["episode_id"] == episode["episode_id"]).reshape(-1)
-            replay = replay_episode(config, episode["episode_seed"], episode["scene_seed"], episode["steps"])
-            step = rows["step"][index]
-            departure = float((torch.as_tensor(replay["pose"])[step] - rows["pose"][index]).abs().max()) if len(index) else 0.0
-            if not departure <= tolerance:
-                raise ValueError(f"{path}: the replay of episode seed {episode['episode_seed']} departs from its logged "
-                                 f"odometry by {departure:.3g} (more than {tolerance}): the data set was collected by "
-                                 "another version of the task; nothing was written")
-            error = max(error, departure)
+        label, error = torch.zeros(len(rows), 1), 0.0
+        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance, "clearance", progress):
             label[index, 0] = torch.as_tensor(replay["clearance"], dtype=torch.float32)[step]
+            error = max(error, departure)
         return _write_added_label(path, "clearance", label, {"max_odometry_departure": error})
 
 
@@ -708,6 +729,59 @@ def free_space(obstacles, robot: RobotConfig, pose: np.ndarray, rays: int = FREE
         raise ValueError(f"pose must be [N, 3] world poses, got {pose.shape}")
     headings = pose[:, 2:3] + robot.column_bearings(rays)[None]
     return obstacles.ray_distance(pose[:, None, :2], headings, max_range)
+
+
+def people_space(obstacles, robot: RobotConfig, pose: np.ndarray, humans: np.ndarray, rays: int = FREE_SPACE_RAYS,
+                 max_range: float = FREE_SPACE_RANGE) -> np.ndarray:
+    """The people in view: for world poses [N, 3] and the humans' world positions [N, H, 2] (discs of
+    ``HUMAN_RADIUS``, the target among them), the distance [N, rays] (m) from the robot's centre along each
+    image column's bearing (as :func:`free_space`'s) to the first person's disc, capped at ``max_range``
+    (0 for a column whose ray starts inside a disc). A person behind the column's first static obstacle is
+    out of view: the column reads ``max_range`` there."""
+    pose, humans = np.asarray(pose, dtype=np.float64), np.asarray(humans, dtype=np.float64)
+    if pose.ndim != 2 or pose.shape[1] != 3 or humans.ndim != 3 or humans.shape[::2] != (len(pose), 2):
+        raise ValueError(f"pose must be [N, 3] world poses and humans [N, H, 2] positions, got {pose.shape} "
+                         f"and {humans.shape}")
+    headings = pose[:, 2:3] + robot.column_bearings(rays)[None]              # [N, R]
+    direction = np.stack([np.cos(headings), np.sin(headings)], -1)          # [N, R, 2]
+    offset = humans[:, None] - pose[:, None, None, :2]                       # [N, 1, H, 2]
+    along = (offset * direction[:, :, None]).sum(-1)                         # [N, R, H]
+    miss = (offset ** 2).sum(-1) - along ** 2                                # squared distance of a centre to the ray
+    hit = along - np.sqrt(np.clip(HUMAN_RADIUS ** 2 - miss, 0, None))      # where the ray enters the disc
+    inside = (offset ** 2).sum(-1) <= HUMAN_RADIUS ** 2
+    distance = np.where(inside, 0.0, np.where((miss <= HUMAN_RADIUS ** 2) & (hit >= 0), hit, np.inf)).min(-1)
+    wall = obstacles.ray_distance(pose[:, None, :2], headings, max_range)
+    return np.where(distance <= wall, np.minimum(distance, max_range), max_range)
+
+
+def add_people_space_labels(path: str | os.PathLike, rays: int = FREE_SPACE_RAYS, max_range: float = FREE_SPACE_RANGE,
+                            progress: bool = True, tolerance: float = 0.01, robot: RobotConfig = RobotConfig()) -> dict:
+    """The ``people_space`` label [N, rays] (:func:`people_space`) of every committed row of a data set, from a
+    replay of each episode (:func:`replay_episode`: the humans yield to the robot, so where they stood depends on
+    the robot's path, which the replay retraces to within ``tolerance`` m, or nothing is written; a slide's
+    first-contact search can part from the logged path by a fraction of a millimetre, which moves no person's
+    label, so the default is 1 cm rather than the clearance labels' 0.1 mm), written to
+    ``path/labels/people_space/`` and ``path/labels/people_space.json`` (with ``rays`` and ``max_range``);
+    :func:`open_dataset` then reads it as the rows' column; rerunning it replaces it. Labels of the people in
+    view for a :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` of ``label="people_space"``, from
+    the geometry at training time only. Returns the JSON record.
+
+    Raises:
+        ValueError: a replay departs from its logged episode.
+    """
+    path = Path(path)
+    with WriterLock(path, "data set"):
+        buffer, manifest = open_dataset(path)
+        rows = buffer[:]
+        label, error = torch.zeros(len(rows), rays), 0.0
+        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance, "people space",
+                                                                 progress, robot):
+            step = step.numpy()
+            label[index] = torch.as_tensor(people_space(replay["obstacles"], robot, replay["world_pose"][step],
+                                                        replay["humans"][step], rays, max_range), dtype=torch.float32)
+            error = max(error, departure)
+        return _write_added_label(path, "people_space", label, {"rays": rays, "max_range": max_range,
+                                                                 "max_odometry_departure": error})
 
 
 def add_free_space_labels(path: str | os.PathLike, rays: int = FREE_SPACE_RAYS, max_range: float = FREE_SPACE_RANGE,

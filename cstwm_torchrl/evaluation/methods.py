@@ -49,7 +49,7 @@ from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import DEFAULT_OBJECTIVE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
-from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD, SHIPPED_FREE_SPACE_HEAD
+from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD, SHIPPED_FREE_SPACE_HEAD, SHIPPED_PEOPLE_SPACE_HEAD
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 
@@ -185,6 +185,12 @@ class MethodSpec:
         return SHIPPED_FREE_SPACE_HEAD if self.plans and needs else None
 
     @property
+    def people_space_head(self) -> Path | None:
+        """The people-space head whose person points a planner's seen-obstacle memory adds: the shipped one
+        (:data:`SHIPPED_PEOPLE_SPACE_HEAD`) when its objective has ``people_memory`` > 0, else None."""
+        return SHIPPED_PEOPLE_SPACE_HEAD if self.plans and self.reward.people_memory > 0 else None
+
+    @property
     def label(self) -> str:
         """The directory and table name (:func:`method_label`)."""
         return method_label(self.name, self.budget, self.seed, self.objective)
@@ -233,10 +239,12 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
         if spec.is_world_model:
             return MPCPolicy.from_checkpoint(spec.transition, planner, detector, reward=reward,
                                              latent_head=spec.latent_head, clearance_head=spec.clearance_head,
-                                             free_space_head=spec.free_space_head)
+                                             free_space_head=spec.free_space_head,
+                                             people_space_head=spec.people_space_head)
         if robot is None:
             raise ValueError("sim-cem plans on the task's platform: pass its RobotConfig as robot")
-        return MPCPolicy.on_simulator(robot, planner, detector, reward=reward, free_space_head=spec.free_space_head)
+        return MPCPolicy.on_simulator(robot, planner, detector, reward=reward, free_space_head=spec.free_space_head,
+                                      people_space_head=spec.people_space_head)
     if planner is not None or target_scale is not None:
         given = (["planner"] if planner is not None else []) + (["target_scale"] if target_scale is not None else [])
         raise ValueError(f"{spec.name} does not plan; the planner options {given} do not apply")
@@ -252,8 +260,9 @@ def build_method(spec: MethodSpec, robot, detector: str = "learned", planner: Pl
 
 def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str, Path]:
     """The checkpoints a method loads, by role: ``transition``, ``codec``, ``detector``, ``latent_head`` and
-    ``clearance_head`` and ``free_space_head`` of a world-model method, ``policy`` of ``bc``, ``detector`` of
-    ``pid``, ``codec``, ``detector`` and ``free_space_head`` of ``sim-cem``, and ``prior`` (the shipped BC policy)
+    ``clearance_head``, ``free_space_head`` and ``people_space_head`` of a world-model method, ``policy`` of ``bc``,
+    ``detector`` of ``pid``, ``codec``, ``detector``, ``free_space_head`` and ``people_space_head`` of ``sim-cem``,
+    and ``prior`` (the shipped BC policy)
     of a planner whose budget has prior candidates; none for the expert, random and the privileged
     ``segmentation`` detector."""
     detector_path = detector_checkpoint(detector)
@@ -262,13 +271,15 @@ def method_checkpoints(spec: MethodSpec, detector: str = "learned") -> dict[str,
         parts = {"transition": spec.transition,
                  "codec": SHIPPED_CODEC, "detector": detector_path,
                  "latent_head": None if spec.latent_head is None else Path(spec.latent_head),
-                 "clearance_head": spec.clearance_head, "free_space_head": spec.free_space_head}
+                 "clearance_head": spec.clearance_head, "free_space_head": spec.free_space_head,
+                 "people_space_head": spec.people_space_head}
     elif spec.name == "bc":
         parts = {"policy": SHIPPED_POLICY}
     elif spec.name == "pid":
         parts = {"detector": detector_path}
     elif spec.name == "sim-cem":
-        parts = {"codec": SHIPPED_CODEC, "detector": detector_path, "free_space_head": spec.free_space_head}
+        parts = {"codec": SHIPPED_CODEC, "detector": detector_path, "free_space_head": spec.free_space_head,
+                 "people_space_head": spec.people_space_head}
     if spec.plans and PlannerConfig(spec.budget).planner_budget.prior_candidates:
         parts["prior"] = SHIPPED_POLICY
     return {role: path for role, path in parts.items() if path is not None}
@@ -299,7 +310,8 @@ def method_train_families(spec: MethodSpec, detector: str = "learned") -> list[s
     parts = method_checkpoints(spec, detector)
     if detector.startswith("grounding-dino:"):  # a pretrained detector: no provenance of ours
         parts.pop("detector", None)
-    roles = (("transition", "latent_head", "clearance_head", "free_space_head", "prior") if spec.is_world_model
+    roles = (("transition", "latent_head", "clearance_head", "free_space_head", "people_space_head", "prior")
+             if spec.is_world_model
              else ("policy", "detector", "prior"))
     families: set[str] = set()
     for role in roles:

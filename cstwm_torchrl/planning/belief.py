@@ -294,25 +294,41 @@ class SeenObstacleMemory(nn.Module):
     points are kept (by default every column of the last ``memory`` steps), each for ``memory`` steps. Nothing privileged is read: the latent of the robot's own view
     and its odometry.
 
+    With ``people`` (a :class:`SeenPeopleMemory`), its points, the people the views showed but the followed
+    target, are appended after this memory's own, and each call reads the target's box too. People move, so
+    that memory keeps its points for fewer steps (a point left where a person walked on marks space that is
+    free by now).
+
     Args:
         head: the free-space head (its ``rays`` columns and ``max_range``).
         robot: the platform (its camera's field of view).
         memory: steps a point is kept (>= 1).
         slots: points kept at once (>= the head's rays), the newest first (default: ``memory`` x rays).
         keep_range: metres (> 0, at most the head's ``max_range``; default 0.9 of it).
+        people: a :class:`SeenPeopleMemory` whose points are appended (default: none).
 
-    Inputs: ``latent`` [*B, C, h, w] of the current view and ``pose`` [*B, 3] odometry.
-    Output: ``seen_obstacles`` [*B, slots, 3] = (s_x, s_y, active). :meth:`reset` at an episode start.
+    Inputs: ``latent`` [*B, C, h, w] of the current view and ``pose`` [*B, 3] odometry; with ``people``, also
+    ``target_box`` [*B, 4], the detector's box of the target (``evidence_box``).
+    Output: ``seen_obstacles`` [*B, K, 3] = (s_x, s_y, active), K = ``slots`` plus the people memory's K.
+    :meth:`reset` at an episode start.
 
     Example:
         >>> memory = SeenObstacleMemory(FreeSpaceHead(), RobotConfig(), memory=20)
         >>> memory(latent, torch.zeros(3)).shape          # [C, h, w], [3] -> [SEEN_SLOTS, 3]
         torch.Size([160, 3])
+        >>> people = SeenPeopleMemory(FreeSpaceHead(FreeSpaceHeadConfig(label="people_space")), memory=5)
+        >>> memory = SeenObstacleMemory(FreeSpaceHead(), memory=20, people=people)
+        >>> memory(latent, torch.zeros(3), torch.full((4,), -1.0)).shape   # no target detected
+        torch.Size([200, 3])
     """
 
     def __init__(self, head: nn.Module, robot: RobotConfig = RobotConfig(), memory: int = 20,
-                 slots: int | None = None, keep_range: float | None = None):
+                 slots: int | None = None, keep_range: float | None = None,
+                 people: "SeenPeopleMemory | None" = None):
         super().__init__()
+        if people is not None and not isinstance(people, SeenPeopleMemory):
+            raise TypeError(f"people must be a SeenPeopleMemory, got {type(people).__name__}")
+        self.people = people
         rays, max_range = head.config.rays, head.config.max_range
         keep_range = 0.9 * max_range if keep_range is None else keep_range
         slots = memory * rays if slots is None else slots
@@ -330,21 +346,64 @@ class SeenObstacleMemory(nn.Module):
         """Forget every point (an episode starts)."""
         self.points = None  # [B, slots, 2]
         self.ages = None    # [B, slots] steps since each was seen (memory + 1: empty or beyond keep_range)
+        if self.people is not None:
+            self.people.reset()
 
     @torch.no_grad()
-    def forward(self, latent: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor | None = None) -> torch.Tensor:
+        if (target_box is not None) != (self.people is not None):
+            raise ValueError("a SeenObstacleMemory with a people memory reads the target's box (target_box [*B, 4]) "
+                             "and one without reads none")
+        people = None if self.people is None else self.people(latent, pose, target_box)
         batch, pose, distance = read_free_space(self, latent, pose)
+        seen = self._remember(pose, distance, distance < self.keep_range).reshape(*batch, self.slots, 3)
+        return seen if people is None else torch.cat([seen, people.to(seen)], -2)
+
+    def _remember(self, pose: torch.Tensor, distance: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """Add the points of the columns ``keep`` [B, R] of a reading ``distance`` [B, R] from poses [B, 3];
+        returns every slot [B, slots, 3]."""
         b, rays = distance.shape
         if self.points is None or self.points.shape[0] != b or self.points.device != pose.device:
             self.points = pose.new_zeros(b, self.slots, 2)
             self.ages = torch.full((b, self.slots), self.memory + 1, dtype=torch.long, device=pose.device)
         heading = pose[:, 2:3] + self.bearings.to(pose)
         seen = pose[:, None, :2] + distance[..., None] * torch.stack([heading.cos(), heading.sin()], -1)
-        age = torch.where(distance < self.keep_range, 0, self.memory + 1)
+        age = torch.where(keep, 0, self.memory + 1)
         self.points = torch.cat([seen, self.points[:, :-rays]], 1)
         self.ages = torch.cat([age, (self.ages[:, :-rays] + 1).clamp(max=self.memory + 1)], 1)
         active = (self.ages <= self.memory).to(pose.dtype)
-        return torch.cat([self.points, active[..., None]], -1).reshape(*batch, self.slots, 3)
+        return torch.cat([self.points, active[..., None]], -1)
+
+
+class SeenPeopleMemory(SeenObstacleMemory):
+    """Where the camera saw people: the person points of the seen-obstacle term, but the followed target's.
+
+    A :class:`SeenObstacleMemory` over a people-space head (``FreeSpaceHead`` with ``label="people_space"``:
+    per image column, the distance to the first person), whose call also reads the detector's box of the
+    target (``evidence_box``): the columns that box covers add no point, since the robot must be free to close
+    on the person it follows (a point left where the target stood would sit on its path). Another person in
+    those columns is missed with it. It is the ``people`` of the seen-obstacle memory (Args as
+    :class:`SeenObstacleMemory`'s, without ``people``).
+
+    Inputs: ``latent`` [*B, C, h, w], ``pose`` [*B, 3] and ``target_box`` [*B, 4] = (x0, y0, x1, y1) in [0, 1]
+    image coordinates (-1 rows: no target detected). Output: [*B, slots, 3] = (s_x, s_y, active).
+    """
+
+    def __init__(self, head: nn.Module, robot: RobotConfig = RobotConfig(), memory: int = 5,
+                 slots: int | None = None, keep_range: float | None = None):
+        super().__init__(head, robot, memory, slots, keep_range)
+
+    @torch.no_grad()
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor | None = None) -> torch.Tensor:
+        batch, flat, distance = read_free_space(self, latent, pose)
+        b, rays = distance.shape
+        if target_box is None or target_box.shape[-1] != 4 or target_box.shape[:-1] != pose.shape[:-1]:
+            raise ValueError(f"SeenPeopleMemory needs target_box [*B, 4] with pose's batch shape {tuple(pose.shape[:-1])}, "
+                             f"got {None if target_box is None else tuple(target_box.shape)}")
+        box = target_box.reshape(b, 4).to(flat)
+        left = torch.arange(rays, device=flat.device, dtype=flat.dtype) / rays  # column k spans [k, k + 1] / R
+        covered = (box[:, :1] >= 0) & (box[:, 2:3] > left) & (box[:, :1] < left + 1 / rays)
+        return self._remember(flat, distance, (distance < self.keep_range) & ~covered).reshape(*batch, self.slots, 3)
 
 
 class SeenViewMemory(nn.Module):

@@ -14,8 +14,9 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
    with its blocked-motion term on, a :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` reads ``pose``
    and ``prev_action`` and writes ``blocked_planes``, where the robot's recent moves were cut; with its
    seen-obstacle term on, a :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` reads ``latent`` and
-   ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently; with
-   its unseen-space term on, a :class:`~cstwm_torchrl.planning.belief.SeenViewMemory` reads the same and writes
+   ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently (with
+   ``people_memory`` > 0 also where a people-space head saw people, but in the columns of the target's
+   ``evidence_box``: :class:`~cstwm_torchrl.planning.belief.SeenPeopleMemory`); with its unseen-space term on, a :class:`~cstwm_torchrl.planning.belief.SeenViewMemory` reads the same and writes
    ``seen_views``, the recent views and the space they saw free;
 5. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
@@ -46,8 +47,8 @@ from torch import nn
 
 from cstwm_torchrl.baselines.reactive import SHIPPED_POLICY, ReactivePolicy
 from cstwm_torchrl.data.detectors import EvidenceDetector, load_detector
-from cstwm_torchrl.planning.belief import (FREE_SPACE_MEMORIES, BlockedMotionMemory, SeenObstacleMemory, SeenViewMemory,
-                                           TargetBelief)
+from cstwm_torchrl.planning.belief import (FREE_SPACE_MEMORIES, BlockedMotionMemory, SeenObstacleMemory,
+                                           SeenPeopleMemory, SeenViewMemory, TargetBelief)
 from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerBudget, PlannerConfig, TrackingCEMPlanner
 from cstwm_torchrl.planning.objective import RewardConfig, TrackingReward
 from cstwm_torchrl.planning.simulator_cem import SimulatorCEMPlanner
@@ -93,20 +94,30 @@ def load_head(head_class, path: str | os.PathLike, latent_shape: tuple, device) 
 
 
 def load_view_modules(detector: str | EvidenceDetector, codec: str | os.PathLike,
-                      free_space_head: str | os.PathLike | None, device) -> tuple:
+                      free_space_head: str | os.PathLike | None, device,
+                      people_space_head: str | os.PathLike | None = None) -> tuple:
     """The modules reading the real view: the detector (loaded by name unless given), the codec (eval mode) and
-    the optional free-space head, refused unless it reads the codec's latents."""
+    the optional free-space and people-space heads (:class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead`
+    of ``label`` ``"free_space"`` and ``"people_space"``), each refused unless it reads the codec's latents and
+    the distance it is given for."""
     detector = load_detector(detector, device) if isinstance(detector, (str, Path)) else detector
     codec = LatentCodec.load(codec, device).eval()
-    free_space = None if free_space_head is None else load_head(FreeSpaceHead, free_space_head,
-                                                                codec.config.latent_shape, device)
-    return detector, codec, free_space
+    heads = []
+    for path, label in ((free_space_head, "free_space"), (people_space_head, "people_space")):
+        head = None if path is None else load_head(FreeSpaceHead, path, codec.config.latent_shape, device)
+        if head is not None and head.config.label != label:
+            raise ValueError(f"{path} reads {head.config.label}, but it is given as the {label} head")
+        heads.append(head)
+    return detector, codec, *heads
 
 
-def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead | None = None) -> list[TensorDictModule]:
+def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead | None = None,
+                   people_space_head: FreeSpaceHead | None = None) -> list[TensorDictModule]:
     """The modules writing the start-state memories that the planner's objective reads (``target_belief``,
     ``blocked_planes``, ``seen_obstacles``, ``seen_views``), with its
-    :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot; ``seen_obstacles`` and ``seen_views`` need ``free_space_head``."""
+    :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot; ``seen_obstacles`` and
+    ``seen_views`` need ``free_space_head``, and ``seen_obstacles`` of an objective with ``people_memory`` > 0
+    ``people_space_head`` too (its person points, :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`)."""
     if not planner.carried_keys:
         return []
     if set(FREE_SPACE_MEMORIES) & set(planner.carried_keys) and free_space_head is None:
@@ -115,6 +126,20 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
                          "free_space_head= (the shipped one: cstwm_torchrl/checkpoints/free_space_head_cpu)")
     reward = next(m for m in planner.modules() if isinstance(m, TrackingReward))
     config, robot = reward.config, reward.robot
+    if (config.people_memory > 0) != (people_space_head is not None):
+        raise ValueError("an objective with people_memory > 0 needs a people-space head (people_space_head=, the "
+                         "shipped one: cstwm_torchrl/checkpoints/people_space_head_cpu), and one without refuses it; "
+                         f"got people_memory={config.people_memory} and "
+                         f"{'a' if people_space_head is not None else 'no'} head")
+
+    def seen_obstacles():
+        people = None if people_space_head is None else SeenPeopleMemory(
+            people_space_head, robot, config.memory_steps(config.people_memory, robot))
+        memory = SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot), people=people)
+        # with people, the target's box too: its columns add no person point
+        return TensorDictModule(memory, in_keys=["latent", "pose", *(["evidence_box"] if people else [])],
+                                out_keys=["seen_obstacles"])
+
     built = {
         "target_belief": lambda: TensorDictModule(
             TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot), gate_speed=config.belief_gate_speed,
@@ -124,9 +149,7 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
         "blocked_planes": lambda: TensorDictModule(
             BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),
             in_keys=["pose", "prev_action"], out_keys=["blocked_planes"]),
-        "seen_obstacles": lambda: TensorDictModule(
-            SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot)),
-            in_keys=["latent", "pose"], out_keys=["seen_obstacles"]),
+        "seen_obstacles": seen_obstacles,
         "seen_views": lambda: TensorDictModule(
             SeenViewMemory(free_space_head, config.memory_steps(config.seen_memory, robot)),
             in_keys=["latent", "pose"], out_keys=["seen_views"]),
@@ -145,12 +168,15 @@ class MPCPolicy(TensorDictSequential):
             candidates and refused by one without.
         free_space_head: the :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` of an objective with
             the seen-obstacle term (it reads the encoded view).
+        people_space_head: the people-space head (a ``FreeSpaceHead`` of ``label="people_space"``) of an
+            objective with ``people_memory`` > 0.
     """
 
     name = "cst-wm"
 
     def __init__(self, detector: EvidenceDetector, codec: LatentCodec, planner: TrackingCEMPlanner,
-                 prior: TensorDictModule | None = None, free_space_head: FreeSpaceHead | None = None):
+                 prior: TensorDictModule | None = None, free_space_head: FreeSpaceHead | None = None,
+                 people_space_head: FreeSpaceHead | None = None):
         if tuple(codec.config.latent_shape) != tuple(planner.env.latent_shape):
             raise ValueError(f"the codec makes latents {tuple(codec.config.latent_shape)} but the world model "
                              f"imagines {tuple(planner.env.latent_shape)}")
@@ -158,7 +184,7 @@ class MPCPolicy(TensorDictSequential):
             raise ValueError(f"the planner's budget has {planner.budget.prior_candidates} prior candidates: "
                              + ("give a prior module" if prior is None else "a prior module is not used"))
         encoder = TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"])
-        memories = memory_modules(planner, free_space_head)
+        memories = memory_modules(planner, free_space_head, people_space_head)
         super().__init__(detector, encoder, *([] if prior is None else [prior]), *memories, planner)
         self.planner, self.memories = planner, [m.module for m in memories]
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)
@@ -169,7 +195,8 @@ class MPCPolicy(TensorDictSequential):
                         reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                         latent_head: str | os.PathLike | None = None,
                         clearance_head: str | os.PathLike | None = None, prior: str | os.PathLike | None = None,
-                        free_space_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
+                        free_space_head: str | os.PathLike | None = None,
+                        people_space_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The policy from a transition checkpoint (``recipes/train_world_model.py`` output).
 
         Args:
@@ -193,6 +220,9 @@ class MPCPolicy(TensorDictSequential):
             free_space_head: directory of a :class:`~cstwm_torchrl.world_model.latent_head.FreeSpaceHead` trained on
                 this codec's latents, which an objective with the seen-obstacle term needs: it reads the real view's
                 free space for the :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`.
+            people_space_head: directory of a people-space head (``recipes/train_free_space_head.py --label
+                people_space``) trained on this codec's latents, which an objective with ``people_memory`` > 0
+                needs: it reads where the real view shows people, for the same memory.
             **planner_options: :class:`~cstwm_torchrl.planning.cem.PlannerConfig` fields that replace
                 ``planner``'s (``seed=``, ``rate_limit=``, ``covariance=`` ...).
         """
@@ -209,15 +239,15 @@ class MPCPolicy(TensorDictSequential):
                 LatentClearance(head), in_keys=["latent"], out_keys=["clearance", "target_offset"]))
         cem = TrackingCEMPlanner.from_world_model(model, planner, reward=TrackingReward(reward, transition.robot),
                                           readout=readout, **planner_options)
-        detector, codec, free_space = load_view_modules(detector, codec, free_space_head, device)
-        return cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
+        detector, codec, *heads = load_view_modules(detector, codec, free_space_head, device, people_space_head)
+        return cls(detector, codec, cem, prior_module(cem, prior, device), *heads)
 
     @classmethod
     def on_simulator(cls, robot, planner: PlannerConfig | PlannerBudget | str = DEFAULT_BUDGET,
                      detector: str | EvidenceDetector = "learned", codec: str | os.PathLike = SHIPPED_CODEC,
                      reward: RewardConfig = RewardConfig(), device: str | torch.device = "cpu",
                      prior: str | os.PathLike | None = None, free_space_head: str | os.PathLike | None = None,
-                     **planner_options) -> "MPCPolicy":
+                     people_space_head: str | os.PathLike | None = None, **planner_options) -> "MPCPolicy":
         """The same chain with the simulator as the planner's world model (privileged: ``sim-cem``).
 
         The planner is a :class:`~cstwm_torchrl.planning.simulator_cem.SimulatorCEMPlanner`: it executes its
@@ -228,13 +258,13 @@ class MPCPolicy(TensorDictSequential):
 
         Args:
             robot: the task's platform (:class:`~cstwm_envs.robot.RobotConfig`).
-            planner, detector, codec, reward, device, prior, free_space_head, **planner_options: as
-                :meth:`from_checkpoint`.
+            planner, detector, codec, reward, device, prior, free_space_head, people_space_head, **planner_options:
+                as :meth:`from_checkpoint`.
         """
-        detector, codec, free_space = load_view_modules(detector, codec, free_space_head, device)
+        detector, codec, *heads = load_view_modules(detector, codec, free_space_head, device, people_space_head)
         cem = SimulatorCEMPlanner(detector, TrackingReward(reward, robot), planner,
                                   latent_shape=codec.config.latent_shape, **planner_options)
-        policy = cls(detector, codec, cem, prior_module(cem, prior, device), free_space)
+        policy = cls(detector, codec, cem, prior_module(cem, prior, device), *heads)
         policy.name = "sim-cem"
         return policy
 

@@ -136,6 +136,9 @@ class RewardConfig:
             the views of the last ``seen_memory`` seconds saw free (beyond the paper; 0: off). Needs a
             free-space head.
         unseen_margin: m_u in metres, how far outside the seen free space the term reaches lambda_u (> 0).
+        people_memory: seconds a person point of the seen-obstacle term is remembered: the points where a
+            people-space head read a person on the real views (beyond the paper; 0: people are not read; > 0
+            needs ``seen_weight`` > 0 and a people-space head). People move, so it is shorter than ``seen_memory``.
 
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
@@ -168,6 +171,7 @@ class RewardConfig:
     seen_memory: float = 4.0
     unseen_weight: float = 0.0
     unseen_margin: float = 0.3
+    people_memory: float = 0.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -187,6 +191,9 @@ class RewardConfig:
             raise ValueError("RewardConfig.belief_coast moves a hidden target's point, which the pursuit term chases, "
                              "along its fitted velocity; it needs pursuit_weight > 0 and belief_velocity_window > 0 (the "
                              "seconds the velocity is fitted to), or leave it at 0")
+        if self.people_memory > 0 and self.seen_weight == 0:
+            raise ValueError("RewardConfig.people_memory adds the people a people-space head sees to the seen-obstacle "
+                             "term's points; it needs seen_weight > 0, or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory",
@@ -229,7 +236,7 @@ class RewardConfig:
 
     @staticmethod
     def optional_steps(seconds: float, robot: RobotConfig) -> int:
-        """A setting that is off at 0 (``belief_velocity_window``, ``belief_coast``) in control steps of
+        """A setting that is off at 0 (``belief_velocity_window``, ``belief_coast``, ``people_memory``) in control steps of
         ``robot``: 0 stays 0 (off), any other value is :meth:`memory_steps`'."""
         return RewardConfig.memory_steps(seconds, robot) if seconds > 0 else 0
 
@@ -261,7 +268,7 @@ LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (), "belief_coast": (),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
                "seen_weight": ("seen_margin", "seen_memory"),
-               "unseen_weight": ("unseen_margin", "seen_memory")}
+               "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": ()}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,

@@ -126,6 +126,9 @@ class LatentClearanceHead(LatentEvidenceHead):
 
 # the free-space head on the shipped cpu VAE's latents (`make free-space-head`); provenance.json beside it
 SHIPPED_FREE_SPACE_HEAD = SHIPPED_CHECKPOINTS / "free_space_head_cpu"
+SHIPPED_PEOPLE_SPACE_HEAD = SHIPPED_CHECKPOINTS / "people_space_head_cpu"
+# what a FreeSpaceHead reads along its columns: the label it learns (cstwm_torchrl.data.datasets)
+FREE_SPACE_LABELS = {"free_space": "the first static obstacle", "people_space": "the first person"}
 FREE_SPACE_RAYS = 8       # image columns of the free-space label and head (the latent's 16, two each at cpu)
 FREE_SPACE_RANGE = 2.0    # m: their cap (the memory keeps nearer obstacles only)
 
@@ -135,24 +138,31 @@ class FreeSpaceHeadConfig(LatentHeadConfig):
     """Sizes of :class:`FreeSpaceHead`: :class:`LatentHeadConfig`'s, and
 
     Args:
-        rays: image columns it reads the free space of (its labels', ``labels/free_space.json``).
+        rays: image columns it reads the free space of (its labels', ``labels/LABEL.json``).
         max_range: the labels' cap, metres (> 0): the largest distance it reads.
+        label: what it reads the distance to (:data:`FREE_SPACE_LABELS`): ``"free_space"``, the first static
+            obstacle (:func:`~cstwm_torchrl.data.datasets.free_space`), or ``"people_space"``, the first
+            person (:func:`~cstwm_torchrl.data.datasets.people_space`).
     """
 
     rays: int = FREE_SPACE_RAYS
     max_range: float = FREE_SPACE_RANGE
+    label: str = "free_space"
 
     def __post_init__(self):
         super().__post_init__()
         if not (isinstance(self.rays, int) and self.rays >= 1) or not self.max_range > 0:
             raise ValueError(f"rays must be a positive int and max_range > 0, got {self.rays!r} and {self.max_range!r}")
+        if self.label not in FREE_SPACE_LABELS:
+            raise ValueError(f"label must be one of {sorted(FREE_SPACE_LABELS)}, got {self.label!r}")
 
 
 class FreeSpaceHead(LatentEvidenceHead):
     """The free space in view (beyond the paper): latents [B, C, h, w] -> [B, rays], the distance (m, in
     [0, max_range]) from the robot's centre to the first obstacle along the bearing of each of ``rays``
     image columns, left to right (:func:`~cstwm_torchrl.data.datasets.free_space`, whose geometric labels
-    it learns, ``recipes/train_free_space_head.py``). The network of :class:`LatentEvidenceHead`, but its
+    it learns, ``recipes/train_free_space_head.py``); with ``config.label="people_space"``, to the first
+    person (:func:`~cstwm_torchrl.data.datasets.people_space`). The network of :class:`LatentEvidenceHead`, but its
     features are pooled over the image's height only, so that each column keeps its place; a sigmoid
     scaled to ``max_range``. :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` turns its readings
     of the real views into remembered obstacle points.
