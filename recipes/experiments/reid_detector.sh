@@ -16,8 +16,9 @@ REID_OUT=${REID_OUT:-results/benchmark_evt_reid}           # the record store, r
 REFERENCE=${REFERENCE:-results/benchmark_evt}              # the same episodes read by the plain learned detector
 MODEL=student=cstwm_torchrl/checkpoints/cstwm_cpu_student@cpu-distilled
 OBJECTIVE=tracking,pursuit_weight=1,blocked_weight=1,range_weight=1,target_scale=0.3,seen_weight=1,unseen_weight=0.5
-PLANNERS=${PLANNERS:-$MODEL:$OBJECTIVE}                    # UNSEEN of benchmark_evt.sh
-PLANNER_PROTOCOLS=${PLANNER_PROTOCOLS:-standard long_occlusion}
+PEOPLE=$MODEL:$OBJECTIVE,people_memory=1                   # and the people its camera saw (docs/planning.md, val)
+PLANNERS=${PLANNERS:-$MODEL:$OBJECTIVE $PEOPLE}            # UNSEEN of benchmark_evt.sh, then PEOPLE
+PLANNER_PROTOCOLS=${PLANNER_PROTOCOLS:-standard distractor_crossing long_occlusion short_occlusion out_of_view}
 CEILING=${CEILING:-sim-cem:$OBJECTIVE,clearance_weight=2}  # CEM on the simulator, the same objective + privileged clearance
 CEILING_PROTOCOLS=${CEILING_PROTOCOLS:-standard}
 
