@@ -40,7 +40,7 @@ from cstwm_torchrl.data.datasets import ADDED_LABELS, provenance, read_rows
 from cstwm_torchrl.data.detectors import auroc
 from cstwm_torchrl.files import read_json, write_json
 from cstwm_torchrl.training import TrainingConfig, augment_latents, fit
-from cstwm_torchrl.world_model.latent_head import FREE_SPACE_LABELS, FreeSpaceHead, FreeSpaceHeadConfig
+from cstwm_torchrl.world_model.latent_head import FreeSpaceHead, FreeSpaceHeadConfig
 
 NEAR = 1.0  # m: the near columns of the MAE and the AUROC
 
@@ -59,8 +59,7 @@ class Args(TrainingConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.label not in FREE_SPACE_LABELS:
-            raise ValueError(f"--label must be one of {sorted(FREE_SPACE_LABELS)}, got {self.label!r}")
+        FreeSpaceHeadConfig(label=self.label)  # the head's config checks the label, before any data is read
 
 
 def label_settings(paths, label: str = "free_space") -> tuple[int, float]:

@@ -166,7 +166,7 @@ def test_an_objective_reads_people_only_with_the_seen_term_and_a_people_space_he
 
 def test_the_head_recipe_trains_the_head_its_label_names(recipe, tmp_path):
     train_head = recipe("train_free_space_head")
-    with pytest.raises(ValueError, match="--label must be one of"):
+    with pytest.raises(ValueError, match="label must be one of"):
         train_head.Args(train=[tmp_path], val=[tmp_path], out=tmp_path / "head", label="walls")
     with pytest.raises(ValueError, match="no people_space label: run `cstwm people-space-labels"):
         train_head.label_settings([tmp_path], "people_space")

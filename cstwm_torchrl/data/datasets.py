@@ -712,7 +712,8 @@ def add_clearance_labels(path: str | os.PathLike, progress: bool = True, toleran
         if "clearance" in rows.keys():
             raise ValueError(f"{path} already has the clearance label")
         label, error = torch.zeros(len(rows), 1), 0.0
-        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance, "clearance", progress):
+        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance, "clearance",
+                                                                 progress):
             label[index, 0] = torch.as_tensor(replay["clearance"], dtype=torch.float32)[step]
             error = max(error, departure)
         return _write_added_label(path, "clearance", label, {"max_odometry_departure": error})

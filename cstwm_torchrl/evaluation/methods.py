@@ -49,7 +49,8 @@ from cstwm_torchrl.planning.cem import DEFAULT_BUDGET, PlannerConfig
 from cstwm_torchrl.planning.mpc import MPCPolicy
 from cstwm_torchrl.planning.objective import DEFAULT_OBJECTIVE, RewardConfig
 from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
-from cstwm_torchrl.world_model.latent_head import SHIPPED_CLEARANCE_HEAD, SHIPPED_FREE_SPACE_HEAD, SHIPPED_PEOPLE_SPACE_HEAD
+from cstwm_torchrl.world_model.latent_head import (SHIPPED_CLEARANCE_HEAD, SHIPPED_FREE_SPACE_HEAD,
+                                                  SHIPPED_PEOPLE_SPACE_HEAD)
 from cstwm_torchrl.world_model.transition import SHIPPED_WORLD_MODEL
 
 

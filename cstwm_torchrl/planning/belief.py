@@ -394,12 +394,12 @@ class SeenPeopleMemory(SeenObstacleMemory):
         super().__init__(head, robot, memory, slots, keep_range)
 
     @torch.no_grad()
-    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor) -> torch.Tensor:
         batch, flat, distance = read_free_space(self, latent, pose)
         b, rays = distance.shape
-        if target_box is None or target_box.shape[-1] != 4 or target_box.shape[:-1] != pose.shape[:-1]:
-            raise ValueError(f"SeenPeopleMemory needs target_box [*B, 4] with pose's batch shape {tuple(pose.shape[:-1])}, "
-                             f"got {None if target_box is None else tuple(target_box.shape)}")
+        if target_box.shape[-1] != 4 or target_box.shape[:-1] != pose.shape[:-1]:
+            raise ValueError(f"SeenPeopleMemory needs target_box [*B, 4] with pose's batch shape "
+                             f"{tuple(pose.shape[:-1])}, got {tuple(target_box.shape)}")
         box = target_box.reshape(b, 4).to(flat)
         left = torch.arange(rays, device=flat.device, dtype=flat.dtype) / rays  # column k spans [k, k + 1] / R
         covered = (box[:, :1] >= 0) & (box[:, 2:3] > left) & (box[:, :1] < left + 1 / rays)

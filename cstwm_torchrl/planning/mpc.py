@@ -16,8 +16,9 @@ simulator env of :func:`~cstwm_torchrl.make_env` (batch () or a ``ParallelEnv``'
    seen-obstacle term on, a :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory` reads ``latent`` and
    ``pose`` with a free-space head and writes ``seen_obstacles``, where the camera saw obstacles recently (with
    ``people_memory`` > 0 also where a people-space head saw people, but in the columns of the target's
-   ``evidence_box``: :class:`~cstwm_torchrl.planning.belief.SeenPeopleMemory`); with its unseen-space term on, a :class:`~cstwm_torchrl.planning.belief.SeenViewMemory` reads the same and writes
-   ``seen_views``, the recent views and the space they saw free;
+   ``evidence_box``: :class:`~cstwm_torchrl.planning.belief.SeenPeopleMemory`); with its unseen-space term on,
+   a :class:`~cstwm_torchrl.planning.belief.SeenViewMemory` reads the same and writes ``seen_views``, the recent
+   views and the space they saw free;
 5. the :class:`~cstwm_torchrl.planning.cem.TrackingCEMPlanner` reads ``latent``, ``evidence``, ``pose``
    (the env's odometry, x_0) and ``prev_action`` and writes ``action`` with the chosen
    sequence ``plan_actions`` [*B, T, 3], its imagined evidence ``plan_evidence`` [*B, T, 2]
@@ -117,7 +118,7 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
     ``blocked_planes``, ``seen_obstacles``, ``seen_views``), with its
     :class:`~cstwm_torchrl.planning.objective.TrackingReward`'s memories and robot; ``seen_obstacles`` and
     ``seen_views`` need ``free_space_head``, and ``seen_obstacles`` of an objective with ``people_memory`` > 0
-    ``people_space_head`` too (its person points, :class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`)."""
+    ``people_space_head`` too (its person points, :class:`~cstwm_torchrl.planning.belief.SeenPeopleMemory`)."""
     if not planner.carried_keys:
         return []
     if set(FREE_SPACE_MEMORIES) & set(planner.carried_keys) and free_space_head is None:
@@ -135,7 +136,8 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
     def seen_obstacles():
         people = None if people_space_head is None else SeenPeopleMemory(
             people_space_head, robot, config.memory_steps(config.people_memory, robot))
-        memory = SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot), people=people)
+        memory = SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot),
+                                    people=people)
         # with people, the target's box too: its columns add no person point
         return TensorDictModule(memory, in_keys=["latent", "pose", *(["evidence_box"] if people else [])],
                                 out_keys=["seen_obstacles"])

@@ -236,8 +236,8 @@ class RewardConfig:
 
     @staticmethod
     def optional_steps(seconds: float, robot: RobotConfig) -> int:
-        """A setting that is off at 0 (``belief_velocity_window``, ``belief_coast``, ``people_memory``) in control steps of
-        ``robot``: 0 stays 0 (off), any other value is :meth:`memory_steps`'."""
+        """A setting that is off at 0 (``belief_velocity_window``, ``belief_coast``, ``people_memory``) in control
+        steps of ``robot``: 0 stays 0 (off), any other value is :meth:`memory_steps`'."""
         return RewardConfig.memory_steps(seconds, robot) if seconds > 0 else 0
 
     def to_dict(self) -> dict:
