@@ -121,25 +121,28 @@ def test_plan_panel_draws_one_column_per_imagined_step():
         draw_plan_panel(np.zeros((3, 3)), height=64)
 
 
-def test_a_world_model_planner_with_the_seen_term_remembers_what_the_shipped_head_reads(cpu_checkpoint):
+def test_a_world_model_planner_with_the_seen_term_remembers_what_the_shipped_heads_read(cpu_checkpoint):
     from cstwm_torchrl import make_env
-    from cstwm_torchrl.planning.belief import SEEN_SLOTS, SeenObstacleMemory
+    from cstwm_torchrl.planning.belief import SeenObstacleMemory
     from cstwm_torchrl.planning.mpc import MPCPolicy
     from cstwm_torchrl.planning.objective import RewardConfig
-    from cstwm_torchrl.world_model.latent_head import SHIPPED_FREE_SPACE_HEAD
+    from cstwm_torchrl.world_model.latent_head import SHIPPED_FREE_SPACE_HEAD, SHIPPED_PEOPLE_SPACE_HEAD
 
-    reward = RewardConfig.parse("paper,seen_weight=1")
+    reward = RewardConfig.parse("paper,seen_weight=1,seen_memory=2,people_memory=1")
     with pytest.raises(ValueError, match="need a free-space head"):
         MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward)
     policy = MPCPolicy.from_checkpoint(cpu_checkpoint, TINY_BUDGET, reward=reward,
-                                       free_space_head=SHIPPED_FREE_SPACE_HEAD)
+                                       free_space_head=SHIPPED_FREE_SPACE_HEAD,
+                                       people_space_head=SHIPPED_PEOPLE_SPACE_HEAD)
     [memory] = policy.memories
     assert isinstance(memory, SeenObstacleMemory) and policy.planner.carried_keys == ("seen_obstacles",)
+    # 2 s of obstacle points, then 1 s of person points, 8 columns a step: the planner's env is sized to it
+    assert memory.entry_shape == (10 * 8 + 5 * 8, 3) == tuple(policy.planner.env.state_spec["seen_obstacles"].shape)
     env = make_env("apartment", "val", episode_seeds=[0], max_episode_steps=10)
     td = env.rollout(3, policy)
     env.close()
     points = td["seen_obstacles"]
-    assert points.shape == (3, SEEN_SLOTS, 3) and torch.isfinite(td["plan_return"]).all()
+    assert points.shape == (3, *memory.entry_shape) and torch.isfinite(td["plan_return"]).all()
     # what one step saw is still there, where it was, two steps later (the points are in the odometry frame)
     torch.testing.assert_close(points[2, 16:24], points[0, :8])
     policy.reset()

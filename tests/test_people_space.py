@@ -152,7 +152,17 @@ def test_an_objective_reads_people_only_with_the_seen_term_and_a_people_space_he
     assert module.module.people.memory == 2 and module.module.memory == 5  # 0.4 s and 1 s of 0.2 s steps
     assert module.in_keys == ["latent", "pose", "evidence_box"]
     out = module(TensorDict(latent=torch.zeros(4, 16, 16), pose=torch.zeros(3), evidence_box=NO_TARGET))
-    assert out["seen_obstacles"].shape == (5 * 8 + 2 * 8, 3)
+    assert out["seen_obstacles"].shape == (5 * 8 + 2 * 8, 3) == module.module.entry_shape
+    # the planner's env carries the default 4 s of obstacle points until it is sized to the memory
+    state = TensorDict(latent=torch.zeros(1, 1, 1), evidence=torch.zeros(2), pose=torch.zeros(3),
+                       prev_action=torch.zeros(3), seen_obstacles=out["seen_obstacles"])
+    with pytest.raises(ValueError, match=r"'seen_obstacles' is \[\*B, 56, 3\] but the planner's env carries "
+                                         r"\[\*B, 160, 3\]: size it"):
+        planner(state.clone())
+    planner.env.size_memories({"seen_obstacles": module.module.entry_shape})
+    assert planner(state)["action"].shape == (3,)
+    with pytest.raises(KeyError, match="not memories this env carries"):
+        planner.env.size_memories({"seen_views": (20, 12)})
 
     from cstwm_torchrl.world_model.codec import SHIPPED_CODEC
 

@@ -360,7 +360,9 @@ def test_the_blocked_term_keeps_the_planner_off_the_wall_it_just_met():
                         torch.tensor([1.0, 0.0, 0.0]))
     state.set("blocked_planes", torch.tensor([[0.0, 0.0, 1.0, 0.0, 1.0]]))
     for seed in range(3):
-        out = pursuit_planner(RewardConfig.preset("paper", blocked_weight=1.0), seed)(state.clone())
+        planner = pursuit_planner(RewardConfig.preset("paper", blocked_weight=1.0), seed)
+        planner.env.size_memories({"blocked_planes": (1, 5)})  # one remembered wall, not the default 4 slots
+        out = planner(state.clone())
         final = state["pose"]
         for action in out["plan_actions"]:
             final = Kinematics(ROBOT)(final, action)[0]

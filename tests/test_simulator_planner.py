@@ -79,6 +79,7 @@ def test_plan_return_is_the_objective_of_the_plan_executed_for_real(memories):
     planes = torch.tensor([[td["pose"][0] + 0.1, td["pose"][1], 1.0, 0.0, 1.0]])  # a remembered wall just ahead
     if memories:
         state.update({"target_belief": belief, "blocked_planes": planes})
+        planner.env.size_memories({"blocked_planes": planes.shape})  # one remembered wall, not the default 4 slots
     out = planner(state)
     plan = out["plan_actions"]
     assert plan.shape == (3, 3) and out["plan_evidence"].shape == (3, 2)

@@ -118,6 +118,11 @@ class TargetBelief(nn.Module):
         self.gate_step, self.gate_speed = robot.dt * gate_speed, gate_speed
         self.reset()
 
+    @property
+    def entry_shape(self) -> tuple[int, ...]:
+        """The shape of each ``target_belief`` row it writes, after the batch: (6,)."""
+        return (len(BELIEF_FIELDS),)
+
     def reset(self) -> None:
         """Forget the target (an episode starts)."""
         self.point = None   # [B, 2] g in the odometry frame
@@ -240,6 +245,11 @@ class BlockedMotionMemory(nn.Module):
         self.dt, self.memory, self.slots, self.tolerance = robot.dt, memory, slots, tolerance
         self.reset()
 
+    @property
+    def entry_shape(self) -> tuple[int, ...]:
+        """The shape of the ``blocked_planes`` entry it writes, after the batch: (slots, 5)."""
+        return (self.slots, 5)
+
     def reset(self) -> None:
         """Forget every half-plane and the last pose (an episode starts)."""
         self.last_pose = None  # [B, 3]
@@ -342,6 +352,12 @@ class SeenObstacleMemory(nn.Module):
                              persistent=False)
         self.reset()
 
+    @property
+    def entry_shape(self) -> tuple[int, ...]:
+        """The shape of the ``seen_obstacles`` entry it writes, after the batch: (K, 3), K = ``slots`` plus the
+        people memory's."""
+        return (self.slots + (0 if self.people is None else self.people.slots), 3)
+
     def reset(self) -> None:
         """Forget every point (an episode starts)."""
         self.points = None  # [B, slots, 2]
@@ -437,6 +453,11 @@ class SeenViewMemory(nn.Module):
             raise ValueError(f"SeenViewMemory needs memory >= 1 (an int), got {memory!r}")
         self.head, self.memory = head, memory
         self.reset()
+
+    @property
+    def entry_shape(self) -> tuple[int, ...]:
+        """The shape of the ``seen_views`` entry it writes, after the batch: (memory, 4 + rays)."""
+        return (self.memory, len(VIEW_FIELDS) + self.head.config.rays)
 
     def reset(self) -> None:
         """Forget every view (an episode starts)."""

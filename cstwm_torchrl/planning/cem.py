@@ -415,6 +415,12 @@ class TrackingCEMPlanner(MPCPlannerBase):
         if missing:
             raise KeyError(f"the planner's objective reads {missing} from the start state, which has none "
                            f"(MPCPolicy writes them with the memories of cstwm_torchrl.planning.belief)")
+        for key in self.carried_keys:
+            shape, expected = tuple(tensordict.get(key).shape[tensordict.batch_dims:]), self.env.state_spec[key].shape
+            if shape != tuple(expected):
+                raise ValueError(f"the start state's {key!r} is [*B, {', '.join(map(str, shape))}] but the planner's "
+                                 f"env carries [*B, {', '.join(map(str, expected))}]: size it to the memory that "
+                                 f"writes it, env.size_memories({{{key!r}: memory.entry_shape}}) (MPCPolicy does)")
         state = tensordict.select(*STATE_KEYS, *self.carried_keys)
         unbatched = tensordict.batch_dims == 0
         if unbatched:

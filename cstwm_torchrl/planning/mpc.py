@@ -187,6 +187,7 @@ class MPCPolicy(TensorDictSequential):
                              + ("give a prior module" if prior is None else "a prior module is not used"))
         encoder = TensorDictModule(ViewEncoder(codec), in_keys=["rgb"], out_keys=["latent"])
         memories = memory_modules(planner, free_space_head, people_space_head)
+        planner.env.size_memories({key: m.module.entry_shape for key, m in zip(planner.carried_keys, memories)})
         super().__init__(detector, encoder, *([] if prior is None else [prior]), *memories, planner)
         self.planner, self.memories = planner, [m.module for m in memories]
         self.plan_evidence = None  # the last plan's imagined evidence [T, 2] (videos)

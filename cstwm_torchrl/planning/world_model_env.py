@@ -506,7 +506,8 @@ class ImaginedTrackingEnv(WorldModelEnv):
             and an 8-column head; it is ``seen_memory / dt`` x the head's columns).
         seen_views: V of the ``seen_views`` [V, 4 + R] entry, for an objective with the unseen-space term
             (default: :class:`~cstwm_torchrl.planning.belief.SeenViewMemory`'s at the default ``seen_memory``,
-            ``seen_memory / dt``).
+            ``seen_memory / dt``). :meth:`size_memories` resizes these entries to the memories that write them
+            (``MPCPolicy`` does).
 
     ``env.world_model`` is the ``WorldModel``'s ``step_module``, as in ``WorldModelEnv``
     (:func:`imagine_candidates` drives it); :attr:`full_model` is the whole ``WorldModel``,
@@ -592,6 +593,28 @@ class ImaginedTrackingEnv(WorldModelEnv):
         model = tracking_world_model(world_model, codec, detector, sampling_steps, use_cache, reward, readout, seed,
                                      common_noise, decoder)
         return cls(model, world_model.config.latent_shape, world_model.transition.robot, device)
+
+    def size_memories(self, shapes: dict[str, tuple[int, ...]]) -> None:
+        """Size the specs of carried memories to what their memory modules write.
+
+        The specs built at construction assume the objective's default memory lengths and an 8-column
+        free-space head (``blocked_slots``, ``seen_slots``, ``seen_views``); a longer memory, another head or
+        the people memory writes other shapes, which the planner refuses until they are sized here.
+
+        Args:
+            shapes: ``{key: shape after the batch}`` for keys of :attr:`carried_keys`, e.g. a memory's
+                ``entry_shape`` (:class:`~cstwm_torchrl.planning.belief.SeenObstacleMemory`'s ...).
+
+        Example:
+            >>> env.size_memories({"seen_obstacles": memory.entry_shape})   # (200, 3) with 1 s of people
+        """
+        unknown = sorted(set(shapes) - set(self.carried_keys))
+        if unknown:
+            raise KeyError(f"{unknown} are not memories this env carries (its carried_keys: {list(self.carried_keys)})")
+        state, observation = self.state_spec.clone(), self.observation_spec.clone()  # the env's specs are locked
+        for key, shape in shapes.items():
+            state[key] = observation[key] = Unbounded(tuple(shape), device=self.device)
+        self.state_spec, self.observation_spec = state, observation
 
     @property
     def full_model(self) -> WorldModel:
