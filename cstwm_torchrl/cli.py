@@ -9,6 +9,7 @@
     cstwm people-space-labels data/wm/hall_walls/train  # the people in view of every row, from a replay
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
     cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
+    cstwm contacts results/benchmark_evt_reid --methods pid bc   # what cut the robot's moves: walls or people
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
@@ -46,6 +47,11 @@ expert's command drawn independently of the target), in contact and near an obst
 of action and next evidence (:func:`~cstwm_torchrl.data.datasets.action_evidence_correlation`: its largest
 |r|, and r of omega with the next box's offset and of vx with the next H_area). ``--out FILE.md`` also
 writes it there, with every summary in ``FILE.json``.
+
+``contacts`` replays recorded episodes in their planar worlds, from the actions the record kept (a planner's
+states file, or the trace), and tells each cut move apart by what the robot met: a static obstacle, or a person
+in view at that step, seen within the last 1 s or 4 s, or not seen (:mod:`cstwm_torchrl.evaluation.contacts`);
+each replay must retrace its record's contact flags and distances. ``--out FILE.md`` also writes the table there and the counts to ``FILE.json``.
 """
 
 from __future__ import annotations
@@ -267,12 +273,42 @@ class DataSummary:
         return 0
 
 
+@dataclass
+class Contacts:
+    """What cut the robot's moves in recorded benchmark episodes: walls or people, seen or not."""
+
+    results: tyro.conf.Positional[Path]
+    """A benchmark results directory."""
+    methods: tuple[str, ...] = ()
+    """Method labels (default: every method of its config.json with an episode that kept its actions)."""
+    out: Path | None = None
+    """Also write the markdown here (and the counts beside it, as .json)."""
+
+    def run(self) -> int:
+        from cstwm_torchrl.evaluation.contacts import contact_table, labels_with_actions, recorded_contacts
+        from cstwm_torchrl.files import write_json, write_text
+
+        try:
+            counts = recorded_contacts(self.results, list(self.methods) or labels_with_actions(self.results))
+        except ValueError as error:
+            raise SystemExit(f"cstwm contacts: {error}") from None
+        text = (f"# What cut the robot's moves in {self.results}\n\nThe episodes that kept their actions, replayed "
+                "in their planar worlds (`cstwm contacts`, cstwm_torchrl.evaluation.contacts): each cut move by what "
+                "the robot met. A person is a distractor (in slide mode the target does not block); in view: in the "
+                "camera's field of view within 2 m.\n\n" + contact_table(counts) + "\n")
+        print(text)
+        if self.out is not None:
+            write_text(self.out, text)
+            write_json(self.out.with_suffix(".json"), {"results": str(self.results), "contacts": counts})
+        return 0
+
+
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
                                                     "clearance-labels": ClearanceLabels,
                                                     "free-space-labels": FreeSpaceLabels,
                                                     "people-space-labels": PeopleSpaceLabels, "paired": Paired,
-                                                    "data-summary": DataSummary},
+                                                    "data-summary": DataSummary, "contacts": Contacts},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()
 
