@@ -32,6 +32,7 @@ from cstwm_envs import TaskConfig
 from cstwm_envs.robot import RobotConfig
 from cstwm_envs.task import generate_episode
 from cstwm_envs.world import HUMAN_RADIUS
+from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, config_labels
 from cstwm_torchrl.files import load_tensors, read_json
 
 WINDOWS = (1.0, 4.0)  # s: how long before a contact the person may have been seen
@@ -75,7 +76,7 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
         raise ValueError(f"windows must be increasing seconds > 0, got {windows!r}")
     task = TaskConfig(scene_family=record["family"], split=record["split"], protocol=record["protocol"],
                       num_distractors=config["num_distractors"], max_episode_steps=config["max_steps"],
-                      contact=config.get("contact", "stop"))
+                      contact={**SETTINGS_BEFORE_THEY_WERE_KEPT, **config}["contact"])
     _, scene, spec = generate_episode(task, robot, record["seed"], record["scene_seed"])
     world = spec.world(scene, robot)
     world.contact_mode = task.contact
@@ -120,8 +121,6 @@ def recorded_actions(path: Path) -> tuple[np.ndarray, float] | None:
 
 def labels_with_actions(out: str | os.PathLike) -> list[str]:
     """The method labels of ``out``'s ``config.json`` with an episode that kept its actions, in its order."""
-    from cstwm_torchrl.evaluation.records import config_labels
-
     return [label for label in config_labels(read_json(Path(out) / "config.json"))
             if any(recorded_actions(p) is not None for p in (Path(out) / "episodes" / label).glob("*/seed_*.json"))]
 
