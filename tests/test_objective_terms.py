@@ -1,6 +1,6 @@
 """The objective's terms beyond the paper: the robot's clearance (labels from the scene geometry, the
-clearance term) and the target's centring; the named objectives; and a planner that the clearance
-term turns away from a wall in a hand-built state."""
+clearance term), the target's centring and the blind motion; the named objectives; and planners that the
+clearance term turns away from a wall and the blind-motion term keeps from backing blind, in hand-built states."""
 
 import numpy as np
 import pytest
@@ -205,3 +205,41 @@ def test_the_reward_module_reads_its_in_keys_in_order_whichever_terms_are_on():
         torch.testing.assert_close(module(state.clone())["reward"][:, 0], expected)
     with pytest.raises(ValueError, match="6 inputs were given"):
         TrackingReward(RewardConfig.preset("tracking"))(*[state[k] for k in reward.in_keys])
+
+
+def test_the_blind_cost_is_the_part_of_the_move_outside_the_cameras_view():
+    v = ROBOT.v_max
+    s = v / np.sqrt(2)
+    actions = torch.tensor([[v, 0.0, 0.0], [s, s, 1.0], [0.0, v, 0.0], [-s, s, 0.0], [-0.6, 0.0, 0.0],
+                            [0.0, -0.6, -1.0], [0.0, 0.0, 1.2]])
+    reward = TrackingReward(RewardConfig.preset("paper", blind_weight=2.0), ROBOT)
+    # ahead and at the view's 45-degree edge: nothing; a strafe: sin 45 of it; beyond 135 degrees or back: all
+    torch.testing.assert_close(reward.blind_cost(actions),
+                               torch.tensor([0.0, 0.0, np.sin(np.pi / 4), 1.0, 0.5, 0.5 * np.sin(np.pi / 4), 0.0]))
+    evidence = torch.tensor([[1.0, TASK_TARGET_SCALE ** 2]]).expand(7, 2)
+    base = TrackingReward(RewardConfig.preset("paper"), ROBOT)(evidence, actions, actions, torch.zeros(7))
+    got = reward(evidence, actions, actions, torch.zeros(7)) - base
+    torch.testing.assert_close(got[:, 0], -2.0 * reward.blind_cost(actions))
+    # an objective without it keeps its digest (the committed records of earlier objectives stay valid)
+    assert "blind_weight" not in RewardConfig.preset("tracking").digest_dict()
+
+
+def test_the_blind_term_keeps_the_planner_from_backing_away_blind():
+    # the target detected 0.5 m ahead, far inside the following distance: the range term asks to back away
+    belief = torch.tensor([0.5, 0.0, 0.0, 0.0, 0.0, 1.0])
+    state = start_state(torch.zeros(1, 1, 1), torch.tensor([1.0, TASK_TARGET_SCALE ** 2]), torch.zeros(3),
+                        torch.zeros(3))
+    state.set("target_belief", belief)
+
+    def blind_metres(config, seed):
+        env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(ROBOT, TrackingReward(config, ROBOT))),
+                                  (1, 1, 1), ROBOT)
+        planner = TrackingCEMPlanner(env, PlannerBudget(horizon=4, candidates=64, elites=8, iterations=3), seed=seed)
+        actions = planner(state.clone())["plan_actions"]
+        return float(TrackingReward(config, ROBOT).blind_cost(actions).sum() * ROBOT.v_max * ROBOT.dt)
+
+    config = RewardConfig.preset("paper", range_weight=1.0)
+    for seed in range(3):
+        # metres commanded outside the view over the horizon: it backs blind without the term, hardly with it
+        assert blind_metres(config, seed) > 0.3
+        assert blind_metres(RewardConfig.preset("paper", range_weight=1.0, blind_weight=2.0), seed) < 0.05

@@ -14,8 +14,8 @@ wording "the proxy is not a distance to obstacles"). Summed over t = 0..T-1 this
 paper's score of a candidate sequence. The limits come from the task's
 :class:`~cstwm_envs.robot.RobotConfig`; the weights and alpha default to the paper's.
 
-Six terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
-objective, :data:`OBJECTIVES`):
+Seven terms beyond the paper, each zero unless its weight is set (none is in the ``paper``
+objective, :data:`OBJECTIVES`), and the unseen-space term below:
 
     - lambda_clr max(0, d_margin - c_{t+1}) / d_margin        (clearance)
     - beta_ctr H_vis |u_{t+1}|                                 (centring)
@@ -23,6 +23,7 @@ objective, :data:`OBJECTIVES`):
     - beta_rng s [| |p_{t+1} - g| - r* | + (1 - cos phi_{t+1}) / 2]    (range)
     - lambda_blk sum_j a_j 1[|p_{t+1} - q_j| < R] max(0, n_j . (p_{t+1} - q_j) + m) / m   (blocked motion)
     - lambda_seen max(0, m_s - (min_k |p_{t+1} - s_k| - rho)) / m_s                     (seen obstacles)
+    - lambda_blind |v_t - P_view(v_t)| / v_max                                           (blind motion)
 
 c_{t+1} is the robot disc's clearance (m) in the next state, its signed distance to the nearest
 obstacle or person (:meth:`cstwm_envs.world.PlanarWorld.clearance`): the term is lambda_clr at a
@@ -58,7 +59,11 @@ view v lies e_v = r sin(min(o, pi / 2)) + max(0, r cos(min(o, pi / 2)) - (d_k - 
 (o = max(0, |beta| - fov / 2) the angle beyond the camera's edge, k the column at beta clamped into the
 view), and r from p_v; e = min_v min(r, e_v), and the pose costs lambda_u min(1, e / m_u)
 (``unseen_weight``, ``unseen_margin``): backing or strafing into space no recent view showed costs, moving
-within it does not. The reward module's
+within it does not. The blind-motion term needs no memory: v_t = (v_x, v_y) is the commanded translation
+in the robot's frame and P_view its projection onto the cone the camera sees (|bearing| <= fov / 2), so a
+move ahead within the view costs nothing, a strafe at 90 degrees |v_t| sin(45 deg) and a move back |v_t|
+(each over v_max, times lambda_blind): the robot moves where it looks unless the rest of the objective pays
+for the move. The reward module's
 :attr:`TrackingReward.in_keys` name the
 state entries an objective reads, so a world model that cannot supply one is refused up front.
 
@@ -136,6 +141,8 @@ class RewardConfig:
             the views of the last ``seen_memory`` seconds saw free (beyond the paper; 0: off). Needs a
             free-space head.
         unseen_margin: m_u in metres, how far outside the seen free space the term reaches lambda_u (> 0).
+        blind_weight: lambda_blind, the blind-motion term for the part of a commanded translation outside the
+            camera's field of view (its distance to the view cone, over v_max; beyond the paper; 0: off).
         people_memory: seconds a person point of the seen-obstacle term is remembered: the points where a
             people-space head read a person on the real views (beyond the paper; 0: people are not read; > 0
             needs ``seen_weight`` > 0 and a people-space head). People move, so it is shorter than ``seen_memory``.
@@ -172,6 +179,7 @@ class RewardConfig:
     unseen_weight: float = 0.0
     unseen_margin: float = 0.3
     people_memory: float = 0.0
+    blind_weight: float = 0.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -268,7 +276,7 @@ LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (), "belief_coast": (),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
                "seen_weight": ("seen_margin", "seen_memory"),
-               "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": ()}
+               "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": (), "blind_weight": ()}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
@@ -380,7 +388,17 @@ class TrackingReward(nn.Module):
             r = r - c.seen_weight * self.seen_cost(pose, seen_obstacles, action)
         if c.unseen_weight > 0:
             r = r - c.unseen_weight * self.unseen_cost(pose, seen_views, action)
+        if c.blind_weight > 0:
+            r = r - c.blind_weight * self.blind_cost(action)
         return r.unsqueeze(-1)
+
+    def blind_cost(self, action: torch.Tensor) -> torch.Tensor:
+        """|v - P_view(v)| / v_max of the module docstring for actions [..., 3] = (v_x, v_y, omega) -> [...]: the
+        distance of the commanded translation v from the cone |bearing| <= fov / 2 of the camera."""
+        speed = action[..., :2].norm(dim=-1)
+        beyond = action[..., 1].atan2(action[..., 0]).abs() - self.robot.fov / 2  # the angle past the view's edge
+        outside = torch.where(beyond >= math.pi / 2, speed, speed * beyond.clamp(0, math.pi / 2).sin())
+        return outside / self.robot.v_max
 
     def unseen_cost(self, pose: torch.Tensor | None, seen_views: torch.Tensor | None,
                     action: torch.Tensor) -> torch.Tensor:
