@@ -613,7 +613,8 @@ class ImaginedTrackingEnv(WorldModelEnv):
             raise KeyError(f"{unknown} are not memories this env carries (its carried_keys: {list(self.carried_keys)})")
         state, observation = self.state_spec.clone(), self.observation_spec.clone()  # the env's specs are locked
         for key, shape in shapes.items():
-            state[key] = observation[key] = Unbounded(tuple(shape), device=self.device)
+            for spec in (state, observation):
+                spec[key] = Unbounded(tuple(shape), device=self.device)
         self.state_spec, self.observation_spec = state, observation
 
     @property
