@@ -109,20 +109,21 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
     return cuts
 
 
-def recorded_actions(path: Path) -> tuple[np.ndarray, float] | None:
-    """(the actions [L, 3], the replay's distance tolerance in metres) of the episode record at ``path``: exact
-    from its states file, else rounded from its trace (1 cm: the rounding accumulates); None without either."""
+def recorded_actions(path: Path, record: dict) -> tuple[np.ndarray, float] | None:
+    """(the actions [L, 3], the replay's distance tolerance in metres) of the episode ``record`` read from ``path``:
+    exact from its states file, else rounded from its trace (1 cm: the rounding accumulates); None without either."""
     states = path.with_suffix(".states.safetensors")
     if states.exists():
         return load_tensors(states)["action"].double().numpy(), 1e-4
-    trace = read_json(path).get("trace", {})
+    trace = record.get("trace", {})
     return (np.asarray(trace["action"], dtype=np.float64), 0.01) if "action" in trace else None
 
 
 def labels_with_actions(out: str | os.PathLike) -> list[str]:
     """The method labels of ``out``'s ``config.json`` with an episode that kept its actions, in its order."""
+    episodes = Path(out) / "episodes"
     return [label for label in config_labels(read_json(Path(out) / "config.json"))
-            if any(recorded_actions(p) is not None for p in (Path(out) / "episodes" / label).glob("*/seed_*.json"))]
+            if any(recorded_actions(p, read_json(p)) is not None for p in (episodes / label).glob("*/seed_*.json"))]
 
 
 def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotConfig = RobotConfig(),
@@ -146,14 +147,15 @@ def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotCon
     for label in labels:
         counts, episodes, with_contact, steps, skipped = Counter(), 0, 0, 0, 0
         for path in sorted((Path(out) / "episodes" / label).glob("*/seed_*.json")):
-            kept = recorded_actions(path)
+            record = read_json(path)
+            kept = recorded_actions(path, record)
             if kept is None:
                 skipped += 1
                 continue
-            record = read_json(path)
             cuts = episode_contacts(record, kept[0], config, robot, tolerance=kept[1], **options)
             counts.update(c["kind"] for c in cuts)
-            episodes, with_contact, steps = episodes + 1, with_contact + bool(cuts), steps + len(record["log"]["contact"])
+            episodes, with_contact = episodes + 1, with_contact + bool(cuts)
+            steps += len(record["log"]["contact"])
         if not episodes:
             raise ValueError(f"{out}: no episode of {label!r} kept its actions (a states file or a trace)")
         table[label] = {"episodes": episodes, "with_contact": with_contact, "steps": steps,
