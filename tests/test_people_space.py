@@ -126,6 +126,33 @@ def test_the_people_memory_leaves_out_the_columns_of_the_targets_box():
         people(both, torch.zeros(3), torch.zeros(2, 4))
 
 
+def test_a_later_view_that_looks_past_a_person_point_forgets_it():
+    def remembered(clear_margin, later, later_pose=torch.zeros(3)):
+        """The person points active after a person 0.8 m away in the left column, then the views ``later``."""
+        people = SeenPeopleMemory(ColumnHead(1, "people_space"), ROBOT, memory=5, clear_margin=clear_margin)
+        memory = SeenObstacleMemory(ColumnHead(0, "free_space"), ROBOT, memory=3, people=people)
+        memory(views(2.0, 0.8), torch.zeros(3), NO_TARGET)
+        for view in later:
+            out = memory(view, later_pose, NO_TARGET)
+        return out[6:, 2].tolist()
+
+    nobody = views(2.0, 2.0)
+    assert remembered(0.0, [nobody]) == [0, 0, 1, 0, 0, 0, 0, 0, 0, 0]  # without it: kept for its memory
+    assert remembered(0.3, [nobody]) == [0] * 10                         # the view saw nobody there: forgotten
+    assert remembered(0.3, [views(2.0, 1.0)]) == [1, 0, 1, 0, 0, 0, 0, 0, 0, 0]  # within the margin: still there
+    assert remembered(0.3, [views(0.5, 2.0)]) == [0, 0, 1, 0, 0, 0, 0, 0, 0, 0]  # a wall before it hides it
+    assert remembered(0.3, [views(2.0, 0.4)]) == [1, 0, 1, 0, 0, 0, 0, 0, 0, 0]  # so does a nearer person
+    turned = torch.tensor([0.0, 0.0, math.pi])  # out of the field of view: kept for the whole memory
+    assert remembered(0.3, [nobody] * 4, turned)[8:] == [1, 0]
+    assert sum(remembered(0.3, [nobody] * 5, turned)) == 0
+    with pytest.raises(ValueError, match=r"free_distance \[\*B, 2\]"):
+        SeenPeopleMemory(ColumnHead(1, "people_space"), ROBOT, clear_margin=0.3)(nobody, torch.zeros(3), NO_TARGET)
+    with pytest.raises(ValueError, match="clear_margin must be"):
+        SeenPeopleMemory(ColumnHead(1, "people_space"), ROBOT, clear_margin=-0.1)
+    with pytest.raises(ValueError, match="needs people_memory > 0"):
+        RewardConfig(seen_weight=1, people_clear_margin=0.3)
+
+
 def seen_planner(config):
     env = ImaginedTrackingEnv(TensorDictSequential(*objective_modules(ROBOT, TrackingReward(config, ROBOT))),
                               (1, 1, 1), ROBOT)
@@ -150,7 +177,11 @@ def test_an_objective_reads_people_only_with_the_seen_term_and_a_people_space_he
         memory_modules(seen_planner(RewardConfig.preset("paper", seen_weight=1.0)), walls, people)
     [module] = memory_modules(planner, walls, people)
     assert module.module.people.memory == 2 and module.module.memory == 5  # 0.4 s and 1 s of 0.2 s steps
-    assert module.in_keys == ["latent", "pose", "evidence_box"]
+    assert module.in_keys == ["latent", "pose", "evidence_box"] and module.module.people.clear_margin == 0
+    assert "people_clear_margin" not in reward.digest_dict()  # the people setting's records keep their digest
+    [clearing] = memory_modules(seen_planner(RewardConfig.preset("paper", seen_weight=1.0, people_memory=0.4,
+                                                                 people_clear_margin=0.3)), walls, people)
+    assert clearing.module.people.clear_margin == 0.3
     out = module(TensorDict(latent=torch.zeros(4, 16, 16), pose=torch.zeros(3), evidence_box=NO_TARGET))
     assert out["seen_obstacles"].shape == (5 * 8 + 2 * 8, 3) == module.module.entry_shape
     # the planner's env carries the default 4 s of obstacle points until it is sized to the memory

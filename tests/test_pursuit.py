@@ -217,6 +217,31 @@ def test_the_range_term_closes_in_on_a_far_target_and_backs_off_a_near_one(ahead
         assert (out["action"][0] > 0.2) == (ahead > r) and (out["action"][0] < -0.2) == (ahead < r)
 
 
+def test_the_range_slack_lets_a_target_come_nearer_before_the_robot_backs_off():
+    config = RewardConfig.preset("paper", range_weight=1.0, range_slack=0.4)
+    reward = TrackingReward(config, ROBOT)
+    r = reward.following_distance
+    detected = belief_at(3.0, 0.0, seen=1.0)
+    poses = torch.tensor([[3.0 - d, 0.0, 0.0] for d in (r + 0.5, r, r - 0.2, r - 0.4, r - 0.7)])
+    cost = reward.range_cost(poses, detected.expand(5, 6), torch.zeros(5, 3))
+    torch.testing.assert_close(cost, torch.tensor([0.5, 0.0, 0.0, 0.0, 0.3]))  # beyond r*, within the band, nearer
+    assert "range_slack" not in RewardConfig.preset("paper", range_weight=1.0).digest_dict()  # earlier digests kept
+    # a target 0.25 m nearer than r* straight ahead: backed off from at full speed without the slack; with it
+    # nothing ranks the moves within the band, and the plan ends in it
+    state = start_state(torch.zeros(1, 1, 1), torch.zeros(2), torch.zeros(3), torch.zeros(3))
+    state.set("target_belief", belief_at(r - 0.25, 0.0, seen=1.0))
+    for seed in range(3):
+        assert pursuit_planner(RewardConfig.preset("paper", range_weight=1.0), seed)(state.clone())["action"][0] < -0.45
+        out = pursuit_planner(config, seed)(state.clone())
+        final = state["pose"]
+        for action in out["plan_actions"]:
+            final = Kinematics(ROBOT)(final, action)[0]
+        assert out["action"][0] > -0.3 and r - 0.4 <= r - 0.25 - final[0] <= r
+    for bad in ({"range_slack": 0.4}, {"range_weight": 1.0, "range_slack": r}):
+        with pytest.raises(ValueError, match="range_slack is a band"):
+            RewardConfig.preset("paper", **bad)
+
+
 def test_the_range_term_keeps_up_with_a_target_walking_away_only_with_its_velocity():
     # detected straight ahead at the following distance, walking away at 0.8 m/s; views tell nothing apart
     config = RewardConfig.preset("paper", range_weight=1.0)

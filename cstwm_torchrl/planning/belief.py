@@ -370,9 +370,10 @@ class SeenObstacleMemory(nn.Module):
         if (target_box is not None) != (self.people is not None):
             raise ValueError("a SeenObstacleMemory with a people memory reads the target's box (target_box [*B, 4]) "
                              "and one without reads none")
-        people = None if self.people is None else self.people(latent, pose, target_box)
-        batch, pose, distance = read_free_space(self, latent, pose)
-        seen = self._remember(pose, distance, distance < self.keep_range).reshape(*batch, self.slots, 3)
+        batch, flat, distance = read_free_space(self, latent, pose)
+        # the people memory reads this view's free space: a person point is seen past only along a free ray
+        people = None if self.people is None else self.people(latent, pose, target_box, distance.reshape(*batch, -1))
+        seen = self._remember(flat, distance, distance < self.keep_range).reshape(*batch, self.slots, 3)
         return seen if people is None else torch.cat([seen, people.to(seen)], -2)
 
     def _remember(self, pose: torch.Tensor, distance: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
@@ -398,28 +399,73 @@ class SeenPeopleMemory(SeenObstacleMemory):
     per image column, the distance to the first person), whose call also reads the detector's box of the
     target (``evidence_box``): the columns that box covers add no point, since the robot must be free to close
     on the person it follows (a point left where the target stood would sit on its path). Another person in
-    those columns is missed with it. It is the ``people`` of the seen-obstacle memory (Args as
-    :class:`SeenObstacleMemory`'s, without ``people``).
+    those columns is missed with it.
+
+    With ``clear_margin`` > 0, a later view that looks past a remembered point forgets it: the point lies in
+    the camera's field of view, the view's free space (the seen-obstacle memory's reading, ``free_distance``)
+    is clear up to it, and the column it falls in reads the first person more than ``clear_margin`` farther
+    than the point (or nobody). A person who stands still stays remembered for the whole ``memory`` once out
+    of view (people wait when the robot is in their way), and one who walked on from where the camera looks
+    leaves no point behind, so the memory can be long.
+
+    Args:
+        head, robot, memory, slots, keep_range: as :class:`SeenObstacleMemory`'s.
+        clear_margin: metres (>= 0; 0: points are kept for ``memory`` steps whatever the later views show).
 
     Inputs: ``latent`` [*B, C, h, w], ``pose`` [*B, 3] and ``target_box`` [*B, 4] = (x0, y0, x1, y1) in [0, 1]
-    image coordinates (-1 rows: no target detected). Output: [*B, slots, 3] = (s_x, s_y, active).
+    image coordinates (-1 rows: no target detected); with ``clear_margin`` > 0 also ``free_distance`` [*B, R],
+    the free-space head's distances of the same view. Output: [*B, slots, 3] = (s_x, s_y, active).
+
+    Example:
+        >>> people = SeenPeopleMemory(FreeSpaceHead(FreeSpaceHeadConfig(label="people_space")), memory=20,
+        ...                           clear_margin=0.3)
+        >>> people(latent, torch.zeros(3), torch.full((4,), -1.0), torch.full((8,), 3.0)).shape
+        torch.Size([160, 3])
     """
 
     def __init__(self, head: nn.Module, robot: RobotConfig = RobotConfig(), memory: int = 5,
-                 slots: int | None = None, keep_range: float | None = None):
+                 slots: int | None = None, keep_range: float | None = None, clear_margin: float = 0.0):
         super().__init__(head, robot, memory, slots, keep_range)
+        if not (math.isfinite(clear_margin) and clear_margin >= 0):
+            raise ValueError(f"SeenPeopleMemory clear_margin must be a finite number of metres >= 0, got "
+                             f"{clear_margin!r}")
+        self.clear_margin, self.half_fov = clear_margin, robot.fov / 2
 
     @torch.no_grad()
-    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor) -> torch.Tensor:
+    def forward(self, latent: torch.Tensor, pose: torch.Tensor, target_box: torch.Tensor,
+                free_distance: torch.Tensor | None = None) -> torch.Tensor:
         batch, flat, distance = read_free_space(self, latent, pose)
         b, rays = distance.shape
         if target_box.shape[-1] != 4 or target_box.shape[:-1] != pose.shape[:-1]:
             raise ValueError(f"SeenPeopleMemory needs target_box [*B, 4] with pose's batch shape "
                              f"{tuple(pose.shape[:-1])}, got {tuple(target_box.shape)}")
+        if self.clear_margin > 0:
+            if free_distance is None or free_distance.shape != (*batch, rays):
+                raise ValueError(f"a SeenPeopleMemory with clear_margin > 0 reads the view's free space "
+                                 f"(free_distance [*B, {rays}] with pose's batch shape {tuple(batch)}), got "
+                                 f"{None if free_distance is None else tuple(free_distance.shape)}")
+            self._forget_seen_past(flat, distance, free_distance.reshape(b, rays).to(flat))
         box = target_box.reshape(b, 4).to(flat)
         left = torch.arange(rays, device=flat.device, dtype=flat.dtype) / rays  # column k spans [k, k + 1] / R
         covered = (box[:, :1] >= 0) & (box[:, 2:3] > left) & (box[:, :1] < left + 1 / rays)
         return self._remember(flat, distance, (distance < self.keep_range) & ~covered).reshape(*batch, self.slots, 3)
+
+    def _forget_seen_past(self, pose: torch.Tensor, people: torch.Tensor, free: torch.Tensor) -> None:
+        """Age out the remembered points that this view [B, R] (people's and free space's distances, from
+        poses [B, 3]) looks past."""
+        if self.points is None or self.points.shape[0] != pose.shape[0] or self.points.device != pose.device:
+            return  # nothing remembered yet (or another batch: _remember starts afresh)
+        rays = people.shape[1]
+        offset = self.points - pose[:, None, :2]
+        reach = offset.norm(dim=-1)
+        bearing = torch.remainder(torch.atan2(offset[..., 1], offset[..., 0]) - pose[:, 2:3] + math.pi,
+                                  2 * math.pi) - math.pi
+        # the pinhole column of a bearing (RobotConfig.column_bearings inverted): image x = -tan(b) / tan(fov / 2)
+        x = -torch.tan(bearing.clamp(-self.half_fov, self.half_fov)) / math.tan(self.half_fov)
+        column = ((x + 1) / 2 * rays).long().clamp(0, rays - 1)
+        past = ((bearing.abs() <= self.half_fov) & (free.gather(1, column) > reach)
+                & (people.gather(1, column) > reach + self.clear_margin))
+        self.ages = torch.where(past, self.memory + 1, self.ages)
 
 
 class SeenViewMemory(nn.Module):

@@ -135,7 +135,8 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
 
     def seen_obstacles():
         people = None if people_space_head is None else SeenPeopleMemory(
-            people_space_head, robot, config.memory_steps(config.people_memory, robot))
+            people_space_head, robot, config.memory_steps(config.people_memory, robot),
+            clear_margin=config.people_clear_margin)
         memory = SeenObstacleMemory(free_space_head, robot, config.memory_steps(config.seen_memory, robot),
                                     people=people)
         # with people, the target's box too: its columns add no person point

@@ -42,7 +42,9 @@ direction to g. The range term is the scale term's geometric twin, read from the
 imagined view: while the target is detected at the start (s = 1), it costs the imagined pose's distance from g
 off r* = k / alpha (:data:`RANGE_CONSTANT`), the distance at which the target's apparent scale is alpha, plus
 facing away from g; a weak world model that imagines no change of scale or bearing still ranks candidates
-by it. The blocked-motion term keeps the imagined poses out of the half-planes n_j . (p - q_j) > 0
+by it. With a slack ``range_slack`` (m), a pose up to that much nearer than r* costs no distance: the robot
+holds r* while the target walks away but backs off (blind: the camera looks at the target) only once the target
+comes nearer than r* - slack. The blocked-motion term keeps the imagined poses out of the half-planes n_j . (p - q_j) > 0
 where the robot's recent moves were cut (``blocked_planes``, rows (q_j, n_j, a_j) kept by
 :class:`~cstwm_torchrl.planning.belief.BlockedMotionMemory` from the odometry and the executed commands): a pose at
 the contact point costs lambda_blk, one m = ``blocked_margin`` back from it nothing, and only within R =
@@ -120,6 +122,8 @@ class RewardConfig:
         pursuit_memory: seconds after the last detection for which the pursuit term chases it (> 0).
         range_weight: beta_rng, the range term per metre off r* = k / alpha from the target's detected
             position (and for facing away from it) while the target is detected (beyond the paper; 0: off).
+        range_slack: metres nearer than r* at which the range term's distance cost still is zero: it costs
+            d - r* beyond r* and (r* - slack) - d nearer than r* - slack (0: |d - r*|; < r*).
         belief_gate_speed: the fastest the target is taken to move (m/s) by the target belief's gate: a
             detection beyond its reach from g is another person's (:class:`~cstwm_torchrl.planning.belief.TargetBelief`;
             0: no gate). Read by the pursuit and range terms' belief.
@@ -145,7 +149,12 @@ class RewardConfig:
             camera's field of view (its distance to the view cone, over v_max; beyond the paper; 0: off).
         people_memory: seconds a person point of the seen-obstacle term is remembered: the points where a
             people-space head read a person on the real views (beyond the paper; 0: people are not read; > 0
-            needs ``seen_weight`` > 0 and a people-space head). People move, so it is shorter than ``seen_memory``.
+            needs ``seen_weight`` > 0 and a people-space head). People move, so without ``people_clear_margin`` it
+            is shorter than ``seen_memory``.
+        people_clear_margin: metres by which a later view must read the first person (or nobody) beyond a
+            remembered person point, along a free ray in its field of view, for the point to be forgotten before
+            ``people_memory`` ends (:class:`~cstwm_torchrl.planning.belief.SeenPeopleMemory`; beyond the paper;
+            0: off, points are kept for ``people_memory``; > 0 needs ``people_memory`` > 0).
 
     Example:
         >>> RewardConfig.preset("paper").clearance_weight
@@ -180,6 +189,8 @@ class RewardConfig:
     unseen_margin: float = 0.3
     people_memory: float = 0.0
     blind_weight: float = 0.0
+    people_clear_margin: float = 0.0
+    range_slack: float = 0.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -202,8 +213,15 @@ class RewardConfig:
         if self.people_memory > 0 and self.seen_weight == 0:
             raise ValueError("RewardConfig.people_memory adds the people a people-space head sees to the seen-obstacle "
                              "term's points; it needs seen_weight > 0, or leave it at 0")
+        if self.people_clear_margin > 0 and self.people_memory == 0:
+            raise ValueError("RewardConfig.people_clear_margin forgets the person points a later view looks past; it "
+                             "needs people_memory > 0 (the seconds they are kept), or leave it at 0")
         if self.range_weight > 0 and not self.target_scale > 0:
             raise ValueError("RewardConfig.range_weight needs target_scale > 0 (r* = k / alpha), got 0")
+        if self.range_slack > 0 and not (self.range_weight > 0 and self.range_slack < RANGE_CONSTANT / self.target_scale):
+            raise ValueError(f"RewardConfig.range_slack is a band of the range term nearer than r* = k / alpha; it needs "
+                             f"range_weight > 0 and must be < r* (here {RANGE_CONSTANT / max(self.target_scale, 1e-9):.2f} "
+                             f"m), got {self.range_slack!r}")
         for name in ("pursuit_memory", "blocked_memory", "blocked_margin", "seen_margin", "seen_memory",
                      "unseen_margin"):
             if not getattr(self, name) > 0:
@@ -276,7 +294,8 @@ LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "range_weight": (), "belief_gate_speed": (), "belief_velocity_window": (), "belief_coast": (),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
                "seen_weight": ("seen_margin", "seen_memory"),
-               "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": (), "blind_weight": ()}
+               "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": (), "blind_weight": (),
+               "people_clear_margin": (), "range_slack": ()}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
@@ -458,9 +477,13 @@ class TrackingReward(nn.Module):
     def range_cost(self, pose: torch.Tensor | None, target_belief: torch.Tensor | None,
                    action: torch.Tensor) -> torch.Tensor:
         """s [| |p - g| - r* | + (1 - cos phi) / 2] of the module docstring for next poses [..., 3] and beliefs
-        [..., 6] = (g_x, g_y, v_x, v_y, a, s) (both with the action's batch shape) -> [...]."""
+        [..., 6] = (g_x, g_y, v_x, v_y, a, s) (both with the action's batch shape) -> [...]; with ``range_slack``,
+        the distance cost is max(0, |p - g| - r*) + max(0, r* - slack - |p - g|)."""
         distance, facing_away = self._toward_belief("range", pose, target_belief, action)
-        return target_belief[..., 5] * ((distance - self.following_distance).abs() + facing_away)
+        off = distance - self.following_distance
+        slack = self.config.range_slack
+        off = off.abs() if slack == 0 else off.clamp(min=0) + (-off - slack).clamp(min=0)
+        return target_belief[..., 5] * (off + facing_away)
 
     @property
     def following_distance(self) -> float:
