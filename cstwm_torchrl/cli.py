@@ -282,10 +282,13 @@ class Contacts:
     methods: tuple[str, ...] = ()
     """Method labels (default: every method of its config.json with an episode that kept its actions)."""
     out: Path | None = None
-    """Also write the markdown here (and the counts beside it, as .json)."""
+    """Also write the markdown here (and the counts and moves beside it, as .json)."""
+    moves: bool = False
+    """Also list every cut move: where the robot moved (off the camera's axis), how fast, and the target's range."""
 
     def run(self) -> int:
-        from cstwm_torchrl.evaluation.contacts import contact_table, labels_with_actions, recorded_contacts
+        from cstwm_torchrl.evaluation.contacts import (contact_table, labels_with_actions, moves_table,
+                                                       recorded_contacts)
         from cstwm_torchrl.files import write_json, write_text
 
         try:
@@ -295,7 +298,12 @@ class Contacts:
         text = (f"# What cut the robot's moves in {self.results}\n\nThe episodes that kept their actions, replayed "
                 "in their planar worlds (`cstwm contacts`, cstwm_torchrl.evaluation.contacts): each cut move by what "
                 "the robot met. A person is a distractor (in slide mode the target does not block); in view: in the "
-                "camera's field of view within 2 m.\n\n" + contact_table(counts) + "\n")
+                "camera's field of view within 2 m; moving outside the view: the commanded translation pointed "
+                "outside the camera's field of view.\n\n" + contact_table(counts) + "\n")
+        if self.moves:
+            text += ("\n## Every cut move\n\nOff axis: the commanded translation's angle from the camera's axis; "
+                     "target: the robot-target distance after the step; estimated range: the planner's, from its "
+                     "detection (states files only).\n\n" + moves_table(counts) + "\n")
         print(text)
         if self.out is not None:
             write_text(self.out, text)

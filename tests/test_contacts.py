@@ -1,5 +1,6 @@
 """What cut the robot's moves: the replay of recorded episodes tells walls from people (known answers)."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -68,6 +69,12 @@ def test_driving_into_the_distractor_is_a_contact_with_a_person_seen_as_the_came
     cuts = episode_contacts(record, actions, CONFIG, ROBOT)
     assert sum(record["log"]["contact"]) == len(cuts) > 5 and all(c["distance"] <= 0.05 for c in cuts)
     assert {c["kind"] for c in cuts[:5]} == kinds
+    # where each cut move went: within the camera's view at the person in view, behind the robot otherwise (the
+    # robot turning as it goes), at the platform's speed
+    ahead, half_fov = kinds == {"person in view"}, math.degrees(ROBOT.fov / 2)
+    assert all(c["off_axis"] <= half_fov if ahead else c["off_axis"] > 90 for c in cuts[:5])
+    assert all(c["speed"] == pytest.approx(ROBOT.v_max, abs=1e-6) for c in cuts[:5])
+    assert [c["target_distance"] for c in cuts] == [record["log"]["distance"][c["step"]] for c in cuts]
 
 
 def test_driving_into_a_wall_is_a_static_contact():
@@ -102,18 +109,26 @@ def test_recorded_contacts_count_the_episodes_of_a_results_directory(tmp_path):
         if kept == "trace":
             record["trace"] = {"action": np.round(actions, 4).tolist()}
         (cell / f"seed_{seed:04d}.json").write_text(json.dumps(record))
-        if kept == "states":
-            save_tensors({"action": torch.as_tensor(actions)}, cell / f"seed_{seed:04d}.states.safetensors")
+        if kept == "states":  # the planner's detection: a box of area 0.09 (1.3 m by the range estimate)
+            evidence = torch.tensor([[0.9, 0.09]]).expand(len(actions), 2)
+            save_tensors({"action": torch.as_tensor(actions), "evidence": evidence},
+                         cell / f"seed_{seed:04d}.states.safetensors")
     [counts] = recorded_contacts(tmp_path, ["random"]).values()
     walls = sum(json.loads((cell / "seed_0000.json").read_text())["log"]["contact"])
+    moves = counts.pop("moves")
     assert counts == {"episodes": 3, "with_contact": 2, "steps": 180, "contact_steps": 2 * walls, "skipped": 1,
-                      "kinds": {kind: 2 * walls if kind == "static" else 0 for kind in contact_kinds()}}
+                      "outside_view": 0, "kinds": {kind: 2 * walls if kind == "static" else 0 for kind in contact_kinds()}}
+    assert [m["off_axis"] for m in moves] == [0.0] * (2 * walls)  # straight ahead, into the wall
+    assert [m["estimated_range"] for m in moves] == [pytest.approx(0.39 / 0.3)] * walls + [None] * walls  # trace: none
     with pytest.raises(ValueError, match="no episode of 'bc' kept its actions"):
         recorded_contacts(tmp_path, ["bc"])
 
     from cstwm_torchrl.cli import main
 
     (tmp_path / "config.json").write_text(json.dumps({**CONFIG, "methods": ["random", "pid"]}))
-    assert main(["contacts", str(tmp_path), "--out", str(tmp_path / "contacts.md")]) == 0  # pid: no episodes
-    assert f"| random | 3 (1) | 2 | {2 * walls} / 180 | {2 * walls} | 0 |" in (tmp_path / "contacts.md").read_text()
-    assert json.loads((tmp_path / "contacts.json").read_text())["contacts"]["random"] == counts
+    assert main(["contacts", str(tmp_path), "--moves", "--out", str(tmp_path / "contacts.md")]) == 0  # pid: none
+    text = (tmp_path / "contacts.md").read_text()
+    assert f"| random | 3 (1) | 2 | {2 * walls} / 180 | 0 | {2 * walls} | 0 |" in text
+    assert text.count("| random | apartment-val-standard 0 |") == 2 * walls and "| static | 0 | 1.20 |" in text
+    written = json.loads((tmp_path / "contacts.json").read_text())["contacts"]["random"]
+    assert written.pop("moves") == json.loads(json.dumps(moves)) and written == counts

@@ -11,6 +11,11 @@ apart:
 - ``person seen <= W s``: it was in view at some step of the last W seconds (``windows``), not at this one;
 - ``person not seen``: it was in none of the last ``max(windows)`` seconds' views.
 
+Each cut move also keeps where it went: the commanded translation's angle off the camera's axis (beyond
+half the field of view the robot moved where it did not look) and speed, the robot-target distance, and, from a
+planner's states file, the target's range as the planner estimated it from its detection (r = k / sqrt(H_area),
+:data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`).
+
 In slide mode the target blocks nothing, so a person is a distractor; people wait when the robot is in their
 way, so a contact with one is the robot's move. The replay is checked against the record: its contact flags
 and robot-target distances must equal the log's, or the episode is refused.
@@ -34,6 +39,7 @@ from cstwm_envs.task import generate_episode
 from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, config_labels
 from cstwm_torchrl.files import load_tensors, read_json
+from cstwm_torchrl.planning.objective import RANGE_CONSTANT
 
 WINDOWS = (1.0, 4.0)  # s: how long before a contact the person may have been seen
 
@@ -60,8 +66,10 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
             rounds its actions to 1e-4, which a replay from them accumulates).
 
     Returns:
-        one ``{"step", "kind", "distance"}`` per cut move: the step index, one of :func:`contact_kinds`, and
-        the gap (m) between the robot's disc and the nearest distractor's (inf without distractors).
+        one ``{"step", "kind", "distance", "off_axis", "speed", "target_distance"}`` per cut move: the step index,
+        one of :func:`contact_kinds`, the gap (m) between the robot's disc and the nearest distractor's (inf
+        without distractors), the commanded translation's angle off the camera's axis (degrees in [0, 180]; 0
+        without translation) and speed (m/s), and the robot-target distance (m) after the step.
 
     Raises:
         ValueError: ``actions`` is not [L, 3], or the replay's contact flags or robot-target distances differ
@@ -105,7 +113,9 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
         else:
             kind = next((f"person seen <= {w:g} s" for w, b in zip(windows, back)
                          if any(v[nearest] for v in in_view[-1 - b:])), "person not seen")
-        cuts.append({"step": t, "kind": kind, "distance": person_gap})
+        off_axis = math.degrees(abs(math.atan2(action[1], action[0]))) if action[:2].any() else 0.0
+        cuts.append({"step": t, "kind": kind, "distance": person_gap, "off_axis": off_axis,
+                     "speed": float(np.hypot(action[0], action[1])), "target_distance": distance})
     return cuts
 
 
@@ -117,6 +127,19 @@ def recorded_actions(path: Path, record: dict) -> tuple[np.ndarray, float] | Non
         return load_tensors(states)["action"].double().numpy(), 1e-4
     trace = record.get("trace", {})
     return (np.asarray(trace["action"], dtype=np.float64), 0.01) if "action" in trace else None
+
+
+def estimated_ranges(path: Path) -> np.ndarray | None:
+    """[L] the target's range (m) a planner estimated from each step's detection, r = k / sqrt(H_area) (nan
+    without one), from the states file beside the record ``path``; None without a states file that keeps the
+    evidence."""
+    states = path.with_suffix(".states.safetensors")
+    evidence = load_tensors(states).get("evidence") if states.exists() else None
+    if evidence is None:
+        return None
+    area = evidence[:, 1].double().numpy()
+    with np.errstate(divide="ignore"):
+        return np.where(area > 0, RANGE_CONSTANT / np.sqrt(area), np.nan)
 
 
 def labels_with_actions(out: str | os.PathLike) -> list[str]:
@@ -137,15 +160,19 @@ def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotCon
         **options: :func:`episode_contacts`'s ``touch``, ``view_range``, ``windows``.
 
     Returns:
-        ``{label: {"episodes", "with_contact", "steps", "contact_steps", "kinds": {kind: count}, "skipped"}}``
-        over the episodes whose actions were kept (:func:`recorded_actions`); ``skipped`` counts the others (records
-        written before traces were kept, with no states). A label with none is refused.
+        ``{label: {"episodes", "with_contact", "steps", "contact_steps", "outside_view", "kinds": {kind: count},
+        "skipped", "moves"}}`` over the episodes whose actions were kept (:func:`recorded_actions`); ``skipped``
+        counts the others (records written before traces were kept, with no states). ``outside_view`` counts the
+        cut moves whose commanded translation pointed outside the camera's field of view; ``moves`` lists every
+        cut move, :func:`episode_contacts`' entries with the episode's ``cell`` and ``seed`` and the planner's
+        ``estimated_range`` of the target (m; None without a states file or a detection). A label with none is
+        refused.
     """
     config = read_json(Path(out) / "config.json")
     kinds = contact_kinds(options.get("windows", WINDOWS))
     table = {}
     for label in labels:
-        counts, episodes, with_contact, steps, skipped = Counter(), 0, 0, 0, 0
+        counts, episodes, with_contact, steps, skipped, moves = Counter(), 0, 0, 0, 0, []
         for path in sorted((Path(out) / "episodes" / label).glob("*/seed_*.json")):
             record = read_json(path)
             kept = recorded_actions(path, record)
@@ -153,23 +180,40 @@ def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotCon
                 skipped += 1
                 continue
             cuts = episode_contacts(record, kept[0], config, robot, tolerance=kept[1], **options)
+            ranges = estimated_ranges(path) if cuts else None
+            for cut in cuts:
+                estimate = None if ranges is None or np.isnan(ranges[cut["step"]]) else float(ranges[cut["step"]])
+                moves.append({"cell": path.parent.name, "seed": record["seed"], **cut, "estimated_range": estimate})
             counts.update(c["kind"] for c in cuts)
             episodes, with_contact = episodes + 1, with_contact + bool(cuts)
             steps += len(record["log"]["contact"])
         if not episodes:
             raise ValueError(f"{out}: no episode of {label!r} kept its actions (a states file or a trace)")
+        outside = sum(m["off_axis"] > math.degrees(robot.fov / 2) for m in moves)
         table[label] = {"episodes": episodes, "with_contact": with_contact, "steps": steps,
-                        "contact_steps": sum(counts.values()), "kinds": {k: counts.get(k, 0) for k in kinds},
-                        "skipped": skipped}
+                        "contact_steps": sum(counts.values()), "outside_view": outside,
+                        "kinds": {k: counts.get(k, 0) for k in kinds}, "skipped": skipped, "moves": moves}
     return table
 
 
 def contact_table(contacts: dict[str, dict]) -> str:
-    """A markdown table of :func:`recorded_contacts`."""
+    """A markdown table of :func:`recorded_contacts`' counts."""
     kinds = list(next(iter(contacts.values()))["kinds"]) if contacts else list(contact_kinds())
-    lines = ["| Method | episodes (without actions) | with contact | contact steps / steps | " + " | ".join(kinds)
-             + " |", "|---|---|---|---|" + "---|" * len(kinds)]
+    lines = ["| Method | episodes (without actions) | with contact | contact steps / steps | moving outside the view | "
+             + " | ".join(kinds) + " |", "|---|---|---|---|---|" + "---|" * len(kinds)]
     for label, c in contacts.items():
         lines.append(f"| {label} | {c['episodes']} ({c['skipped']}) | {c['with_contact']} | {c['contact_steps']} / "
-                     f"{c['steps']} | " + " | ".join(str(c["kinds"][k]) for k in kinds) + " |")
+                     f"{c['steps']} | {c['outside_view']} | " + " | ".join(str(c["kinds"][k]) for k in kinds) + " |")
+    return "\n".join(lines)
+
+
+def moves_table(contacts: dict[str, dict]) -> str:
+    """A markdown table of every cut move of :func:`recorded_contacts`, per method."""
+    lines = ["| Method | episode | step | kind | off axis (deg) | speed (m/s) | target (m) | estimated range (m) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, c in contacts.items():
+        for m in c["moves"]:
+            estimate = "" if m["estimated_range"] is None else f"{m['estimated_range']:.2f}"
+            lines.append(f"| {label} | {m['cell']} {m['seed']} | {m['step']} | {m['kind']} | {m['off_axis']:.0f} | "
+                         f"{m['speed']:.2f} | {m['target_distance']:.2f} | {estimate} |")
     return "\n".join(lines)
