@@ -51,7 +51,9 @@ writes it there, with every summary in ``FILE.json``.
 ``contacts`` replays recorded episodes in their planar worlds, from the actions the record kept (a planner's
 states file, or the trace), and tells each cut move apart by what the robot met: a static obstacle, or a person
 in view at that step, seen within the last 1 s or 4 s, or not seen (:mod:`cstwm_torchrl.evaluation.contacts`);
-each replay must retrace its record's contact flags and distances. ``--out FILE.md`` also writes the table there and the counts to ``FILE.json``.
+each replay must retrace its record's contact flags and distances. ``--moves`` also lists every cut move
+(its angle off the camera's axis, speed, the target's distance and the planner's range estimate). ``--out
+FILE.md`` also writes the tables there and the counts and moves to ``FILE.json``.
 """
 
 from __future__ import annotations
