@@ -94,6 +94,17 @@ def test_a_replay_that_departs_from_its_record_is_refused():
         episode_contacts(record, actions[:10], CONFIG, ROBOT)
 
 
+def test_a_trace_with_exact_commands_is_replayed_as_tightly_as_a_states_file(tmp_path):
+    from cstwm_torchrl.evaluation.contacts import recorded_actions
+
+    path = tmp_path / "seed_0000.json"
+    exact = np.array([[0.123456789, -0.5, 0.3]] * 4, dtype=np.float32).astype(np.float64)
+    kept, tolerance = recorded_actions(path, {"trace": {"action": exact.tolist()}})
+    assert np.array_equal(kept, exact) and tolerance == 1e-4
+    assert recorded_actions(path, {"trace": {"action": np.round(exact, 4).tolist()}})[1] == 0.01  # an older trace
+    assert recorded_actions(path, {"trace": {}}) is None
+
+
 def test_recorded_contacts_count_the_episodes_of_a_results_directory(tmp_path):
     from cstwm_torchrl.files import save_tensors
 

@@ -2,8 +2,8 @@
 
 A record's log flags every step whose move was cut (``contact``) but not by what. The episode is a
 function of its seeds and the actions, so its planar world (no rendering) is replayed here from the actions
-the record kept (a planner's states file, exact; else its trace, rounded to 1e-4) and each cut move is told
-apart:
+the record kept (a planner's states file or its trace, exact; a trace written before traces kept them exact,
+rounded to 1e-4) and each cut move is told apart:
 
 - ``static``: no person's disc within ``touch`` metres of the robot's (a wall or furniture);
 - ``person in view``: the nearest distractor was in the camera's field of view and within ``view_range``
@@ -121,12 +121,17 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
 
 def recorded_actions(path: Path, record: dict) -> tuple[np.ndarray, float] | None:
     """(the actions [L, 3], the replay's distance tolerance in metres) of the episode ``record`` read from ``path``:
-    exact from its states file, else rounded from its trace (1 cm: the rounding accumulates); None without either."""
+    from its states file, else from its trace, both exact (1e-4 m); from a trace rounded to 1e-4 (written before
+    traces kept the commands exact), 1 cm, since the rounding accumulates; None without either."""
     states = path.with_suffix(".states.safetensors")
     if states.exists():
         return load_tensors(states)["action"].double().numpy(), 1e-4
     trace = record.get("trace", {})
-    return (np.asarray(trace["action"], dtype=np.float64), 0.01) if "action" in trace else None
+    if "action" not in trace:
+        return None
+    actions = np.asarray(trace["action"], dtype=np.float64)
+    rounded = np.array_equal(actions, np.round(actions, 4))  # also true of an exact trace of round commands: harmless
+    return actions, 0.01 if rounded else 1e-4
 
 
 def estimated_ranges(path: Path) -> np.ndarray | None:

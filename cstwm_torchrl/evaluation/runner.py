@@ -42,6 +42,9 @@ RECORDED_KEYS = (*STATE_KEYS, "action")  # what a planner saw and chose, per ste
 TRACE_AFTER_STEP = ("pose", "bearing", "clearance")   # after step t, like the log's distance
 TRACE_AT_STEP = ("action", "evidence", "evidence_box")  # the command of step t, the readings it was chosen on
 TRACE_DECIMALS = 4
+# kept exact (the float32 values): the episode is a function of its seeds and the commands, so a replay from them
+# (cstwm_torchrl.evaluation.contacts) retraces the record; rounded commands drift over 200 steps
+TRACE_EXACT = ("action",)
 
 
 def episode_trace(rollout) -> dict[str, list]:
@@ -49,12 +52,13 @@ def episode_trace(rollout) -> dict[str, list]:
     [3], the odometry; ``bearing`` [1], rad: with the log's ``distance``, the target in the robot frame;
     ``clearance`` [1], m) of ``rollout["next"]`` and of those :data:`TRACE_AT_STEP` the rollout has (``action``
     [3]; a planner's ``evidence`` [2] and ``evidence_box`` [4], its detector's reading of the view before the
-    step), rounded to :data:`TRACE_DECIMALS` decimals."""
+    step), rounded to :data:`TRACE_DECIMALS` decimals but the :data:`TRACE_EXACT` ones."""
     columns = {**{k: rollout["next", k] for k in TRACE_AFTER_STEP},
                **{k: rollout[k] for k in TRACE_AT_STEP if k in rollout.keys()}}
     trace = {}
     for key, value in columns.items():
-        value = np.round(value.detach().cpu().double().numpy().reshape(rollout.shape[0], -1), TRACE_DECIMALS)
+        value = value.detach().cpu().double().numpy().reshape(rollout.shape[0], -1)
+        value = value if key in TRACE_EXACT else np.round(value, TRACE_DECIMALS)
         trace[key] = (value[:, 0] if value.shape[1] == 1 else value).tolist()
     return trace
 
