@@ -45,7 +45,7 @@ from torch import nn
 
 from cstwm_envs.robot import RobotConfig, integrate_pose
 from cstwm_torchrl.data.detectors import is_visible
-from cstwm_torchrl.planning.objective import RANGE_CONSTANT, box_offset
+from cstwm_torchrl.planning.objective import RANGE_CONSTANT, bearing_column, box_offset
 from cstwm_torchrl.world_model.latent_head import FREE_SPACE_RAYS
 
 BELIEF_FIELDS = ("g_x", "g_y", "v_x", "v_y", "hidden", "seen")  # target_belief [*B, 6], in this order
@@ -460,9 +460,7 @@ class SeenPeopleMemory(SeenObstacleMemory):
         reach = offset.norm(dim=-1)
         bearing = torch.remainder(torch.atan2(offset[..., 1], offset[..., 0]) - pose[:, 2:3] + math.pi,
                                   2 * math.pi) - math.pi
-        # the pinhole column of a bearing (RobotConfig.column_bearings inverted): image x = -tan(b) / tan(fov / 2)
-        x = -torch.tan(bearing.clamp(-self.half_fov, self.half_fov)) / math.tan(self.half_fov)
-        column = ((x + 1) / 2 * rays).long().clamp(0, rays - 1)
+        column = bearing_column(bearing, 2 * self.half_fov, rays)
         past = ((bearing.abs() <= self.half_fov) & (free.gather(1, column) > reach)
                 & (people.gather(1, column) > reach + self.clear_margin))
         self.ages = torch.where(past, self.memory + 1, self.ages)

@@ -310,6 +310,15 @@ OBJECTIVES = {
 DEFAULT_OBJECTIVE = "paper"
 
 
+def bearing_column(bearing: torch.Tensor, fov: float, rays: int) -> torch.Tensor:
+    """The index of the image column (of ``rays`` equal strips, left edge at +fov / 2; pinhole camera, the
+    inverse of ``RobotConfig.column_bearings``) that a bearing [...] (rad, robot frame, in [-pi, pi]) falls in ->
+    [...] long; a bearing outside the view gets the nearest edge column."""
+    half = fov / 2
+    x = -torch.tan(bearing.clamp(-half, half)) / math.tan(half)
+    return ((x + 1) / 2 * rays).floor().clamp(0, rays - 1).long()
+
+
 def box_offset(box: torch.Tensor) -> torch.Tensor:
     """u: the horizontal offset of a box's centre from the image centre, in [-1, 1] (left edge -1),
     for boxes [..., 4] = (x0, y0, x1, y1) in [0, 1] image coordinates -> [...]; 0 where there is no
@@ -433,10 +442,7 @@ class TrackingReward(nn.Module):
         bearing = torch.atan2(offset[..., 1], offset[..., 0]) - seen_views[..., 2]
         bearing = torch.atan2(bearing.sin(), bearing.cos())
         half = self.robot.fov / 2
-        # the image column at the bearing (left edge at +fov/2, pinhole), the nearest edge column outside the view
-        x = -torch.tan(bearing.clamp(-half, half)) / math.tan(half)
-        rays = width - 4
-        column = ((x + 1) / 2 * rays).floor().clamp(0, rays - 1).long()
+        column = bearing_column(bearing, self.robot.fov, width - 4)
         free = seen_views[..., 4:].gather(-1, column[..., None]).squeeze(-1)
         beyond = (bearing.abs() - half).clamp(0, math.pi / 2)
         outside = distance * beyond.sin() + (distance * beyond.cos() - (free - self.robot.radius)).clamp_min(0)
