@@ -94,15 +94,16 @@ def test_a_replay_that_departs_from_its_record_is_refused():
         episode_contacts(record, actions[:10], CONFIG, ROBOT)
 
 
-def test_a_trace_with_exact_commands_is_replayed_as_tightly_as_a_states_file(tmp_path):
+def test_a_trace_with_exact_commands_is_replayed_as_tightly_as_a_states_file():
     from cstwm_torchrl.evaluation.contacts import recorded_actions
 
-    path = tmp_path / "seed_0000.json"
     exact = np.array([[0.123456789, -0.5, 0.3]] * 4, dtype=np.float32).astype(np.float64)
-    kept, tolerance = recorded_actions(path, {"trace": {"action": exact.tolist()}})
+    kept, tolerance = recorded_actions({"trace": {"action": exact.tolist()}}, None)
     assert np.array_equal(kept, exact) and tolerance == 1e-4
-    assert recorded_actions(path, {"trace": {"action": np.round(exact, 4).tolist()}})[1] == 0.01  # an older trace
-    assert recorded_actions(path, {"trace": {}}) is None
+    assert recorded_actions({"trace": {"action": np.round(exact, 4).tolist()}}, None)[1] == 0.01  # an older trace
+    assert recorded_actions({"trace": {}}, None) is None
+    states = recorded_actions({"trace": {"action": exact.tolist()}}, {"action": torch.zeros(4, 3)})  # states first
+    assert np.array_equal(states[0], np.zeros((4, 3))) and states[1] == 1e-4
 
 
 def test_recorded_contacts_count_the_episodes_of_a_results_directory(tmp_path):

@@ -119,13 +119,19 @@ def episode_contacts(record: dict, actions: np.ndarray, config: dict, robot: Rob
     return cuts
 
 
-def recorded_actions(path: Path, record: dict) -> tuple[np.ndarray, float] | None:
-    """(the actions [L, 3], the replay's distance tolerance in metres) of the episode ``record`` read from ``path``:
-    from its states file, else from its trace, both exact (1e-4 m); from a trace rounded to 1e-4 (written before
-    traces kept the commands exact), 1 cm, since the rounding accumulates; None without either."""
+def read_states(path: Path) -> dict | None:
+    """The planner's states file beside the record ``path`` (its per-step ``action``, ``evidence``, ...), None
+    without one."""
     states = path.with_suffix(".states.safetensors")
-    if states.exists():
-        return load_tensors(states)["action"].double().numpy(), 1e-4
+    return load_tensors(states) if states.exists() else None
+
+
+def recorded_actions(record: dict, states: dict | None) -> tuple[np.ndarray, float] | None:
+    """(the actions [L, 3], the replay's distance tolerance in metres) of the episode ``record`` with its
+    :func:`read_states`: from the states, else from its trace, both exact (1e-4 m); from a trace rounded to 1e-4
+    (written before traces kept the commands exact), 1 cm, since the rounding accumulates; None without either."""
+    if states is not None:
+        return states["action"].double().numpy(), 1e-4
     trace = record.get("trace", {})
     if "action" not in trace:
         return None
@@ -134,12 +140,10 @@ def recorded_actions(path: Path, record: dict) -> tuple[np.ndarray, float] | Non
     return actions, 0.01 if rounded else 1e-4
 
 
-def estimated_ranges(path: Path) -> np.ndarray | None:
+def estimated_ranges(states: dict | None) -> np.ndarray | None:
     """[L] the target's range (m) a planner estimated from each step's detection, r = k / sqrt(H_area) (nan
-    without one), from the states file beside the record ``path``; None without a states file that keeps the
-    evidence."""
-    states = path.with_suffix(".states.safetensors")
-    evidence = load_tensors(states).get("evidence") if states.exists() else None
+    without one), from an episode's :func:`read_states`; None without states that keep the evidence."""
+    evidence = None if states is None else states.get("evidence")
     if evidence is None:
         return None
     area = evidence[:, 1].double().numpy()
@@ -151,7 +155,8 @@ def labels_with_actions(out: str | os.PathLike) -> list[str]:
     """The method labels of ``out``'s ``config.json`` with an episode that kept its actions, in its order."""
     episodes = Path(out) / "episodes"
     return [label for label in config_labels(read_json(Path(out) / "config.json"))
-            if any(recorded_actions(p, read_json(p)) is not None for p in (episodes / label).glob("*/seed_*.json"))]
+            if any(recorded_actions(read_json(p), read_states(p)) is not None
+                   for p in (episodes / label).glob("*/seed_*.json"))]
 
 
 def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotConfig = RobotConfig(),
@@ -180,12 +185,13 @@ def recorded_contacts(out: str | os.PathLike, labels: list[str], robot: RobotCon
         counts, episodes, with_contact, steps, skipped, moves = Counter(), 0, 0, 0, 0, []
         for path in sorted((Path(out) / "episodes" / label).glob("*/seed_*.json")):
             record = read_json(path)
-            kept = recorded_actions(path, record)
+            states = read_states(path)
+            kept = recorded_actions(record, states)
             if kept is None:
                 skipped += 1
                 continue
             cuts = episode_contacts(record, kept[0], config, robot, tolerance=kept[1], **options)
-            ranges = estimated_ranges(path) if cuts else None
+            ranges = estimated_ranges(states)
             for cut in cuts:
                 estimate = None if ranges is None or np.isnan(ranges[cut["step"]]) else float(ranges[cut["step"]])
                 moves.append({"cell": path.parent.name, "seed": record["seed"], **cut, "estimated_range": estimate})
