@@ -40,6 +40,13 @@ imagines K steps under the logged actions from its own samples, readings and kin
 all of them; each step's target is the teacher's sample from the same imagined inputs, and the heads learn that
 step's logged labels (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.rollout_distillation_loss`).
 
+``--imagined-context K`` (a diffusion model; beyond the paper) trains from the model's own imagined inputs as well:
+once the heads join, ``--imagined-share`` of each batch first imagines 1..K - 1 steps (uniform) from a logged start
+under the logged actions, without gradients, at ``--imagined-passes`` DDIM passes (the planner's budget), and then
+learns the logged step that follows from there (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.imagined_context_loss`):
+the transition learns to denoise the real next latent given its own drifted sample, and the heads to read the
+real labels through it.
+
 What it does, top to bottom:
 
 1. Rows (with their latents) go into a ``TensorDictReplayBuffer`` whose ``SliceSampler``
@@ -161,17 +168,35 @@ class Args:
     """Imagined steps per training example (--distill-from only): K > 1 trains the student on K-step rollouts
     from its own samples under the logged actions, with the gradient through them, the heads reading imagined
     views (DiffusionTransition.rollout_distillation_loss); about K times the cost of a step."""
+    imagined_context: int = 1
+    """K: with K > 1 (not for a student), from the step the heads join, a share (--imagined-share) of each batch
+    learns its logged transition after 1..K - 1 steps the model imagined itself from a logged start
+    (DiffusionTransition.imagined_context_loss: scheduled sampling); 1: logged inputs only, the paper's training."""
+    imagined_share: float = 0.5
+    """The share of a batch's elements that learn from an imagined context (--imagined-context > 1), each at a
+    depth drawn uniformly from 1..K - 1; the others learn from logged inputs."""
+    imagined_passes: int = 3
+    """DDIM passes per imagined step of a context (3: the cpu budget the planner imagines with)."""
 
     def __post_init__(self):
         if self.out is None and self.evaluate is None:
             raise ValueError("--out is required (or --evaluate CHECKPOINT)")
         check_options(self, at_least_one=("steps", "batch_size", "val_every", "val_starts", "sampling_steps",
-                                          "teacher_steps", "rollout_steps"),
+                                          "teacher_steps", "rollout_steps", "imagined_context", "imagined_passes"),
                       positive=("lr",), non_empty=("train", "val"), seeds=("seed", "val_seed"))
         self.overrides()
         if self.rollout_steps > 1 and self.distill_from is None:
             raise ValueError("--rollout-steps > 1 trains a one-pass student (one pass per imagined step keeps a "
                              "rollout cheap): give --distill-from TEACHER")
+        if self.imagined_context > 1 and self.distill_from is not None:
+            raise ValueError("--imagined-context trains a diffusion model from its own imagined inputs; a student "
+                             "learns from its own rollouts with --rollout-steps")
+        if not 0.0 < self.imagined_share <= 1.0:
+            raise ValueError(f"--imagined-share must be in (0, 1], got {self.imagined_share}")
+
+    def slice_rows(self) -> int:
+        """Consecutive rows per training example: a pair, or a rollout's or an imagined context's K + 1."""
+        return max(self.rollout_steps, self.imagined_context) + 1
         if self.evaluate is None:
             self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig
 
@@ -200,12 +225,18 @@ class TrainingLoss(torch.nn.Module):
     """:meth:`DiffusionTransition.loss` as a module's forward, for ``DistributedDataParallel`` (which prepares
     its gradient reduction in ``forward``)."""
 
-    def __init__(self, model: DiffusionTransition, teacher: DiffusionTransition | None = None, teacher_steps: int = 3):
+    def __init__(self, model: DiffusionTransition, teacher: DiffusionTransition | None = None, teacher_steps: int = 3,
+                 imagined_passes: int = 3):
         super().__init__()
         # the teacher is frozen (DDP reduces only the gradients of trained parameters) and moves with the student
         self.model, self.teacher, self.teacher_steps = model, teacher, teacher_steps
+        self.imagined_passes = imagined_passes
 
     def forward(self, batch: dict, heads: bool, noise: torch.Tensor, timestep: torch.Tensor) -> dict:
+        if "depth" in batch:  # K + 1-row slices with each element's imagined depth (--imagined-context)
+            slices = {k: v for k, v in batch.items() if k not in ("depth", "context_noise")}
+            return self.model.imagined_context_loss(slices, batch["depth"], self.imagined_passes, heads, noise,
+                                                    timestep, batch["context_noise"])
         if self.teacher is not None:  # a student: the heads learn from the first step (its weights start from the teacher's)
             if "next_latent" not in batch:  # K-step slices (--rollout-steps), noise [B, K, C, h, w]
                 return self.model.rollout_distillation_loss(batch, self.teacher, self.teacher_steps, noise=noise)
@@ -217,7 +248,7 @@ def objective(args: Args, model: DiffusionTransition, device: torch.device) -> T
     """The training loss of ``args``: the diffusion loss, or with --distill-from the distillation loss
     against the teacher (loaded on ``device``, frozen)."""
     if args.distill_from is None:
-        return TrainingLoss(model)
+        return TrainingLoss(model, imagined_passes=args.imagined_passes)
     teacher = DiffusionTransition(load_transition(args.distill_from)).to(device).eval().requires_grad_(False)
     return TrainingLoss(model, teacher, args.teacher_steps)
 
@@ -414,7 +445,7 @@ def material(args: Args, config: TransitionConfig):
     if tuple(rows["latent"].shape[1:]) != (config.latent_channels, config.latent_size, config.latent_size):
         raise ValueError(f"latents {args.latents!r} are {tuple(rows['latent'].shape[1:])}, the {args.preset} preset "
                          f"needs {(config.latent_channels, config.latent_size, config.latent_size)}")
-    train = slice_buffer(rows, args.rollout_steps + 1, args.batch_size)
+    train = slice_buffer(rows, args.slice_rows(), args.batch_size)
     # fixed validation material: drawn once, with its own seed (1 was seed + 1 for the shipped seed 0)
     torch.manual_seed(args.val_seed)
     val_pairs = [pairs(slice_buffer(val_rows, 2, args.batch_size).sample(), args.batch_size) for _ in range(4)]
@@ -521,15 +552,21 @@ def train_run(args: Args, argv=None) -> dict:
     while step < args.steps:
         # the sampler and the noise draw from the torch RNG (restored on resume): the steps after a resume are
         # those of an uninterrupted run. Every rank draws the whole batch and its noise, and trains on its share.
-        batch = {k: v[share].to(device) for k, v in (pairs if args.rollout_steps == 1 else rollouts)(
-            train.sample(), args.batch_size).items()}
+        heads = step >= args.warmup_steps
+        batch = (pairs if args.slice_rows() == 2 else rollouts)(train.sample(), args.batch_size)
         noise, timestep = (None, None) if config.deterministic else (
             x[share].to(device) for x in model.draw_noise(args.batch_size))
         if args.rollout_steps > 1:  # one noise per imagined step, drawn as a one-step run draws its first
             noise = torch.stack([noise, *(model.draw_noise(args.batch_size)[0][share].to(device)
                                           for _ in range(args.rollout_steps - 1))], 1)
+        if args.imagined_context > 1:  # drawn at every step, so that a resume draws what an uninterrupted run does
+            k, b = args.imagined_context, args.batch_size
+            imagined = (torch.rand(b) < args.imagined_share) & heads  # imagined readings need trained heads
+            batch["depth"] = torch.where(imagined, torch.randint(1, k, (b,)), 0)
+            batch["context_noise"] = torch.randn((b, k - 1, *config.latent_shape))
+        batch = {key: value[share].to(device) for key, value in batch.items()}
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            losses = trained(batch, step >= args.warmup_steps, noise, timestep)
+            losses = trained(batch, heads, noise, timestep)
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)

@@ -87,6 +87,59 @@ def test_imagination_shapes_cache_equivalence_and_evidence_feedback():
         model.imagine(data["latent"], data["evidence"], data["pose"], actions[0])
 
 
+def test_an_imagined_context_is_the_models_own_rollout_and_depth_zero_is_the_logged_step():
+    from cstwm_envs.evidence import evidence_scalar
+    from cstwm_envs.robot import integrate_pose
+
+    torch.manual_seed(0)
+    model = DiffusionTransition(CausalTransition(tiny()))
+    g = torch.Generator().manual_seed(5)
+    b, k = 6, 3
+    slices = {"latent": torch.randn(b, k + 1, 4, 8, 8, generator=g),
+              "evidence": torch.rand(b, k + 1, 2, generator=g) * torch.tensor([1.0, 0.1]),
+              "pose": torch.randn(b, k + 1, 3, generator=g), "action": torch.rand(b, k + 1, 3, generator=g) - 0.5,
+              "in_range": torch.rand(b, k + 1, generator=g) > 0.5}
+    context_noise = torch.randn(b, k - 1, 4, 8, 8, generator=g)
+    noise, timestep = model.draw_noise(b, torch.Generator().manual_seed(2))
+    depth = torch.tensor([0, 1, 2, 0, 2, 1])
+    ours = model.imagined_context_loss(slices, depth, 3, noise=noise, timestep=timestep, context_noise=context_noise)
+    # the same inputs by hand: every element imagines 2 steps from its start; each keeps the step of its depth
+    z, x = [slices["latent"][:, 0]], [slices["pose"][:, 0]]
+    h = [evidence_scalar(slices["evidence"][:, 0, 0], slices["evidence"][:, 0, 1])]
+    for j in range(k - 1):
+        latent, reading, _ = model.sample_next(z[j], h[j], x[j], slices["action"][:, j], 3, noise=context_noise[:, j])
+        z.append(latent)
+        h.append(scalar_from_head(reading))
+        x.append(integrate_pose(x[j], slices["action"][:, j], model.transition.robot.dt))
+    rows = torch.arange(b)
+    by_hand = {"latent": torch.stack(z, 1)[rows, depth], "evidence_input": torch.stack(h, 1)[rows, depth],
+               "pose": torch.stack(x, 1)[rows, depth], "action": slices["action"][rows, depth],
+               "next_latent": slices["latent"][rows, depth + 1], "next_evidence": slices["evidence"][rows, depth + 1],
+               "next_in_range": slices["in_range"][rows, depth + 1]}
+    expected = model.loss(by_hand, noise=noise, timestep=timestep)
+    for name in ("loss", "diffusion", "evidence", "distance"):
+        torch.testing.assert_close(ours[name], expected[name], rtol=1e-5, atol=1e-6)
+    # the imagined inputs are data to the step that learns: the gradient is that of the logged loss from them
+    grads = [torch.autograd.grad(out["loss"], list(model.parameters()), allow_unused=True) for out in (ours, expected)]
+    for a, c in zip(*grads):
+        assert (a is None) == (c is None)
+        if a is not None:
+            torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-6)
+    # depth 0 everywhere is the logged pair's loss, bit for bit
+    zero = model.imagined_context_loss(slices, torch.zeros(b, dtype=torch.long), 3, noise=noise, timestep=timestep,
+                                       context_noise=context_noise)
+    pair = {"latent": slices["latent"][:, 0], "next_latent": slices["latent"][:, 1], "evidence": slices["evidence"][:, 0],
+            "next_evidence": slices["evidence"][:, 1], "pose": slices["pose"][:, 0], "action": slices["action"][:, 0],
+            "next_in_range": slices["in_range"][:, 1]}
+    assert torch.equal(zero["loss"], model.loss(pair, noise=noise, timestep=timestep)["loss"])
+    with pytest.raises(ValueError, match=r"depth must be \[6\] integers in 0..2"):
+        model.imagined_context_loss(slices, torch.full((b,), 3), 3)
+    with pytest.raises(ValueError, match=r"context_noise must be \[6, 2, 4, 8, 8\]"):
+        model.imagined_context_loss(slices, depth, 3, context_noise=context_noise[:, :1])
+    with pytest.raises(ValueError, match="K >= 1"):
+        model.imagined_context_loss({key: value[:, :1] for key, value in slices.items()}, depth, 3)
+
+
 def test_deterministic_imagination_is_one_pass_per_step():
     model = DiffusionTransition(CausalTransition(tiny("deterministic"))).eval()
     data = batch(b=2)
@@ -168,6 +221,19 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tin
     with pytest.raises(ValueError, match="rollout-steps > 1 trains a one-pass student"):
         module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
                     rollout_steps=3)
+    # --imagined-context 3: once the heads join (step 3 here), half of each batch learns after 1-2 imagined steps
+    imagined_run = [*common[:-1], str(tmp_path / "imagined"), "--steps", "4", "--imagined-context", "3",
+                    "--imagined-passes", "2"]
+    imagined = recipe("train_world_model").main(imagined_run)
+    assert imagined["settings"]["imagined_context"] == 3 and [h["step"] for h in imagined["history"]] == [2, 4]
+    assert json.dumps(recipe("train_world_model").main(imagined_run)["history"]) == json.dumps(imagined["history"])
+    with pytest.raises(ValueError, match="imagined_context: 3 -> 2"):   # another context is another run
+        recipe("train_world_model").main([*imagined_run[:-3], "2", *imagined_run[-2:]])
+    for wrong, message in (({"imagined_context": 3, "distill_from": tmp_path / "wm" / "best"}, "--rollout-steps"),
+                           ({"imagined_share": 0.0}, r"imagined-share must be in \(0, 1\]")):
+        with pytest.raises(ValueError, match=message):
+            module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
+                        **wrong)
     # --evaluate STUDENT --distill-from TEACHER: both on the same material, and how far apart they imagine
     both = recipe("train_world_model").main([*student, "--evaluate", str(tmp_path / "student" / "best")])
     teacher_alone = recipe("train_world_model").main([*common, "--sampling-steps", "3", "--evaluate",

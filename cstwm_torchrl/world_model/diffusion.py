@@ -23,6 +23,10 @@ student (``TransitionConfig.student()``) to give, from the noise a teacher start
 S-pass DDIM sample (Luhman & Luhman 2021); the student samples with its one pass
 (``distilled_steps``, any other S is refused).
 
+Imagined contexts (beyond the paper): :meth:`DiffusionTransition.imagined_context_loss` is :meth:`~DiffusionTransition.loss`
+on a logged step whose inputs the model first imagined itself for a few steps from a logged start, without
+gradients (scheduled sampling), so that the transition and its heads learn to read their own samples.
+
 Example:
     >>> model = DiffusionTransition(CausalTransition(TransitionConfig.preset("cpu")))
     >>> out = model.imagine(z0, h0, x0, actions, sampling_steps=4)   # actions [B, T, 3]
@@ -144,7 +148,9 @@ class DiffusionTransition(nn.Module):
         Args:
             batch: ``latent`` [B, C, h, w] (Z_l), ``next_latent`` [B, C, h, w] (Z_{l+1}),
                 ``evidence`` [B, 2] label H_l = (H_vis, H_area), ``next_evidence`` [B, 2] label
-                H_{l+1}, ``pose`` [B, 3], ``action`` [B, 3], ``next_in_range`` [B] bool.
+                H_{l+1}, ``pose`` [B, 3], ``action`` [B, 3], ``next_in_range`` [B] bool; or, instead of
+                ``evidence``, the transition's scalar evidence input ``evidence_input`` [B] (an imagined
+                step's, :meth:`imagined_context_loss`).
             heads: add L_ev and L_dist (False during the diffusion-only warm start).
             generator: for the noise and the diffusion steps (:meth:`draw_noise`).
             noise, timestep: [B, C, h, w] and [B] drawn beforehand instead (both or neither).
@@ -155,7 +161,8 @@ class DiffusionTransition(nn.Module):
         c = self.config
         z, target_latent = batch["latent"], batch["next_latent"]
         b = z.shape[0]
-        h = evidence_scalar(batch["evidence"][:, 0], batch["evidence"][:, 1])
+        h = (batch["evidence_input"] if "evidence_input" in batch
+             else evidence_scalar(batch["evidence"][:, 0], batch["evidence"][:, 1]))
         if c.deterministic:
             timestep = torch.zeros(b, dtype=torch.long, device=z.device)
             out = self.transition(z, timestep, z, h, batch["pose"], batch["action"])
@@ -176,6 +183,60 @@ class DiffusionTransition(nn.Module):
             out = self.transition(noisy, timestep, z, h, batch["pose"], batch["action"])
             diffusion = F.mse_loss(out.prediction, target)
         return self._with_heads(diffusion, out, batch, heads)
+
+    def imagined_context_loss(self, slices: dict, depth: torch.Tensor, sampling_steps: int, heads: bool = True,
+                              noise: torch.Tensor | None = None, timestep: torch.Tensor | None = None,
+                              context_noise: torch.Tensor | None = None, generator: torch.Generator | None = None
+                              ) -> dict[str, torch.Tensor]:
+        """:meth:`loss` on one logged transition per element, from inputs the model imagined itself (beyond the
+        paper; scheduled sampling, Bengio et al. 2015). From a logged start, element i first imagines ``depth[i]``
+        steps under the logged actions, without gradients, as the planner imagines (S DDIM passes each, the head's
+        reading fed back as the evidence input, the kinematic pose); from there it learns the logged step that
+        follows: to denoise row depth[i] + 1's latent, and the heads that row's labels. Trained on logged inputs
+        alone, the transition and its heads never read their own samples, which is all they read after a few
+        imagined steps. Depth 0 is :meth:`loss`.
+
+        Args:
+            slices: K + 1 consecutive logged rows per element: ``latent`` [B, K + 1, C, h, w] (the start, and
+                each depth's target), ``evidence`` [B, K + 1, 2] labels (H_vis, H_area), ``pose`` [B, >= 1, 3]
+                (the start is read), ``action`` [B, >= K, 3], ``in_range`` [B, K + 1].
+            depth: [B] integers in 0..K - 1, the imagined steps before each element's trained transition.
+            sampling_steps: S, the DDIM passes per imagined step (the planner's budget).
+            heads: as :meth:`loss`.
+            noise, timestep: the trained transition's diffusion noise [B, C, h, w] and steps [B] (:meth:`loss`'s).
+            context_noise: [B, K - 1, C, h, w], the imagined steps' initial noise (default: from ``generator``).
+
+        Returns:
+            as :meth:`loss`.
+        """
+        latents, labels = slices["latent"], slices["evidence"]
+        b, k = labels.shape[0], labels.shape[1] - 1
+        shape = tuple(latents.shape[2:])
+        if (k < 1 or latents.shape[:2] != (b, k + 1) or slices["action"].shape[1] < k
+                or slices["in_range"].shape[:2] != (b, k + 1)):
+            raise ValueError(f"slices need latent [B, K + 1, C, h, w], evidence [B, K + 1, 2] with K >= 1, action "
+                             f"[B, >= K, 3] and in_range [B, K + 1]; got {list(latents.shape)}, {list(labels.shape)}, "
+                             f"{list(slices['action'].shape)} and {list(slices['in_range'].shape)}")
+        if depth.shape != (b,) or depth.dtype != torch.long or bool((depth < 0).any() | (depth >= k).any()):
+            raise ValueError(f"depth must be [{b}] integers in 0..{k - 1} (K = {k}), got {depth.dtype} "
+                             f"{list(depth.shape)}{'' if depth.numel() == 0 else f' in {int(depth.min())}..{int(depth.max())}'}")
+        if context_noise is None:
+            context_noise = torch.randn((b, k - 1, *shape), generator=generator, device=latents.device)
+        if context_noise.shape != (b, k - 1, *shape):
+            raise ValueError(f"context_noise must be {[b, k - 1, *shape]}, got {list(context_noise.shape)}")
+        z, x = latents[:, 0].clone(), slices["pose"][:, 0].clone()
+        h = evidence_scalar(labels[:, 0, 0], labels[:, 0, 1])
+        for j in range(int(depth.max()) if b else 0):
+            on = (depth > j).nonzero().squeeze(1)  # only the elements that go on imagining
+            a = slices["action"][on, j]
+            z[on], reading, _ = self.sample_next(z[on], h[on], x[on], a, sampling_steps, noise=context_noise[on, j])
+            h[on] = scalar_from_head(reading)
+            x[on] = integrate_pose(x[on], a, self.transition.robot.dt)
+        rows = torch.arange(b, device=latents.device)
+        batch = {"latent": z, "evidence_input": h, "pose": x, "action": slices["action"][rows, depth],
+                 "next_latent": latents[rows, depth + 1], "next_evidence": labels[rows, depth + 1],
+                 "next_in_range": slices["in_range"][rows, depth + 1]}
+        return self.loss(batch, heads, noise=noise, timestep=timestep)
 
     def distillation_loss(self, batch: dict, teacher: "DiffusionTransition", teacher_steps: int,
                           generator: torch.Generator | None = None, noise: torch.Tensor | None = None

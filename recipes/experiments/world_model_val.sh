@@ -8,7 +8,7 @@
 # Takes: about 4 minutes per 100-step episode on one core (a teacher at the cpu budget, float32); resumable.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
 
-RUNS=${RUNS:-full_s0}                       # runs/wm_NAME of world_model_scale.sh
+RUNS=${RUNS:-full_c4_s0}                    # runs/wm_NAME of world_model_scale.sh
 EPISODES=${EPISODES:-30}                    # val episodes per family (standard protocol)
 FIRST=${FIRST:-8}                           # episodes per family of a first round (both families early)
 MAX_STEPS=${MAX_STEPS:-100}                 # the episode length of results/student_val_fp32
