@@ -41,7 +41,7 @@ all of them; each step's target is the teacher's sample from the same imagined i
 step's logged labels (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.rollout_distillation_loss`).
 
 ``--imagined-context K`` (a diffusion model; beyond the paper) trains from the model's own imagined inputs as well:
-once the heads join, ``--imagined-share`` of each batch first imagines 1..K - 1 steps (uniform) from a logged start
+from step ``--imagined-from`` (after the heads have joined), ``--imagined-share`` of each batch first imagines 1..K - 1 steps (uniform) from a logged start
 under the logged actions, without gradients, at ``--imagined-passes`` DDIM passes (the planner's budget), and then
 learns the logged step that follows from there (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.imagined_context_loss`):
 the transition learns to denoise the real next latent given its own drifted sample, and the heads to read the
@@ -169,7 +169,7 @@ class Args:
     from its own samples under the logged actions, with the gradient through them, the heads reading imagined
     views (DiffusionTransition.rollout_distillation_loss); about K times the cost of a step."""
     imagined_context: int = 1
-    """K: with K > 1 (not for a student), from the step the heads join, a share (--imagined-share) of each batch
+    """K: with K > 1 (not for a student), from step --imagined-from, a share (--imagined-share) of each batch
     learns its logged transition after 1..K - 1 steps the model imagined itself from a logged start
     (DiffusionTransition.imagined_context_loss: scheduled sampling); 1: logged inputs only, the paper's training."""
     imagined_share: float = 0.5
@@ -177,6 +177,9 @@ class Args:
     depth drawn uniformly from 1..K - 1; the others learn from logged inputs."""
     imagined_passes: int = 3
     """DDIM passes per imagined step of a context (3: the cpu budget the planner imagines with)."""
+    imagined_from: int = 3000
+    """The step the imagined contexts start at (at least --warmup-steps: a context feeds the head's reading back,
+    so the heads train on logged inputs first)."""
 
     def __post_init__(self):
         if self.out is None and self.evaluate is None:
@@ -193,6 +196,9 @@ class Args:
                              "learns from its own rollouts with --rollout-steps")
         if not 0.0 < self.imagined_share <= 1.0:
             raise ValueError(f"--imagined-share must be in (0, 1], got {self.imagined_share}")
+        if self.imagined_context > 1 and self.imagined_from < self.warmup_steps:
+            raise ValueError(f"--imagined-from {self.imagined_from} is before the heads join at --warmup-steps "
+                             f"{self.warmup_steps}: an imagined context reads the heads")
 
     def slice_rows(self) -> int:
         """Consecutive rows per training example: a pair, or a rollout's or an imagined context's K + 1."""
@@ -561,7 +567,7 @@ def train_run(args: Args, argv=None) -> dict:
                                           for _ in range(args.rollout_steps - 1))], 1)
         if args.imagined_context > 1:  # drawn at every step, so that a resume draws what an uninterrupted run does
             k, b = args.imagined_context, args.batch_size
-            imagined = (torch.rand(b) < args.imagined_share) & heads  # imagined readings need trained heads
+            imagined = (torch.rand(b) < args.imagined_share) & (step >= args.imagined_from)
             batch["depth"] = torch.where(imagined, torch.randint(1, k, (b,)), 0)
             batch["context_noise"] = torch.randn((b, k - 1, *config.latent_shape))
         batch = {key: value[share].to(device) for key, value in batch.items()}

@@ -148,7 +148,7 @@ def test_deterministic_imagination_is_one_pass_per_step():
     torch.testing.assert_close(out["latent"], again["latent"], rtol=0, atol=0)   # no noise
 
 
-def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tiny_data):
+def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tiny_data, monkeypatch):
     """VAE -> latents -> transition training on a tiny data set; the same command again resumes (nothing is
     redone), another step count is refused (the schedule depends on it)."""
     import json
@@ -221,16 +221,22 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tin
     with pytest.raises(ValueError, match="rollout-steps > 1 trains a one-pass student"):
         module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
                     rollout_steps=3)
-    # --imagined-context 3: once the heads join (step 3 here), half of each batch learns after 1-2 imagined steps
-    imagined_run = [*common[:-1], str(tmp_path / "imagined"), "--steps", "4", "--imagined-context", "3",
-                    "--imagined-passes", "2"]
+    # --imagined-context 3: from step 3 (where the heads join here), half of each batch learns after 1-2 imagined steps
+    imagined_run = [*common[:-1], str(tmp_path / "imagined"), "--steps", "4", "--imagined-from", "2",
+                    "--imagined-passes", "2", "--imagined-context", "3"]
+    depths = []
+    learn = DiffusionTransition.imagined_context_loss
+    monkeypatch.setattr(DiffusionTransition, "imagined_context_loss",
+                        lambda self, slices, depth, *rest: depths.append(depth.tolist()) or learn(self, slices, depth, *rest))
     imagined = recipe("train_world_model").main(imagined_run)
+    assert [max(d) for d in depths[:2]] == [0, 0] and all(0 < max(d) <= 2 for d in depths[2:]) and len(depths) == 4
     assert imagined["settings"]["imagined_context"] == 3 and [h["step"] for h in imagined["history"]] == [2, 4]
     assert json.dumps(recipe("train_world_model").main(imagined_run)["history"]) == json.dumps(imagined["history"])
     with pytest.raises(ValueError, match="imagined_context: 3 -> 2"):   # another context is another run
-        recipe("train_world_model").main([*imagined_run[:-3], "2", *imagined_run[-2:]])
+        recipe("train_world_model").main([*imagined_run[:-1], "2"])
     for wrong, message in (({"imagined_context": 3, "distill_from": tmp_path / "wm" / "best"}, "--rollout-steps"),
-                           ({"imagined_share": 0.0}, r"imagined-share must be in \(0, 1\]")):
+                           ({"imagined_share": 0.0}, r"imagined-share must be in \(0, 1\]"),
+                           ({"imagined_context": 3, "imagined_from": 1000}, "before the heads join")):
         with pytest.raises(ValueError, match=message):
             module.Args(latents="vae_tiny", train=[tiny_data / "train"], val=[tiny_data / "val"], out=tmp_path / "y",
                         **wrong)
