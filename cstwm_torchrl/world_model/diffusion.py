@@ -218,8 +218,9 @@ class DiffusionTransition(nn.Module):
                              f"[B, >= K, 3] and in_range [B, K + 1]; got {list(latents.shape)}, {list(labels.shape)}, "
                              f"{list(slices['action'].shape)} and {list(slices['in_range'].shape)}")
         if depth.shape != (b,) or depth.dtype != torch.long or bool((depth < 0).any() | (depth >= k).any()):
+            found = f" in {int(depth.min())}..{int(depth.max())}" if depth.numel() else ""
             raise ValueError(f"depth must be [{b}] integers in 0..{k - 1} (K = {k}), got {depth.dtype} "
-                             f"{list(depth.shape)}{'' if depth.numel() == 0 else f' in {int(depth.min())}..{int(depth.max())}'}")
+                             f"{list(depth.shape)}{found}")
         if context_noise is None:
             context_noise = torch.randn((b, k - 1, *shape), generator=generator, device=latents.device)
         if context_noise.shape != (b, k - 1, *shape):
