@@ -7,6 +7,7 @@
     cstwm clearance-labels data/apartment/train      # the clearance label of a data set collected before it was kept
     cstwm free-space-labels data/wm/hall_walls/train # the free space in view of every row, from the geometry
     cstwm people-space-labels data/wm/hall_walls/train  # the people in view of every row, from a replay
+    cstwm target-distance-labels data/wm/hall_standard/val  # the robot-target distance of every row, from a replay
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
     cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
     cstwm contacts results/benchmark_evt_reid --methods pid bc   # what cut the robot's moves: walls or people
@@ -33,6 +34,11 @@ the rows' odometry (:func:`cstwm_torchrl.data.datasets.add_free_space_labels`); 
 along its bearing, :func:`cstwm_torchrl.data.datasets.people_space`) from a replay of each episode, which must
 retrace its logged odometry (the people yield to the robot, so where they stood depends on its path;
 :func:`cstwm_torchrl.data.datasets.add_people_space_labels`); rerunning it replaces it.
+
+``target-distance-labels`` adds the ``target_distance`` label (the distance from the robot's centre to the
+target's) from a replay of each episode, as ``people-space-labels`` does
+(:func:`cstwm_torchrl.data.datasets.add_target_distance_labels`): the reference of a detection's range estimate
+(``recipes/eval_detector.py --ranges``); rerunning it replaces it.
 
 ``paired`` compares two benchmark directories whose settings differ (a task option, the detector): each
 method they share (or each ``--pair CHANGED_LABEL=REFERENCE_LABEL``), its per-episode TR, F and Re-acq in
@@ -150,6 +156,22 @@ class PeopleSpaceLabels:
             record = add_people_space_labels(path)
             print(f"{path}: {record['rows']} rows labelled ({record['rays']} rays to {record['max_range']} m; odometry "
                   f"retraced to {record['max_odometry_departure']:.2g})")
+        return 0
+
+
+@dataclass
+class TargetDistanceLabels:
+    """Add (or replace) the robot-target distance label of data sets, from a replay of their episodes."""
+
+    paths: tyro.conf.Positional[list[Path]]
+    """The data set directories."""
+
+    def run(self) -> int:
+        from cstwm_torchrl.data.datasets import add_target_distance_labels
+
+        for path in self.paths:
+            record = add_target_distance_labels(path)
+            print(f"{path}: {record['rows']} rows labelled (odometry retraced to {record['max_odometry_departure']:.2g})")
         return 0
 
 
@@ -317,7 +339,8 @@ def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
                                                     "clearance-labels": ClearanceLabels,
                                                     "free-space-labels": FreeSpaceLabels,
-                                                    "people-space-labels": PeopleSpaceLabels, "paired": Paired,
+                                                    "people-space-labels": PeopleSpaceLabels,
+                                                    "target-distance-labels": TargetDistanceLabels, "paired": Paired,
                                                     "data-summary": DataSummary, "contacts": Contacts},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()

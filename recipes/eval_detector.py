@@ -18,6 +18,17 @@ one (``learned-reid``) reads each view with the target description of its segmen
 (:func:`~cstwm_torchrl.data.detectors.segment_descriptions`).
 
     python recipes/eval_detector.py --detector learned-track --labels target --data data/evt/hall/val
+
+``--ranges`` also scores the range the planner's target belief takes from each detection
+(:func:`~cstwm_torchrl.planning.belief.target_range`) against the rows' robot-target distance (the
+``target_distance`` label, ``cstwm target-distance-labels DIR``), on the views where the detector reads a visible
+target: the area's k / sqrt(H_area), the feet range of the box's bottom edge and their mean (feet weights 0, 1 and
+0.5), over all those views and over those within ``NEAR_BAND`` of the following distance r* = k / alpha of the
+tracking objectives (alpha = 0.3), where the range term decides whether the robot closes in or backs off.
+
+    cstwm target-distance-labels data/wm/apartment_standard/val data/wm/hall_standard/val
+    python recipes/eval_detector.py --detector learned-reid --labels target --ranges \
+        --data data/wm/apartment_standard/val data/wm/hall_standard/val
 """
 
 from __future__ import annotations
@@ -32,12 +43,17 @@ import tyro
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, ReidEvidenceDetector, TrackingEvidenceDetector,
-                                          batched_readings, detector_checkpoint, load_detector, reading_scores,
-                                          segment_descriptions, track_readings)
+                                          batched_readings, detector_checkpoint, is_visible, load_detector,
+                                          reading_scores, segment_descriptions, track_readings)
 from cstwm_torchrl.files import write_json
 from cstwm_torchrl.options import check_options
+from cstwm_torchrl.planning.belief import target_range
+from cstwm_torchrl.planning.objective import RANGE_CONSTANT
 
 OTHER_ON_TOP = 0.1  # image widths between the top humanoid's and the target's box centres: another person on top
+FEET_WEIGHTS = (0.0, 1.0, 0.5)  # --ranges: the area estimate, the feet range, their mean
+FOLLOWING_DISTANCE = RANGE_CONSTANT / 0.3  # r* of the tracking objectives (target_scale 0.3), m
+NEAR_BAND = 0.4  # m either side of r*: the views --ranges also scores apart
 COLUMNS = ("rows", "visible", "mae_h_vis", "mae_sqrt_area", "mae_scalar", "auroc_visibility", "accuracy_visibility",
            "centre_error")
 
@@ -55,6 +71,8 @@ class Args:
     """Data set directories."""
     out: Path | None = None
     """JSON file for the results."""
+    ranges: bool = False
+    """Also score the target belief's range estimates against the rows' target_distance label (module docstring)."""
 
     def __post_init__(self):
         if detector_checkpoint(self.detector) is None:  # the privileged reference: no weights, no images read
@@ -82,7 +100,8 @@ def main(argv=None):
 
     results, everything = {}, []
     for i, path in enumerate(args.data):
-        rows = read_rows([path], sorted({"rgb", evidence_key, box_key, "box_any", "box_target", "segment_id"}))[0]
+        keys = {"rgb", evidence_key, box_key, "box_any", "box_target", "segment_id", *(["target_distance"] * args.ranges)}
+        rows = read_rows([path], sorted(keys))[0]
         rows["segment_id"] = rows["segment_id"] + 10 ** 6 * i  # segments of different sets never join
         with torch.no_grad():
             rows["read_evidence"], rows["read_box"] = read(rows)
@@ -102,9 +121,40 @@ def main(argv=None):
                     rows["read_evidence"], rows["read_box"], rows[evidence_key], rows[box_key])
     print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
                                      for name, r in results.items()]))
+    ranges = {name: range_errors(rows) for name, rows in named.items()} if args.ranges else None
+    if ranges is not None:
+        columns = ("views", "bias", "mae", "p90", "near_views", "near_bias", "near_mae", "near_p90")
+        print(f"\nRange estimates (m) against the robot-target distance, views with a visible reading; near: within "
+              f"{NEAR_BAND} m of r* = {FOLLOWING_DISTANCE:.2f} m\n")
+        print(table(["data", "feet weight", *columns],
+                    [[name, f"{w:.1f}", *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in columns)]
+                     for name, by_weight in ranges.items() for w, r in zip(FEET_WEIGHTS, by_weight)]))
     if args.out is not None:
-        write_json(args.out, {"detector": args.detector, "labels": args.labels, "results": results})
-    return results
+        write_json(args.out, {"detector": args.detector, "labels": args.labels, "results": results,
+                              **({"ranges": {name: dict(zip(map(str, FEET_WEIGHTS), r)) for name, r in ranges.items()}}
+                                 if ranges is not None else {})})
+    return results if ranges is None else {**results, "ranges": ranges}
+
+
+def range_errors(rows) -> list[dict]:
+    """Per feet weight of :data:`FEET_WEIGHTS`, the errors (estimate - distance, m) of the range estimates of the
+    rows' readings with a visible target: over all those views and over those within :data:`NEAR_BAND` of r*."""
+    seen = is_visible(rows["read_evidence"][:, 0]) & (rows["read_box"][:, 0] >= 0) & (rows["read_evidence"][:, 1] > 0)
+    distance = rows["target_distance"][:, 0]
+    near = seen & ((distance - FOLLOWING_DISTANCE).abs() <= NEAR_BAND)
+
+    def errors(error, where):
+        e = error[where]
+        if not len(e):
+            return {"views": 0, "bias": float("nan"), "mae": float("nan"), "p90": float("nan")}
+        return {"views": len(e), "bias": float(e.mean()), "mae": float(e.abs().mean()),
+                "p90": float(e.abs().quantile(0.9))}
+
+    out = []
+    for weight in FEET_WEIGHTS:
+        error = target_range(rows["read_evidence"], rows["read_box"], feet_weight=weight) - distance
+        out.append({**errors(error, seen), **{f"near_{k}": v for k, v in errors(error, near).items()}})
+    return out
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ def test_recipe_quick_runs_two_methods_end_to_end_and_resumes(tmp_path, monkeypa
     states = pairs[0][1]
     assert states["latent"].shape == (20, 4, 16, 16) and states["evidence"].shape == (20, 2)
     assert states["action"].shape == (20, 3) and states["pose"].shape == (20, 3)
+    assert states["evidence_box"].shape == (20, 4) and "target_belief" not in states   # the paper's objective: no belief
     assert pairs[0][0]["steps"] == 20 and all(torch.isfinite(v).all() for v in states.values())
     # every record's trace: the path and commands (and a planner's readings) without the states file
     trace = pairs[0][0]["trace"]

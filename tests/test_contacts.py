@@ -134,6 +134,13 @@ def test_recorded_contacts_count_the_episodes_of_a_results_directory(tmp_path):
     assert [m["estimated_range"] for m in moves] == [pytest.approx(0.39 / 0.3)] * walls + [None] * walls  # trace: none
     with pytest.raises(ValueError, match="no episode of 'bc' kept its actions"):
         recorded_contacts(tmp_path, ["bc"])
+    # states that keep the target belief: the planner's range is its point's distance where it saw the target
+    from cstwm_torchrl.evaluation.contacts import estimated_ranges
+
+    belief = torch.tensor([[3.0, 4.0, 0.0, 0.0, 0.0, 1.0], [3.0, 4.0, 0.0, 0.0, 1.0, 0.0]])
+    ranges = estimated_ranges({"evidence": torch.tensor([[0.9, 0.09]] * 2), "pose": torch.tensor([[0.0, 0.0, 1.0]] * 2),
+                               "target_belief": belief})
+    assert ranges[0] == pytest.approx(5.0) and np.isnan(ranges[1])   # not 0.39 / 0.3: the belief's own estimate
 
     from cstwm_torchrl.cli import main
 

@@ -160,3 +160,37 @@ def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tm
                                           "--out", str(tmp_path / "eval.json")])
     assert json.dumps(table[str(tiny_data / "val")], sort_keys=True) == json.dumps(again, sort_keys=True)  # NaN == NaN
     assert json.loads((tmp_path / "eval.json").read_text())["results"][str(tiny_data / "val")]["rows"] == again["rows"]
+    # --ranges: the belief's range estimates against the replayed robot-target distance
+    import shutil
+
+    from cstwm_torchrl.cli import main as cstwm
+
+    labelled = shutil.copytree(tiny_data / "val", tmp_path / "val")
+    assert cstwm(["target-distance-labels", str(labelled)]) == 0
+    ranged = recipe("eval_detector").main(["--detector", str(out), "--labels", "target", "--ranges", "--data",
+                                           str(labelled), "--out", str(tmp_path / "ranges.json")])
+    [by_weight] = ranged["ranges"].values()
+    assert [r["views"] for r in by_weight] == [by_weight[0]["views"]] * 3   # the same views at every weight
+    assert set(json.loads((tmp_path / "ranges.json").read_text())["ranges"][str(labelled)]) == {"0.0", "1.0", "0.5"}
+
+
+def test_range_errors_score_each_estimate_on_the_visible_readings(recipe):
+    import math
+
+    from tensordict import TensorDict
+
+    from cstwm_envs.robot import RobotConfig
+    from cstwm_envs.world import HUMAN_RADIUS
+    from cstwm_torchrl.planning.objective import RANGE_CONSTANT
+
+    robot = RobotConfig()
+    errors = recipe("eval_detector").range_errors
+    below = math.atan(robot.camera_height / (1.3 - HUMAN_RADIUS)) - robot.camera_pitch
+    feet = (math.tan(below) / math.tan(robot.fov / 2) + 1) / 2   # the bottom edge of a person 1.3 m ahead
+    rows = TensorDict({"read_evidence": torch.tensor([[0.9, (RANGE_CONSTANT / 2.0) ** 2], [0.1, 0.05]]),
+                       "read_box": torch.tensor([[0.4, 0.2, 0.6, feet], [0.4, 0.2, 0.6, 0.5]]),
+                       "target_distance": torch.tensor([[1.3], [1.0]])}, batch_size=[2])
+    area, feet_only, mean = errors(rows)   # the second view reads no visible target: left out
+    assert (area["views"], area["near_views"]) == (1, 1)
+    assert area["mae"] == pytest.approx(0.7) and area["bias"] == pytest.approx(0.7)
+    assert feet_only["mae"] == pytest.approx(0.0, abs=1e-5) and mean["near_bias"] == pytest.approx(0.35, abs=1e-5)

@@ -74,6 +74,21 @@ def test_people_space_labels_of_a_data_set_are_its_replayed_people(tiny_data, tm
     assert cstwm(["people-space-labels", str(data)]) == 0  # a rerun replaces it
 
 
+def test_target_distance_labels_are_the_replayed_robot_target_distances(tiny_data, tmp_path, expert_replay):
+    from cstwm_torchrl.cli import main as cstwm
+    from cstwm_torchrl.data.datasets import read_rows
+
+    data = shutil.copytree(tiny_data / "val", tmp_path / "val")
+    assert cstwm(["target-distance-labels", str(data)]) == 0
+    rows, _, poses, humans = expert_replay(data)
+    step = rows["step"].numpy()
+    expected = np.linalg.norm(humans[step, 0] - poses[step, :2], axis=-1)   # the target is the first human
+    np.testing.assert_allclose(rows["target_distance"].numpy()[:, 0], expected, atol=1e-5)
+    assert expected.std() > 0.05   # the target moves relative to the robot: not a constant
+    read, _ = read_rows([data], ["target_distance", "step"])   # a column like the others
+    assert read["target_distance"].shape == (len(rows), 1)
+
+
 class ColumnHead(torch.nn.Module):
     """A free-space head of two columns that reads a latent's values at (0, 0, :2) (walls) or (0, 1, :2) (people)."""
 

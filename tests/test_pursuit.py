@@ -51,6 +51,53 @@ def test_the_belief_places_a_detection_by_its_box_and_scale_in_the_odometry_fram
     assert torch.equal(belief(*HIDDEN, torch.zeros(3)), torch.zeros(6))
 
 
+def feet_at(distance, robot=ROBOT):
+    """The bottom edge y1 of the box of a person whose centre stands ``distance`` m straight ahead: the nearest foot,
+    a person's radius nearer, on the floor, seen from the camera's height and pitch."""
+    from cstwm_envs.world import HUMAN_RADIUS
+
+    below_axis = math.atan(robot.camera_height / (distance - HUMAN_RADIUS)) - robot.camera_pitch
+    return (math.tan(below_axis) / math.tan(robot.fov / 2) + 1) / 2
+
+
+def test_the_feet_range_reads_the_boxs_bottom_edge_on_the_floor():
+    from cstwm_torchrl.planning.belief import FEET_IN_VIEW, target_range
+
+    area = torch.tensor([0.9, (RANGE_CONSTANT / 2.0) ** 2])  # 2 m by the box's area
+    for distance in (1.3, 1.6, 2.5):   # nearer than about 1.2 m the frame cuts the feet off
+        box = torch.tensor([0.45, 0.2, 0.55, feet_at(distance)])
+        assert float(box[3]) < FEET_IN_VIEW
+        torch.testing.assert_close(target_range(area, box, ROBOT, feet_weight=1.0), torch.tensor(distance))
+        torch.testing.assert_close(target_range(area, box, ROBOT, feet_weight=0.5), torch.tensor((distance + 2.0) / 2))
+        assert torch.equal(target_range(area, box, ROBOT), RANGE_CONSTANT / area[1].sqrt())   # w = 0: the area alone
+    # feet the frame may cut off, or no box: the area alone
+    cut = torch.tensor([0.45, 0.2, 0.55, 0.99])
+    torch.testing.assert_close(target_range(area, cut, ROBOT, feet_weight=1.0), torch.tensor(2.0))
+    torch.testing.assert_close(target_range(torch.tensor([0.9, 0.0]), -torch.ones(4), ROBOT, feet_weight=1.0),
+                               torch.tensor(8.0))   # MAX_RANGE
+    # batched, and the belief places the point at the estimate
+    boxes = torch.stack([torch.tensor([0.45, 0.2, 0.55, feet_at(d)]) for d in (1.3, 2.5)])
+    torch.testing.assert_close(target_range(area.expand(2, 2), boxes, ROBOT, 1.0), torch.tensor([1.3, 2.5]))
+    belief = TargetBelief(ROBOT, memory=3, feet_weight=1.0)
+    torch.testing.assert_close(belief(area, torch.tensor([0.45, 0.2, 0.55, feet_at(1.3)]), torch.zeros(3))[:2],
+                               torch.tensor([1.3, 0.0]))
+    with pytest.raises(ValueError, match=r"feet_weight must lie in \[0, 1\]"):
+        target_range(area, cut, ROBOT, feet_weight=1.5)
+    with pytest.raises(ValueError, match=r"evidence \[\.\.\., 2\] and box \[\.\.\., 4\]"):
+        target_range(area, cut[:3], ROBOT)
+    with pytest.raises(ValueError, match=r"feet_weight must lie in \[0, 1\]"):
+        TargetBelief(ROBOT, feet_weight=-0.1)
+    # the objective's setting: a share of the belief's estimate, with a term that reads the belief; off, the
+    # digest of every earlier objective is kept
+    tracking = "tracking,pursuit_weight=1,range_weight=1,target_scale=0.3"
+    assert RewardConfig.parse(f"{tracking},range_feet_weight=0.5").range_feet_weight == 0.5
+    assert "range_feet_weight" not in RewardConfig.parse(tracking).digest_dict()
+    with pytest.raises(ValueError, match="range_feet_weight is a share"):
+        RewardConfig.parse(f"{tracking},range_feet_weight=2")
+    with pytest.raises(ValueError, match="range_feet_weight sets the target belief"):
+        RewardConfig.parse("tracking,range_feet_weight=0.5")
+
+
 def test_the_gate_takes_a_detection_beyond_the_targets_reach_for_another_person():
     belief = TargetBelief(ROBOT, memory=3, gate_speed=3.0)  # 0.6 m per 0.2 s step
     ahead = lambda r: (torch.tensor([0.9, (RANGE_CONSTANT / r) ** 2]), box_at(0.0), torch.zeros(3))

@@ -1,7 +1,6 @@
 """The tracking detector ("learned-track"): its prior-box input, the track it keeps along an episode, the
 resets that start the track afresh, and its training helpers."""
 
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict

@@ -110,7 +110,7 @@ OBSERVATION_KEYS = ("rgb", "pose", "prev_action", "evidence_any", "box_any", "ev
 RANGE = (1.0, 3.0)  # the in-range distance band (m) of the training-only distance label
 # labels computed from the geometry after a collection (labels/NAME/), and the CLI command that writes each
 ADDED_LABELS = {"clearance": "clearance-labels", "free_space": "free-space-labels",
-                "people_space": "people-space-labels"}
+                "people_space": "people-space-labels", "target_distance": "target-distance-labels"}
 # settings of how a collection runs, not of what it collects: a rerun may change them
 RUN_SETTINGS = ("workers", "threads", "backend")
 # What every data set was collected with before its manifest kept the setting (CollectionConfig.of_manifest)
@@ -770,19 +770,42 @@ def add_people_space_labels(path: str | os.PathLike, rays: int = FREE_SPACE_RAYS
     Raises:
         ValueError: a replay departs from its logged episode.
     """
+    return _add_replayed_label(path, "people_space", rays, lambda replay, step: people_space(
+        replay["obstacles"], robot, replay["world_pose"][step], replay["humans"][step], rays, max_range),
+        {"rays": rays, "max_range": max_range}, progress, tolerance, robot)
+
+
+def add_target_distance_labels(path: str | os.PathLike, progress: bool = True, tolerance: float = 0.01,
+                               robot: RobotConfig = RobotConfig()) -> dict:
+    """The ``target_distance`` label [N, 1] of every committed row of a data set: the distance (m) from the robot's
+    centre to the target's at that row, from a replay of each episode (:func:`replay_episode`, retracing the logged
+    odometry to within ``tolerance`` m as :func:`add_people_space_labels` does, or nothing is written), written to
+    ``path/labels/target_distance/`` and ``path/labels/target_distance.json``; :func:`open_dataset` then reads it as
+    the rows' column; rerunning it replaces it. The reference of a range estimate's error (``recipes/eval_detector.py
+    --ranges``), from the geometry at evaluation or training time only. Returns the JSON record.
+
+    Raises:
+        ValueError: a replay departs from its logged episode.
+    """
+    return _add_replayed_label(path, "target_distance", 1, lambda replay, step: np.linalg.norm(
+        replay["humans"][step, 0] - replay["world_pose"][step, :2], axis=-1)[:, None], {}, progress, tolerance, robot)
+
+
+def _add_replayed_label(path, name: str, width: int, label_of, record: dict, progress: bool, tolerance: float,
+                        robot: RobotConfig) -> dict:
+    """Label every committed row of the data set ``path`` from a replay of its episodes: ``label_of(replay, steps)``
+    -> [n, width] for an episode's :func:`replay_episode` and its rows' steps [n]; written as ``name`` with
+    ``record`` and the largest odometry departure (:func:`_write_added_label`)."""
     path = Path(path)
     with WriterLock(path, "data set"):
         buffer, manifest = open_dataset(path)
         rows = buffer[:]
-        label, error = torch.zeros(len(rows), rays), 0.0
-        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance, "people space",
-                                                                 progress, robot):
-            step = step.numpy()
-            label[index] = torch.as_tensor(people_space(replay["obstacles"], robot, replay["world_pose"][step],
-                                                        replay["humans"][step], rays, max_range), dtype=torch.float32)
+        label, error = torch.zeros(len(rows), width), 0.0
+        for index, step, replay, departure in _replayed_episodes(path, rows, manifest, tolerance,
+                                                                 name.replace("_", " "), progress, robot):
+            label[index] = torch.as_tensor(label_of(replay, step.numpy()), dtype=torch.float32)
             error = max(error, departure)
-        return _write_added_label(path, "people_space", label, {"rays": rays, "max_range": max_range,
-                                                                 "max_odometry_departure": error})
+        return _write_added_label(path, name, label, {**record, "max_odometry_departure": error})
 
 
 def add_free_space_labels(path: str | os.PathLike, rays: int = FREE_SPACE_RAYS, max_range: float = FREE_SPACE_RANGE,

@@ -13,7 +13,8 @@ rounded to 1e-4) and each cut move is told apart:
 
 Each cut move also keeps where it went: the commanded translation's angle off the camera's axis (beyond
 half the field of view the robot moved where it did not look) and speed, the robot-target distance, and, from a
-planner's states file, the target's range as the planner estimated it from its detection (r = k / sqrt(H_area),
+planner's states file, the target's range as the planner estimated it from its detection (its target belief's
+distance where the states keep the belief, else r = k / sqrt(H_area),
 :data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`).
 
 In slide mode the target blocks nothing, so a person is a distractor; people wait when the robot is in their
@@ -39,6 +40,7 @@ from cstwm_envs.task import generate_episode
 from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_torchrl.evaluation.records import SETTINGS_BEFORE_THEY_WERE_KEPT, config_labels
 from cstwm_torchrl.files import load_tensors, read_json
+from cstwm_torchrl.planning.belief import BELIEF_FIELDS
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT
 
 WINDOWS = (1.0, 4.0)  # s: how long before a contact the person may have been seen
@@ -141,8 +143,14 @@ def recorded_actions(record: dict, states: dict | None) -> tuple[np.ndarray, flo
 
 
 def estimated_ranges(states: dict | None) -> np.ndarray | None:
-    """[L] the target's range (m) a planner estimated from each step's detection, r = k / sqrt(H_area) (nan
-    without one), from an episode's :func:`read_states`; None without states that keep the evidence."""
+    """[L] the target's range (m) a planner estimated from each step's detection (nan without one), from an
+    episode's :func:`read_states`: the distance from the pose to its target belief's point at the steps the
+    belief saw the target, where the states keep the belief; else r = k / sqrt(H_area) of the evidence (what
+    every belief estimated before its range could read the feet); None without states that keep the evidence."""
+    if states is not None and "target_belief" in states:
+        belief, pose = states["target_belief"].double().numpy(), states["pose"].double().numpy()
+        seen = belief[:, BELIEF_FIELDS.index("seen")] > 0
+        return np.where(seen, np.linalg.norm(belief[:, :2] - pose[:, :2], axis=-1), np.nan)
     evidence = None if states is None else states.get("evidence")
     if evidence is None:
         return None

@@ -37,6 +37,8 @@ def _item(value) -> float | bool:
 
 
 RECORDED_KEYS = (*STATE_KEYS, "action")  # what a planner saw and chose, per step
+# and, where its policy writes them, the detection's box and the target belief (where the planner put the target)
+RECORDED_IF_WRITTEN = ("evidence_box", "target_belief")
 # the record's trace (JSON, every method): where the robot went and what it commanded, where the target was,
 # and a planner's detector readings, so that a committed record can be analysed without its states file
 TRACE_AFTER_STEP = ("pose", "bearing", "clearance")   # after step t, like the log's distance
@@ -83,7 +85,7 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
         and for a planner (a policy
         that writes ``latent``) ``"states"``: {key: tensor [L, ...]} of :data:`RECORDED_KEYS`, the
         start state Z, H, x, a_prev and the chosen action of every step (the closed-loop input
-        of the diagnostics' per-episode |dE/da|).
+        of the diagnostics' per-episode |dE/da|), and those of :data:`RECORDED_IF_WRITTEN` its policy wrote.
     """
     task = task_of(env)  # the ManiSkill task under UnbatchedTrackingEnv (its state, for the video)
     start = time.perf_counter()
@@ -134,7 +136,8 @@ def run_episode(env, policy, max_steps: int, video_path: str | os.PathLike | Non
             "wall_s": time.perf_counter() - start,
             "action_limited_rate": float(nxt["action_limited"].float().mean()),
             "metrics": metrics.episode_metrics(log), "log": log.to_dict(), "trace": episode_trace(rollout),
-            **({"states": {k: rollout[k].detach().cpu().contiguous() for k in RECORDED_KEYS}}
+            **({"states": {k: rollout[k].detach().cpu().contiguous() for k in RECORDED_KEYS
+                           + tuple(k for k in RECORDED_IF_WRITTEN if k in rollout.keys())}}
                if "latent" in rollout.keys() else {})}
 
 

@@ -10,7 +10,9 @@ target's position g at its last detection, from the detector's box and the odome
 
 with the robot's odometry pose (p, psi), the box's horizontal offset u in [-1, 1]
 (:func:`~cstwm_torchrl.planning.objective.box_offset`) and the range constant k
-(:data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`). While the target is detected, the objective's
+(:data:`~cstwm_torchrl.planning.objective.RANGE_CONSTANT`); with a feet weight w (:func:`target_range`), r is
+(1 - w) of that plus w of the range at which the box's bottom edge meets the floor, where the edge is in the
+image. While the target is detected, the objective's
 range term holds the imagined poses at the following distance from g and facing it; while it stays undetected
 for at most ``memory`` steps, the pursuit term draws them toward g instead; a detection updates g. With a
 gate (``gate_speed``), a detection farther from g than the target can have walked since it was last seen,
@@ -44,12 +46,15 @@ import torch
 from torch import nn
 
 from cstwm_envs.robot import RobotConfig, integrate_pose
+from cstwm_envs.world import HUMAN_RADIUS
 from cstwm_torchrl.data.detectors import is_visible
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT, bearing_column, box_offset
 from cstwm_torchrl.world_model.latent_head import FREE_SPACE_RAYS
 
 BELIEF_FIELDS = ("g_x", "g_y", "v_x", "v_y", "hidden", "seen")  # target_belief [*B, 6], in this order
 MAX_RANGE = 8.0  # m: a tiny box is a far target, not an infinitely far one
+# a box's bottom edge below this (a fraction of the image height from its top) may be the frame's, not the feet's
+FEET_IN_VIEW = 0.98
 # m/s: a velocity fit above it (a merged box's range outlier among the window's points) is scaled down to it.
 # The task's people walk at most 1.2 x 0.8 m/s, but the recovery protocols' target jogs (2.0-2.6 m/s) and dashes
 # (2.4-3.0 m/s) faster (cstwm_envs.protocols): there the fit under-reads its speed.
@@ -63,6 +68,36 @@ SEEN_VIEWS = 20    # views a SeenViewMemory keeps at the objective's default: 4 
 VIEW_FIELDS = ("x", "y", "yaw", "active")  # seen_views [*B, V, 4 + R]: these, then the R columns' free distances
 SEEN_VIEW_WIDTH = len(VIEW_FIELDS) + FREE_SPACE_RAYS
 FREE_SPACE_MEMORIES = ("seen_obstacles", "seen_views")  # the memories that read a free-space head
+
+
+def target_range(evidence: torch.Tensor, box: torch.Tensor, robot: RobotConfig = RobotConfig(),
+                 feet_weight: float = 0.0, range_constant: float = RANGE_CONSTANT) -> torch.Tensor:
+    """The range r (m) of a detected person from the camera's reading: evidence [..., 2] = (H_vis, H_area) and
+    box [..., 4] = (x0, y0, x1, y1) in [0, 1] image coordinates -> [...], at most :data:`MAX_RANGE`.
+
+    r_area = k / sqrt(H_area). The feet range reads the box's bottom edge y1 as where the person stands on the
+    floor, seen from the camera's height and downward pitch (pinhole, square image): r_feet = camera_height /
+    tan(pitch + atan((2 y1 - 1) tan(fov / 2))) + a person's radius (the centre lies that far behind the nearest
+    foot). With ``feet_weight`` w, r = (1 - w) r_area + w r_feet where the bottom edge is above
+    :data:`FEET_IN_VIEW` (below it the frame may cut the feet off, and r = r_area); w = 0 is r_area exactly.
+
+    Example:
+        >>> target_range(torch.tensor([0.9, 0.0625]), torch.tensor([0.45, 0.2, 0.55, 0.8]))   # 0.39 / 0.25
+        tensor(1.5600)
+    """
+    if evidence.shape[-1] != 2 or box.shape[-1] != 4 or evidence.shape[:-1] != box.shape[:-1]:
+        raise ValueError(f"target_range needs evidence [..., 2] and box [..., 4] of one batch shape, got "
+                         f"{tuple(evidence.shape)} and {tuple(box.shape)}")
+    if not 0.0 <= feet_weight <= 1.0:
+        raise ValueError(f"feet_weight must lie in [0, 1], got {feet_weight!r}")
+    distance = (range_constant / evidence[..., 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
+    if feet_weight == 0:
+        return distance
+    bottom = box[..., 3]
+    below_horizon = torch.atan((2 * bottom - 1) * math.tan(robot.fov / 2)) + robot.camera_pitch
+    feet = (robot.camera_height / torch.tan(below_horizon.clamp_min(1e-3)) + HUMAN_RADIUS).clamp(max=MAX_RANGE)
+    in_view = (bottom < FEET_IN_VIEW) & (box[..., 0] >= 0)
+    return torch.where(in_view, (1 - feet_weight) * distance + feet_weight * feet, distance)
 
 
 class TargetBelief(nn.Module):
@@ -80,6 +115,7 @@ class TargetBelief(nn.Module):
             :data:`MAX_TARGET_SPEED` is scaled down to it.
         coast: steps a hidden target's point keeps moving along the velocity last fitted while it was
             detected (0: it stays where it was seen; > 0 needs a velocity window).
+        feet_weight: w of the range estimate (:func:`target_range`; 0: k / sqrt(H_area) alone).
 
     Inputs: ``evidence`` [*B, 2] = (H_vis, H_area) and ``evidence_box`` [*B, 4] of the current view (a
     detector's outputs), ``pose`` [*B, 3] odometry. Output: ``target_belief`` [*B, 6] = (g_x, g_y, v_x, v_y,
@@ -99,7 +135,7 @@ class TargetBelief(nn.Module):
     """
 
     def __init__(self, robot: RobotConfig = RobotConfig(), memory: int = 30, range_constant: float = RANGE_CONSTANT,
-                 gate_speed: float = 0.0, velocity_window: int = 0, coast: int = 0):
+                 gate_speed: float = 0.0, velocity_window: int = 0, coast: int = 0, feet_weight: float = 0.0):
         super().__init__()
         if not (isinstance(memory, int) and memory >= 1):
             raise ValueError(f"TargetBelief memory must be an integer >= 1 (steps), got {memory!r}")
@@ -113,6 +149,9 @@ class TargetBelief(nn.Module):
         if not (isinstance(coast, int) and coast >= 0 and (coast == 0 or velocity_window > 0)):
             raise ValueError(f"TargetBelief coast must be an integer >= 0 (steps), and > 0 only with a velocity_window "
                              f"(the velocity it coasts along); got coast={coast!r}, velocity_window={velocity_window!r}")
+        if not 0.0 <= feet_weight <= 1.0:
+            raise ValueError(f"TargetBelief feet_weight must lie in [0, 1], got {feet_weight!r}")
+        self.robot, self.feet_weight = robot, feet_weight
         self.dt, self.velocity_window, self.coast = robot.dt, velocity_window, coast
         self.tan_half_fov, self.memory, self.range_constant = math.tan(robot.fov / 2), memory, range_constant
         self.gate_step, self.gate_speed = robot.dt * gate_speed, gate_speed
@@ -145,7 +184,7 @@ class TargetBelief(nn.Module):
             self.tracked = torch.zeros(b, self.velocity_window, dtype=torch.bool, device=pose.device)
             self.velocity = pose.new_zeros(b, 2)
         seen = is_visible(evidence[:, 0]) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
-        distance = (self.range_constant / evidence[:, 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
+        distance = target_range(evidence, box, self.robot, self.feet_weight, self.range_constant)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
         point = pose[:, :2] + distance[:, None] * torch.stack([heading.cos(), heading.sin()], -1)
         if self.gate_speed > 0:  # within memory, a detection beyond the target's reach is another person's

@@ -147,7 +147,7 @@ def memory_modules(planner: TrackingCEMPlanner, free_space_head: FreeSpaceHead |
         "target_belief": lambda: TensorDictModule(
             TargetBelief(robot, config.memory_steps(config.pursuit_memory, robot), gate_speed=config.belief_gate_speed,
                          velocity_window=config.optional_steps(config.belief_velocity_window, robot),
-                         coast=config.optional_steps(config.belief_coast, robot)),
+                         coast=config.optional_steps(config.belief_coast, robot), feet_weight=config.range_feet_weight),
             in_keys=["evidence", "evidence_box", "pose"], out_keys=["target_belief"]),
         "blocked_planes": lambda: TensorDictModule(
             BlockedMotionMemory(robot, config.memory_steps(config.blocked_memory, robot)),

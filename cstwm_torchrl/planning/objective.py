@@ -133,6 +133,9 @@ class RewardConfig:
         belief_coast: seconds a hidden target's last-seen point keeps moving along the velocity fitted while it
             was detected, so the pursuit term chases where it would have walked on to (0: it stays where it
             was seen; > 0 needs ``belief_velocity_window``). Read by the pursuit term's belief.
+        range_feet_weight: w in [0, 1], the share of the target belief's range estimate that reads the
+            detection box's bottom edge on the floor (:func:`~cstwm_torchrl.planning.belief.target_range`; 0:
+            k / sqrt(H_area) alone). Read by the pursuit and range terms' belief.
         blocked_weight: lambda_blk, the blocked-motion term for an imagined pose at a remembered contact
             (beyond the paper; 0: off).
         blocked_margin: m in metres, how far back from a remembered contact the term is zero (> 0).
@@ -191,6 +194,7 @@ class RewardConfig:
     blind_weight: float = 0.0
     people_clear_margin: float = 0.0
     range_slack: float = 0.0
+    range_feet_weight: float = 0.0
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -202,7 +206,10 @@ class RewardConfig:
                              f"got {self.target_scale!r}")
         if not self.clearance_margin > 0:
             raise ValueError(f"RewardConfig.clearance_margin must be > 0 metres, got {self.clearance_margin!r}")
-        for name in ("belief_gate_speed", "belief_velocity_window"):
+        if not self.range_feet_weight <= 1:
+            raise ValueError(f"RewardConfig.range_feet_weight is a share of the range estimate in [0, 1], got "
+                             f"{self.range_feet_weight!r}")
+        for name in ("belief_gate_speed", "belief_velocity_window", "range_feet_weight"):
             if getattr(self, name) > 0 and self.pursuit_weight == self.range_weight == 0:
                 raise ValueError(f"RewardConfig.{name} sets the target belief of the pursuit and range terms; turn "
                                  f"one of them on (pursuit_weight, range_weight) or leave it at 0")
@@ -295,7 +302,7 @@ LATER_TERMS = {"pursuit_weight": ("pursuit_stop", "pursuit_memory"),
                "blocked_weight": ("blocked_margin", "blocked_memory"),
                "seen_weight": ("seen_margin", "seen_memory"),
                "unseen_weight": ("unseen_margin", "seen_memory"), "people_memory": (), "blind_weight": (),
-               "people_clear_margin": (), "range_slack": ()}
+               "people_clear_margin": (), "range_slack": (), "range_feet_weight": ()}
 
 # The named objectives (a benchmark method's ":NAME"), with this task's alpha. "paper" is the paper's
 # Eq. (reward) exactly; "tracking" is the setting the val sweep chose (results/objective_sweep,
