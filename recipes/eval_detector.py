@@ -45,7 +45,7 @@ from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, ReidEvidenceDetector, TrackingEvidenceDetector,
                                           batched_readings, detector_checkpoint, is_visible, load_detector,
                                           reading_scores, segment_descriptions, track_readings)
-from cstwm_torchrl.files import write_json
+from cstwm_torchrl.files import write_json, write_text
 from cstwm_torchrl.options import check_options
 from cstwm_torchrl.planning.belief import target_range
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT
@@ -70,7 +70,7 @@ class Args:
     data: list[Path]
     """Data set directories."""
     out: Path | None = None
-    """JSON file for the results."""
+    """JSON file for the results (and the printed tables beside it, as .md)."""
     ranges: bool = False
     """Also score the target belief's range estimates against the rows' target_distance label (module docstring)."""
 
@@ -119,20 +119,23 @@ def main(argv=None):
                 rows = rows[other]
                 results[f"{name} (another person on top)"] = reading_scores(
                     rows["read_evidence"], rows["read_box"], rows[evidence_key], rows[box_key])
-    print(table(["data", *COLUMNS], [[name, *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in COLUMNS)]
-                                     for name, r in results.items()]))
+    cell = lambda value: str(value) if isinstance(value, int) else f"{value:.3f}"  # noqa: E731
+    text = (f"# {args.detector} against the {args.labels} labels\n\n"
+            + table(["data", *COLUMNS], [[name, *(cell(r[c]) for c in COLUMNS)] for name, r in results.items()]))
     ranges = {name: range_errors(rows) for name, rows in named.items()} if args.ranges else None
     if ranges is not None:
         columns = ("views", "bias", "mae", "p90", "near_views", "near_bias", "near_mae", "near_p90")
-        print(f"\nRange estimates (m) against the robot-target distance, views with a visible reading; near: within "
-              f"{NEAR_BAND} m of r* = {FOLLOWING_DISTANCE:.2f} m\n")
-        print(table(["data", "feet weight", *columns],
-                    [[name, f"{w:.1f}", *(str(r[c]) if isinstance(r[c], int) else f"{r[c]:.3f}" for c in columns)]
-                     for name, by_weight in ranges.items() for w, r in zip(FEET_WEIGHTS, by_weight)]))
+        text += (f"\n\nRange estimates (m) against the robot-target distance, views with a visible reading; near: "
+                 f"within {NEAR_BAND} m of r* = {FOLLOWING_DISTANCE:.2f} m\n\n"
+                 + table(["data", "feet weight", *columns],
+                         [[name, f"{w:.1f}", *(cell(r[c]) for c in columns)]
+                          for name, by_weight in ranges.items() for w, r in zip(FEET_WEIGHTS, by_weight)]))
+    print(text)
     if args.out is not None:
         write_json(args.out, {"detector": args.detector, "labels": args.labels, "results": results,
                               **({"ranges": {name: dict(zip(map(str, FEET_WEIGHTS), r)) for name, r in ranges.items()}}
                                  if ranges is not None else {})})
+        write_text(args.out.with_suffix(".md"), text + "\n")
     return results if ranges is None else {**results, "ranges": ranges}
 
 

@@ -172,6 +172,7 @@ def test_detector_recipe_trains_saves_and_reports_what_the_saved_model_scores(tm
     [by_weight] = ranged["ranges"].values()
     assert [r["views"] for r in by_weight] == [by_weight[0]["views"]] * 3   # the same views at every weight
     assert set(json.loads((tmp_path / "ranges.json").read_text())["ranges"][str(labelled)]) == {"0.0", "1.0", "0.5"}
+    assert "Range estimates (m)" in (tmp_path / "ranges.md").read_text()   # the printed tables, beside the JSON
 
 
 def test_range_errors_score_each_estimate_on_the_visible_readings(recipe):
