@@ -41,11 +41,11 @@ all of them; each step's target is the teacher's sample from the same imagined i
 step's logged labels (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.rollout_distillation_loss`).
 
 ``--imagined-context K`` (a diffusion model; beyond the paper) trains from the model's own imagined inputs as well:
-from step ``--imagined-from`` (after the heads have joined), ``--imagined-share`` of each batch first imagines 1..K - 1 steps (uniform) from a logged start
-under the logged actions, without gradients, at ``--imagined-passes`` DDIM passes (the planner's budget), and then
-learns the logged step that follows from there (:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.imagined_context_loss`):
-the transition learns to denoise the real next latent given its own drifted sample, and the heads to read the
-real labels through it.
+from step ``--imagined-from`` (after the heads have joined), ``--imagined-share`` of each batch first imagines
+1..K - 1 steps (uniform) from a logged start under the logged actions, without gradients, at ``--imagined-passes``
+DDIM passes (the planner's budget), and then learns the logged step that follows from there
+(:meth:`~cstwm_torchrl.world_model.diffusion.DiffusionTransition.imagined_context_loss`): the transition learns to
+denoise the real next latent given its own drifted sample, and the heads to read the real labels through it.
 
 What it does, top to bottom:
 
@@ -199,12 +199,12 @@ class Args:
         if self.imagined_context > 1 and self.imagined_from < self.warmup_steps:
             raise ValueError(f"--imagined-from {self.imagined_from} is before the heads join at --warmup-steps "
                              f"{self.warmup_steps}: an imagined context reads the heads")
+        if self.evaluate is None:
+            self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig
 
     def slice_rows(self) -> int:
         """Consecutive rows per training example: a pair, or a rollout's or an imagined context's K + 1."""
         return max(self.rollout_steps, self.imagined_context) + 1
-        if self.evaluate is None:
-            self.transition_config()  # the preset, variant and overrides make a valid TransitionConfig
 
     def overrides(self) -> dict:
         """The ``--set`` fields and their (JSON) values."""
