@@ -70,6 +70,12 @@ SEEN_VIEW_WIDTH = len(VIEW_FIELDS) + FREE_SPACE_RAYS
 FREE_SPACE_MEMORIES = ("seen_obstacles", "seen_views")  # the memories that read a free-space head
 
 
+def check_feet_weight(feet_weight: float) -> None:
+    """Raise ``ValueError`` unless the feet weight of :func:`target_range` lies in [0, 1]."""
+    if not (isinstance(feet_weight, (int, float)) and 0.0 <= feet_weight <= 1.0):
+        raise ValueError(f"feet_weight must lie in [0, 1], got {feet_weight!r}")
+
+
 def target_range(evidence: torch.Tensor, box: torch.Tensor, robot: RobotConfig = RobotConfig(),
                  feet_weight: float = 0.0, range_constant: float = RANGE_CONSTANT) -> torch.Tensor:
     """The range r (m) of a detected person from the camera's reading: evidence [..., 2] = (H_vis, H_area) and
@@ -88,8 +94,7 @@ def target_range(evidence: torch.Tensor, box: torch.Tensor, robot: RobotConfig =
     if evidence.shape[-1] != 2 or box.shape[-1] != 4 or evidence.shape[:-1] != box.shape[:-1]:
         raise ValueError(f"target_range needs evidence [..., 2] and box [..., 4] of one batch shape, got "
                          f"{tuple(evidence.shape)} and {tuple(box.shape)}")
-    if not 0.0 <= feet_weight <= 1.0:
-        raise ValueError(f"feet_weight must lie in [0, 1], got {feet_weight!r}")
+    check_feet_weight(feet_weight)
     distance = (range_constant / evidence[..., 1].clamp_min(1e-8).sqrt()).clamp(max=MAX_RANGE)
     if feet_weight == 0:
         return distance
@@ -149,8 +154,7 @@ class TargetBelief(nn.Module):
         if not (isinstance(coast, int) and coast >= 0 and (coast == 0 or velocity_window > 0)):
             raise ValueError(f"TargetBelief coast must be an integer >= 0 (steps), and > 0 only with a velocity_window "
                              f"(the velocity it coasts along); got coast={coast!r}, velocity_window={velocity_window!r}")
-        if not 0.0 <= feet_weight <= 1.0:
-            raise ValueError(f"TargetBelief feet_weight must lie in [0, 1], got {feet_weight!r}")
+        check_feet_weight(feet_weight)
         self.robot, self.feet_weight = robot, feet_weight
         self.dt, self.velocity_window, self.coast = robot.dt, velocity_window, coast
         self.tan_half_fov, self.memory, self.range_constant = math.tan(robot.fov / 2), memory, range_constant
