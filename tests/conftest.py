@@ -26,6 +26,22 @@ def make_task():
         env.close()
 
 
+@pytest.fixture(scope="session")
+def logged_slices():
+    """``logged_slices(B, K, generator)``: random stand-ins for B runs of K + 1 consecutive logged rows of a tiny
+    transition's data (4x8x8 latents): ``latent``, ``evidence`` (H_vis, H_area), ``pose``, ``action`` and ``in_range``,
+    each [B, K + 1, ...], drawn from ``generator`` in that order."""
+    import torch
+
+    def draw(b: int, k: int, g):
+        return {"latent": torch.randn(b, k + 1, 4, 8, 8, generator=g),
+                "evidence": torch.rand(b, k + 1, 2, generator=g) * torch.tensor([1.0, 0.1]),
+                "pose": torch.randn(b, k + 1, 3, generator=g), "action": torch.rand(b, k + 1, 3, generator=g) - 0.5,
+                "in_range": torch.rand(b, k + 1, generator=g) > 0.5}
+
+    return draw
+
+
 def _script_module(folder: str, name: str):
     """The module of the script ``FOLDER/NAME.py`` (recipes and benchmarks are scripts, not packages)."""
     import importlib.util

@@ -87,7 +87,7 @@ def test_a_student_samples_with_its_own_passes_only_and_validates_its_config():
         DiffusionTransition(CausalTransition(tiny())).distillation_loss(batch(2), student, 3)
 
 
-def test_a_rollout_imagines_each_step_from_the_students_own_sample_reading_and_pose_with_the_gradient_through():
+def test_a_rollout_imagines_each_step_from_the_students_own_sample_reading_and_pose_with_the_gradient_through(logged_slices):
     from cstwm_envs.robot import integrate_pose
     from cstwm_torchrl.world_model.diffusion import evidence_from_head
 
@@ -96,10 +96,7 @@ def test_a_rollout_imagines_each_step_from_the_students_own_sample_reading_and_p
     student = student_of(teacher)
     g = torch.Generator().manual_seed(3)
     b, k = 6, 2
-    slices = {"latent": torch.randn(b, k + 1, 4, 8, 8, generator=g),
-              "evidence": torch.rand(b, k + 1, 2, generator=g) * torch.tensor([1.0, 0.1]),
-              "pose": torch.randn(b, k + 1, 3, generator=g), "action": torch.rand(b, k + 1, 3, generator=g) - 0.5,
-              "in_range": torch.rand(b, k + 1, generator=g) > 0.5}
+    slices = logged_slices(b, k, g)
     noise = torch.randn(b, k, 4, 8, 8, generator=g)
     rollout = student.rollout_distillation_loss(slices, teacher, 3, noise=noise)
 

@@ -87,7 +87,7 @@ def test_imagination_shapes_cache_equivalence_and_evidence_feedback():
         model.imagine(data["latent"], data["evidence"], data["pose"], actions[0])
 
 
-def test_an_imagined_context_is_the_models_own_rollout_and_depth_zero_is_the_logged_step():
+def test_an_imagined_context_is_the_models_own_rollout_and_depth_zero_is_the_logged_step(logged_slices):
     from cstwm_envs.evidence import evidence_scalar
     from cstwm_envs.robot import integrate_pose
 
@@ -95,10 +95,7 @@ def test_an_imagined_context_is_the_models_own_rollout_and_depth_zero_is_the_log
     model = DiffusionTransition(CausalTransition(tiny()))
     g = torch.Generator().manual_seed(5)
     b, k = 6, 3
-    slices = {"latent": torch.randn(b, k + 1, 4, 8, 8, generator=g),
-              "evidence": torch.rand(b, k + 1, 2, generator=g) * torch.tensor([1.0, 0.1]),
-              "pose": torch.randn(b, k + 1, 3, generator=g), "action": torch.rand(b, k + 1, 3, generator=g) - 0.5,
-              "in_range": torch.rand(b, k + 1, generator=g) > 0.5}
+    slices = logged_slices(b, k, g)
     context_noise = torch.randn(b, k - 1, 4, 8, 8, generator=g)
     noise, timestep = model.draw_noise(b, torch.Generator().manual_seed(2))
     depth = torch.tensor([0, 1, 2, 0, 2, 1])
