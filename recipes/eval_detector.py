@@ -43,11 +43,11 @@ import tyro
 from cstwm_envs.metrics import table
 from cstwm_torchrl.data.datasets import read_rows
 from cstwm_torchrl.data.detectors import (ImageEvidenceDetector, ReidEvidenceDetector, TrackingEvidenceDetector,
-                                          batched_readings, detector_checkpoint, is_visible, load_detector,
-                                          reading_scores, segment_descriptions, track_readings)
+                                          batched_readings, detector_checkpoint, load_detector, reading_scores,
+                                          segment_descriptions, track_readings)
 from cstwm_torchrl.files import write_json, write_text
 from cstwm_torchrl.options import check_options
-from cstwm_torchrl.planning.belief import target_range
+from cstwm_torchrl.planning.belief import detected, target_range
 from cstwm_torchrl.planning.objective import RANGE_CONSTANT
 
 OTHER_ON_TOP = 0.1  # image widths between the top humanoid's and the target's box centres: another person on top
@@ -142,7 +142,7 @@ def main(argv=None):
 def range_errors(rows) -> list[dict]:
     """Per feet weight of :data:`FEET_WEIGHTS`, the errors (estimate - distance, m) of the range estimates of the
     rows' readings with a visible target: over all those views and over those within :data:`NEAR_BAND` of r*."""
-    seen = is_visible(rows["read_evidence"][:, 0]) & (rows["read_box"][:, 0] >= 0) & (rows["read_evidence"][:, 1] > 0)
+    seen = detected(rows["read_evidence"], rows["read_box"])
     distance = rows["target_distance"][:, 0]
     near = seen & ((distance - FOLLOWING_DISTANCE).abs() <= NEAR_BAND)
 

@@ -70,6 +70,12 @@ SEEN_VIEW_WIDTH = len(VIEW_FIELDS) + FREE_SPACE_RAYS
 FREE_SPACE_MEMORIES = ("seen_obstacles", "seen_views")  # the memories that read a free-space head
 
 
+def detected(evidence: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """Whether a reading (evidence [..., 2], box [..., 4]) is a detection the belief places: visible, with a box
+    of some area -> [...] bool."""
+    return is_visible(evidence[..., 0]) & (box[..., 0] >= 0) & (evidence[..., 1] > 0)
+
+
 def check_feet_weight(feet_weight: float) -> None:
     """Raise ``ValueError`` unless the feet weight of :func:`target_range` lies in [0, 1]."""
     if not (isinstance(feet_weight, (int, float)) and 0.0 <= feet_weight <= 1.0):
@@ -187,7 +193,7 @@ class TargetBelief(nn.Module):
             self.track = pose.new_zeros(b, self.velocity_window, 2)
             self.tracked = torch.zeros(b, self.velocity_window, dtype=torch.bool, device=pose.device)
             self.velocity = pose.new_zeros(b, 2)
-        seen = is_visible(evidence[:, 0]) & (box[:, 0] >= 0) & (evidence[:, 1] > 0)
+        seen = detected(evidence, box)
         distance = target_range(evidence, box, self.robot, self.feet_weight, self.range_constant)
         heading = pose[:, 2] - torch.atan(box_offset(box) * self.tan_half_fov)
         point = pose[:, :2] + distance[:, None] * torch.stack([heading.cos(), heading.sin()], -1)
