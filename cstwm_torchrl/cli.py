@@ -11,6 +11,7 @@
     cstwm paired results/benchmark_evt_no_distractors results/benchmark_evt   # each method, one run minus another
     cstwm data-summary data/wm/*/train --out results/data/wm_train.md           # the table of several data sets
     cstwm contacts results/benchmark_evt_reid --methods pid bc   # what cut the robot's moves: walls or people
+    cstwm run-histories runs/wm_full_c1_s0 runs/wm_full_c4_s0    # world-model runs' val figures, step by step
 
 ``model-info`` prints the card of a transition configuration
 (:func:`cstwm_torchrl.world_model.transition.model_card`): parameters, evidence-head parameters,
@@ -54,6 +55,11 @@ of action and next evidence (:func:`~cstwm_torchrl.data.datasets.action_evidence
 |r|, and r of omega with the next box's offset and of vx with the next H_area). ``--out FILE.md`` also
 writes it there, with every summary in ``FILE.json``.
 
+``run-histories`` tabulates the validation histories of ``recipes/train_world_model.py`` runs side by side, at
+the steps every run has validated (a finished run's ``provenance.json``, a running one's ``last/state.json``), every
+``--every`` steps and the last common one, and each run's best step (its lowest 8-step evidence MAE, the
+checkpoint ``OUT/best`` holds). ``--out FILE.md`` also writes it there and the histories to ``FILE.json``.
+
 ``contacts`` replays recorded episodes in their planar worlds, from the actions the record kept (a planner's
 states file, or the trace), and tells each cut move apart by what the robot met: a static obstacle, or a person
 in view at that step, seen within the last 1 s or 4 s, or not seen (:mod:`cstwm_torchrl.evaluation.contacts`);
@@ -66,7 +72,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -335,13 +341,73 @@ class Contacts:
         return 0
 
 
+def run_history(run: Path) -> list[dict]:
+    """The validation history of a ``recipes/train_world_model.py`` run directory: ``{"step", FIGURE: value}`` per
+    validation, from its ``provenance.json`` once it finished, else from its ``last/state.json``."""
+    from cstwm_torchrl.files import read_json
+
+    for source in (run / "provenance.json", run / "last" / "state.json"):
+        if source.is_file():
+            return read_json(source)["history"]
+    raise SystemExit(f"cstwm run-histories: {run} holds no provenance.json or last/state.json (not a training run)")
+
+
+@dataclass
+class RunHistories:
+    """The validation histories of world-model training runs side by side, at the steps every run validated."""
+
+    runs: tyro.conf.Positional[list[Path]]
+    """Run directories of recipes/train_world_model.py."""
+    measures: list[str] = field(default_factory=lambda: ["evidence_mae_8", "visibility_auroc_8", "visibility_auroc_1"])
+    """The validation figures to show (keys of the history, e.g. val_diffusion, copy_evidence_mae_8)."""
+    every: int = 1000
+    """Show the steps that are multiples of this (and the last step every run has reached)."""
+    out: Path | None = None
+    """Also write the markdown here (and the histories beside it, as .json)."""
+
+    def run(self) -> int:
+        from cstwm_envs.metrics import table
+        from cstwm_torchrl.files import write_json, write_text
+
+        if self.every < 1:
+            raise SystemExit(f"cstwm run-histories: --every must be >= 1, got {self.every}")
+        histories = {run.name: {h["step"]: h for h in run_history(run)} for run in self.runs}
+        if len(histories) < len(self.runs):
+            raise SystemExit("cstwm run-histories: two runs have the same directory name")
+        for name, history in histories.items():
+            missing = [m for m in self.measures if history and m not in next(iter(history.values()))]
+            if missing:
+                raise SystemExit(f"cstwm run-histories: {name}'s history has no {', '.join(missing)}")
+        common = sorted(set.intersection(*(set(h) for h in histories.values())))
+        if not common:
+            raise SystemExit("cstwm run-histories: no step was validated by every run")
+        steps = [step for step in common if step % self.every == 0 or step == common[-1]]
+        figure = lambda value: "n/a" if value is None else f"{value:.3f}"  # noqa: E731
+        text = ("# Validation histories\n\nEach run's own validation (recipes/train_world_model.py, fixed val "
+                "material) at the steps every run reached.\n\n"
+                + table(["step", *(f"{name} {m}" for name in histories for m in self.measures)],
+                        [[str(step), *(figure(histories[name][step].get(m)) for name in histories for m in self.measures)]
+                         for step in steps])
+                + "\n\nBest step so far (lowest 8-step evidence MAE, what OUT/best holds):\n\n"
+                + table(["run", "best step", "of steps", *self.measures],
+                        [[name, str(best["step"]), str(max(history)), *(figure(best.get(m)) for m in self.measures)]
+                         for name, history in histories.items()
+                         for best in [min(history.values(), key=lambda h: h["evidence_mae_8"])]]))
+        print(text)
+        if self.out is not None:
+            write_text(self.out, text + "\n")
+            write_json(self.out.with_suffix(".json"), {name: list(h.values()) for name, h in histories.items()})
+        return 0
+
+
 def main(argv=None) -> int:
     command = tyro.extras.subcommand_cli_from_dict({"model-info": ModelInfo, "seal": Seal,
                                                     "clearance-labels": ClearanceLabels,
                                                     "free-space-labels": FreeSpaceLabels,
                                                     "people-space-labels": PeopleSpaceLabels,
                                                     "target-distance-labels": TargetDistanceLabels, "paired": Paired,
-                                                    "data-summary": DataSummary, "contacts": Contacts},
+                                                    "data-summary": DataSummary, "contacts": Contacts,
+                                                    "run-histories": RunHistories},
                                                    args=argv, prog="cstwm", description=__doc__)
     return command.run()
 

@@ -231,6 +231,18 @@ def test_world_model_recipes_end_to_end_with_resume(tmp_path, recipe, bench, tin
     assert json.dumps(recipe("train_world_model").main(imagined_run)["history"]) == json.dumps(imagined["history"])
     with pytest.raises(ValueError, match="imagined_context: 3 -> 2"):   # another context is another run
         recipe("train_world_model").main([*imagined_run[:-1], "2"])
+    # cstwm run-histories: the two runs' validations side by side, and each one's best step
+    from cstwm_torchrl.cli import main as cstwm
+
+    assert cstwm(["run-histories", str(tmp_path / "wm"), str(tmp_path / "imagined"), "--every", "2", "--out",
+                  str(tmp_path / "histories.md")]) == 0
+    text = (tmp_path / "histories.md").read_text()
+    for run in (first, imagined):
+        row = {h["step"]: h for h in run["history"]}[4]
+        assert f"{row['evidence_mae_8']:.3f}" in text
+    assert "| wm | " in text and "| imagined | " in text and text.count("\n| 2 |") == 1 and text.count("\n| 4 |") == 1
+    written = json.loads((tmp_path / "histories.json").read_text())["imagined"]
+    assert json.dumps(written) == json.dumps(imagined["history"])   # as text: NaN == NaN
     for wrong, message in (({"imagined_context": 3, "distill_from": tmp_path / "wm" / "best"}, "--rollout-steps"),
                            ({"imagined_share": 0.0}, r"imagined-share must be in \(0, 1\]"),
                            ({"imagined_context": 3, "imagined_from": 1000}, "before the heads join")):
