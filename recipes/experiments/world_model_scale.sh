@@ -7,8 +7,8 @@
 # Needs: `make data` (the data and its latents). The shipped cst-wm and its student are diagnosed beside the runs.
 # Takes: about 5 hours per run on one thread at CONTEXT=1 (the lost runs/wm_full_s0: 13,000 steps in 4.05 hours,
 #   1.1 s per step beside one other job) and about 1.7 times that at CONTEXT=4 (the imagined steps of half the
-#   batch), so days for the nine runs, or half that with two instances on two cores, one per VARIANTS; the banks and the diagnostics (about 3 minutes per model at 16 states on one thread) grow with the
-#   64 states per family.
+#   batch), so days for the nine runs, or half that with two instances on two cores, one per VARIANTS; the banks
+#   and the diagnostics (about 3 minutes per model at 16 states on one thread) grow with the 64 states per family.
 #   Resumable at every stage: a killed training resumes from its last validation, banks and finished models are
 #   cached. Seeds run in order, every variant of a seed before the next seed, so one seed of each comes first.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"  # strict mode, no globbing, repository root, PY
